@@ -1,0 +1,206 @@
+"""The particle filter: a step as a ``TensorDictSequential``, and a window runner.
+
+:func:`build_filter` composes propose, (transition density), likelihood,
+weigh, estimate and resample modules into one step. :class:`ParticleFilter`
+runs that step over a window TensorDict of batch ``[B, L]`` and returns the
+per-step outputs (batch ``[B, L]``) and the final particle state (batch
+``[B, N]``). Within a window every quantity keeps its autograd graph; the
+caller decides whether to detach the particles it carries to the next window.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+
+from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
+from oldpf_td.modules.resampling import Resampler
+
+__all__ = ["STEP_OUTPUT_KEYS", "ParticleFilter", "build_filter"]
+
+STEP_OUTPUT_KEYS = ("estimate", "ess", "log_evidence", "resampled", "degenerate")
+
+
+def build_filter(
+    *,
+    dynamics: nn.Module,
+    measurement: nn.Module,
+    prior: nn.Module,
+    num_particles: int,
+    proposal: nn.Module | None = None,
+    resampler: Resampler | str = "systematic",
+    ess_threshold: float = 1.0,
+) -> ParticleFilter:
+    """Compose a particle filter from its models.
+
+    Args:
+        dynamics: ``sample(x_prev)`` and (unless bootstrap) ``log_prob(x, x_prev)``.
+        measurement: ``log_prob(y, x)``.
+        prior: ``sample(B, N)`` for the initial particles.
+        num_particles: ``N >= 1``.
+        proposal: ``sample(x_prev, y) -> (x, log_q)``; ``None`` is the bootstrap filter.
+        resampler: a :class:`Resampler` or a scheme name.
+        ess_threshold: used when ``resampler`` is a name (see :class:`Resampler`).
+
+    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
+    ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=50)
+    >>> window = TensorDict({"observation": torch.randn(3, 7, 2)}, [3, 7])
+    >>> outputs, particles = pf(window)
+    >>> outputs["estimate"].shape, particles.batch_size
+    (torch.Size([3, 7, 2]), torch.Size([3, 50]))
+    """
+    if isinstance(resampler, str):
+        resampler = Resampler(resampler, ess_threshold=ess_threshold)
+    bootstrap = proposal is None
+    modules: dict[str, TensorDictModuleBase] = {"propose": Propose(proposal, dynamics)}
+    if not bootstrap:
+        modules["transition"] = TransitionDensity(dynamics)
+    modules["likelihood"] = Likelihood(measurement)
+    modules["weigh"] = Weigh(bootstrap)
+    modules["estimate"] = Estimate()
+    modules["resample"] = resampler
+    step = TensorDictSequential(modules)
+    return ParticleFilter(step, prior, num_particles, _state_dim(dynamics), _obs_dim(measurement))
+
+
+def _state_dim(dynamics: nn.Module) -> int:
+    return int(dynamics.state_dim)
+
+
+def _obs_dim(measurement: nn.Module) -> int:
+    return int(measurement.obs_dim)
+
+
+class ParticleFilter(nn.Module):
+    """Run a filter step over windows of observations.
+
+    Args:
+        step: the filter step, a ``TensorDictSequential`` (see :func:`build_filter`).
+        prior: initial distribution with ``sample(B, N)``.
+        num_particles: ``N >= 1``.
+        state_dim: ``d_x``.
+        obs_dim: ``d_y``.
+        observation_key: the window's observation key.
+    """
+
+    def __init__(
+        self,
+        step: TensorDictSequential,
+        prior: nn.Module,
+        num_particles: int,
+        state_dim: int,
+        obs_dim: int,
+        observation_key: str = "observation",
+    ) -> None:
+        super().__init__()
+        if not isinstance(num_particles, int) or num_particles < 1:
+            raise ValueError(f"num_particles must be an integer >= 1, got {num_particles!r}")
+        self.step = step
+        self.prior = prior
+        self.num_particles = num_particles
+        self.state_dim, self.obs_dim = state_dim, obs_dim
+        self.observation_key = observation_key
+
+    def _reference(self) -> torch.Tensor:
+        for tensor in (*self.parameters(), *self.buffers()):
+            if tensor.is_floating_point():
+                return tensor
+        return torch.empty(0)
+
+    def init_particles(self, batch_size: int) -> TensorDict:
+        """Fresh particles from the prior with uniform normalised log-weights, batch ``[B, N]``."""
+        n = self.num_particles
+        x = self.prior.sample(batch_size, n)
+        log_weight = torch.full((batch_size, n), -math.log(n), dtype=x.dtype, device=x.device)
+        return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
+
+    def forward(
+        self, window: TensorDictBase, particles: TensorDictBase | None = None
+    ) -> tuple[TensorDict, TensorDictBase]:
+        """Filter one window.
+
+        Args:
+            window: batch ``[B, L]`` with ``observation`` ``(B, L, d_y)``; an all-NaN
+                row ``observation[b, t]`` is a missing measurement.
+            particles: the carried particle state, batch ``[B, N]``; ``None``
+                draws fresh particles from the prior.
+
+        Returns:
+            ``(outputs, particles)``: outputs of batch ``[B, L]`` with ``estimate``
+            ``(B, L, d_x)``, ``ess``, ``log_evidence``, ``resampled`` and
+            ``degenerate``; and the particle state after the last step.
+        """
+        observation, observed = self._checked_observation(window)
+        batch, length = observation.shape[:2]
+        if particles is None:
+            particles = self.init_particles(batch)
+        else:
+            self._check_particles(particles, batch)
+        root = TensorDict({"particles": particles}, batch_size=[batch], device=particles.device)
+        collected: dict[str, list[torch.Tensor]] = {key: [] for key in STEP_OUTPUT_KEYS}
+        for t in range(length):
+            root.set(self.observation_key, observation[:, t])
+            if observed is not None:
+                root.set("observed", observed[:, t])
+            root = self.step(root)
+            for key, values in collected.items():
+                values.append(root.get(key))
+        outputs = TensorDict(
+            {key: torch.stack(values, 1) for key, values in collected.items()},
+            batch_size=[batch, length],
+            device=particles.device,
+        )
+        return outputs, root.get("particles")
+
+    def _checked_observation(self, window: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if not isinstance(window, TensorDictBase) or window.batch_dims != 2:
+            raise ValueError("window: expected a TensorDict with batch size [B, L]")
+        if self.observation_key not in window:
+            raise KeyError(f"window: missing key {self.observation_key!r}")
+        observation = window.get(self.observation_key)
+        batch, length = window.batch_size
+        if length < 1:
+            raise ValueError("window: length L must be >= 1")
+        expected = (batch, length, self.obs_dim)
+        if tuple(observation.shape) != expected:
+            raise ValueError(
+                f"{self.observation_key!r}: expected shape {expected}, got {tuple(observation.shape)}"
+            )
+        reference = self._reference()
+        if reference.numel() and (
+            observation.dtype != reference.dtype or observation.device != reference.device
+        ):
+            raise ValueError(
+                f"{self.observation_key!r}: expected dtype {reference.dtype} on {reference.device}, "
+                f"got {observation.dtype} on {observation.device}"
+            )
+        if bool(torch.isinf(observation).any()):
+            where = torch.isinf(observation).nonzero()[0].tolist()
+            raise ValueError(f"{self.observation_key!r}: infinite value at (b, t, k) = {tuple(where)}")
+        missing = torch.isnan(observation)
+        if not bool(missing.any()):
+            return observation, None
+        row_missing = missing.all(-1)
+        if bool((missing.any(-1) & ~row_missing).any()):
+            where = (missing.any(-1) & ~row_missing).nonzero()[0].tolist()
+            raise ValueError(
+                f"{self.observation_key!r}: partly NaN observation at (b, t) = {tuple(where)}; a missing "
+                "measurement must be NaN in every component"
+            )
+        return observation.masked_fill(missing, 0.0), ~row_missing
+
+    def _check_particles(self, particles: TensorDictBase, batch: int) -> None:
+        expected = (batch, self.num_particles)
+        if tuple(particles.batch_size) != expected:
+            raise ValueError(
+                f"particles: expected batch size {list(expected)}, got {list(particles.batch_size)}"
+            )
+        x = particles.get("x")
+        if x.shape[-1] != self.state_dim:
+            raise ValueError(f"particles 'x': expected last dimension {self.state_dim}, got {tuple(x.shape)}")

@@ -1,0 +1,172 @@
+"""Deterministic maps used as means and encoders inside the models.
+
+A *map* is a plain ``nn.Module`` taking a tensor of shape ``(..., in_dim)`` to
+``(..., out_dim)``. Known structure (a fixed matrix, a fixed normalisation)
+and learned structure (linear, residual MLP) fill the same slot, so any
+component can be given as much of the true model as the user knows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from oldpf_td.modules.nets import MLP, EnsembleLinear
+
+__all__ = ["FixedAffine", "LinearMap", "ResidualMLP", "check_last_dim"]
+
+
+def check_last_dim(x: torch.Tensor, dim: int, name: str) -> None:
+    """Raise a ``ValueError`` unless ``x.shape[-1] == dim``.
+
+    >>> check_last_dim(torch.zeros(2, 3), 3, "state")
+    """
+    if x.dim() == 0 or x.shape[-1] != dim:
+        raise ValueError(f"{name}: expected last dimension {dim}, got shape {tuple(x.shape)}")
+
+
+class LinearMap(nn.Module):
+    """``x -> x W^T (+ b)``, learnable or fixed.
+
+    Args:
+        in_dim: input width.
+        out_dim: output width.
+        weight: initial (or fixed) weight of shape ``(out_dim, in_dim)``; default
+            the identity when square, otherwise a random init.
+        bias: add a learnable bias (zero initialised).
+        learnable: if ``False`` the weight is a buffer (a known model).
+        ensemble_size: independent copies, see :mod:`oldpf_td.modules.nets`.
+
+    >>> m = LinearMap(2, 2, weight=2 * torch.eye(2), learnable=False)
+    >>> m(torch.ones(3, 2))[0].tolist()
+    [2.0, 2.0]
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        weight: torch.Tensor | None = None,
+        bias: bool = False,
+        learnable: bool = True,
+        ensemble_size: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim = in_dim, out_dim
+        self.layer = EnsembleLinear(in_dim, out_dim, ensemble_size)
+        if weight is None and in_dim == out_dim:
+            weight = torch.eye(in_dim)
+        with torch.no_grad():
+            if weight is not None:
+                if weight.shape != (out_dim, in_dim):
+                    raise ValueError(f"weight: expected shape {(out_dim, in_dim)}, got {tuple(weight.shape)}")
+                self.layer.weight.copy_(weight.to(self.layer.weight.dtype).expand_as(self.layer.weight))
+            self.layer.bias.zero_()
+        if not bias:
+            self.layer.bias.requires_grad_(False)
+        if not learnable:
+            self.layer.weight.requires_grad_(False)
+            self.layer.bias.requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layer(x)
+
+
+class ResidualMLP(nn.Module):
+    """``x -> L x + MLP(x)``: a linear part plus a nonlinear correction.
+
+    The MLP's last layer starts at zero, so the map starts linear (the identity
+    when square). The linear part may be fixed (known structure) or learned.
+
+    Args:
+        in_dim: input width.
+        out_dim: output width.
+        hidden: hidden widths of the correction MLP (empty: no correction).
+        linear_weight: initial linear weight ``(out_dim, in_dim)``.
+        learn_linear: whether the linear part learns.
+        bias: add a learnable bias to the linear part.
+        ensemble_size: independent copies.
+
+    >>> m = ResidualMLP(3, 3, hidden=(8,))
+    >>> x = torch.randn(4, 3)
+    >>> torch.allclose(m(x), x)
+    True
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        hidden: Sequence[int] = (32,),
+        linear_weight: torch.Tensor | None = None,
+        learn_linear: bool = True,
+        bias: bool = True,
+        ensemble_size: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.linear = LinearMap(in_dim, out_dim, linear_weight, bias, learn_linear, ensemble_size)
+        self.correction = (
+            MLP(in_dim, out_dim, hidden, ensemble_size=ensemble_size, zero_last=True) if hidden else None
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.linear(x)
+        if self.correction is not None:
+            out = out + self.correction(x)
+        return out
+
+
+class FixedAffine(nn.Module):
+    """A fixed elementwise normalisation ``x -> (x - shift) / scale``.
+
+    Use it to bring inputs of very different magnitudes (positions ~1e3, RSS
+    ~-60 dB) to order one before a network, without learning the scale.
+
+    >>> FixedAffine(torch.tensor([1.0]), torch.tensor([2.0]))(torch.tensor([5.0])).tolist()
+    [2.0]
+    """
+
+    def __init__(self, shift: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__()
+        if shift.shape != scale.shape:
+            raise ValueError(f"shift {tuple(shift.shape)} and scale {tuple(scale.shape)} must match")
+        if not bool((scale > 0).all()):
+            raise ValueError("scale must be positive")
+        self.register_buffer("shift", shift.clone())
+        self.register_buffer("scale", scale.clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.shift) / self.scale
+
+    def log_abs_det(self) -> torch.Tensor:
+        """``log|det|`` of the map (a constant): ``-sum(log scale)``."""
+        return -self.scale.log().sum()
+
+
+class Normalised(nn.Module):
+    """Run ``inner`` in normalised coordinates.
+
+    ``x -> out_shift + out_scale * inner((x - in_shift) / in_scale)``.
+
+    Lets a generic network act on a state whose coordinates span very different
+    magnitudes. With an identity ``inner`` the whole map is the identity when the
+    input and output normalisations agree.
+
+    >>> m = Normalised(nn.Identity(), FixedAffine(torch.tensor([1.0]), torch.tensor([10.0])))
+    >>> m(torch.tensor([21.0])).tolist()
+    [21.0]
+    """
+
+    def __init__(
+        self, inner: nn.Module, normaliser: FixedAffine, out_normaliser: FixedAffine | None = None
+    ) -> None:
+        super().__init__()
+        self.inner = inner
+        self.normaliser = normaliser
+        self.out_normaliser = normaliser if out_normaliser is None else out_normaliser
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.out_normaliser
+        return out.shift + out.scale * self.inner(self.normaliser(x))

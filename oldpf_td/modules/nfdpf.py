@@ -1,0 +1,210 @@
+"""A ready-made normalising-flow differentiable particle filter (NF-DPF).
+
+:func:`nf_dpf` builds the paper's three learned components from the library's
+parts and composes them into a :class:`~oldpf_td.modules.filter.ParticleFilter`:
+
+- dynamics: ``x_t = T(x_dot)``, ``x_dot ~ N(x_{t-1} + MLP(x_{t-1}), diag(s_g**2))``;
+- proposal: ``x_t = F(x_hat; e(y_t))``, ``x_hat ~ N(x_{t-1} + MLP([x_{t-1}, e(y_t)]), diag(s_h**2))``;
+- measurement: ``y_t = G(z; x_t)``, ``z ~ N(0, I)``, with ``G`` a linear mean map plus
+  a conditional flow: an elementwise affine block whose scale and shift are an
+  MLP of the state (the nonlinear mean), then RealNVP couplings.
+
+Every network acts in normalised coordinates (fixed ``state_normaliser`` and
+``obs_normaliser``), and any component can be replaced by a known or
+partly-known model through the ``dynamics``, ``proposal`` and ``measurement``
+arguments.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from oldpf_td.modules.dynamics import FlowDynamics
+from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.flows import ConditionalElementwiseAffine, Flow, NormalisedFlow, realnvp
+from oldpf_td.modules.maps import FixedAffine, LinearMap, Normalised, ResidualMLP
+from oldpf_td.modules.measurement import FlowMeasurement
+from oldpf_td.modules.noise import DiagonalGaussianNoise
+from oldpf_td.modules.proposals import FlowProposal
+
+__all__ = ["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"]
+
+
+def _normalised(inner: nn.Module, normaliser: FixedAffine | None) -> nn.Module:
+    return inner if normaliser is None else Normalised(inner, normaliser)
+
+
+def _normalised_flow(flow: Flow, normaliser: FixedAffine | None) -> nn.Module:
+    return flow if normaliser is None else NormalisedFlow(flow, normaliser)
+
+
+def flow_dynamics(
+    state_dim: int,
+    hidden: Sequence[int] = (32,),
+    num_blocks: int = 2,
+    scale: float | torch.Tensor = 1.0,
+    state_normaliser: FixedAffine | None = None,
+    ensemble_size: int | None = None,
+) -> FlowDynamics:
+    """The learned dynamic model (base Gaussian around a residual MLP, flow ``T``).
+
+    >>> flow_dynamics(3).sample(torch.zeros(2, 5, 3)).shape
+    torch.Size([2, 5, 3])
+    """
+    mean = _normalised(
+        ResidualMLP(state_dim, state_dim, hidden, ensemble_size=ensemble_size), state_normaliser
+    )
+    flow = _normalised_flow(
+        realnvp(state_dim, 0, num_blocks, hidden, ensemble_size=ensemble_size), state_normaliser
+    )
+    noise = DiagonalGaussianNoise(state_dim, scale, ensemble_size=ensemble_size)
+    return FlowDynamics(state_dim, mean, noise, flow)
+
+
+def flow_proposal(
+    state_dim: int,
+    obs_dim: int,
+    hidden: Sequence[int] = (32,),
+    num_blocks: int = 2,
+    scale: float | torch.Tensor = 1.0,
+    state_normaliser: FixedAffine | None = None,
+    obs_encoder: nn.Module | None = None,
+    obs_features: int | None = None,
+    ensemble_size: int | None = None,
+) -> FlowProposal:
+    """The learned proposal (base Gaussian given ``[x_{t-1}, e(y_t)]``, conditional flow ``F``).
+
+    >>> x, log_q = flow_proposal(3, 2).sample(torch.zeros(2, 5, 3), torch.zeros(2, 2))
+    >>> log_q.shape
+    torch.Size([2, 5])
+    """
+    features = obs_dim if obs_features is None else obs_features
+    linear = torch.cat([torch.eye(state_dim), torch.zeros(state_dim, features)], dim=1)
+    inner = ResidualMLP(
+        state_dim + features, state_dim, hidden, linear_weight=linear, ensemble_size=ensemble_size
+    )
+    if state_normaliser is None:
+        base_mean: nn.Module = inner
+    else:
+        joint = FixedAffine(
+            torch.cat([state_normaliser.shift, torch.zeros(features)]),
+            torch.cat([state_normaliser.scale, torch.ones(features)]),
+        )
+        base_mean = Normalised(inner, joint, state_normaliser)
+    flow = _normalised_flow(
+        realnvp(state_dim, features, num_blocks, hidden, ensemble_size=ensemble_size), state_normaliser
+    )
+    noise = DiagonalGaussianNoise(state_dim, scale, ensemble_size=ensemble_size)
+    return FlowProposal(state_dim, obs_dim, base_mean, noise, flow, obs_encoder)
+
+
+def flow_measurement(
+    obs_dim: int,
+    state_dim: int,
+    hidden: Sequence[int] = (32,),
+    num_blocks: int = 2,
+    state_normaliser: FixedAffine | None = None,
+    obs_normaliser: FixedAffine | None = None,
+    ensemble_size: int | None = None,
+) -> FlowMeasurement:
+    """The learned conditional-flow measurement model ``y = G(z; x)``.
+
+    >>> flow_measurement(2, 3).log_prob(torch.zeros(2, 2), torch.zeros(2, 5, 3)).shape
+    torch.Size([2, 5])
+    """
+    affine = ConditionalElementwiseAffine(obs_dim, state_dim, hidden, ensemble_size=ensemble_size)
+    couplings = realnvp(obs_dim, state_dim, num_blocks, hidden, ensemble_size=ensemble_size).blocks
+    mean_map = LinearMap(state_dim, obs_dim, bias=True, ensemble_size=ensemble_size)
+    return FlowMeasurement(
+        obs_dim,
+        state_dim,
+        Flow([affine, *couplings]),
+        mean_map=mean_map,
+        state_encoder=state_normaliser,
+        normaliser=obs_normaliser,
+    )
+
+
+def nf_dpf(
+    state_dim: int,
+    obs_dim: int,
+    prior: nn.Module,
+    *,
+    num_particles: int = 100,
+    hidden: Sequence[int] = (32,),
+    num_blocks: int = 2,
+    dynamics_scale: float | torch.Tensor = 1.0,
+    proposal_scale: float | torch.Tensor = 1.0,
+    state_normaliser: FixedAffine | None = None,
+    obs_normaliser: FixedAffine | None = None,
+    obs_encoder: nn.Module | None = None,
+    obs_features: int | None = None,
+    dynamics: nn.Module | None = None,
+    proposal: nn.Module | None = None,
+    measurement: nn.Module | None = None,
+    resampler: str = "systematic",
+    ess_threshold: float = 1.0,
+    ensemble_size: int | None = None,
+) -> ParticleFilter:
+    """Build an NF-DPF; pass ``dynamics``/``proposal``/``measurement`` to inject known structure.
+
+    Args:
+        state_dim: ``d_x``.
+        obs_dim: ``d_y``.
+        prior: initial distribution (``sample(B, N)``).
+        num_particles: ``N``.
+        hidden: hidden widths of every network.
+        num_blocks: coupling blocks per flow.
+        dynamics_scale: initial base scale of the dynamics (raw state units).
+        proposal_scale: initial base scale of the proposal (raw state units).
+        state_normaliser: fixed normalisation of the state for the networks.
+        obs_normaliser: fixed normalisation of the observation.
+        obs_encoder: features of ``y`` for the proposal (default: ``obs_normaliser``).
+        obs_features: width of ``obs_encoder``'s output (default ``d_y``).
+        dynamics: a dynamic model replacing the learned one.
+        proposal: a proposal replacing the learned one.
+        measurement: a measurement model replacing the learned one.
+        resampler: scheme name.
+        ess_threshold: fraction of ``N`` below which to resample (1: every step).
+        ensemble_size: ``E`` independent filters in one pass (see :mod:`oldpf_td.modules.nets`).
+
+    >>> from tensordict import TensorDict
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> pf = nf_dpf(5, 5, GaussianPrior(torch.zeros(5), torch.eye(5)))
+    >>> outputs, _ = pf(TensorDict({"observation": torch.randn(1, 10, 5)}, [1, 10]))
+    >>> outputs["estimate"].shape
+    torch.Size([1, 10, 5])
+    """
+    encoder = obs_encoder if obs_encoder is not None else obs_normaliser
+    if dynamics is None:
+        dynamics = flow_dynamics(
+            state_dim, hidden, num_blocks, dynamics_scale, state_normaliser, ensemble_size
+        )
+    if proposal is None:
+        proposal = flow_proposal(
+            state_dim,
+            obs_dim,
+            hidden,
+            num_blocks,
+            proposal_scale,
+            state_normaliser,
+            encoder,
+            obs_features,
+            ensemble_size,
+        )
+    if measurement is None:
+        measurement = flow_measurement(
+            obs_dim, state_dim, hidden, num_blocks, state_normaliser, obs_normaliser, ensemble_size
+        )
+    return build_filter(
+        dynamics=dynamics,
+        measurement=measurement,
+        prior=prior,
+        num_particles=num_particles,
+        proposal=proposal,
+        resampler=resampler,
+        ess_threshold=ess_threshold,
+    )

@@ -1,0 +1,117 @@
+"""Gaussian noise terms shared by dynamics, proposals and measurement models.
+
+:class:`DiagonalGaussianNoise` has a learnable (or fixed) per-dimension scale
+whose logarithm is kept inside ``[min_log_scale, max_log_scale]`` by a smooth
+reparameterisation (a sigmoid), so learned scales can neither collapse to zero
+(NaN weights) nor explode. :class:`FullGaussianNoise` is a fixed full
+covariance, for known models.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from oldpf_td.modules.nets import ensemble_view, member_parameter
+
+__all__ = ["DiagonalGaussianNoise", "FullGaussianNoise", "standard_normal_log_prob"]
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def standard_normal_log_prob(z: torch.Tensor) -> torch.Tensor:
+    """Log-density of ``N(0, I)`` summed over the last dimension.
+
+    >>> round(standard_normal_log_prob(torch.zeros(1, 2)).item(), 4)
+    -1.8379
+    """
+    return -0.5 * (z.square().sum(-1) + z.shape[-1] * _LOG_2PI)
+
+
+class DiagonalGaussianNoise(nn.Module):
+    """Zero-mean Gaussian noise with diagonal covariance ``diag(scale**2)``.
+
+    The log-scale is ``lo + (hi - lo) * sigmoid(raw)``: smooth, bounded, and
+    initialised exactly at ``scale``.
+
+    Args:
+        dim: event dimension.
+        scale: initial scale, a float or a tensor of shape ``(dim,)``.
+        learnable: whether the scale learns.
+        min_log_scale: lower bound of the log-scale.
+        max_log_scale: upper bound of the log-scale.
+        ensemble_size: independent copies.
+
+    >>> noise = DiagonalGaussianNoise(2, scale=0.5)
+    >>> [round(v, 4) for v in noise.scale(torch.zeros(1, 2)).tolist()]
+    [0.5, 0.5]
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        scale: float | torch.Tensor = 1.0,
+        learnable: bool = True,
+        min_log_scale: float = -7.0,
+        max_log_scale: float = 5.0,
+        ensemble_size: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.dim = dim
+        self.lo, self.hi = float(min_log_scale), float(max_log_scale)
+        self.ensemble_size = ensemble_size
+        log_scale = torch.log(torch.as_tensor(scale, dtype=torch.get_default_dtype())).expand(dim).clone()
+        if bool(((log_scale <= self.lo) | (log_scale >= self.hi)).any()):
+            raise ValueError(f"scale {scale} outside the allowed range (exp({self.lo}), exp({self.hi}))")
+        unit = (log_scale - self.lo) / (self.hi - self.lo)
+        raw = torch.logit(unit)
+        if learnable:
+            self.raw = member_parameter(raw, ensemble_size)
+        else:
+            self.register_buffer("raw", raw)
+            self.ensemble_size = None
+
+    def log_scale(self, like: torch.Tensor) -> torch.Tensor:
+        """Log-scale broadcastable against ``like`` of shape ``(B, ..., dim)``."""
+        value = self.lo + (self.hi - self.lo) * torch.sigmoid(self.raw)
+        return ensemble_view(value, self.ensemble_size, like, 1)
+
+    def scale(self, like: torch.Tensor) -> torch.Tensor:
+        """Scale broadcastable against ``like``."""
+        return self.log_scale(like).exp()
+
+    def sample(self, like: torch.Tensor) -> torch.Tensor:
+        """Reparameterised noise with the shape of ``like``."""
+        return torch.randn_like(like) * self.scale(like)
+
+    def log_prob(self, residual: torch.Tensor) -> torch.Tensor:
+        """Log-density of ``residual``, summed over the last dimension."""
+        log_scale = self.log_scale(residual)
+        z = residual * torch.exp(-log_scale)
+        return standard_normal_log_prob(z) - log_scale.sum(-1)
+
+
+class FullGaussianNoise(nn.Module):
+    """Fixed zero-mean Gaussian noise ``N(0, cov)`` with a full covariance.
+
+    >>> noise = FullGaussianNoise(torch.eye(2))
+    >>> round(noise.log_prob(torch.zeros(2)).item(), 4)
+    -1.8379
+    """
+
+    def __init__(self, cov: torch.Tensor) -> None:
+        super().__init__()
+        if cov.dim() != 2 or cov.shape[0] != cov.shape[1]:
+            raise ValueError(f"cov: expected a square matrix, got shape {tuple(cov.shape)}")
+        self.dim = cov.shape[0]
+        self.register_buffer("scale_tril", torch.linalg.cholesky(cov))
+        self.register_buffer("half_log_det", self.scale_tril.diagonal().log().sum())
+
+    def sample(self, like: torch.Tensor) -> torch.Tensor:
+        return torch.randn_like(like) @ self.scale_tril.T
+
+    def log_prob(self, residual: torch.Tensor) -> torch.Tensor:
+        z = torch.linalg.solve_triangular(self.scale_tril, residual.unsqueeze(-1), upper=False).squeeze(-1)
+        return standard_normal_log_prob(z) - self.half_log_det

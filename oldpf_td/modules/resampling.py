@@ -1,0 +1,219 @@
+"""Resampling schemes and the resampling TensorDict module.
+
+A *scheme* maps normalised log-weights ``(B, N)`` to ancestor indices
+``(B, N)``. Schemes are registered by name with :func:`register_resampler`;
+all of them invert the weights' CDF at ``N`` uniforms, which differ only in
+how the uniforms are drawn (independent, stratified, one shared offset), so
+they are vectorised over the batch and free of host synchronisation.
+
+:class:`Resampler` applies a scheme to every leaf of the particle TensorDict
+with one ``gather``, optionally only where the effective sample size (ESS)
+falls below a fraction of ``N``, and optionally as *soft resampling* (a
+differentiable option: indices are drawn from a mixture of the weights and
+the uniform distribution and importance-corrected weights are kept, so
+gradients flow through the weights). By default gradients flow through the
+resampled particle values, never through the indices, as in the paper.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = [
+    "Resampler",
+    "effective_sample_size",
+    "get_resampler",
+    "register_resampler",
+    "resampler_names",
+]
+
+Scheme = Callable[[torch.Tensor], torch.Tensor]
+_SCHEMES: dict[str, Scheme] = {}
+
+
+def register_resampler(name: str) -> Callable[[Scheme], Scheme]:
+    """Register a resampling scheme under ``name``.
+
+    >>> @register_resampler("first_only")
+    ... def first_only(log_weight):
+    ...     return torch.zeros_like(log_weight, dtype=torch.long)
+    >>> "first_only" in resampler_names()
+    True
+    """
+
+    def decorate(fn: Scheme) -> Scheme:
+        _SCHEMES[name] = fn
+        return fn
+
+    return decorate
+
+
+def resampler_names() -> list[str]:
+    """Names of the registered schemes."""
+    return sorted(_SCHEMES)
+
+
+def get_resampler(name: str) -> Scheme:
+    """The scheme registered under ``name``; a ``ValueError`` lists the known ones.
+
+    >>> get_resampler("systematic") is systematic
+    True
+    """
+    try:
+        return _SCHEMES[name]
+    except KeyError:
+        raise ValueError(f"unknown resampler {name!r}; known: {resampler_names()}") from None
+
+
+def effective_sample_size(log_weight: torch.Tensor) -> torch.Tensor:
+    """``1 / sum_i w_i**2`` of the normalised weights, from log-weights ``(..., N)``.
+
+    >>> effective_sample_size(torch.zeros(1, 4)).tolist()
+    [4.0]
+    """
+    normalised = log_weight - torch.logsumexp(log_weight, -1, keepdim=True)
+    return torch.exp(-torch.logsumexp(2 * normalised, -1))
+
+
+def _invert_cdf(log_weight: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
+    cdf = torch.cumsum(torch.softmax(log_weight.detach(), -1), -1)
+    cdf = cdf / cdf[..., -1:]
+    index = torch.searchsorted(cdf, uniforms, right=True)
+    return index.clamp_(max=log_weight.shape[-1] - 1)
+
+
+def _uniforms(log_weight: torch.Tensor, shape_last: int) -> torch.Tensor:
+    return torch.rand(*log_weight.shape[:-1], shape_last, device=log_weight.device, dtype=log_weight.dtype)
+
+
+@register_resampler("multinomial")
+def multinomial(log_weight: torch.Tensor) -> torch.Tensor:
+    """Independent draws from the weights."""
+    return _invert_cdf(log_weight, _uniforms(log_weight, log_weight.shape[-1]))
+
+
+def _grid(log_weight: torch.Tensor) -> torch.Tensor:
+    n = log_weight.shape[-1]
+    return torch.arange(n, device=log_weight.device, dtype=log_weight.dtype)
+
+
+@register_resampler("stratified")
+def stratified(log_weight: torch.Tensor) -> torch.Tensor:
+    """One uniform in each of ``N`` equal strata of ``[0, 1)``."""
+    n = log_weight.shape[-1]
+    return _invert_cdf(log_weight, (_grid(log_weight) + _uniforms(log_weight, n)) / n)
+
+
+@register_resampler("systematic")
+def systematic(log_weight: torch.Tensor) -> torch.Tensor:
+    """One shared uniform offset on a regular grid of ``N`` points."""
+    n = log_weight.shape[-1]
+    return _invert_cdf(log_weight, (_grid(log_weight) + _uniforms(log_weight, 1)) / n)
+
+
+@register_resampler("residual")
+def residual(log_weight: torch.Tensor) -> torch.Tensor:
+    """``floor(N w_i)`` copies of each particle, the rest drawn multinomially."""
+    n = log_weight.shape[-1]
+    expected = torch.softmax(log_weight.detach(), -1) * n
+    copies = torch.floor(expected)
+    taken = torch.cumsum(copies, -1)
+    slots = _grid(log_weight).expand_as(expected).contiguous()
+    deterministic = torch.searchsorted(taken, slots, right=True).clamp_(max=n - 1)
+    remainder = (expected - copies).clamp_min(0.0)
+    remainder_log = torch.log(remainder + (remainder.sum(-1, keepdim=True) == 0))
+    random = _invert_cdf(remainder_log, _uniforms(log_weight, n))
+    return torch.where(slots < taken[..., -1:], deterministic, random)
+
+
+class Resampler(TensorDictModuleBase):
+    """Resample the particle TensorDict: one gather over all of its leaves.
+
+    Reads the candidate particles (a TensorDict of batch ``[B, N]`` holding
+    ``log_weight``, normalised, and any per-particle state); writes the
+    resampled particles, the ESS before resampling and a resampled flag.
+
+    Args:
+        scheme: a registered scheme name (see :func:`resampler_names`).
+        ess_threshold: resample a row when ``ESS < ess_threshold * N``; ``>= 1``
+            resamples at every step, ``0`` never.
+        soft_alpha: if set (in ``(0, 1]``), soft resampling with mixture weight
+            ``alpha`` on the particle weights (differentiable through weights).
+        in_key: the candidate particles' key.
+        out_key: the resampled particles' key.
+        ess_key: where the ESS ``(B,)`` is written.
+        resampled_key: where the flag ``(B,)`` is written.
+
+    >>> from tensordict import TensorDict
+    >>> td = TensorDict({"candidates": TensorDict({"x": torch.randn(2, 5, 3),
+    ...     "log_weight": torch.log_softmax(torch.randn(2, 5), -1)}, [2, 5])}, [2])
+    >>> out = Resampler("systematic")(td)
+    >>> out["particles", "x"].shape, out["resampled"].tolist()
+    (torch.Size([2, 5, 3]), [True, True])
+    """
+
+    def __init__(
+        self,
+        scheme: str = "systematic",
+        ess_threshold: float = 1.0,
+        soft_alpha: float | None = None,
+        in_key: str = "candidates",
+        out_key: str = "particles",
+        ess_key: str = "ess",
+        resampled_key: str = "resampled",
+    ) -> None:
+        super().__init__()
+        self.scheme_name = scheme
+        self.scheme = get_resampler(scheme)
+        if not ess_threshold >= 0.0:
+            raise ValueError(f"ess_threshold must be >= 0, got {ess_threshold}")
+        if soft_alpha is not None and not 0.0 < soft_alpha <= 1.0:
+            raise ValueError(f"soft_alpha must lie in (0, 1], got {soft_alpha}")
+        self.ess_threshold = float(ess_threshold)
+        self.soft_alpha = soft_alpha
+        self.in_key, self.out_key = in_key, out_key
+        self.ess_key, self.resampled_key = ess_key, resampled_key
+        self.in_keys = [(in_key, "log_weight")]
+        self.out_keys = [out_key, ess_key, resampled_key]
+
+    def _sampling_log_weight(self, log_weight: torch.Tensor) -> torch.Tensor:
+        alpha = self.soft_alpha
+        if alpha is None or alpha == 1.0:
+            return log_weight
+        uniform = torch.full_like(log_weight, math.log1p(-alpha) - math.log(log_weight.shape[-1]))
+        return torch.logaddexp(log_weight + math.log(alpha), uniform)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        particles = tensordict.get(self.in_key)
+        log_weight = particles.get("log_weight")
+        n = log_weight.shape[-1]
+        ess = effective_sample_size(log_weight)
+        tensordict.set(self.ess_key, ess)
+        if self.ess_threshold <= 0.0:
+            tensordict.set(self.out_key, particles)
+            tensordict.set(self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
+            return tensordict
+        sampling_log_weight = self._sampling_log_weight(log_weight)
+        index = self.scheme(sampling_log_weight)
+        if self.soft_alpha is None:
+            new_log_weight = torch.full_like(log_weight, -math.log(n))
+        else:
+            ratio = log_weight.gather(-1, index) - sampling_log_weight.gather(-1, index)
+            new_log_weight = ratio - torch.logsumexp(ratio, -1, keepdim=True)
+        if self.ess_threshold >= 1.0:
+            resampled = torch.ones_like(ess, dtype=torch.bool)
+        else:
+            resampled = ess < self.ess_threshold * n
+            keep = torch.arange(n, device=index.device).expand_as(index)
+            index = torch.where(resampled.unsqueeze(-1), index, keep)
+            new_log_weight = torch.where(resampled.unsqueeze(-1), new_log_weight, log_weight)
+        out = particles.gather(1, index)
+        out.set("log_weight", new_log_weight)
+        tensordict.set(self.out_key, out)
+        tensordict.set(self.resampled_key, resampled)
+        return tensordict
