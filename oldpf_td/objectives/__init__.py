@@ -1,0 +1,8 @@
+"""Objectives: the online ELBO and the supervised loss, as torchrl ``LossModule``s."""
+
+from __future__ import annotations
+
+from oldpf_td.objectives.elbo import OnlineELBOLoss
+from oldpf_td.objectives.supervised import SupervisedLoss
+
+__all__ = ["OnlineELBOLoss", "SupervisedLoss"]

@@ -1,0 +1,119 @@
+"""Rolling windows over an observation stream, from a simulator or a recording.
+
+A *stream* is a TensorDict of batch ``[B, T]`` holding ``"observation"``
+``(B, T, d_y)`` and, when ground truth exists, ``"state"`` ``(B, T, d_x)``.
+:class:`RollingWindows` yields its contiguous ``[B, L]`` windows in order; the
+last one is shorter when ``L`` does not divide ``T`` (it is kept, not dropped).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+__all__ = ["RollingWindows", "load_stream", "save_stream"]
+
+
+class RollingWindows:
+    """Iterate over contiguous windows of length ``L`` of a stream.
+
+    Args:
+        stream: TensorDict of batch ``[B, T]``.
+        window_length: ``L >= 1``.
+        start_window: index of the first window to yield (resuming).
+
+    >>> stream = TensorDict({"observation": torch.zeros(2, 25, 1)}, [2, 25])
+    >>> [w.batch_size[1] for w in RollingWindows(stream, 10)]
+    [10, 10, 5]
+    """
+
+    def __init__(self, stream: TensorDictBase, window_length: int, start_window: int = 0) -> None:
+        if not isinstance(stream, TensorDictBase) or stream.batch_dims != 2:
+            raise ValueError("stream: expected a TensorDict with batch size [B, T]")
+        if not isinstance(window_length, int) or window_length < 1:
+            raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
+        length = stream.batch_size[1]
+        if length < 1:
+            raise ValueError("stream: it holds no time steps")
+        self.stream = stream
+        self.window_length = window_length
+        self.start_window = start_window
+
+    def __len__(self) -> int:
+        return math.ceil(self.stream.batch_size[1] / self.window_length) - self.start_window
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        total = self.stream.batch_size[1]
+        for start in range(self.start_window * self.window_length, total, self.window_length):
+            yield self.stream[:, start : start + self.window_length]
+
+
+def save_stream(stream: TensorDictBase, path: str | Path) -> None:
+    """Save a stream TensorDict to ``path`` (a ``.pt`` file) for :func:`load_stream`."""
+    torch.save(stream.to_dict(), Path(path))
+
+
+def load_stream(
+    path: str | Path, obs_dim: int | None = None, dtype: torch.dtype = torch.float32
+) -> TensorDict:
+    """Load a recorded stream as a TensorDict of batch ``[B, T]``.
+
+    Accepted files:
+
+    - ``.pt``: a dict (or TensorDict) saved by :func:`save_stream`, with
+      ``observation`` ``(B, T, d_y)`` and optionally ``state``;
+    - ``.npy``: a plain array of observations, ``(T, d_y)`` or ``(B, T, d_y)``;
+    - ``.csv``: one time step per row, one column per observation dimension
+      (``#`` comments allowed). Empty cells or ``nan`` mark missing measurements.
+
+    Args:
+        path: the file.
+        obs_dim: the expected ``d_y`` (checked when given).
+        dtype: floating dtype of the returned tensors.
+
+    >>> import tempfile, os
+    >>> folder = tempfile.mkdtemp()
+    >>> np.save(os.path.join(folder, "obs.npy"), np.zeros((7, 2)))
+    >>> load_stream(os.path.join(folder, "obs.npy"), obs_dim=2).batch_size
+    torch.Size([1, 7])
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no recorded stream at {path}")
+    suffix = path.suffix.lower()
+    if suffix == ".pt":
+        content = torch.load(path, weights_only=True)
+        if not isinstance(content, dict) or "observation" not in content:
+            raise ValueError(f"{path}: expected a dict with key 'observation'")
+        entries = {k: torch.as_tensor(v).to(dtype) for k, v in content.items()}
+    elif suffix == ".npy":
+        entries = {"observation": torch.as_tensor(np.load(path)).to(dtype)}
+    elif suffix == ".csv":
+        array = np.genfromtxt(path, delimiter=",", comments="#", dtype=np.float64, ndmin=2)
+        entries = {"observation": torch.as_tensor(array).to(dtype)}
+    else:
+        raise ValueError(f"{path}: unsupported file type {suffix!r}; use .pt, .npy or .csv")
+    observation = entries["observation"]
+    if observation.dim() == 2:
+        entries = {k: v.unsqueeze(0) for k, v in entries.items()}
+        observation = entries["observation"]
+    if observation.dim() != 3:
+        raise ValueError(
+            f"{path}: 'observation' must have shape (T, d_y) or (B, T, d_y), got {tuple(observation.shape)}"
+        )
+    if obs_dim is not None and observation.shape[-1] != obs_dim:
+        raise ValueError(
+            f"{path}: expected observations of dimension {obs_dim}, got shape {tuple(observation.shape)}"
+        )
+    batch = observation.shape[:2]
+    for key, value in entries.items():
+        if value.shape[:2] != batch:
+            raise ValueError(
+                f"{path}: {key!r} of shape {tuple(value.shape)} does not match batch {tuple(batch)}"
+            )
+    return TensorDict(entries, batch_size=batch)

@@ -1,0 +1,386 @@
+"""Known-model and fixed-feature components for the maneuvering-target tracking task.
+
+The true model of :mod:`oldpf_td.data.tracking` wrapped in the library's component
+conventions, so a bootstrap particle filter with the true (or a mis-specified) model is
+one call away, and so known structure can be injected into learned filters piece by piece:
+
+- :class:`TrackingDynamics`: the true transition as a dynamic model (``sample`` only: its
+  process noise is singular, see the class).
+- :class:`TrackingMeasurement`: the true RSS / bearing likelihood, with the bearing residual
+  wrapped to ``(-pi, pi]`` and optionally learnable sensor position and gain.
+- :class:`BearingEncoder`: fixed observation features ``(scaled RSS, cos, sin)`` for networks.
+- :func:`tracking_state_normaliser`: a fixed normalisation of the 5-d state for networks.
+- :func:`tracking_prior`: the paper's initial particles (the pre-training states' box).
+- :func:`bootstrap_tracking_filter`: a bootstrap particle filter with the true model.
+
+See ``notes/paper-protocol.md`` ("What a quick prototype of the tracking task showed") for
+the reasons behind the fixed scales and the process-noise inflation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from oldpf_td.data.tracking import TrackingParams, tracking_transition, wrap_angle
+from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.maps import FixedAffine, check_last_dim
+from oldpf_td.modules.measurement import expand_observation
+from oldpf_td.modules.priors import UniformBoxPrior
+from oldpf_td.modules.resampling import Resampler
+
+__all__ = [
+    "BearingEncoder",
+    "TrackingDynamics",
+    "TrackingMeasurement",
+    "bootstrap_tracking_filter",
+    "tracking_prior",
+    "tracking_state_normaliser",
+]
+
+STATE_DIM = 5
+OBS_DIM = 2
+# Fixed scales of the state normalisation: positions, velocities, turn rate.
+POSITION_SCALE = 1000.0
+VELOCITY_SCALE = 50.0
+OMEGA_SCALE = 0.1
+
+
+def _check_params(params: object) -> None:
+    if not isinstance(params, TrackingParams):
+        raise ValueError(f"params: expected TrackingParams, got {type(params).__name__}")
+
+
+def _check_float(name: str, value: float, lower: str | None = None) -> float:
+    """``value`` as a float; ``lower``: ``None``, ``"non-negative"`` or ``"positive"``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name}: expected a finite float, got {value!r}")
+    if (lower == "non-negative" and value < 0) or (lower == "positive" and value <= 0):
+        raise ValueError(f"{name}: expected a {lower} float, got {value!r}")
+    return float(value)
+
+
+class TrackingDynamics(nn.Module):
+    """The true maneuvering-target dynamics ``p(x_t | x_{t-1})`` as a dynamic model.
+
+    ``sample(x_prev)`` draws the velocity noise ``u_t`` ``(..., 2)`` and the turn noise
+    ``u_omega`` ``(...)`` from the global RNG (standard deviations
+    ``params.velocity_noise_std`` and ``params.turn_noise_std``, both times
+    ``noise_inflation``) and applies :func:`~oldpf_td.data.tracking.tracking_transition`.
+
+    ``noise_inflation`` widens the process noise the *filter* assumes. The true noise is
+    tiny (``code`` variant: std ``0.01`` on ``u_t``, ``1e-4`` on ``u_omega``), so with about
+    100 particles that start in a wide box, particles that are off the target stay off it
+    and the filter cannot correct; inflating the noise (about 100 times) is the practical
+    setting with ``N = 100`` (``notes/paper-protocol.md``). ``1.0`` is the true model and
+    ``0.0`` the noise-free transition.
+
+    There is no ``log_prob``: the process noise enters as ``B u_t`` with ``B`` of shape
+    ``(4, 2)``, so its covariance ``B Sigma B^T`` has rank 2 in 4 dimensions (and the turn
+    rate is nearly deterministic given the velocity); the transition has no density on the
+    5-d state space, and only a bootstrap proposal can use this model.
+
+    Args:
+        params: the model (``a``, variant, noise levels).
+        noise_inflation: factor on both process-noise standard deviations (``>= 0``).
+
+    >>> from oldpf_td.data.tracking import initial_state, tracking_params
+    >>> dyn = TrackingDynamics(tracking_params("online"), noise_inflation=100.0)
+    >>> x_prev = initial_state(tracking_params("online"), 2)[:, None].expand(2, 7, 5)
+    >>> dyn.sample(x_prev).shape
+    torch.Size([2, 7, 5])
+    >>> dyn.log_prob(x_prev, x_prev)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    NotImplementedError: TrackingDynamics has no density: ...
+    """
+
+    def __init__(self, params: TrackingParams, noise_inflation: float = 1.0) -> None:
+        super().__init__()
+        _check_params(params)
+        self.params = params
+        self.noise_inflation = _check_float("noise_inflation", noise_inflation, "non-negative")
+        self.state_dim = STATE_DIM
+
+    @property
+    def velocity_noise_std(self) -> float:
+        """The assumed standard deviation of each coordinate of ``u_t``."""
+        return self.params.velocity_noise_std * self.noise_inflation
+
+    @property
+    def turn_noise_std(self) -> float:
+        """The assumed standard deviation of ``u_omega``."""
+        return self.params.turn_noise_std * self.noise_inflation
+
+    def sample(self, x_prev: torch.Tensor) -> torch.Tensor:
+        """Draw ``x_t`` for every particle of ``x_prev`` ``(..., 5)``; returns ``(..., 5)``."""
+        check_last_dim(x_prev, self.state_dim, "previous state")
+        lead = x_prev.shape[:-1]
+        kw = {"dtype": x_prev.dtype, "device": x_prev.device}
+        velocity_noise = self.velocity_noise_std * torch.randn(*lead, 2, **kw)
+        turn_noise = self.turn_noise_std * torch.randn(*lead, **kw)
+        return tracking_transition(x_prev, velocity_noise, turn_noise, self.params)
+
+    def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+        """Not available: the process noise covariance is singular (see the class)."""
+        raise NotImplementedError(
+            "TrackingDynamics has no density: the process noise enters as B u_t with B of shape (4, 2), "
+            "so its covariance B Sigma B^T has rank 2 in 4 dimensions (and omega_t is a deterministic "
+            "function of v_{t-1} up to tiny noise); use it only with a bootstrap proposal (proposal=None)"
+        )
+
+    def extra_repr(self) -> str:
+        return f"a={self.params.a}, variant={self.params.variant!r}, noise_inflation={self.noise_inflation}"
+
+
+class TrackingMeasurement(nn.Module):
+    """The true RSS / bearing likelihood ``p(y_t | x_t)``, with optional learnable structure.
+
+    ``h(x) = (g - 5 beta log10(||p - r||^2), atan2(p2 - r2, p1 - r1))`` with ``p`` the
+    position, ``r`` the sensor and ``g = 10 log10(P0)`` the gain in dB; the residual is
+    ``(y1 - h1(x), wrap_angle(y2 - h2(x)))`` (the bearing residual wrapped to ``(-pi, pi]``,
+    so an observation just below ``pi`` and a particle just above ``-pi`` are close), and
+    ``log p(y | x) = params.measurement_noise_log_prob(residual / s) - 2 log s`` with
+    ``s = noise_scale`` (the noise law scaled by ``s`` in both coordinates).
+
+    ``h`` is computed here rather than by
+    :func:`~oldpf_td.data.tracking.measurement_function` so that the sensor, the gain and
+    ``beta`` can be tensors: with ``learn_sensor`` the sensor position ``r`` is an
+    ``nn.Parameter`` (initialised from ``params.sensor``), with ``learn_gain`` the gain ``g``
+    and the path-loss exponent ``beta`` are (initialised from ``params.p0`` and
+    ``params.beta``). Otherwise they are buffers (the known model). This is the "inject known
+    structure" measurement model: the functional form is known, its constants are learned.
+
+    Args:
+        params: the model (sensor, ``P0``, ``beta``, measurement-noise law).
+        learn_sensor: learn the sensor position ``r``.
+        learn_gain: learn the gain ``g`` (dB) and ``beta``.
+        noise_scale: factor ``s > 0`` on the measurement noise (``> 1`` widens it).
+
+    >>> from oldpf_td.data.tracking import TrackingParams
+    >>> m = TrackingMeasurement(TrackingParams())
+    >>> x = torch.tensor([[[12.0, 2.0, 0.0, 0.0, 0.0]]])           # 10 m east of the sensor
+    >>> m.predict(x)
+    tensor([[[-20.,   0.]]])
+    >>> m.log_prob(torch.tensor([[-20.0, 0.0]]), x).shape
+    torch.Size([1, 1])
+    >>> sorted(n for n, _ in TrackingMeasurement(TrackingParams(), learn_sensor=True).named_parameters())
+    ['sensor']
+    """
+
+    def __init__(
+        self,
+        params: TrackingParams,
+        learn_sensor: bool = False,
+        learn_gain: bool = False,
+        noise_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        _check_params(params)
+        self.params = params
+        self.obs_dim, self.state_dim = OBS_DIM, STATE_DIM
+        self.noise_scale = _check_float("noise_scale", noise_scale, "positive")
+        sensor = torch.tensor(params.sensor, dtype=torch.float32)
+        gain_db = torch.tensor(10.0 * math.log10(params.p0), dtype=torch.float32)
+        beta = torch.tensor(params.beta, dtype=torch.float32)
+        self.learn_sensor, self.learn_gain = bool(learn_sensor), bool(learn_gain)
+        self._register("sensor", sensor, self.learn_sensor)
+        self._register("gain_db", gain_db, self.learn_gain)
+        self._register("beta", beta, self.learn_gain)
+
+    def _register(self, name: str, value: torch.Tensor, learnable: bool) -> None:
+        if learnable:
+            self.register_parameter(name, nn.Parameter(value))
+        else:
+            self.register_buffer(name, value)
+
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """The noise-free measurement ``h(x)``: ``(..., 5) -> (..., 2)`` (RSS in dB, bearing in rad)."""
+        check_last_dim(x, self.state_dim, "state")
+        sensor = self.sensor.to(x.dtype)
+        diff1 = x[..., 0] - sensor[0]
+        diff2 = x[..., 1] - sensor[1]
+        sq = (diff1**2 + diff2**2).clamp_min(torch.finfo(x.dtype).tiny)
+        rss = self.gain_db.to(x.dtype) - 5.0 * self.beta.to(x.dtype) * torch.log10(sq)
+        bearing = torch.atan2(diff2, diff1)
+        return torch.stack([rss, bearing], dim=-1)
+
+    def residual(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The residual ``(y1 - h1(x), wrap_angle(y2 - h2(x)))``.
+
+        Args:
+            y: observation ``(B, 2)`` (or already ``(B, N, 2)``).
+            x: particles ``(B, N, 5)``.
+
+        Returns:
+            ``(B, N, 2)``.
+        """
+        check_last_dim(y, self.obs_dim, "observation")
+        y = expand_observation(y, x)
+        diff = y - self.predict(x)
+        return torch.stack([diff[..., 0], wrap_angle(diff[..., 1])], dim=-1)
+
+    def log_prob(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``log p(y | x)`` for ``y`` ``(B, 2)`` and particles ``x`` ``(B, N, 5)``: ``(B, N)``."""
+        residual = self.residual(y, x)
+        s = self.noise_scale
+        if s == 1.0:
+            return self.params.measurement_noise_log_prob(residual)
+        return self.params.measurement_noise_log_prob(residual / s) - 2.0 * math.log(s)
+
+    def extra_repr(self) -> str:
+        return (
+            f"variant={self.params.variant!r}, learn_sensor={self.learn_sensor}, "
+            f"learn_gain={self.learn_gain}, noise_scale={self.noise_scale}"
+        )
+
+
+class BearingEncoder(nn.Module):
+    """Fixed features of a tracking observation for networks: ``(..., 2) -> (..., 3)``.
+
+    ``(rss, bearing) -> ((rss - rss_shift) / rss_scale, cos(bearing), sin(bearing))``.
+    The RSS sits around ``-60`` dB (targets about 1 km from the sensor) and varies by a
+    few dB, so the defaults bring it to order one. The bearing is given as ``(cos, sin)``:
+    the raw angle jumps by ``2 pi`` where the target crosses the ``+-pi`` ray (the
+    simulator does not unwrap it), which a network would see as a huge, meaningless change;
+    ``(cos, sin)`` is continuous there.
+
+    Args:
+        rss_shift: subtracted from the RSS (dB).
+        rss_scale: divides the shifted RSS (dB, ``> 0``).
+
+    >>> enc = BearingEncoder()
+    >>> enc(torch.tensor([-50.0, 0.0]))
+    tensor([1., 1., 0.])
+    >>> enc.out_features
+    3
+    """
+
+    out_features = 3
+    in_features = OBS_DIM
+
+    def __init__(self, rss_shift: float = -60.0, rss_scale: float = 10.0) -> None:
+        super().__init__()
+        self.rss_shift = _check_float("rss_shift", rss_shift)
+        self.rss_scale = _check_float("rss_scale", rss_scale, "positive")
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        check_last_dim(y, OBS_DIM, "observation")
+        rss = (y[..., 0] - self.rss_shift) / self.rss_scale
+        bearing = y[..., 1]
+        return torch.stack([rss, torch.cos(bearing), torch.sin(bearing)], dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"rss_shift={self.rss_shift}, rss_scale={self.rss_scale}"
+
+
+def tracking_state_normaliser(states: torch.Tensor | None = None) -> FixedAffine:
+    """A fixed normalisation ``x -> (x - shift) / scale`` of the 5-d tracking state for networks.
+
+    Without ``states``: shift 0 and scales ``1000`` (positions, about 1 km), ``50``
+    (velocities, speed 55) and ``0.1`` (turn rate, ``|a| / 55`` is about ``0.09``). With
+    ``states`` ``(..., 5)`` (the pre-training data), positions and velocities use that
+    data's per-dimension mean and standard deviation instead. The turn rate always keeps
+    shift 0 and scale ``0.1``: in the pre-training data it is nearly constant (spread about
+    ``1e-4``), so standardising it by its spread would put the online value (the sign of
+    ``a`` flips) about 1,800 standard deviations away, far outside anything a network saw.
+
+    Args:
+        states: optional pre-training states ``(..., 5)``.
+
+    Returns:
+        A :class:`~oldpf_td.modules.maps.FixedAffine` over 5 dimensions.
+
+    >>> norm = tracking_state_normaliser()
+    >>> norm(torch.tensor([1000.0, -500.0, 50.0, 0.0, -0.09]))
+    tensor([ 1.0000, -0.5000,  1.0000,  0.0000, -0.9000])
+    """
+    shift = torch.zeros(STATE_DIM)
+    scale = torch.tensor([POSITION_SCALE] * 2 + [VELOCITY_SCALE] * 2 + [OMEGA_SCALE])
+    if states is None:
+        return FixedAffine(shift, scale)
+    _check_states(states)
+    flat = states.detach().reshape(-1, STATE_DIM).to(torch.float64)
+    if flat.shape[0] < 2:
+        raise ValueError(f"states: expected at least 2 states to estimate a spread, got {flat.shape[0]}")
+    shift = shift.to(states.dtype)
+    scale = scale.to(states.dtype)
+    mean, std = flat.mean(0), flat.std(0)
+    # A degenerate spread falls back to the fixed scale of that dimension.
+    std = torch.where(std > 0, std, scale.to(torch.float64))
+    shift[:4] = mean[:4].to(states.dtype)
+    scale[:4] = std[:4].to(states.dtype)
+    return FixedAffine(shift, scale)
+
+
+def _check_states(states: object) -> None:
+    if not isinstance(states, torch.Tensor) or not states.is_floating_point() or states.dim() < 1:
+        raise ValueError(f"states: expected a floating-point tensor of shape (..., 5), got {states!r:.80}")
+    check_last_dim(states, STATE_DIM, "states")
+    if states.numel() == 0:
+        raise ValueError("states: expected at least one state")
+    if not bool(torch.isfinite(states).all()):
+        raise ValueError("states: expected finite values")
+
+
+def tracking_prior(pretrain_states: torch.Tensor) -> UniformBoxPrior:
+    """The paper's initial particles: uniform over the pre-training states' box.
+
+    The box spans the per-dimension minimum and maximum of all pre-training states
+    ``(..., 5)``, the turn rate included (as the published code does). In the ``code``
+    variant the transition recomputes the turn rate from the velocity, so the prior's
+    turn-rate range does not matter there, even though the online turn rate (``a < 0``)
+    lies outside it.
+
+    >>> from oldpf_td.data.tracking import simulate_tracking, tracking_params
+    >>> g = torch.Generator().manual_seed(0)
+    >>> data = simulate_tracking(tracking_params("pretrain"), 4, 20, generator=g)
+    >>> tracking_prior(data["state"]).sample(2, 3).shape
+    torch.Size([2, 3, 5])
+    """
+    _check_states(pretrain_states)
+    return UniformBoxPrior.from_states(pretrain_states.detach())
+
+
+def bootstrap_tracking_filter(
+    params: TrackingParams,
+    num_particles: int,
+    prior: nn.Module,
+    noise_inflation: float = 1.0,
+    resampler: Resampler | str = "systematic",
+    ess_threshold: float = 1.0,
+) -> ParticleFilter:
+    """A bootstrap particle filter with the tracking model ``params``.
+
+    Dynamics :class:`TrackingDynamics` (process noise inflated by ``noise_inflation``) and
+    measurement :class:`TrackingMeasurement`; ``params`` may be the true online model or a
+    mis-specified one (for example the pre-training ``a = +5`` on the ``a = -5`` stream).
+
+    Args:
+        params: the model the filter believes.
+        num_particles: ``N``.
+        prior: initial particles (``sample(B, N)``), e.g. :func:`tracking_prior`.
+        noise_inflation: see :class:`TrackingDynamics`.
+        resampler: a :class:`~oldpf_td.modules.resampling.Resampler` or a scheme name.
+        ess_threshold: resample where ESS < ``ess_threshold * N`` (when ``resampler`` is a name).
+
+    >>> from tensordict import TensorDict
+    >>> from oldpf_td.data.tracking import simulate_tracking, tracking_params
+    >>> g = torch.Generator().manual_seed(0)
+    >>> prior = tracking_prior(simulate_tracking(tracking_params("pretrain"), 4, 20, generator=g)["state"])
+    >>> pf = bootstrap_tracking_filter(tracking_params("online"), 64, prior, noise_inflation=100.0)
+    >>> stream = simulate_tracking(tracking_params("online"), 1, 5, generator=g)
+    >>> outputs, particles = pf(stream.select("observation"))
+    >>> outputs["estimate"].shape, particles.batch_size
+    (torch.Size([1, 5, 5]), torch.Size([1, 64]))
+    """
+    return build_filter(
+        dynamics=TrackingDynamics(params, noise_inflation=noise_inflation),
+        measurement=TrackingMeasurement(params),
+        prior=prior,
+        num_particles=num_particles,
+        resampler=resampler,
+        ess_threshold=ess_threshold,
+    )

@@ -1,0 +1,41 @@
+"""Shared pieces of the objectives: running the filter on a window and
+summarising its outputs."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from oldpf_td.modules.filter import ParticleFilter
+
+__all__ = ["run_window", "window_diagnostics"]
+
+
+def run_window(
+    particle_filter: ParticleFilter,
+    tensordict: TensorDictBase,
+    observation_key,
+    particles: TensorDictBase | None,
+) -> tuple[TensorDict, TensorDictBase]:
+    """Run ``particle_filter`` on the observations of ``tensordict`` (batch ``[B, L]``)."""
+    if tensordict.batch_dims != 2:
+        raise ValueError(
+            f"window: expected a TensorDict of batch size [B, L], got {list(tensordict.batch_size)}"
+        )
+    if observation_key not in tensordict.keys(include_nested=True):
+        raise KeyError(f"window: missing key {observation_key!r}")
+    window = TensorDict(
+        {particle_filter.observation_key: tensordict.get(observation_key)},
+        batch_size=tensordict.batch_size,
+        device=tensordict.device,
+    )
+    return particle_filter(window, particles)
+
+
+def window_diagnostics(outputs: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Detached scalar summaries of a window's filter outputs."""
+    return {
+        "ess_mean": outputs.get("ess").detach().mean(),
+        "resampling_rate": outputs.get("resampled").float().mean(),
+        "degenerate_steps": outputs.get("degenerate").sum(),
+    }

@@ -1,0 +1,350 @@
+"""Training loops: supervised pre-training and online learning over a stream.
+
+The online loop is the paper's Algorithm 1 on windows: filter ``L`` steps
+with the current parameters (recording the estimates), take ``K`` optimiser
+steps on the window's loss, then carry the particles (detached) into the next
+window. Three methods share it:
+
+- ``pretrained``: the frozen pre-trained filter (no update);
+- ``ol_dpf``: minimise :class:`~oldpf_td.objectives.OnlineELBOLoss` (no ground truth);
+- ``oracle``: minimise :class:`~oldpf_td.objectives.SupervisedLoss` on each window.
+
+Checkpoints (model, optimiser, particles, RNG state, metrics) are written at
+window boundaries, atomically, and a resumed run continues exactly as the
+uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from oldpf_td.data.windows import RollingWindows
+from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
+
+__all__ = ["METHODS", "OnlineLearner", "OnlineResult", "make_optimizer", "pretrain", "step_errors"]
+
+METHODS = ("pretrained", "ol_dpf", "oracle")
+
+
+def make_optimizer(
+    params, name: str = "adamw", lr: float = 0.005, weight_decay: float = 0.01
+) -> torch.optim.Optimizer:
+    """An optimiser by name: ``adam`` or ``adamw`` (elementwise, so ensembles stay independent).
+
+    >>> make_optimizer([nn.Parameter(torch.zeros(2))], "adam", lr=0.1).defaults["lr"]
+    0.1
+    """
+    params = [p for p in params if p.requires_grad]
+    if name == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    if name == "adamw":
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    raise ValueError(f"unknown optimiser {name!r}; known: ['adam', 'adamw']")
+
+
+def step_errors(estimate: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """Per-step error ``||x_hat_t - x_t||_2`` over all state dimensions, ``(B, L)``.
+
+    >>> step_errors(torch.zeros(1, 1, 2), torch.tensor([[[3.0, 4.0]]])).tolist()
+    [[5.0]]
+    """
+    return (estimate - state).norm(dim=-1)
+
+
+def _clip(parameters: list[nn.Parameter], max_norm: float | None) -> torch.Tensor:
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    if max_norm is None:
+        return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    return torch.nn.utils.clip_grad_norm_(parameters, max_norm)
+
+
+def _member_batches(
+    num_members: int, per_member: int, batch_size: int, generator: torch.Generator
+) -> list[torch.Tensor]:
+    """One epoch of shuffled mini-batches, each member drawing from its own trajectories."""
+    orders = torch.stack([torch.randperm(per_member, generator=generator) for _ in range(num_members)])
+    offsets = (torch.arange(num_members) * per_member).unsqueeze(1)
+    steps = per_member // batch_size
+    return [(orders[:, s * batch_size : (s + 1) * batch_size] + offsets).reshape(-1) for s in range(steps)]
+
+
+def pretrain(
+    particle_filter: ParticleFilter,
+    trajectories: TensorDictBase,
+    optimizer: torch.optim.Optimizer,
+    *,
+    epochs: int = 1,
+    batch_size: int = 10,
+    error: str = "mse",
+    ensemble_size: int | None = None,
+    grad_clip: float | None = None,
+    generator: torch.Generator | None = None,
+    callback: Callable[[int, float], None] | None = None,
+) -> list[float]:
+    """Supervised pre-training on offline trajectories with ground truth.
+
+    Each step filters a mini-batch of trajectories from fresh prior particles
+    and minimises :class:`SupervisedLoss`. With an ensemble, ``trajectories``
+    holds ``E`` member-contiguous blocks of ``M`` trajectories (batch ``[E*M, T]``)
+    and each member trains on its own block.
+
+    Returns:
+        the loss of every step.
+    """
+    members = ensemble_size or 1
+    total = trajectories.batch_size[0]
+    if total % members:
+        raise ValueError(f"{total} trajectories cannot be split among {members} ensemble members")
+    per_member = total // members
+    if not 1 <= batch_size <= per_member:
+        raise ValueError(f"batch_size must lie in [1, {per_member}], got {batch_size}")
+    generator = generator or torch.Generator().manual_seed(0)
+    loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
+    parameters = [p for group in optimizer.param_groups for p in group["params"]]
+    losses: list[float] = []
+    for _ in range(epochs):
+        for index in _member_batches(members, per_member, batch_size, generator):
+            optimizer.zero_grad(set_to_none=True)
+            loss = loss_module(trajectories[index])["loss_supervised"]
+            loss.backward()
+            _clip(parameters, grad_clip)
+            optimizer.step()
+            losses.append(loss.item())
+            if callback is not None:
+                callback(len(losses), losses[-1])
+    return losses
+
+
+@dataclass
+class OnlineResult:
+    """What an online run produced.
+
+    Attributes:
+        errors: per-step errors ``(B, T)`` where ground truth exists (else empty).
+        metrics: per-window scalar metrics, one dict per window.
+        particles: the final particle state.
+        wall_time: seconds spent in the run (this process only).
+    """
+
+    errors: torch.Tensor
+    metrics: list[dict[str, float]] = field(default_factory=list)
+    particles: TensorDictBase | None = None
+    wall_time: float = 0.0
+
+
+class OnlineLearner:
+    """Run one online method over a stream, window by window.
+
+    Args:
+        particle_filter: the (pre-trained) filter.
+        method: one of :data:`METHODS`.
+        optimizer: required unless ``method == "pretrained"``.
+        window_length: ``L``.
+        steps_per_window: ``K`` optimiser steps per window (the paper: 1). The
+            window's first pass gives the recorded estimates and the particles
+            carried on; the further passes only learn.
+        grad_clip: max gradient norm (``None``: no clipping).
+        ensemble_size: independent members ``E`` (see :mod:`oldpf_td.modules.nets`).
+        logger: a torchrl logger (``log_scalar(name, value, step)``) or ``None``.
+        checkpoint_path: file for checkpoints (``None``: none).
+        checkpoint_every: windows between checkpoints.
+        metric_prefix: prefix of the logged metric names (default: the method).
+    """
+
+    def __init__(
+        self,
+        particle_filter: ParticleFilter,
+        method: str,
+        optimizer: torch.optim.Optimizer | None = None,
+        *,
+        window_length: int = 10,
+        steps_per_window: int = 1,
+        grad_clip: float | None = None,
+        ensemble_size: int | None = None,
+        logger=None,
+        checkpoint_path: str | Path | None = None,
+        checkpoint_every: int = 50,
+        metric_prefix: str | None = None,
+    ) -> None:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
+        if method != "pretrained" and optimizer is None:
+            raise ValueError(f"method {method!r} needs an optimizer")
+        if not isinstance(window_length, int) or window_length < 1:
+            raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
+        if steps_per_window < 1:
+            raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
+        self.particle_filter = particle_filter
+        self.method = method
+        self.optimizer = optimizer
+        self.window_length = window_length
+        self.steps_per_window = steps_per_window
+        self.grad_clip = grad_clip
+        self.logger = logger
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.checkpoint_every = checkpoint_every
+        self.prefix = metric_prefix or method
+        if method in ("ol_dpf", "pretrained"):
+            # The frozen filter runs the same pass without a step: its ELBO is a metric.
+            self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size)
+            self.loss_key = "loss_elbo"
+        else:
+            self.loss_module = SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
+            self.loss_key = "loss_supervised"
+        self.parameters = (
+            [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
+        )
+
+    def run(
+        self,
+        stream: TensorDictBase,
+        particles: TensorDictBase | None = None,
+        resume: bool = False,
+        progress: bool = False,
+        stop_after: int | None = None,
+    ) -> OnlineResult:
+        """Filter and learn over ``stream`` (batch ``[B, T]``).
+
+        Args:
+            stream: observations, and ``state`` for evaluation and the oracle.
+            particles: initial particle state (``None``: from the prior).
+            resume: continue from ``checkpoint_path`` if it exists.
+            progress: show a progress bar.
+            stop_after: stop after this many windows (simulates an interruption).
+        """
+        if stream.batch_dims != 2:
+            raise ValueError(f"stream: expected batch size [B, T], got {list(stream.batch_size)}")
+        if stream.batch_size[1] < self.window_length:
+            raise ValueError(
+                f"stream of {stream.batch_size[1]} steps is shorter than one window ({self.window_length})"
+            )
+        has_truth = "state" in stream.keys()
+        if self.method == "oracle" and not has_truth:
+            raise KeyError("method 'oracle' needs the ground-truth key 'state' in the stream")
+        batch, total = stream.batch_size
+        errors = torch.full((batch, total), math.nan) if has_truth else torch.empty(0)
+        result = OnlineResult(errors=errors)
+        start_window = 0
+        if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
+            start_window, particles = self._load_checkpoint(result)
+        windows = RollingWindows(stream, self.window_length, start_window)
+        iterator = _progress(windows, progress, self.method)
+        started = time.perf_counter()
+        for offset, window in enumerate(iterator):
+            index = start_window + offset
+            particles, metrics = self._process(window, particles, result, index)
+            self._log(metrics, index)
+            result.metrics.append(metrics)
+            done = index + 1
+            last = done == len(windows) + start_window
+            if self.checkpoint_path is not None and (done % self.checkpoint_every == 0 or last):
+                self._save_checkpoint(done, particles, result)
+            if stop_after is not None and offset + 1 >= stop_after:
+                break
+        result.particles = particles
+        result.wall_time = time.perf_counter() - started
+        return result
+
+    def _process(
+        self, window: TensorDictBase, particles: TensorDictBase | None, result: OnlineResult, index: int
+    ) -> tuple[TensorDictBase, dict[str, float]]:
+        tic = time.perf_counter()
+        grad_norm = torch.zeros(())
+        if self.method == "pretrained":
+            with torch.no_grad():
+                out = self.loss_module(window, particles)
+        else:
+            out, grad_norm = self._learn(window, particles)
+        metrics = {
+            "ess": out["ess_mean"].item(),
+            "resampling_rate": out["resampling_rate"].item(),
+            "log_evidence": out["log_evidence"].sum(-1).mean().item(),
+            "loss": out[self.loss_key].item(),
+            "grad_norm": float(grad_norm),
+        }
+        if "state" in window.keys():
+            err = step_errors(out["estimate"], window.get("state"))
+            start = index * self.window_length
+            result.errors[:, start : start + err.shape[1]] = err
+            metrics["rmse"] = err.mean().item()
+        metrics["wall_time"] = time.perf_counter() - tic
+        return out["particles"], metrics
+
+    def _learn(
+        self, window: TensorDictBase, particles: TensorDictBase | None
+    ) -> tuple[TensorDict, torch.Tensor]:
+        assert self.optimizer is not None
+        first = None
+        grad_norm = torch.zeros(())
+        for _ in range(self.steps_per_window):
+            self.optimizer.zero_grad(set_to_none=True)
+            out = self.loss_module(window, particles)
+            out[self.loss_key].backward()
+            grad_norm = _clip(self.parameters, self.grad_clip)
+            self.optimizer.step()
+            first = out if first is None else first
+        assert first is not None
+        return first, grad_norm
+
+    def _log(self, metrics: dict[str, float], index: int) -> None:
+        if self.logger is None:
+            return
+        for name, value in metrics.items():
+            if math.isfinite(value):
+                self.logger.log_scalar(f"{self.prefix}/{name}", value, step=index)
+
+    def _save_checkpoint(self, windows_done: int, particles: TensorDictBase, result: OnlineResult) -> None:
+        assert self.checkpoint_path is not None
+        state = {
+            "windows_done": windows_done,
+            "method": self.method,
+            "model": self.particle_filter.state_dict(),
+            "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
+            "particles": particles.to_dict(),
+            "rng": torch.get_rng_state(),
+            "errors": result.errors,
+            "metrics": result.metrics,
+        }
+        self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.checkpoint_path.with_suffix(self.checkpoint_path.suffix + ".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.checkpoint_path)
+
+    def _load_checkpoint(self, result: OnlineResult) -> tuple[int, TensorDictBase]:
+        assert self.checkpoint_path is not None
+        try:
+            state = torch.load(self.checkpoint_path, weights_only=False)
+        except Exception as err:  # a truncated or corrupted file
+            raise RuntimeError(f"checkpoint {self.checkpoint_path} is unreadable: {err}") from err
+        if state.get("method") != self.method:
+            raise ValueError(f"checkpoint is for method {state.get('method')!r}, not {self.method!r}")
+        self.particle_filter.load_state_dict(state["model"])
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"])
+        result.errors.copy_(state["errors"])
+        result.metrics.extend(state["metrics"])
+        particles = state["particles"]
+        x = particles["x"]
+        restored = TensorDict(particles, batch_size=x.shape[:2])
+        return int(state["windows_done"]), restored
+
+
+def _progress(windows: RollingWindows, enabled: bool, name: str):
+    if not enabled:
+        return windows
+    from tqdm.auto import tqdm
+
+    return tqdm(windows, total=len(windows), desc=name, unit="window", leave=False)
