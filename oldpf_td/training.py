@@ -31,9 +31,28 @@ from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
 
-__all__ = ["METHODS", "OnlineLearner", "OnlineResult", "make_optimizer", "pretrain", "step_errors"]
+__all__ = [
+    "METHODS",
+    "NonFiniteError",
+    "OnlineLearner",
+    "OnlineResult",
+    "make_optimizer",
+    "pretrain",
+    "step_errors",
+]
 
 METHODS = ("pretrained", "ol_dpf", "oracle")
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss, gradient or estimate became NaN or infinite; the message says where."""
+
+
+def _guard(value: torch.Tensor, quantity: str, where: str) -> bool:
+    """``True`` when ``value`` is finite; else raise :class:`NonFiniteError` naming it."""
+    if bool(torch.isfinite(value).all()):
+        return True
+    raise NonFiniteError(f"non-finite {quantity} at {where}; the update was not applied")
 
 
 def make_optimizer(
@@ -118,8 +137,10 @@ def pretrain(
         for index in _member_batches(members, per_member, batch_size, generator):
             optimizer.zero_grad(set_to_none=True)
             loss = loss_module(trajectories[index])["loss_supervised"]
+            where = f"pre-training step {len(losses)}"
+            _guard(loss.detach(), "loss", where)
             loss.backward()
-            _clip(parameters, grad_clip)
+            _guard(_clip(parameters, grad_clip), "gradient norm", where)
             optimizer.step()
             losses.append(loss.item())
             if callback is not None:
@@ -266,7 +287,8 @@ class OnlineLearner:
             with torch.no_grad():
                 out = self.loss_module(window, particles)
         else:
-            out, grad_norm = self._learn(window, particles)
+            out, grad_norm = self._learn(window, particles, index)
+        _guard(out["estimate"], "state estimate", f"window {index} ({self.method})")
         metrics = {
             "ess": out["ess_mean"].item(),
             "resampling_rate": out["resampling_rate"].item(),
@@ -283,7 +305,7 @@ class OnlineLearner:
         return out["particles"], metrics
 
     def _learn(
-        self, window: TensorDictBase, particles: TensorDictBase | None
+        self, window: TensorDictBase, particles: TensorDictBase | None, index: int
     ) -> tuple[TensorDict, torch.Tensor]:
         assert self.optimizer is not None
         first = None
@@ -291,8 +313,11 @@ class OnlineLearner:
         for _ in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
             out = self.loss_module(window, particles)
+            where = f"window {index} ({self.method})"
+            _guard(out[self.loss_key].detach(), "loss", where)
             out[self.loss_key].backward()
             grad_norm = _clip(self.parameters, self.grad_clip)
+            _guard(grad_norm, "gradient norm", where)
             self.optimizer.step()
             first = out if first is None else first
         assert first is not None

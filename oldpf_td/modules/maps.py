@@ -146,27 +146,41 @@ class FixedAffine(nn.Module):
 
 
 class Normalised(nn.Module):
-    """Run ``inner`` in normalised coordinates.
+    """Run ``inner`` in normalised coordinates, optionally with a bounded output.
 
-    ``x -> out_shift + out_scale * inner((x - in_shift) / in_scale)``.
-
-    Lets a generic network act on a state whose coordinates span very different
-    magnitudes. With an identity ``inner`` the whole map is the identity when the
-    input and output normalisations agree.
+    ``x -> out_shift + out_scale * b(inner((x - in_shift) / in_scale))`` where
+    ``b(u) = bound * tanh(u / bound)`` (or the identity when ``bound`` is ``None``).
+    Normalising lets a generic network act on a state whose coordinates span
+    very different magnitudes; the smooth bound keeps a learned dynamics mean
+    from compounding without limit over thousands of steps (it caps the output
+    at ``bound`` normalised units and is close to the identity well inside).
 
     >>> m = Normalised(nn.Identity(), FixedAffine(torch.tensor([1.0]), torch.tensor([10.0])))
     >>> m(torch.tensor([21.0])).tolist()
     [21.0]
+    >>> bounded = Normalised(nn.Identity(), FixedAffine(torch.zeros(1), torch.ones(1)), bound=5.0)
+    >>> round(bounded(torch.tensor([1e6])).item(), 4)
+    5.0
     """
 
     def __init__(
-        self, inner: nn.Module, normaliser: FixedAffine, out_normaliser: FixedAffine | None = None
+        self,
+        inner: nn.Module,
+        normaliser: FixedAffine,
+        out_normaliser: FixedAffine | None = None,
+        bound: float | None = None,
     ) -> None:
         super().__init__()
+        if bound is not None and bound <= 0:
+            raise ValueError(f"bound must be positive, got {bound}")
         self.inner = inner
         self.normaliser = normaliser
         self.out_normaliser = normaliser if out_normaliser is None else out_normaliser
+        self.bound = bound
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.out_normaliser
-        return out.shift + out.scale * self.inner(self.normaliser(x))
+        u = self.inner(self.normaliser(x))
+        if self.bound is not None:
+            u = self.bound * torch.tanh(u / self.bound)
+        return out.shift + out.scale * u

@@ -33,8 +33,12 @@ from oldpf_td.modules.proposals import FlowProposal
 __all__ = ["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"]
 
 
+#: Learned means are soft-bounded to this many normalised units (see ``Normalised``).
+MEAN_BOUND = 20.0
+
+
 def _normalised(inner: nn.Module, normaliser: FixedAffine | None) -> nn.Module:
-    return inner if normaliser is None else Normalised(inner, normaliser)
+    return inner if normaliser is None else Normalised(inner, normaliser, bound=MEAN_BOUND)
 
 
 def _normalised_flow(flow: Flow, normaliser: FixedAffine | None) -> nn.Module:
@@ -93,7 +97,7 @@ def flow_proposal(
             torch.cat([state_normaliser.shift, torch.zeros(features)]),
             torch.cat([state_normaliser.scale, torch.ones(features)]),
         )
-        base_mean = Normalised(inner, joint, state_normaliser)
+        base_mean = Normalised(inner, joint, state_normaliser, bound=MEAN_BOUND)
     flow = _normalised_flow(
         realnvp(state_dim, features, num_blocks, hidden, ensemble_size=ensemble_size), state_normaliser
     )

@@ -54,8 +54,8 @@ class DiagonalGaussianNoise(nn.Module):
         dim: int,
         scale: float | torch.Tensor = 1.0,
         learnable: bool = True,
-        min_log_scale: float = -7.0,
-        max_log_scale: float = 5.0,
+        min_log_scale: float = -9.0,
+        max_log_scale: float = 8.0,
         ensemble_size: int | None = None,
     ) -> None:
         super().__init__()

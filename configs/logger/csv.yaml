@@ -1,0 +1,2 @@
+kind: csv
+project: oldpf_td

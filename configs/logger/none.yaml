@@ -1,0 +1,2 @@
+kind: none
+project: oldpf_td

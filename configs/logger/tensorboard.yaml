@@ -1,0 +1,2 @@
+kind: tensorboard
+project: oldpf_td

@@ -1,0 +1,2 @@
+kind: wandb
+project: oldpf_td

@@ -1,0 +1,32 @@
+# The linear Gaussian experiment (choose d with experiment.d=2|5|10).
+defaults:
+  - experiment: lgssm
+  - filter: nf
+  - optimizer: adamw
+  - logger: wandb
+  - _self_
+
+seed: 0
+steps: 5000            # online stream length
+methods: [pretrained, ol_dpf, oracle]
+device: cpu
+num_particles: 100
+window_length: 10
+steps_per_window: 1    # optimiser steps per window (the paper: 1)
+grad_clip: null
+progress: true
+threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
+pretrain:
+  trajectories: 500
+  length: 50
+  epochs: 1            # the published code: one epoch of 50 steps with batch 10
+  batch_size: 10
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

@@ -1,0 +1,3 @@
+name: adamw
+lr: ${experiment.lr}
+weight_decay: 0.01

@@ -1,0 +1,193 @@
+"""The paper's two experiments end to end: data, filters, pre-training, the
+three online methods, and their summary. The examples and the benchmarks call
+:func:`run_experiment` with a hydra config (see ``configs/``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.data.tracking import simulate_tracking, tracking_params
+from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.maps import FixedAffine
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.priors import UniformBoxPrior
+from oldpf_td.modules.tracking_models import (
+    BearingEncoder,
+    TrackingMeasurement,
+    tracking_prior,
+    tracking_state_normaliser,
+)
+from oldpf_td.training import METHODS, OnlineLearner, make_optimizer, pretrain
+
+__all__ = ["ExperimentData", "make_data", "make_filter", "run_experiment", "summarise"]
+
+
+@dataclass
+class ExperimentData:
+    """Pre-training trajectories and the online stream of one seed."""
+
+    name: str
+    variant: str
+    pretrain: TensorDictBase
+    stream: TensorDictBase
+    prior: nn.Module
+
+
+def make_data(experiment: Any, seed: int, steps: int, trajectories: int, length: int) -> ExperimentData:
+    """Simulate the pre-training set and the online stream (``experiment.name``: ``tracking`` or ``lgssm``).
+
+    >>> from types import SimpleNamespace
+    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), 0, 30, 4, 5)
+    >>> data.pretrain.batch_size, data.stream.batch_size
+    (torch.Size([4, 5]), torch.Size([1, 30]))
+    """
+    generator = torch.Generator().manual_seed(seed)
+    if experiment.name == "tracking":
+        pre = tracking_params("pretrain", experiment.variant)
+        online = tracking_params("online", experiment.variant)
+        train = simulate_tracking(pre, trajectories, length, generator=generator)
+        stream = simulate_tracking(online, 1, steps, generator=generator)
+        prior: nn.Module = tracking_prior(train.get("state"))
+    elif experiment.name == "lgssm":
+        pre = lgssm_params(experiment.d, "pretrain", experiment.variant)
+        online = lgssm_params(experiment.d, "online", experiment.variant)
+        train = simulate_lgssm(pre, trajectories, length, generator=generator)
+        stream = simulate_lgssm(online, 1, steps, generator=generator)
+        prior = UniformBoxPrior.from_states(train.get("state"))
+    else:
+        raise ValueError(f"unknown experiment {experiment.name!r}; known: ['tracking', 'lgssm']")
+    return ExperimentData(experiment.name, experiment.variant, train, stream, prior)
+
+
+def _increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
+    """Per-dimension std of one-step state increments: the initial base scales (floored)."""
+    increments = (states[:, 1:] - states[:, :-1]).reshape(-1, states.shape[-1])
+    return increments.std(0).clamp_min(floor)
+
+
+def _standardiser(values: torch.Tensor) -> FixedAffine:
+    flat = values.reshape(-1, values.shape[-1])
+    return FixedAffine(flat.mean(0), flat.std(0).clamp_min(1e-6))
+
+
+def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> ParticleFilter:
+    """The NF-DPF of an experiment; ``filter_cfg.measurement == "known"`` injects the
+    true measurement form (sensor position and gain learned) on the tracking task."""
+    states = data.pretrain.get("state")
+    observations = data.pretrain.get("observation")
+    dx, dy = states.shape[-1], observations.shape[-1]
+    scale = _increment_scale(states)
+    common = dict(
+        num_particles=num_particles,
+        hidden=tuple(filter_cfg.hidden),
+        num_blocks=filter_cfg.num_blocks,
+        dynamics_scale=scale,
+        proposal_scale=scale,
+        resampler=filter_cfg.resampler,
+        ess_threshold=filter_cfg.ess_threshold,
+    )
+    if data.name == "tracking":
+        measurement = None
+        if filter_cfg.measurement == "known":
+            measurement = TrackingMeasurement(tracking_params("pretrain", data.variant), True, True)
+        encoder = BearingEncoder()
+        return nf_dpf(
+            dx,
+            dy,
+            data.prior,
+            state_normaliser=tracking_state_normaliser(states),
+            obs_normaliser=FixedAffine(torch.tensor([-60.0, 0.0]), torch.tensor([10.0, 1.0])),
+            obs_encoder=encoder,
+            obs_features=encoder.out_features,
+            measurement=measurement,
+            **common,
+        )
+    return nf_dpf(
+        dx,
+        dy,
+        data.prior,
+        state_normaliser=_standardiser(states),
+        obs_normaliser=_standardiser(observations),
+        **common,
+    )
+
+
+def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
+    """Pooled RMSE statistics (the paper's definition: mean and std over all per-step errors).
+
+    >>> summarise(torch.tensor([[1.0, 3.0]]), tail=1)["rmse_final"]
+    3.0
+    """
+    finite = errors[torch.isfinite(errors)]
+    return {
+        "rmse": finite.mean().item(),
+        "rmse_std": finite.std().item() if finite.numel() > 1 else 0.0,
+        "rmse_final": errors[:, -tail:].mean().item(),
+    }
+
+
+def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, dict[str, Any]]:
+    """Pre-train once, then run each method of ``cfg.methods`` online from the same
+    pre-trained filter, optimiser state and random seed.
+
+    Returns:
+        per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS, wall
+        time, the per-step errors ``(B, T)`` (under ``"errors"``) and per-window metrics.
+    """
+    for method in cfg.methods:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
+    optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
+    train, stream = data.pretrain.to(device), data.stream.to(device)
+    losses = pretrain(
+        particle_filter,
+        train,
+        optimizer,
+        epochs=cfg.pretrain.epochs,
+        batch_size=cfg.pretrain.batch_size,
+        grad_clip=cfg.grad_clip,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+    if logger is not None:
+        for i, value in enumerate(losses):
+            logger.log_scalar("pretrain/loss", value, step=i)
+    model_state = copy.deepcopy(particle_filter.state_dict())
+    optimizer_state = copy.deepcopy(optimizer.state_dict())
+    results: dict[str, dict[str, Any]] = {}
+    for method in cfg.methods:
+        particle_filter.load_state_dict(model_state)
+        optimizer.load_state_dict(optimizer_state)
+        torch.manual_seed(cfg.seed + 1)
+        learner = OnlineLearner(
+            particle_filter,
+            method,
+            None if method == "pretrained" else optimizer,
+            window_length=cfg.window_length,
+            steps_per_window=cfg.steps_per_window,
+            grad_clip=cfg.grad_clip,
+            logger=logger,
+        )
+        run = learner.run(stream, progress=progress)
+        ess = [m["ess"] for m in run.metrics]
+        results[method] = {
+            **summarise(run.errors.cpu()),
+            "ess": sum(ess) / len(ess),
+            "wall_time": run.wall_time,
+            "pretrain_loss": losses[-1] if losses else math.nan,
+            "errors": run.errors.cpu(),
+            "metrics": run.metrics,
+        }
+    return results

@@ -1,0 +1,64 @@
+"""Tables, JSON and figures of an experiment's results."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["format_table", "plot_rmse", "write_results"]
+
+_SUMMARY_KEYS = ("rmse", "rmse_std", "rmse_final", "ess", "wall_time")
+
+
+def format_table(results: dict[str, dict[str, Any]]) -> str:
+    """A markdown table of the pooled RMSE (mean ± std), final-window RMSE, ESS and time.
+
+    >>> print(format_table({"m": {"rmse": 1.0, "rmse_std": 0.5, "rmse_final": 0.9, "ess": 50.0,
+    ...                           "wall_time": 2.0}}).splitlines()[2])
+    | m | 1.000 ± 0.500 | 0.900 | 50.0 | 2.0 |
+    """
+    lines = [
+        "| method | pooled RMSE | final RMSE | mean ESS | wall time (s) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for method, r in results.items():
+        lines.append(
+            f"| {method} | {r['rmse']:.3f} ± {r['rmse_std']:.3f} | {r['rmse_final']:.3f} | "
+            f"{r['ess']:.1f} | {r['wall_time']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def write_results(results: dict[str, dict[str, Any]], path: str | Path) -> None:
+    """Write the per-method summary (no per-step arrays) as JSON."""
+    summary = {m: {k: float(r[k]) for k in _SUMMARY_KEYS if k in r} for m, r in results.items()}
+    Path(path).write_text(json.dumps(summary, indent=2))
+
+
+def plot_rmse(
+    results: dict[str, dict[str, Any]], path: str | Path, window: int = 10, title: str = ""
+) -> None:
+    """Per-window RMSE against time, one line per method (like the paper's Fig. 2)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for method, r in results.items():
+        errors: torch.Tensor = r["errors"].mean(0)
+        usable = errors.shape[0] // window * window
+        per_window = errors[:usable].reshape(-1, window).mean(-1)
+        steps = torch.arange(per_window.shape[0]) * window + window
+        ax.plot(steps.numpy(), per_window.numpy(), label=method, linewidth=1)
+    ax.set_xlabel("time step")
+    ax.set_ylabel("RMSE (per window)")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
