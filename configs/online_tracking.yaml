@@ -14,6 +14,7 @@ num_particles: 100
 window_length: 10
 steps_per_window: 1    # optimiser steps per window (the paper: 1)
 grad_clip: null
+online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 progress: true
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 pretrain:

@@ -5,8 +5,10 @@ three online methods, and their summary. The examples and the benchmarks call
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -121,6 +123,40 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     )
 
 
+#: The learned components of a filter built by :func:`make_filter`, by name.
+COMPONENTS = {
+    "dynamics": ("propose", "dynamics"),
+    "proposal": ("propose", "proposal"),
+    "measurement": ("likelihood", "measurement"),
+}
+
+
+@contextlib.contextmanager
+def frozen_components(particle_filter: ParticleFilter, learn: Sequence[str]) -> Iterator[None]:
+    """Within the block only the named components (see :data:`COMPONENTS`) learn.
+
+    The other components' parameters get ``requires_grad=False`` (so no gradient:
+    Adam/AdamW then leave them untouched, weight decay included) and are
+    restored on exit.
+    """
+    unknown = set(learn) - set(COMPONENTS)
+    if unknown:
+        raise ValueError(f"unknown components {sorted(unknown)}; known: {sorted(COMPONENTS)}")
+    frozen: list[nn.Parameter] = []
+    for name, (module_name, attribute) in COMPONENTS.items():
+        component = getattr(particle_filter.step.module[module_name], attribute, None)
+        if name in learn or component is None:
+            continue
+        frozen += [p for p in component.parameters() if p.requires_grad]
+    for parameter in frozen:
+        parameter.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for parameter in frozen:
+            parameter.requires_grad_(True)
+
+
 def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
     """Pooled RMSE statistics (the paper's definition: mean and std over all per-step errors).
 
@@ -180,11 +216,15 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             grad_clip=cfg.grad_clip,
             logger=logger,
         )
-        run = learner.run(stream, progress=progress)
+        learn = cfg.get("online_learn", list(COMPONENTS))
+        with frozen_components(particle_filter, learn):
+            run = learner.run(stream, progress=progress)
         ess = [m["ess"] for m in run.metrics]
+        evidence = [m["log_evidence"] for m in run.metrics]
         results[method] = {
             **summarise(run.errors.cpu()),
             "ess": sum(ess) / len(ess),
+            "log_evidence": sum(evidence) / len(evidence),
             "wall_time": run.wall_time,
             "pretrain_loss": losses[-1] if losses else math.nan,
             "errors": run.errors.cpu(),

@@ -10,7 +10,7 @@ import torch
 
 __all__ = ["format_table", "plot_rmse", "write_results"]
 
-_SUMMARY_KEYS = ("rmse", "rmse_std", "rmse_final", "ess", "wall_time")
+_SUMMARY_KEYS = ("rmse", "rmse_std", "rmse_final", "ess", "log_evidence", "wall_time")
 
 
 def format_table(results: dict[str, dict[str, Any]]) -> str:

@@ -99,7 +99,7 @@ class ParticleFilter(nn.Module):
         observation_key: str = "observation",
     ) -> None:
         super().__init__()
-        if not isinstance(num_particles, int) or num_particles < 1:
+        if isinstance(num_particles, bool) or not isinstance(num_particles, int) or num_particles < 1:
             raise ValueError(f"num_particles must be an integer >= 1, got {num_particles!r}")
         self.step = step
         self.prior = prior
