@@ -7,6 +7,7 @@ defaults:
   - _self_
 
 seed: 0
+seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
 steps: 5000            # online stream length
 methods: [pretrained, ol_dpf, oracle]
 device: cpu

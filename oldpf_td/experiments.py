@@ -42,32 +42,57 @@ class ExperimentData:
     pretrain: TensorDictBase
     stream: TensorDictBase
     prior: nn.Module
+    num_seeds: int = 1
+
+    @property
+    def ensemble_size(self) -> int | None:
+        """``E`` for several seeds (one filter each, in one pass), ``None`` for one."""
+        return self.num_seeds if self.num_seeds > 1 else None
 
 
-def make_data(experiment: Any, seed: int, steps: int, trajectories: int, length: int) -> ExperimentData:
-    """Simulate the pre-training set and the online stream (``experiment.name``: ``tracking`` or ``lgssm``).
-
-    >>> from types import SimpleNamespace
-    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), 0, 30, 4, 5)
-    >>> data.pretrain.batch_size, data.stream.batch_size
-    (torch.Size([4, 5]), torch.Size([1, 30]))
-    """
+def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length: int):
     generator = torch.Generator().manual_seed(seed)
     if experiment.name == "tracking":
-        pre = tracking_params("pretrain", experiment.variant)
-        online = tracking_params("online", experiment.variant)
-        train = simulate_tracking(pre, trajectories, length, generator=generator)
-        stream = simulate_tracking(online, 1, steps, generator=generator)
-        prior: nn.Module = tracking_prior(train.get("state"))
-    elif experiment.name == "lgssm":
+        pre, online = (
+            tracking_params("pretrain", experiment.variant),
+            tracking_params("online", experiment.variant),
+        )
+        return (
+            simulate_tracking(pre, trajectories, length, generator=generator),
+            simulate_tracking(online, 1, steps, generator=generator),
+        )
+    if experiment.name == "lgssm":
         pre = lgssm_params(experiment.d, "pretrain", experiment.variant)
         online = lgssm_params(experiment.d, "online", experiment.variant)
-        train = simulate_lgssm(pre, trajectories, length, generator=generator)
-        stream = simulate_lgssm(online, 1, steps, generator=generator)
-        prior = UniformBoxPrior.from_states(train.get("state"))
-    else:
-        raise ValueError(f"unknown experiment {experiment.name!r}; known: ['tracking', 'lgssm']")
-    return ExperimentData(experiment.name, experiment.variant, train, stream, prior)
+        return (
+            simulate_lgssm(pre, trajectories, length, generator=generator),
+            simulate_lgssm(online, 1, steps, generator=generator),
+        )
+    raise ValueError(f"unknown experiment {experiment.name!r}; known: ['tracking', 'lgssm']")
+
+
+def make_data(
+    experiment: Any, seeds: int | Sequence[int], steps: int, trajectories: int, length: int
+) -> ExperimentData:
+    """Simulate each seed's pre-training set and online stream (``tracking`` or ``lgssm``).
+
+    With several seeds the data are stacked member by member: pre-training
+    ``[E * M, T0]`` (member ``k`` owns rows ``k*M .. (k+1)*M - 1``) and streams
+    ``[E, T]``, ready for an ensemble of ``E`` filters in one pass. The initial
+    particle box is spanned by all the seeds' pre-training states.
+
+    >>> from types import SimpleNamespace
+    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
+    >>> data.pretrain.batch_size, data.stream.batch_size
+    (torch.Size([8, 5]), torch.Size([2, 30]))
+    """
+    seeds = [seeds] if isinstance(seeds, int) else list(seeds)
+    pairs = [_simulate(experiment, seed, steps, trajectories, length) for seed in seeds]
+    train = torch.cat([pair[0] for pair in pairs], 0)
+    stream = torch.cat([pair[1] for pair in pairs], 0)
+    states = train.get("state")
+    prior = tracking_prior(states) if experiment.name == "tracking" else UniformBoxPrior.from_states(states)
+    return ExperimentData(experiment.name, experiment.variant, train, stream, prior, len(seeds))
 
 
 def _increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
@@ -96,10 +121,13 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         proposal_scale=scale,
         resampler=filter_cfg.resampler,
         ess_threshold=filter_cfg.ess_threshold,
+        ensemble_size=data.ensemble_size,
     )
     if data.name == "tracking":
         measurement = None
         if filter_cfg.measurement == "known":
+            if data.ensemble_size is not None:
+                raise ValueError("filter.measurement=known does not support several seeds in one pass yet")
             measurement = TrackingMeasurement(tracking_params("pretrain", data.variant), True, True)
         encoder = BearingEncoder()
         return nf_dpf(
@@ -182,9 +210,13 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     for method in cfg.methods:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
-    torch.manual_seed(cfg.seed)
+    seeds = list(cfg.get("seeds") or [cfg.seed])
+    torch.manual_seed(seeds[0])
     device = torch.device(cfg.device)
-    data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = make_data(cfg.experiment, seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    ensemble = data.ensemble_size
+    if ensemble is not None and cfg.grad_clip is not None:
+        raise ValueError("grad_clip couples the members of a multi-seed run; use grad_clip=null with seeds")
     particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
     optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
     train, stream = data.pretrain.to(device), data.stream.to(device)
@@ -195,7 +227,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         epochs=cfg.pretrain.epochs,
         batch_size=cfg.pretrain.batch_size,
         grad_clip=cfg.grad_clip,
-        generator=torch.Generator().manual_seed(cfg.seed),
+        ensemble_size=ensemble,
+        generator=torch.Generator().manual_seed(seeds[0]),
     )
     if logger is not None:
         for i, value in enumerate(losses):
@@ -206,7 +239,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     for method in cfg.methods:
         particle_filter.load_state_dict(model_state)
         optimizer.load_state_dict(optimizer_state)
-        torch.manual_seed(cfg.seed + 1)
+        torch.manual_seed(seeds[0] + 1)
         learner = OnlineLearner(
             particle_filter,
             method,
@@ -214,6 +247,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             window_length=cfg.window_length,
             steps_per_window=cfg.steps_per_window,
             grad_clip=cfg.grad_clip,
+            ensemble_size=ensemble,
             logger=logger,
         )
         learn = cfg.get("online_learn", list(COMPONENTS))

@@ -1,0 +1,54 @@
+"""Reproduce the paper's Tables I-II and Figures 1-2 for many seeds, with optimal references.
+
+    python benchmarks/reproduce.py                      # variant=code, 50 seeds, all settings
+    python benchmarks/reproduce.py variant=paper
+    python benchmarks/reproduce.py num_seeds=2 steps=300 settings=[lgssm2,tracking]   # a quick look
+
+Writes ``table_<variant>.md``, ``table_<variant>.csv`` and one ``fig_<setting>_<variant>.png``
+per setting into the hydra run folder. Each setting's seeds run as one vectorised ensemble;
+``workers`` settings run in parallel processes with ``threads`` torch threads each.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from oldpf_td.reproduction import plot_setting, run_setting, write_tables
+
+
+def _run(cfg: DictConfig, setting: str) -> dict:
+    torch.set_num_threads(cfg.threads)
+    started = time.perf_counter()
+    result = run_setting(cfg, setting)
+    result["seconds"] = time.perf_counter() - started
+    return result
+
+
+@hydra.main(config_path="../configs", config_name="reproduce", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    started = time.perf_counter()
+    settings = list(cfg.settings)
+    if cfg.workers > 1 and len(settings) > 1:
+        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
+            results = list(pool.map(_run, [cfg] * len(settings), settings))
+    else:
+        results = [_run(cfg, setting) for setting in settings]
+    for result in results:
+        name = result["setting"]
+        plot_setting(result, out_dir / f"fig_{name}_{cfg.variant}.png", title=f"{name} ({cfg.variant})")
+        print(f"{name}: {result['seconds']:.0f} s")
+    print(write_tables(results, out_dir, cfg.variant))
+    print(f"total {time.perf_counter() - started:.0f} s with {cfg.workers} workers; written to {out_dir}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+# benchmarks/reproduce.py: the paper's tables and figures for many seeds.
+defaults:
+  - filter: nf
+  - optimizer: adamw
+  - logger: none
+  - _self_
+
+variant: code                 # code | paper
+settings: [lgssm2, lgssm5, lgssm10, tracking]
+methods: [pretrained, ol_dpf, oracle]
+num_seeds: 50                 # seeds first_seed .. first_seed + num_seeds - 1, one vectorised pass
+first_seed: 0
+steps: 5000
+device: cpu
+num_particles: 100
+window_length: 10
+steps_per_window: 1
+grad_clip: null
+online_learn: [dynamics, proposal, measurement]
+workers: 2                    # settings run in parallel processes, one thread each
+threads: 1
+progress: false
+seed: 0                       # unused when seeds are set; kept for the shared experiment code
+seeds: null
+pretrain:
+  trajectories: 500
+  length: 50
+  epochs: 1                   # the published code's budget; raise it for a converged pre-training
+  batch_size: 10
+reference:
+  particles: 10000            # bootstrap filter with the true tracking model
+  noise_inflation: 10.0
+optimizer:
+  lr: 0.002                   # replaced per setting (0.002 LGSSM, 0.005 tracking)
+experiment: {}
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/reproduce/${variant}/${now:%Y-%m-%d_%H-%M-%S}

@@ -1,0 +1,217 @@
+"""The paper's Tables I-II and Figures 1-2 for many seeds, with optimal references.
+
+Each *setting* (``lgssm2``, ``lgssm5``, ``lgssm10``, ``tracking``) runs all its
+seeds as one ensemble of independent filters in a single vectorised pass
+(:func:`oldpf_td.experiments.run_experiment` with ``seeds``), next to an optimal
+reference that knows the true online model: the Kalman filter for the linear
+Gaussian model, and a bootstrap particle filter with the true tracking model
+and many particles.
+
+Statistics follow the paper: the *pooled* mean ± std over all seeds and steps
+(what its tables report), plus the mean ± std across seeds of each seed's
+pooled RMSE, and per-step means over seeds with a 95% t-interval for figures.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from oldpf_td.data.kalman import kalman_filter
+from oldpf_td.data.lgssm import lgssm_params
+from oldpf_td.data.tracking import tracking_params
+from oldpf_td.data.windows import RollingWindows
+from oldpf_td.experiments import ExperimentData, make_data, run_experiment
+from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
+from oldpf_td.training import step_errors
+
+__all__ = [
+    "SETTINGS",
+    "optimal_reference_errors",
+    "plot_setting",
+    "run_setting",
+    "seed_statistics",
+    "t_quantile_975",
+    "write_tables",
+]
+
+#: setting name -> (experiment name, state dimension or None, learning rate of the published code)
+SETTINGS: dict[str, tuple[str, int | None, float]] = {
+    "lgssm2": ("lgssm", 2, 0.002),
+    "lgssm5": ("lgssm", 5, 0.002),
+    "lgssm10": ("lgssm", 10, 0.002),
+    "tracking": ("tracking", None, 0.005),
+}
+
+
+def t_quantile_975(df: int) -> float:
+    """The 0.975 quantile of Student's t with ``df`` degrees of freedom.
+
+    A Cornish-Fisher expansion around the normal quantile; error below 0.003 for ``df >= 10``.
+
+    >>> round(t_quantile_975(49), 3)
+    2.01
+    """
+    z = 1.959963984540054
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def seed_statistics(errors: torch.Tensor) -> dict[str, float]:
+    """Pooled mean ± std over all (seed, step) errors and mean ± std across the seeds' pooled means.
+
+    >>> s = seed_statistics(torch.tensor([[1.0, 1.0], [3.0, 3.0]]))
+    >>> s["pooled_mean"], s["seed_mean"], s["seed_std"]
+    (2.0, 2.0, 1.4142135381698608)
+    """
+    per_seed = errors.mean(1)
+    return {
+        "pooled_mean": errors.mean().item(),
+        "pooled_std": errors.std().item() if errors.numel() > 1 else 0.0,
+        "seed_mean": per_seed.mean().item(),
+        "seed_std": per_seed.std().item() if per_seed.numel() > 1 else 0.0,
+        "final_mean": errors[:, -1000:].mean().item(),
+    }
+
+
+def _setting_config(base: DictConfig, setting: str) -> DictConfig:
+    name, d, lr = SETTINGS[setting]
+    experiment = {"name": name, "variant": base.variant, "lr": lr}
+    if d is not None:
+        experiment["d"] = d
+    cfg = OmegaConf.to_container(base, resolve=True)
+    cfg["experiment"] = experiment
+    cfg["optimizer"]["lr"] = lr
+    cfg = OmegaConf.create(cfg)
+    cfg.seeds = list(range(base.first_seed, base.first_seed + base.num_seeds))
+    return cfg
+
+
+def optimal_reference_errors(
+    data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int = 100
+) -> torch.Tensor:
+    """Per-step errors ``(E, T)`` of the optimal reference on each seed's stream.
+
+    The Kalman filter (float64) for the linear Gaussian model; for tracking, a
+    bootstrap filter with the true online model, ``particles`` particles and
+    process noise inflated by ``noise_inflation``, started from the same box as
+    the learned filters.
+    """
+    stream = data.stream
+    if data.name == "lgssm":
+        d = stream.get("state").shape[-1]
+        params = lgssm_params(d, "online", variant, dtype=torch.float64)
+        result = kalman_filter(params, stream.get("observation").double())
+        return step_errors(result.means, stream.get("state").double()).float()
+    pf = bootstrap_tracking_filter(tracking_params("online", variant), particles, data.prior, noise_inflation)
+    errors, state = [], None
+    with torch.no_grad():
+        for chunk in RollingWindows(stream, window):
+            outputs, state = pf(chunk, state)
+            errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
+    return torch.cat(errors, 1)
+
+
+def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
+    """All methods of one setting for all seeds (one vectorised pass each), plus the reference."""
+    cfg = _setting_config(base, setting)
+    results = run_experiment(cfg)
+    data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    reference = optimal_reference_errors(
+        data, cfg.variant, base.reference.particles, base.reference.noise_inflation
+    )
+    out: dict[str, Any] = {"setting": setting, "methods": {}, "reference": reference}
+    for method, r in results.items():
+        out["methods"][method] = {"errors": r["errors"], "wall_time": r["wall_time"], "ess": r["ess"]}
+    return out
+
+
+def write_tables(settings: list[dict[str, Any]], out_dir: Path, variant: str) -> str:
+    """Markdown and CSV tables of every setting; returns the markdown."""
+    rows = []
+    for s in settings:
+        ref = seed_statistics(s["reference"])
+        rows.append((s["setting"], "optimal reference", ref, 1.0, math.nan))
+        for method, r in s["methods"].items():
+            stats = seed_statistics(r["errors"])
+            rows.append(
+                (s["setting"], method, stats, stats["pooled_mean"] / ref["pooled_mean"], r["wall_time"])
+            )
+    lines = [
+        f"Variant `{variant}`. Pooled: mean ± std over all seeds and steps (the paper's tables); "
+        "across seeds: mean ± std of each seed's pooled RMSE; ratio: pooled mean / reference's.",
+        "",
+        "| setting | method | pooled RMSE | across seeds | final-1000 | ratio to optimal | wall time (s) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for setting, method, st, ratio, wall in rows:
+        lines.append(
+            f"| {setting} | {method} | {st['pooled_mean']:.3f} ± {st['pooled_std']:.3f} | "
+            f"{st['seed_mean']:.3f} ± {st['seed_std']:.3f} | {st['final_mean']:.3f} | {ratio:.2f} | "
+            f"{'' if math.isnan(wall) else f'{wall:.0f}'} |"
+        )
+    markdown = "\n".join(lines)
+    (out_dir / f"table_{variant}.md").write_text(markdown + "\n")
+    with open(out_dir / f"table_{variant}.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(
+            [
+                "setting",
+                "method",
+                "pooled_mean",
+                "pooled_std",
+                "seed_mean",
+                "seed_std",
+                "final_mean",
+                "ratio_to_optimal",
+                "wall_time_s",
+            ]
+        )
+        for setting, method, st, ratio, wall in rows:
+            writer.writerow(
+                [
+                    setting,
+                    method,
+                    st["pooled_mean"],
+                    st["pooled_std"],
+                    st["seed_mean"],
+                    st["seed_std"],
+                    st["final_mean"],
+                    ratio,
+                    wall,
+                ]
+            )
+    return markdown
+
+
+def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str = "") -> None:
+    """Per-step mean over seeds with a 95% t-interval, every ``every`` steps; the reference as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for method, r in result["methods"].items():
+        errors = r["errors"][:, every - 1 :: every]
+        seeds = errors.shape[0]
+        mean = errors.mean(0)
+        steps = (torch.arange(errors.shape[1]) + 1) * every
+        ax.plot(steps.numpy(), mean.numpy(), label=method, linewidth=1)
+        if seeds > 1:
+            half = t_quantile_975(seeds - 1) * errors.std(0) / math.sqrt(seeds)
+            ax.fill_between(steps.numpy(), (mean - half).numpy(), (mean + half).numpy(), alpha=0.25)
+    reference = result["reference"].mean().item()
+    ax.axhline(reference, color="black", linestyle="--", linewidth=1, label="optimal reference")
+    ax.set_yscale("log")
+    ax.set_xlabel("time step")
+    ax.set_ylabel("RMSE")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
