@@ -80,6 +80,12 @@ def step_errors(estimate: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
     return (estimate - state).norm(dim=-1)
 
 
+def _check_grad_clip(grad_clip: float | None) -> None:
+    """A non-positive max norm would flip the gradients in ``clip_grad_norm_`` (ascent)."""
+    if grad_clip is not None and not grad_clip > 0:
+        raise ValueError(f"grad_clip must be positive or None, got {grad_clip!r}")
+
+
 def _clip(parameters: list[nn.Parameter], max_norm: float | None) -> torch.Tensor:
     grads = [p.grad for p in parameters if p.grad is not None]
     if not grads:
@@ -129,6 +135,7 @@ def pretrain(
     per_member = total // members
     if not 1 <= batch_size <= per_member:
         raise ValueError(f"batch_size must lie in [1, {per_member}], got {batch_size}")
+    _check_grad_clip(grad_clip)
     generator = generator or torch.Generator().manual_seed(0)
     loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
@@ -207,6 +214,9 @@ class OnlineLearner:
             raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
         if steps_per_window < 1:
             raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
+        _check_grad_clip(grad_clip)
+        if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
         self.particle_filter = particle_filter
         self.method = method
         self.optimizer = optimizer
@@ -308,8 +318,7 @@ class OnlineLearner:
         self, window: TensorDictBase, particles: TensorDictBase | None, index: int
     ) -> tuple[TensorDict, torch.Tensor]:
         assert self.optimizer is not None
-        first = None
-        grad_norm = torch.zeros(())
+        first, first_grad_norm = None, torch.zeros(())
         for _ in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
             out = self.loss_module(window, particles)
@@ -319,9 +328,10 @@ class OnlineLearner:
             grad_norm = _clip(self.parameters, self.grad_clip)
             _guard(grad_norm, "gradient norm", where)
             self.optimizer.step()
-            first = out if first is None else first
+            if first is None:
+                first, first_grad_norm = out, grad_norm
         assert first is not None
-        return first, grad_norm
+        return first, first_grad_norm
 
     def _log(self, metrics: dict[str, float], index: int) -> None:
         if self.logger is None:
@@ -339,6 +349,7 @@ class OnlineLearner:
             "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
             "particles": particles.to_dict(),
             "rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "errors": result.errors,
             "metrics": result.metrics,
         }
@@ -359,6 +370,8 @@ class OnlineLearner:
         if self.optimizer is not None:
             self.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["rng"])
+        if state.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
         result.errors.copy_(state["errors"])
         result.metrics.extend(state["metrics"])
         particles = state["particles"]

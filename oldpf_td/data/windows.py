@@ -37,6 +37,8 @@ class RollingWindows:
             raise ValueError("stream: expected a TensorDict with batch size [B, T]")
         if not isinstance(window_length, int) or window_length < 1:
             raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
+        if isinstance(start_window, bool) or not isinstance(start_window, int) or start_window < 0:
+            raise ValueError(f"start_window must be an integer >= 0, got {start_window!r}")
         length = stream.batch_size[1]
         if length < 1:
             raise ValueError("stream: it holds no time steps")
@@ -51,6 +53,28 @@ class RollingWindows:
         total = self.stream.batch_size[1]
         for start in range(self.start_window * self.window_length, total, self.window_length):
             yield self.stream[:, start : start + self.window_length]
+
+
+def _read_csv(path: Path) -> np.ndarray:
+    """Rows of numbers; an empty cell or ``nan`` is a missing value, anything else an error."""
+    rows: list[list[float]] = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        row = []
+        for cell in line.split(","):
+            cell = cell.strip()
+            try:
+                row.append(float(cell) if cell else float("nan"))
+            except ValueError:
+                raise ValueError(f"{path}, line {number}: {cell!r} is not a number") from None
+        if rows and len(row) != len(rows[0]):
+            raise ValueError(f"{path}, line {number}: {len(row)} columns, expected {len(rows[0])}")
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"{path}: no observations")
+    return np.asarray(rows, dtype=np.float64)
 
 
 def save_stream(stream: TensorDictBase, path: str | Path) -> None:
@@ -87,15 +111,20 @@ def load_stream(
         raise FileNotFoundError(f"no recorded stream at {path}")
     suffix = path.suffix.lower()
     if suffix == ".pt":
-        content = torch.load(path, weights_only=True)
+        try:
+            content = torch.load(path, weights_only=True)
+        except Exception as err:  # not a plain dict of tensors, or a corrupted file
+            raise ValueError(
+                f"{path}: cannot read it as a dict of tensors ({type(err).__name__}); "
+                "save streams with oldpf_td.data.windows.save_stream"
+            ) from err
         if not isinstance(content, dict) or "observation" not in content:
             raise ValueError(f"{path}: expected a dict with key 'observation'")
         entries = {k: torch.as_tensor(v).to(dtype) for k, v in content.items()}
     elif suffix == ".npy":
         entries = {"observation": torch.as_tensor(np.load(path)).to(dtype)}
     elif suffix == ".csv":
-        array = np.genfromtxt(path, delimiter=",", comments="#", dtype=np.float64, ndmin=2)
-        entries = {"observation": torch.as_tensor(array).to(dtype)}
+        entries = {"observation": torch.as_tensor(_read_csv(path)).to(dtype)}
     else:
         raise ValueError(f"{path}: unsupported file type {suffix!r}; use .pt, .npy or .csv")
     observation = entries["observation"]

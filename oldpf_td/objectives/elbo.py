@@ -35,6 +35,7 @@ class OnlineELBOLoss(LossModule):
         window's detached ``estimate`` ``(B, L, d_x)`` and ``log_evidence``
         ``(B, L)``, and the final ``particles`` (detached, batch ``[B, N]``).
 
+    >>> import torch
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.filter import build_filter

@@ -28,6 +28,7 @@ class SupervisedLoss(LossModule):
         ensemble_size: number of independent members ``E`` (``None``: one); the
             members' losses are summed.
 
+    >>> import torch
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.filter import build_filter

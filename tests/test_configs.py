@@ -1,0 +1,262 @@
+"""Tests of the hydra configurations, the experiment runner and the loggers.
+
+``configs/online_tracking.yaml`` and ``configs/online_lgssm.yaml`` are composed with
+hydra's compose API and run end to end on tiny settings through
+:func:`oldpf_td.experiments.run_experiment`; the CSV and (offline) wandb loggers
+must write their files; and the example script runs as a subprocess, once as a
+single run and once as a two-seed multirun (both launched together, to share the
+start-up cost).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from oldpf_td.experiments import run_experiment
+from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
+from oldpf_td.training import METHODS
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+TINY = [
+    "steps=40",
+    "pretrain.trajectories=20",
+    "pretrain.length=10",
+    "num_particles=20",
+    "window_length=10",
+    "progress=false",
+]
+EXPERIMENTS = {"online_tracking": [], "online_lgssm": ["experiment.d=2"]}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread() -> Iterator[None]:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _compose(name: str, overrides: list[str] | None = None):
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose(name, overrides=overrides or [])
+
+
+# --- composition -------------------------------------------------------------------------------
+
+
+def test_tracking_config_defaults() -> None:
+    cfg = _compose("online_tracking")
+    assert cfg.experiment.name == "tracking"
+    assert list(cfg.methods) == list(METHODS)
+    assert cfg.window_length == 10 and cfg.num_particles == 100 and cfg.steps == 5000
+    assert cfg.optimizer.name == "adamw"
+    assert cfg.optimizer.lr == cfg.experiment.lr == 0.005  # interpolated from the experiment
+    assert cfg.logger.kind in LOGGER_KINDS
+    assert cfg.filter.resampler == "systematic"
+
+
+def test_lgssm_config_defaults_and_overrides() -> None:
+    cfg = _compose("online_lgssm", ["experiment.d=5", "experiment.variant=paper", "optimizer=adam"])
+    assert cfg.experiment.name == "lgssm" and cfg.experiment.d == 5 and cfg.experiment.variant == "paper"
+    assert cfg.optimizer.name == "adam" and cfg.optimizer.lr == 0.002
+    assert "weight_decay" not in cfg.optimizer
+    resolved = OmegaConf.to_container(cfg, resolve=True)  # every interpolation resolves
+    assert resolved["optimizer"]["lr"] == 0.002
+
+
+@pytest.mark.parametrize("kind", ["csv", "none", "wandb", "tensorboard"])
+def test_logger_group(kind: str) -> None:
+    assert _compose("online_tracking", [f"logger={kind}"]).logger.kind == kind
+
+
+# --- run_experiment on tiny settings ---------------------------------------------------------
+
+
+def _check_results(results: dict, steps: int = 40, window: int = 10) -> None:
+    assert list(results) == list(METHODS)
+    for method, r in results.items():
+        for key in ("rmse", "rmse_std", "rmse_final", "ess", "wall_time", "pretrain_loss"):
+            assert math.isfinite(r[key]), (method, key, r[key])
+        assert r["rmse"] > 0 and r["rmse_std"] >= 0 and r["ess"] >= 1
+        assert r["errors"].shape == (1, steps)
+        assert torch.isfinite(r["errors"]).all()
+        assert r["rmse"] == pytest.approx(r["errors"].mean().item(), rel=1e-5)  # pooled over all steps
+        assert len(r["metrics"]) == steps // window
+    # the methods start from the same pre-trained filter, data and seed, and the first
+    # window's estimates precede any update: identical for the three methods
+    first = [r["errors"][:, :window] for r in results.values()]
+    assert all(torch.equal(first[0], other) for other in first[1:])
+    # afterwards the learning methods differ from the frozen filter
+    assert not torch.equal(results["pretrained"]["errors"], results["ol_dpf"]["errors"])
+    assert not torch.equal(results["pretrained"]["errors"], results["oracle"]["errors"])
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_run_experiment_with_csv_logger(tmp_path, name: str) -> None:
+    cfg = _compose(name, [*TINY, *EXPERIMENTS[name], "logger=csv"])
+    config = OmegaConf.to_container(cfg, resolve=True)
+    logger = make_logger("csv", "tiny", tmp_path, config=config)
+    try:
+        results = run_experiment(cfg, logger)
+    finally:
+        close_logger(logger)
+    _check_results(results)
+    scalars = tmp_path / "tiny" / "scalars"
+    assert (scalars / "pretrain" / "loss.csv").exists()
+    for method in METHODS:
+        rows = (scalars / method / "rmse.csv").read_text().strip().splitlines()
+        assert len(rows) == 4  # one per window
+        steps, values = zip(*(row.split(",") for row in rows), strict=True)
+        assert [int(s) for s in steps] == [0, 1, 2, 3]
+        expected = [m["rmse"] for m in results[method]["metrics"]]
+        assert [float(v) for v in values] == pytest.approx(expected, rel=1e-5)
+    assert (scalars / "ol_dpf" / "loss.csv").exists() and (scalars / "oracle" / "grad_norm.csv").exists()
+
+
+def test_run_experiment_is_reproducible() -> None:
+    cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "methods=[ol_dpf]", "steps=20"])
+    first = run_experiment(cfg)["ol_dpf"]["errors"]
+    second = run_experiment(cfg)["ol_dpf"]["errors"]
+    assert torch.equal(first, second)
+    other = _compose(
+        "online_lgssm", [*TINY, "experiment.d=2", "logger=none", "methods=[ol_dpf]", "steps=20", "seed=1"]
+    )
+    assert not torch.equal(first, run_experiment(other)["ol_dpf"]["errors"])
+
+
+def test_run_experiment_rejects_unknown_names() -> None:
+    cfg = _compose("online_lgssm", [*TINY, "logger=none", "methods=[ol_dpf,bogus]"])
+    with pytest.raises(ValueError, match="unknown method 'bogus'"):
+        run_experiment(cfg)
+    cfg = _compose("online_lgssm", [*TINY, "logger=none", "experiment.name=pendulum"])
+    with pytest.raises(ValueError, match="unknown experiment 'pendulum'"):
+        run_experiment(cfg)
+
+
+# --- loggers -----------------------------------------------------------------------------------
+
+
+def test_csv_logger_writes_scalars(tmp_path) -> None:
+    logger = make_logger("csv", "run", tmp_path, config={"a": {"b": 1}, "c": [1, 2]})
+    logger.log_scalar("ol_dpf/rmse", 1.5, step=0)
+    logger.log_scalar("ol_dpf/rmse", 2.5, step=1)
+    close_logger(logger)
+    assert (tmp_path / "run" / "scalars" / "ol_dpf" / "rmse.csv").read_text().split() == ["0,1.5", "1,2.5"]
+    hparams = list((tmp_path / "run").rglob("hparams*"))
+    assert hparams and "a.b" in hparams[0].read_text()  # the nested config is flattened
+
+
+def test_wandb_logger_offline_writes_a_run_folder(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    logger = make_logger("wandb", "offline-test", tmp_path, config={"seed": 0, "lr": 0.005})
+    assert logger is not None
+    assert type(logger).__name__ == "WandbLogger"
+    for step in range(3):
+        logger.log_scalar("ol_dpf/rmse", 1.0 / (step + 1), step=step)
+    close_logger(logger)
+    runs = sorted((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1, list((tmp_path / "wandb").iterdir())
+    assert list(runs[0].glob("*.wandb")), "the run's data file is missing"
+
+
+def test_make_logger_none_and_bogus(tmp_path) -> None:
+    assert make_logger("none", "x", tmp_path) is None
+    close_logger(None)  # a no-op
+    with pytest.raises(ValueError, match="unknown logger 'bogus'"):
+        make_logger("bogus", "x", tmp_path)
+
+
+def test_tensorboard_logger_needs_tensorboard(tmp_path) -> None:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        with pytest.raises(ImportError, match=r"oldpf_td\[tensorboard\]"):
+            make_logger("tensorboard", "x", tmp_path)
+    else:
+        logger = make_logger("tensorboard", "x", tmp_path)
+        logger.log_scalar("a", 1.0, step=0)
+
+
+# --- the example script, as a single run and as a multirun -----------------------------------
+
+
+@pytest.fixture(scope="module")
+def example_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
+    """Launch the single run and the two-seed multirun together and wait for both."""
+    base = tmp_path_factory.mktemp("examples")
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
+    script = str(ROOT / "examples" / "online_tracking.py")
+    commands = {
+        "single": ([*TINY, "logger=csv", f"hydra.run.dir={base / 'single'}"], base / "single"),
+        "multirun": (
+            ["-m", "seed=0,1", *TINY, "logger=none", f"hydra.sweep.dir={base / 'sweep'}"],
+            base / "sweep",
+        ),
+    }
+    running = {
+        name: subprocess.Popen(
+            [sys.executable, script, *args],
+            cwd=base,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name, (args, _) in commands.items()
+    }
+    done = {}
+    for name, process in running.items():
+        try:
+            stdout, stderr = process.communicate(timeout=180)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            stdout, stderr = process.communicate()
+        done[name] = (
+            subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr),
+            commands[name][1],
+        )
+    return done
+
+
+def _check_run_folder(folder: Path) -> dict:
+    assert (folder / "rmse.png").stat().st_size > 0
+    results = json.loads((folder / "results.json").read_text())
+    assert list(results) == list(METHODS)
+    for method, summary in results.items():
+        assert math.isfinite(summary["rmse"]) and summary["rmse"] > 0, (method, summary)
+    return results
+
+
+def test_example_script_single_run(example_runs) -> None:
+    completed, folder = example_runs["single"]
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    _check_run_folder(folder)
+    for method in METHODS:
+        assert f"| {method} |" in completed.stdout, completed.stdout
+    assert (folder / ".hydra" / "config.yaml").exists()
+    config = OmegaConf.load(folder / ".hydra" / "config.yaml")
+    assert config.steps == 40 and config.logger.kind == "csv"
+    assert list(folder.glob("logs/*/scalars/ol_dpf/rmse.csv")), "the CSV logger wrote no scalars"
+
+
+def test_example_script_multirun(example_runs) -> None:
+    completed, sweep = example_runs["multirun"]
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    runs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert [p.name for p in runs] == ["0", "1"]
+    first, second = (_check_run_folder(p) for p in runs)
+    assert OmegaConf.load(runs[1] / ".hydra" / "config.yaml").seed == 1
+    assert first["pretrained"]["rmse"] != second["pretrained"]["rmse"]  # different seeds, different data

@@ -1,0 +1,452 @@
+"""Tests of the training loops (oldpf_td.training): pre-training and online learning.
+
+- Online ELBO learning on a linear Gaussian model whose emission shifts from 0.5 I
+  (pre-training) to 2 I (online) moves the learnable transition and emission
+  matrices toward the online ones and beats the frozen filter.
+- The three methods run end to end through ``OnlineLearner``; its argument checks,
+  ``steps_per_window``, gradient clipping and the non-finite guard.
+- A checkpointed run resumed in a fresh process state equals the uninterrupted run
+  bit for bit (CPU), for ``ol_dpf`` and ``oracle``.
+- Pre-training lowers the supervised loss, and ensemble members train independently.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.modules.dynamics import FlowDynamics
+from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.maps import LinearMap
+from oldpf_td.modules.measurement import GaussianMeasurement
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.noise import DiagonalGaussianNoise
+from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
+
+D = 2
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread() -> Iterator[None]:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+# --- a linear Gaussian model with learnable transition and emission ----------------------------
+
+A_TRUE = torch.diag(torch.tensor([0.8, 0.4]))  # distinct eigenvalues: (A, C) locally identifiable
+C_PRE, C_ONLINE = 0.5 * torch.eye(D), 2.0 * torch.eye(D)
+OBS_VAR = 1.0
+
+
+def _linear_filter(seed: int, num_particles: int = 64, C: torch.Tensor = C_PRE) -> ParticleFilter:
+    """Bootstrap filter: ``x_t = A x_{t-1} + N(0, I)``, ``y_t = C x_t + N(0, OBS_VAR I)``; A, C learn."""
+    torch.manual_seed(seed)
+    dynamics = FlowDynamics(
+        D, LinearMap(D, D, weight=A_TRUE, learnable=True), DiagonalGaussianNoise(D, 1.0, learnable=False)
+    )
+    measurement = GaussianMeasurement(
+        D,
+        D,
+        LinearMap(D, D, weight=C, learnable=True),
+        DiagonalGaussianNoise(D, OBS_VAR**0.5, learnable=False),
+    )
+    prior = GaussianPrior(torch.zeros(D), torch.eye(D))
+    return build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=num_particles)
+
+
+def _linear_params(C: torch.Tensor = C_ONLINE) -> LGSSMParams:
+    return LGSSMParams(A_TRUE, torch.eye(D), C, OBS_VAR * torch.eye(D), torch.zeros(D), torch.eye(D))
+
+
+def _theta(pf: ParticleFilter) -> torch.Tensor:
+    """The learnable (A, C), flattened."""
+    A = pf.step.module["propose"].dynamics.mean_map.layer.weight
+    C = pf.step.module["likelihood"].measurement.mean_map.layer.weight
+    return torch.cat([A.detach().flatten(), C.detach().flatten()])
+
+
+def _adam(pf: ParticleFilter, lr: float = 0.05) -> torch.optim.Optimizer:
+    return make_optimizer(pf.parameters(), "adam", lr=lr)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_online_elbo_learns_the_shifted_emission(seed: int) -> None:
+    """4 streams x 400 steps, L=10, N=64, Adam lr 0.05 (40 updates): the distance of
+    (A, C) to the online values must at least halve (observed ratios 0.20-0.28 on these
+    seeds, at most 0.44 over 8 seeds) and the second-half RMSE must drop by a quarter
+    against the frozen filter (observed about 0.45x)."""
+    steps = 400
+    stream = simulate_lgssm(_linear_params(), 4, steps, generator=torch.Generator().manual_seed(100 + seed))
+    theta_online = torch.cat([A_TRUE.flatten(), C_ONLINE.flatten()])
+    errors = {}
+    for method in ("pretrained", "ol_dpf"):
+        pf = _linear_filter(seed)
+        theta_start = _theta(pf)
+        optimizer = None if method == "pretrained" else _adam(pf)
+        torch.manual_seed(seed + 1)
+        result = OnlineLearner(pf, method, optimizer, window_length=10).run(stream)
+        assert torch.isfinite(result.errors).all()
+        errors[method] = result.errors[:, steps // 2 :].mean().item()
+        theta_end = _theta(pf)
+    start = (theta_start - theta_online).norm().item()
+    end = (theta_end - theta_online).norm().item()
+    assert start == pytest.approx(1.5 * math.sqrt(2))
+    assert end < 0.5 * start, f"parameters moved from distance {start:.3f} to {end:.3f}; theta {theta_end}"
+    assert errors["ol_dpf"] < 0.75 * errors["pretrained"], errors
+
+
+# --- the three methods end to end ----------------------------------------------------------------
+
+
+class _RecordingLogger:
+    """A stand-in for a torchrl logger: records ``log_scalar`` calls."""
+
+    def __init__(self, on_log=None) -> None:
+        self.calls: list[tuple[str, float, int]] = []
+        self.on_log = on_log
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        self.calls.append((name, value, step))
+        if self.on_log is not None:
+            self.on_log(name, step)
+
+
+def _nf_filter(seed: int = 0, ensemble_size: int | None = None, num_particles: int = 16) -> ParticleFilter:
+    torch.manual_seed(seed)
+    prior = GaussianPrior(torch.zeros(D), torch.eye(D))
+    return nf_dpf(D, D, prior, num_particles=num_particles, hidden=(8,), ensemble_size=ensemble_size)
+
+
+def _short_stream(batch: int = 2, steps: int = 25, seed: int = 3) -> TensorDict:
+    params = lgssm_params(D, "pretrain", "paper")
+    return simulate_lgssm(params, batch, steps, generator=torch.Generator().manual_seed(seed))
+
+
+def _state(pf: ParticleFilter) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in pf.state_dict().items()}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_methods_run_end_to_end(method: str) -> None:
+    stream = _short_stream()
+    pf = _nf_filter()
+    before = _state(pf)
+    optimizer = None if method == "pretrained" else _adam(pf, 0.01)
+    logger = _RecordingLogger()
+    torch.manual_seed(1)
+    result = OnlineLearner(pf, method, optimizer, window_length=10, logger=logger).run(stream)
+    assert result.errors.shape == (2, 25)
+    assert torch.isfinite(result.errors).all() and (result.errors >= 0).all()
+    assert len(result.metrics) == 3  # windows of 10, 10 and 5 steps
+    for metrics in result.metrics:
+        assert {"ess", "resampling_rate", "log_evidence", "loss", "grad_norm", "rmse", "wall_time"} <= set(
+            metrics
+        )
+        assert all(math.isfinite(v) for v in metrics.values()), metrics
+    # the per-window RMSE is the mean of that window's per-step errors
+    assert result.metrics[2]["rmse"] == pytest.approx(result.errors[:, 20:].mean().item(), rel=1e-6)
+    assert result.particles.batch_size == torch.Size([2, 16])
+    assert not result.particles["x"].requires_grad
+    assert result.wall_time > 0
+    changed = [k for k, v in _state(pf).items() if not torch.equal(v, before[k])]
+    if method == "pretrained":
+        assert not changed
+        assert all(m["grad_norm"] == 0.0 for m in result.metrics)
+    else:
+        assert changed
+        assert all(m["grad_norm"] > 0.0 for m in result.metrics)
+    logged = {name for name, _, _ in logger.calls}
+    assert f"{method}/rmse" in logged and f"{method}/loss" in logged
+    assert sorted({step for _, _, step in logger.calls}) == [0, 1, 2]
+
+
+def test_ol_dpf_runs_without_ground_truth() -> None:
+    pf = _nf_filter()
+    stream = _short_stream().exclude("state")
+    result = OnlineLearner(pf, "ol_dpf", _adam(pf, 0.01), window_length=10).run(stream)
+    assert result.errors.numel() == 0
+    assert len(result.metrics) == 3 and "rmse" not in result.metrics[0]
+
+
+def test_oracle_without_state_raises_key_error() -> None:
+    pf = _nf_filter()
+    learner = OnlineLearner(pf, "oracle", _adam(pf), window_length=10)
+    with pytest.raises(KeyError, match="'state'"):
+        learner.run(_short_stream().exclude("state"))
+
+
+def test_stream_shorter_than_a_window_raises() -> None:
+    pf = _nf_filter()
+    learner = OnlineLearner(pf, "ol_dpf", _adam(pf), window_length=10)
+    with pytest.raises(ValueError, match="shorter than one window"):
+        learner.run(_short_stream(steps=9))
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        learner.run(_short_stream()[:, 0])
+
+
+def test_learner_argument_checks() -> None:
+    pf = _nf_filter()
+    with pytest.raises(ValueError, match="unknown method"):
+        OnlineLearner(pf, "dpf")
+    with pytest.raises(ValueError, match="needs an optimizer"):
+        OnlineLearner(pf, "ol_dpf")
+    with pytest.raises(ValueError, match="window_length"):
+        OnlineLearner(pf, "ol_dpf", _adam(pf), window_length=0)
+    with pytest.raises(ValueError, match="steps_per_window"):
+        OnlineLearner(pf, "ol_dpf", _adam(pf), steps_per_window=0)
+    with pytest.raises(ValueError, match="unknown optimiser"):
+        make_optimizer(pf.parameters(), "sgd")
+    # a negative max norm makes clip_grad_norm_ flip the gradients (ascent): refused
+    for bad in (-1.0, 0.0):
+        with pytest.raises(ValueError, match="grad_clip must be positive"):
+            OnlineLearner(pf, "ol_dpf", _adam(pf), grad_clip=bad)
+        with pytest.raises(ValueError, match="grad_clip must be positive"):
+            pretrain(pf, _short_stream(batch=4, steps=3), _adam(pf), batch_size=2, grad_clip=bad)
+    # checkpoint_every=0 used to fail with ZeroDivisionError after the first window
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        OnlineLearner(pf, "ol_dpf", _adam(pf), checkpoint_path="unused.pt", checkpoint_every=0)
+
+
+def test_two_steps_per_window() -> None:
+    stream = _short_stream(steps=20)
+    runs = {}
+    for k in (1, 2):
+        pf = _nf_filter()
+        optimizer = _adam(pf, 0.01)
+        torch.manual_seed(1)
+        result = OnlineLearner(pf, "ol_dpf", optimizer, window_length=10, steps_per_window=k).run(stream)
+        steps = {int(s["step"]) for s in optimizer.state_dict()["state"].values()}
+        runs[k] = (result, _state(pf), steps)
+    (one, state_one, steps_one), (two, state_two, steps_two) = runs[1], runs[2]
+    assert steps_one == {2} and steps_two == {4}  # K optimiser steps in each of the 2 windows
+    assert len(two.metrics) == 2
+    # the recorded estimates come from the window's first pass: identical in window 0
+    assert torch.equal(one.errors[:, :10], two.errors[:, :10])
+    assert not torch.equal(one.errors[:, 10:], two.errors[:, 10:])
+    assert any(not torch.equal(state_one[k], state_two[k]) for k in state_one)
+
+
+def test_grad_clip_caps_the_update_and_reports_the_pre_clip_norm() -> None:
+    """With SGD the update is ``lr * grad``: its norm shows the clipped gradient."""
+    stream = simulate_lgssm(_linear_params(), 2, 10, generator=torch.Generator().manual_seed(0))
+    lr = 0.01
+
+    def one_window(grad_clip):
+        pf = _linear_filter(0, num_particles=32)
+        before = _theta(pf)
+        optimizer = torch.optim.SGD([p for p in pf.parameters() if p.requires_grad], lr=lr)
+        torch.manual_seed(5)
+        result = OnlineLearner(pf, "ol_dpf", optimizer, window_length=10, grad_clip=grad_clip).run(stream)
+        return result.metrics[0]["grad_norm"], (_theta(pf) - before).norm().item()
+
+    norm, step = one_window(None)
+    assert norm > 0
+    assert step == pytest.approx(lr * norm, rel=1e-4)
+    clipped_norm, clipped_step = one_window(norm / 4)
+    assert clipped_norm == pytest.approx(norm, rel=1e-6)  # reported: the pre-clip norm
+    assert clipped_step == pytest.approx(lr * norm / 4, rel=1e-4)  # applied: the capped gradient
+    loose_norm, loose_step = one_window(10 * norm)
+    assert loose_norm == pytest.approx(norm, rel=1e-6)
+    assert loose_step == pytest.approx(step, rel=1e-6)
+
+
+# --- the non-finite guard ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method, quantity", [("ol_dpf", "loss"), ("pretrained", "state estimate")])
+def test_non_finite_error_names_the_window(method: str, quantity: str) -> None:
+    pf = _nf_filter()
+    target = pf.step.module["likelihood"].measurement.mean_map.layer.weight
+    snapshot = {}
+
+    def poison(name: str, step: int) -> None:  # after window 1 is logged, break the model
+        if step == 1 and not snapshot:
+            snapshot.update(_state(pf))
+            with torch.no_grad():
+                target.fill_(float("nan"))
+
+    optimizer = None if method == "pretrained" else _adam(pf, 0.01)
+    learner = OnlineLearner(pf, method, optimizer, window_length=5, logger=_RecordingLogger(poison))
+    with pytest.raises(NonFiniteError, match=rf"non-finite {quantity} at window 2 \({method}\)"):
+        learner.run(_short_stream())
+    # the failing window's update was not applied: everything else is as after window 1
+    for key, value in _state(pf).items():
+        if "measurement.mean_map.layer.weight" not in key:
+            assert torch.equal(value, snapshot[key]), key
+
+
+def test_non_finite_error_is_a_floating_point_error() -> None:
+    assert issubclass(NonFiniteError, FloatingPointError)
+
+
+# --- checkpoints and resuming ------------------------------------------------------------------
+
+
+def _comparable(metrics: list[dict[str, float]]) -> list[dict[str, float]]:
+    return [{k: v for k, v in m.items() if k != "wall_time"} for m in metrics]
+
+
+def _learner(method: str, path, every: int = 1) -> tuple[OnlineLearner, ParticleFilter]:
+    pf = _nf_filter(seed=0)
+    return OnlineLearner(
+        pf, method, _adam(pf, 0.01), window_length=5, checkpoint_path=path, checkpoint_every=every
+    ), pf
+
+
+@pytest.mark.parametrize("method, every", [("ol_dpf", 1), ("oracle", 1), ("ol_dpf", 2)])
+def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int) -> None:
+    stream = _short_stream(steps=30)  # 6 windows of 5 steps
+    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every)
+    torch.manual_seed(1)
+    full = learner_a.run(stream)
+    assert (tmp_path / "a.pt").exists()
+
+    learner, _ = _learner(method, tmp_path / "b.pt", every)
+    torch.manual_seed(1)
+    partial = learner.run(stream, stop_after=3)
+    assert len(partial.metrics) == 3
+    assert torch.isnan(partial.errors[:, 15:]).all()  # interrupted: windows 3-5 never ran
+
+    resumed_learner, pf_b = _learner(method, tmp_path / "b.pt", every)  # a fresh filter and optimiser
+    torch.manual_seed(12345)  # the RNG state must come from the checkpoint
+    resumed = resumed_learner.run(stream, resume=True)
+
+    assert torch.equal(resumed.errors, full.errors)
+    assert _comparable(resumed.metrics) == _comparable(full.metrics)
+    state_a, state_b = pf_a.state_dict(), pf_b.state_dict()
+    assert all(torch.equal(state_a[k], state_b[k]) for k in state_a)
+    assert torch.equal(resumed.particles["x"], full.particles["x"])
+    assert torch.equal(resumed.particles["log_weight"], full.particles["log_weight"])
+    adam_a = learner_a.optimizer.state_dict()["state"]
+    adam_b = resumed_learner.optimizer.state_dict()["state"]
+    assert {int(s["step"]) for s in adam_b.values()} == {6}
+    assert adam_a.keys() == adam_b.keys()
+    for i in adam_a:
+        assert torch.equal(adam_a[i]["exp_avg"], adam_b[i]["exp_avg"])
+        assert torch.equal(adam_a[i]["exp_avg_sq"], adam_b[i]["exp_avg_sq"])
+    # the checkpoint left at the end belongs to the finished run
+    assert torch.load(tmp_path / "b.pt", weights_only=False)["windows_done"] == 6
+
+
+def test_resume_without_a_checkpoint_starts_afresh(tmp_path) -> None:
+    stream = _short_stream(steps=10)
+    learner, _ = _learner("ol_dpf", None)
+    torch.manual_seed(1)
+    plain = learner.run(stream)
+    learner, _ = _learner("ol_dpf", tmp_path / "none_yet.pt")
+    torch.manual_seed(1)
+    resumed = learner.run(stream, resume=True)
+    assert torch.equal(plain.errors, resumed.errors)
+    assert (tmp_path / "none_yet.pt").exists()
+
+
+def test_corrupted_checkpoint_raises_runtime_error(tmp_path) -> None:
+    path = tmp_path / "ckpt.pt"
+    path.write_bytes(b"this is not a checkpoint")
+    learner, _ = _learner("ol_dpf", path)
+    with pytest.raises(RuntimeError, match="unreadable"):
+        learner.run(_short_stream(steps=10), resume=True)
+
+
+def test_truncated_checkpoint_raises_runtime_error(tmp_path) -> None:
+    path = tmp_path / "ckpt.pt"
+    learner, _ = _learner("ol_dpf", path)
+    learner.run(_short_stream(steps=10))
+    path.write_bytes(path.read_bytes()[:200])
+    learner, _ = _learner("ol_dpf", path)
+    with pytest.raises(RuntimeError, match=r"ckpt\.pt is unreadable"):
+        learner.run(_short_stream(steps=10), resume=True)
+
+
+def test_checkpoint_of_another_method_raises_value_error(tmp_path) -> None:
+    path = tmp_path / "ckpt.pt"
+    learner, _ = _learner("ol_dpf", path)
+    learner.run(_short_stream(steps=10), stop_after=1)
+    oracle, _ = _learner("oracle", path)
+    with pytest.raises(ValueError, match="method 'ol_dpf', not 'oracle'"):
+        oracle.run(_short_stream(steps=10), resume=True)
+
+
+# --- pre-training ------------------------------------------------------------------------------
+
+
+def test_pretrain_reduces_the_supervised_loss() -> None:
+    """Learnable (A, C) started at C = 0.5 I on data with C = 2 I: 30 steps of batch 10."""
+    pf = _linear_filter(0, num_particles=32)
+    data = simulate_lgssm(_linear_params(), 100, 10, generator=torch.Generator().manual_seed(0))
+    seen = []
+    losses = pretrain(
+        pf,
+        data,
+        _adam(pf, 0.05),
+        epochs=3,
+        batch_size=10,
+        generator=torch.Generator().manual_seed(0),
+        callback=lambda step, value: seen.append((step, value)),
+    )
+    assert len(losses) == 30
+    assert seen == list(enumerate(losses, start=1))
+    assert all(math.isfinite(v) for v in losses)
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < first, (first, last)
+    C = pf.step.module["likelihood"].measurement.mean_map.layer.weight.detach()
+    assert (C.diagonal() > 0.5).all()  # moved toward 2 I
+
+
+def test_pretrain_argument_checks() -> None:
+    pf = _nf_filter(ensemble_size=2)
+    data = _short_stream(batch=5, steps=4)
+    with pytest.raises(ValueError, match="cannot be split among 2"):
+        pretrain(pf, data, _adam(pf), ensemble_size=2, batch_size=1)
+    with pytest.raises(ValueError, match="batch_size"):
+        pretrain(pf, _short_stream(batch=4, steps=4), _adam(pf), ensemble_size=2, batch_size=3)
+
+
+def test_ensemble_pretraining_keeps_members_independent() -> None:
+    """Perturbing member 1's trajectories must not change member 0's parameters."""
+    members, per_member = 2, 6
+    data = simulate_lgssm(
+        lgssm_params(D, "pretrain", "paper"),
+        members * per_member,
+        5,
+        generator=torch.Generator().manual_seed(0),
+    )
+    perturbed = data.clone()
+    perturbed["observation"][per_member:] += 1.0
+    perturbed["state"][per_member:] *= -1.0
+
+    def train(trajectories):
+        pf = _nf_filter(seed=0, ensemble_size=members, num_particles=8)
+        optimizer = make_optimizer(pf.parameters(), "adamw", lr=0.01)
+        torch.manual_seed(2)
+        losses = pretrain(
+            pf,
+            trajectories,
+            optimizer,
+            epochs=1,
+            batch_size=3,
+            ensemble_size=members,
+            generator=torch.Generator().manual_seed(0),
+        )
+        return dict(pf.named_parameters()), losses
+
+    reference, losses = train(data)
+    changed, _ = train(perturbed)
+    assert len(losses) == 2
+    assert all(p.shape[0] == members for p in reference.values()), "every parameter has a member axis"
+    initial = dict(_nf_filter(seed=0, ensemble_size=members, num_particles=8).named_parameters())
+    moved_0 = [n for n, p in reference.items() if not torch.equal(p[0], initial[n][0])]
+    assert moved_0, "member 0 did not train"
+    leaked = [n for n, p in reference.items() if not torch.equal(p[0], changed[n][0])]
+    assert not leaked, f"member 1's data changed member 0's parameters: {leaked}"
+    differs_1 = [n for n, p in reference.items() if not torch.equal(p[1], changed[n][1])]
+    assert differs_1, "member 1 should depend on its own data"

@@ -1,0 +1,281 @@
+"""Tests of rolling windows and recorded streams (oldpf_td.data.windows).
+
+``RollingWindows`` must cover a ``[B, T]`` stream in order, contiguously, with
+a short final window and a resumable start; ``load_stream`` must read the three
+supported file types into ``[B, T]`` TensorDicts and refuse bad files with
+messages that name the problem.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from oldpf_td.data.windows import RollingWindows, load_stream, save_stream
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread() -> Iterator[None]:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _stream(batch: int = 2, steps: int = 23, dy: int = 3, with_state: bool = True) -> TensorDict:
+    """A stream whose entries encode their own (b, t) position, so order is checkable."""
+    b = torch.arange(batch, dtype=torch.float32).view(batch, 1, 1)
+    t = torch.arange(steps, dtype=torch.float32).view(1, steps, 1)
+    obs = (1000 * b + t).expand(batch, steps, dy) + 0.1 * torch.arange(dy)
+    entries = {"observation": obs.clone()}
+    if with_state:
+        entries["state"] = -(1000 * b + t).expand(batch, steps, 2).clone()
+    return TensorDict(entries, batch_size=[batch, steps])
+
+
+# --- RollingWindows ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("steps, length", [(23, 5), (20, 5), (7, 10), (1, 1), (9, 1), (10, 10)])
+def test_windows_cover_the_stream_in_order(steps: int, length: int) -> None:
+    stream = _stream(steps=steps)
+    windows = RollingWindows(stream, length)
+    chunks = list(windows)
+    assert len(windows) == len(chunks) == math.ceil(steps / length)
+    sizes = [w.batch_size[1] for w in chunks]
+    # every window but the last has length L; the last holds the remainder (kept, not dropped)
+    assert all(s == length for s in sizes[:-1])
+    assert sizes[-1] == steps - length * (len(chunks) - 1)
+    assert 1 <= sizes[-1] <= length
+    for w in chunks:
+        assert w.batch_size[0] == 2
+        assert set(w.keys()) == {"observation", "state"}
+    # concatenating the windows gives the stream back, in order, every step exactly once
+    joined = torch.cat([w["observation"] for w in chunks], dim=1)
+    assert torch.equal(joined, stream["observation"])
+    assert torch.equal(torch.cat([w["state"] for w in chunks], dim=1), stream["state"])
+
+
+def test_short_final_window_is_the_tail() -> None:
+    stream = _stream(steps=23)
+    last = list(RollingWindows(stream, 10))[-1]
+    assert last.batch_size == torch.Size([2, 3])
+    assert last["observation"][0, :, 0].tolist() == [20.0, 21.0, 22.0]
+    assert last["observation"][1, :, 0].tolist() == [1020.0, 1021.0, 1022.0]
+
+
+@pytest.mark.parametrize("start", [0, 1, 2, 4])
+def test_start_window_skips_the_first_windows(start: int) -> None:
+    stream = _stream(steps=23)
+    full = list(RollingWindows(stream, 5))
+    resumed = RollingWindows(stream, 5, start_window=start)
+    chunks = list(resumed)
+    assert len(resumed) == len(chunks) == len(full) - start
+    for a, b in zip(chunks, full[start:], strict=True):
+        assert torch.equal(a["observation"], b["observation"])
+    if chunks:
+        assert chunks[0]["observation"][0, 0, 0].item() == 5 * start
+
+
+def test_start_window_past_the_end_yields_nothing() -> None:
+    windows = RollingWindows(_stream(steps=23), 5, start_window=5)
+    assert len(windows) == 0
+    assert list(windows) == []
+
+
+def test_windows_are_reiterable() -> None:
+    windows = RollingWindows(_stream(steps=12), 5)
+    first = [w["observation"].clone() for w in windows]
+    second = [w["observation"] for w in windows]
+    assert len(first) == len(second) == 3
+    assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
+
+
+@pytest.mark.parametrize("length", [0, -3, 2.5, "10", None])
+def test_bad_window_length_raises(length) -> None:
+    with pytest.raises(ValueError, match="window_length"):
+        RollingWindows(_stream(), length)
+
+
+def test_windows_need_a_two_dimensional_batch() -> None:
+    flat = TensorDict({"observation": torch.zeros(5, 2)}, batch_size=[5])
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        RollingWindows(flat, 2)
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        RollingWindows({"observation": torch.zeros(1, 5, 2)}, 2)  # a plain dict is not a TensorDict
+
+
+def test_windows_refuse_an_empty_stream() -> None:
+    empty = TensorDict({"observation": torch.zeros(2, 0, 3)}, batch_size=[2, 0])
+    with pytest.raises(ValueError, match="no time steps"):
+        RollingWindows(empty, 2)
+
+
+# --- save_stream / load_stream -----------------------------------------------------------------
+
+
+def test_pt_round_trip(tmp_path) -> None:
+    stream = _stream(batch=3, steps=11)
+    path = tmp_path / "stream.pt"
+    save_stream(stream, path)
+    loaded = load_stream(path, obs_dim=3)
+    assert isinstance(loaded, TensorDict)
+    assert loaded.batch_size == torch.Size([3, 11])
+    assert set(loaded.keys()) == {"observation", "state"}
+    assert torch.equal(loaded["observation"], stream["observation"])
+    assert torch.equal(loaded["state"], stream["state"])
+
+
+def test_pt_dtype_is_applied(tmp_path) -> None:
+    path = tmp_path / "stream.pt"
+    save_stream(_stream(steps=4), path)
+    loaded = load_stream(path, dtype=torch.float64)
+    assert loaded["observation"].dtype == torch.float64
+    assert loaded["state"].dtype == torch.float64
+
+
+def test_pt_two_dimensional_observation_gets_a_batch(tmp_path) -> None:
+    path = tmp_path / "single.pt"
+    torch.save({"observation": torch.randn(6, 2), "state": torch.randn(6, 4)}, path)
+    loaded = load_stream(path, obs_dim=2)
+    assert loaded.batch_size == torch.Size([1, 6])
+    assert loaded["state"].shape == (1, 6, 4)
+
+
+def test_pt_without_observation_raises(tmp_path) -> None:
+    path = tmp_path / "bad.pt"
+    torch.save({"state": torch.randn(1, 5, 2)}, path)
+    with pytest.raises(ValueError, match="observation"):
+        load_stream(path)
+    torch.save(torch.randn(1, 5, 2), path)  # a bare tensor, not a dict
+    with pytest.raises(ValueError, match="expected a dict"):
+        load_stream(path)
+
+
+def test_pt_state_batch_mismatch_raises(tmp_path) -> None:
+    path = tmp_path / "mismatch.pt"
+    torch.save({"observation": torch.randn(2, 5, 2), "state": torch.randn(2, 4, 2)}, path)
+    with pytest.raises(ValueError, match=r"'state'.*does not match"):
+        load_stream(path)
+
+
+def test_npy_two_dimensional(tmp_path) -> None:
+    array = np.arange(14, dtype=np.float64).reshape(7, 2)
+    path = tmp_path / "obs.npy"
+    np.save(path, array)
+    loaded = load_stream(path, obs_dim=2)
+    assert loaded.batch_size == torch.Size([1, 7])
+    assert list(loaded.keys()) == ["observation"]
+    assert loaded["observation"].dtype == torch.float32
+    assert torch.equal(loaded["observation"][0], torch.as_tensor(array, dtype=torch.float32))
+
+
+def test_npy_three_dimensional(tmp_path) -> None:
+    array = np.random.default_rng(0).normal(size=(3, 5, 4))
+    path = tmp_path / "obs.npy"
+    np.save(path, array)
+    loaded = load_stream(path, obs_dim=4, dtype=torch.float64)
+    assert loaded.batch_size == torch.Size([3, 5])
+    assert torch.equal(loaded["observation"], torch.as_tensor(array))
+
+
+@pytest.mark.parametrize("shape", [(5,), (2, 3, 4, 1)])
+def test_npy_wrong_rank_raises(tmp_path, shape) -> None:
+    path = tmp_path / "obs.npy"
+    np.save(path, np.zeros(shape))
+    with pytest.raises(ValueError, match=r"\(T, d_y\) or \(B, T, d_y\)"):
+        load_stream(path)
+
+
+def test_wrong_obs_dim_raises(tmp_path) -> None:
+    path = tmp_path / "obs.npy"
+    np.save(path, np.zeros((7, 2)))
+    with pytest.raises(ValueError, match="dimension 3"):
+        load_stream(path, obs_dim=3)
+
+
+def test_csv_with_missing_cells(tmp_path) -> None:
+    path = tmp_path / "obs.csv"
+    path.write_text("# rss, bearing\n1.0,2.0\n3.5,\nnan,nan\n,\n-1,0.25\n")
+    loaded = load_stream(path, obs_dim=2)
+    assert loaded.batch_size == torch.Size([1, 5])
+    obs = loaded["observation"][0]
+    assert obs[0].tolist() == [1.0, 2.0]
+    assert obs[1, 0].item() == 3.5 and math.isnan(obs[1, 1].item())
+    assert torch.isnan(obs[2]).all() and torch.isnan(obs[3]).all()  # missing rows stay NaN
+    assert obs[4].tolist() == [-1.0, 0.25]
+
+
+def test_csv_single_column_and_single_row(tmp_path) -> None:
+    column = tmp_path / "column.csv"
+    column.write_text("1\n2\n3\n")
+    assert load_stream(column, obs_dim=1)["observation"].shape == (1, 3, 1)
+    row = tmp_path / "row.csv"
+    row.write_text("1,2,3\n")
+    assert load_stream(row, obs_dim=3)["observation"].shape == (1, 1, 3)
+
+
+def test_csv_wrong_obs_dim_raises(tmp_path) -> None:
+    path = tmp_path / "obs.csv"
+    path.write_text("1,2,3\n4,5,6\n")
+    with pytest.raises(ValueError, match=r"dimension 2.*\(1, 2, 3\)"):
+        load_stream(path, obs_dim=2)
+
+
+def test_unknown_suffix_raises(tmp_path) -> None:
+    path = tmp_path / "obs.txt"
+    path.write_text("1,2\n")
+    with pytest.raises(ValueError, match=r"unsupported file type '\.txt'"):
+        load_stream(path)
+
+
+def test_missing_file_raises(tmp_path) -> None:
+    path = tmp_path / "nowhere.npy"
+    with pytest.raises(FileNotFoundError, match=r"nowhere\.npy"):
+        load_stream(path)
+
+
+def test_loaded_stream_feeds_rolling_windows(tmp_path) -> None:
+    path = tmp_path / "obs.npy"
+    np.save(path, np.arange(26, dtype=np.float32).reshape(13, 2))
+    windows = list(RollingWindows(load_stream(path, obs_dim=2), 4))
+    assert [w.batch_size[1] for w in windows] == [4, 4, 4, 1]
+    assert windows[-1]["observation"][0, 0].tolist() == [24.0, 25.0]
+
+
+@pytest.mark.parametrize("start", [-1, 1.5, None])
+def test_bad_start_window_raises(start) -> None:
+    # a negative start used to yield an empty window first (stream[:, -L:0]) and a wrong len()
+    with pytest.raises(ValueError, match="start_window"):
+        RollingWindows(_stream(), 5, start_window=start)
+
+
+def test_csv_ragged_rows_raise(tmp_path) -> None:
+    path = tmp_path / "ragged.csv"
+    path.write_text("1,2\n3\n")
+    with pytest.raises(ValueError, match="line 2"):
+        load_stream(path)
+
+
+def test_csv_non_numeric_cell_raises(tmp_path) -> None:
+    path = tmp_path / "header.csv"
+    path.write_text("rss,bearing\n1,2\n3,4\n")
+    with pytest.raises(ValueError, match=r"header\.csv"):
+        load_stream(path)
+
+
+def test_pt_saved_tensordict_loads_or_raises_a_clear_error(tmp_path) -> None:
+    stream = _stream(steps=5)
+    path = tmp_path / "td.pt"
+    torch.save(stream, path)
+    try:
+        loaded = load_stream(path)
+    except ValueError as err:
+        assert "td.pt" in str(err)
+    else:
+        assert torch.equal(loaded["observation"], stream["observation"])
