@@ -31,6 +31,45 @@ __all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"]
 NestedKey = str | tuple[str, ...]
 
 
+def _set_computed(tensordict: TensorDictBase, key: NestedKey, value: torch.Tensor) -> None:
+    """``tensordict.set(key, value)`` for a tensor computed from ``tensordict``'s own entries.
+
+    Such a value has the batch shape and device of its inputs by construction,
+    so on a plain ``TensorDict`` (and a plain nested one for a two-part key) the
+    generic validation of ``set`` is skipped: it costs a few microseconds a
+    call, a measurable share of a filter step at small sizes. Locking is still
+    honoured. Anything else goes through ``set``.
+    """
+    if type(tensordict) is TensorDict:
+        if type(key) is str:
+            tensordict._set_str(key, value, inplace=False, validated=True)
+            return
+        if len(key) == 2:
+            inner = tensordict._get_str(key[0], None)
+            if type(inner) is TensorDict:
+                inner._set_str(key[1], value, inplace=False, validated=True)
+                return
+    tensordict.set(key, value)
+
+
+def _new_particles(source: dict[str, torch.Tensor], like: torch.Tensor, device) -> TensorDict:
+    """``TensorDict(source, batch_size=like.shape[:2], device=device)``, cheaply when it is safe.
+
+    When every value lies on ``device`` (or ``device`` is ``None``) and has the
+    leading shape of ``like``, the generic constructor's per-entry validation
+    (device casts, shape checks) has nothing to do and is skipped.
+    """
+    batch_size = like.shape[:2]
+    if all(
+        type(value) is torch.Tensor
+        and value.shape[:2] == batch_size
+        and (device is None or value.device == device)
+        for value in source.values()
+    ):
+        return TensorDict._new_unsafe(source, batch_size=batch_size, device=device)
+    return TensorDict(source, batch_size=batch_size, device=device)
+
+
 class Propose(TensorDictModuleBase):
     """Draw candidate particles from a proposal (or, bootstrap, from the dynamics).
 
@@ -85,8 +124,7 @@ class Propose(TensorDictModuleBase):
         return self._set_candidates(tensordict, x)
 
     def _set_candidates(self, tensordict: TensorDictBase, x: torch.Tensor) -> TensorDictBase:
-        candidates = TensorDict({"x": x}, batch_size=x.shape[:2], device=tensordict.device)
-        tensordict.set(self.candidates_key, candidates)
+        tensordict.set(self.candidates_key, _new_particles({"x": x}, x, tensordict.device))
         return tensordict
 
 
@@ -188,13 +226,17 @@ class Weigh(TensorDictModuleBase):
         if observed is not None:
             increment = torch.where(observed.unsqueeze(-1), increment, torch.zeros_like(increment))
         unnormalised = prev + increment
-        total = torch.logsumexp(unnormalised, -1, keepdim=True)
+        # Both normalisers in one call: at a few hundred particles logsumexp's fixed
+        # cost is several times its arithmetic (the rows are reduced independently,
+        # so the values are those of two separate calls).
+        total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
         degenerate = torch.isneginf(total)
-        uniform = torch.full_like(unnormalised, -math.log(prev.shape[-1]))
-        log_weight = torch.where(degenerate, uniform, unnormalised - torch.where(degenerate, 0.0, total))
-        tensordict.set(self.log_weight_key, log_weight)
-        tensordict.set(self.log_evidence_key, (total - torch.logsumexp(prev, -1, keepdim=True)).squeeze(-1))
-        tensordict.set(self.degenerate_key, degenerate.squeeze(-1))
+        log_weight = torch.where(
+            degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
+        )
+        _set_computed(tensordict, self.log_weight_key, log_weight)
+        _set_computed(tensordict, self.log_evidence_key, (total - prev_total).squeeze(-1))
+        _set_computed(tensordict, self.degenerate_key, degenerate.squeeze(-1))
         return tensordict
 
 
@@ -211,5 +253,5 @@ class Estimate(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         weight = tensordict.get(self.log_weight_key).exp().unsqueeze(-2)
         estimate = (weight @ tensordict.get(self.x_key)).squeeze(-2)
-        tensordict.set(self.estimate_key, estimate)
+        _set_computed(tensordict, self.estimate_key, estimate)
         return tensordict

@@ -58,8 +58,12 @@ class FlowDynamics(nn.Module):
         """Draw ``x_t`` and return its log-density, without inverting the flow."""
         check_last_dim(x_prev, self.state_dim, "previous state")
         mean = self.mean_map(x_prev)
-        residual = self.noise.sample(mean)
-        log_prob = self.noise.log_prob(residual)
+        sample_with_log_prob = getattr(self.noise, "sample_with_log_prob", None)
+        if sample_with_log_prob is not None:
+            residual, log_prob = sample_with_log_prob(mean)
+        else:
+            residual = self.noise.sample(mean)
+            log_prob = self.noise.log_prob(residual)
         base = mean + residual
         if self.flow is None:
             return base, log_prob

@@ -14,13 +14,20 @@ import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential, skip_existing
 from torch import nn
 
-from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
+from oldpf_td.modules.components import (
+    Estimate,
+    Likelihood,
+    Propose,
+    TransitionDensity,
+    Weigh,
+    _set_computed,
+)
 from oldpf_td.modules.resampling import Resampler
 
-__all__ = ["STEP_OUTPUT_KEYS", "ParticleFilter", "build_filter"]
+__all__ = ["STEP_OUTPUT_KEYS", "FilterStep", "ParticleFilter", "build_filter"]
 
 STEP_OUTPUT_KEYS = ("estimate", "ess", "log_evidence", "resampled", "degenerate")
 
@@ -65,8 +72,43 @@ def build_filter(
     modules["weigh"] = Weigh(bootstrap)
     modules["estimate"] = Estimate()
     modules["resample"] = resampler
-    step = TensorDictSequential(modules)
+    step = FilterStep(modules)
     return ParticleFilter(step, prior, num_particles, _state_dim(dynamics), _obs_dim(measurement))
+
+
+class FilterStep(TensorDictSequential):
+    """The filter step: a ``TensorDictSequential`` with a lean plain call.
+
+    Called as ``step(root)`` in the default configuration (no ``tensordict_out``,
+    keyword inputs, selected out-keys, in-place mode, partial tolerance or
+    ``skip_existing``), it runs its modules in order on ``root`` itself, as
+    ``TensorDictSequential`` does, without the generic dispatch around them (a
+    few tens of microseconds a step). Every other call goes through
+    ``TensorDictSequential.forward``.
+    """
+
+    def forward(self, tensordict: TensorDictBase = None, *args, **kwargs) -> TensorDictBase:
+        if (
+            args
+            or kwargs
+            or not isinstance(tensordict, TensorDictBase)
+            or self.inplace is not None
+            or self.partial_tolerant
+            or self._select_before_return
+            or skip_existing()
+        ):
+            if tensordict is None:
+                return super().forward(*args, **kwargs)
+            return super().forward(tensordict, *args, **kwargs)
+        modules = self.module
+        for name, module in modules.items() if isinstance(modules, nn.ModuleDict) else enumerate(modules):
+            try:
+                tensordict = module(tensordict)
+            except Exception as error:
+                if hasattr(error, "add_note"):
+                    error.add_note(f"Failed while executing module '{name}'.")
+                raise
+        return tensordict
 
 
 def _state_dim(dynamics: nn.Module) -> int:
@@ -144,10 +186,13 @@ class ParticleFilter(nn.Module):
             self._check_particles(particles, batch)
         root = TensorDict({"particles": particles}, batch_size=[batch], device=particles.device)
         collected: dict[str, list[torch.Tensor]] = {key: [] for key in STEP_OUTPUT_KEYS}
+        # Rows of the checked window have batch ``[B]``: unless they must move to the
+        # particles' device, they are set without re-validation.
+        set_row = _set_computed if root.device in (None, observation.device) else TensorDict.set
         for t in range(length):
-            root.set(self.observation_key, observation[:, t])
+            set_row(root, self.observation_key, observation[:, t])
             if observed is not None:
-                root.set("observed", observed[:, t])
+                set_row(root, "observed", observed[:, t])
             root = self.step(root)
             for key, values in collected.items():
                 values.append(root.get(key))

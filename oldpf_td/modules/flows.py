@@ -23,12 +23,12 @@ and ``exp(s)`` can neither overflow nor underflow, whatever the weights.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from oldpf_td.modules.nets import MLP, ensemble_view, member_parameter
+from oldpf_td.modules.nets import MLP, calls_directly, ensemble_view, member_parameter
 
 __all__ = [
     "ConditionalAffineCoupling",
@@ -116,11 +116,30 @@ def _bound(raw: Tensor, inv_bound: Tensor, bound: Tensor) -> Tensor:
 
 
 def _register_bound(module: nn.Module, log_scale_bound: float) -> None:
-    """Store ``log_scale_bound`` and its inverse as non-persistent 0-d buffers."""
+    """Store ``log_scale_bound``, its negative and its inverse as non-persistent 0-d buffers.
+
+    The inverse maps use ``-s = tanh(r / b) * (-b)`` directly: negating the bound is
+    exact, so this is ``-s`` bit for bit, one operation fewer than negating ``s``.
+    """
     if not log_scale_bound > 0:
         raise ValueError(f"log_scale_bound must be positive, got {log_scale_bound}")
     module.register_buffer("_bound", torch.tensor(float(log_scale_bound)), persistent=False)
+    module.register_buffer("_neg_bound", torch.tensor(-float(log_scale_bound)), persistent=False)
     module.register_buffer("_inv_bound", torch.tensor(1.0 / float(log_scale_bound)), persistent=False)
+
+
+def _full_batch(log_det: Tensor, like: Tensor) -> Tensor:
+    """``log_det`` broadcast to the batch shape of ``like`` (materialised), as is when it has it."""
+    batch = like.shape[:-1]
+    return log_det if log_det.shape == batch else log_det.expand(batch).contiguous()
+
+
+def _bounded(module: nn.Module, raw: Tensor, negate: bool) -> Tensor:
+    """``module``'s bounded log-scale ``s`` of ``raw``, or ``-s`` when ``negate``."""
+    # The buffers are read from the dict: ``nn.Module.__getattr__`` costs about half
+    # a microsecond a lookup, a measurable share of a filter step at small sizes.
+    buffers = module._buffers
+    return _bound(raw, buffers["_inv_bound"], buffers["_neg_bound" if negate else "_bound"])
 
 
 class ConditionalAffineCoupling(nn.Module):
@@ -193,6 +212,8 @@ class ConditionalAffineCoupling(nn.Module):
         fixed, trans = (lower, upper) if parity == 0 else (upper, lower)
         self.num_fixed = fixed.numel()
         self.num_transformed = trans.numel()
+        self._halves = (first, dim - first)
+        self._out_halves = (self.num_transformed, self.num_transformed)
         self.register_buffer("fixed_index", fixed, persistent=False)
         self.register_buffer("transformed_index", trans, persistent=False)
         self.net = MLP(
@@ -203,17 +224,50 @@ class ConditionalAffineCoupling(nn.Module):
             zero_last=identity_init,
         )
 
-    def _scale_shift(self, fixed: Tensor, context: Tensor | None, like: Tensor) -> tuple[Tensor, Tensor]:
-        """Bounded log-scale and shift for the transformed part."""
-        inp = fixed if context is None else torch.cat((fixed, broadcast_context(context, like)), dim=-1)
-        out = self.net(inp)
-        k = self.num_transformed
-        return _bound(out[..., :k], self._inv_bound, self._bound), out[..., k:]
+    def _scale_shift(self, fixed: Tensor, context: Tensor | None, negate: bool) -> tuple[Tensor, Tensor]:
+        """Bounded log-scale (negated if ``negate``) and shift for the transformed part.
 
-    def _join(self, fixed: Tensor, trans: Tensor) -> Tensor:
+        A context shared over the last batch dimension (one per stream for ``N``
+        particles) enters through :meth:`MLP.forward_with_context`: its share of
+        the first layer is computed once per context row, not once per particle.
+        """
+        net = self._modules["net"]
+        if context is None:
+            out = net(fixed)
+        elif context.shape[:-1] == fixed.shape[:-1]:
+            out = net(torch.cat((fixed, context), dim=-1))
+        elif fixed.dim() >= 2 and context.shape[:-1] == fixed.shape[:-2]:
+            out = net.forward_with_context(fixed, context)
+        else:
+            broadcast_context(context, fixed)  # raises, naming both shapes
+            raise AssertionError("unreachable")
+        raw, shift = out.split_with_sizes(self._out_halves, dim=-1)
+        return _bounded(self, raw, negate), shift
+
+    def _split(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """The contiguous halves ``(z[..., :ceil(d/2)], z[..., ceil(d/2):])`` as views."""
+        return z.split_with_sizes(self._halves, dim=-1)
+
+    def _forward_half(self, fixed: Tensor, trans: Tensor, context: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The transformed half and the log-determinant, given the two halves of ``z``."""
+        s, t = self._scale_shift(fixed, context, negate=False)
+        return torch.addcmul(t, trans, torch.exp(s)), s.sum(-1)
+
+    def _inverse_half(self, fixed: Tensor, trans: Tensor, context: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The inverted half and the inverse log-determinant, given the two halves of ``x``."""
+        neg_s, t = self._scale_shift(fixed, context, negate=True)
+        return (trans - t) * torch.exp(neg_s), neg_s.sum(-1)
+
+    def _transform(self, z: Tensor, context: Tensor | None, inverse: bool) -> tuple[Tensor, Tensor]:
+        _check_inputs(z, context, self.dim, self.context_dim, self.ensemble_size, type(self).__name__)
+        lower, upper = self._split(z)
+        step = self._inverse_half if inverse else self._forward_half
         # The halves are contiguous: parity 0 is [fixed, trans], parity 1 is [trans, fixed].
-        parts = (fixed, trans) if self.parity == 0 else (trans, fixed)
-        return torch.cat(parts, dim=-1)
+        if self.parity == 0:
+            upper, log_det = step(lower, upper, context)
+        else:
+            lower, log_det = step(upper, lower, context)
+        return torch.cat((lower, upper), dim=-1), log_det
 
     def forward(self, z: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Map ``z`` to ``x``.
@@ -225,12 +279,7 @@ class ConditionalAffineCoupling(nn.Module):
         Returns:
             ``(x, log|det dx/dz|)`` of shapes ``(*batch, dim)`` and ``batch``.
         """
-        _check_inputs(z, context, self.dim, self.context_dim, self.ensemble_size, type(self).__name__)
-        fixed = z.index_select(-1, self.fixed_index)
-        trans = z.index_select(-1, self.transformed_index)
-        s, t = self._scale_shift(fixed, context, z)
-        x_trans = torch.addcmul(t, trans, torch.exp(s))
-        return self._join(fixed, x_trans), s.sum(-1)
+        return self._transform(z, context, inverse=False)
 
     def inverse(self, x: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Map ``x`` back to ``z``.
@@ -242,12 +291,7 @@ class ConditionalAffineCoupling(nn.Module):
         Returns:
             ``(z, log|det dz/dx|)``; the log-determinant is minus the forward one at ``z``.
         """
-        _check_inputs(x, context, self.dim, self.context_dim, self.ensemble_size, type(self).__name__)
-        fixed = x.index_select(-1, self.fixed_index)
-        trans = x.index_select(-1, self.transformed_index)
-        s, t = self._scale_shift(fixed, context, x)
-        z_trans = (trans - t) * torch.exp(-s)
-        return self._join(fixed, z_trans), -s.sum(-1)
+        return self._transform(x, context, inverse=True)
 
     def extra_repr(self) -> str:
         return (
@@ -302,6 +346,7 @@ class ConditionalElementwiseAffine(nn.Module):
         self.context_dim = context_dim
         self.log_scale_bound = float(log_scale_bound)
         self.ensemble_size = ensemble_size
+        self._out_halves = (dim, dim)
         self.net: MLP | None
         if context_dim > 0:
             self.net = MLP(
@@ -318,33 +363,34 @@ class ConditionalElementwiseAffine(nn.Module):
                     self.raw_log_scale.normal_(0.0, 0.5)
                     self.shift.normal_(0.0, 0.5)
 
-    def _scale_shift(self, z: Tensor, context: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Bounded log-scale and shift, broadcastable against ``z``."""
-        if self.net is None:
+    def _scale_shift(self, z: Tensor, context: Tensor | None, negate: bool) -> tuple[Tensor, Tensor]:
+        """Bounded log-scale (negated if ``negate``) and shift, broadcastable against ``z``."""
+        net = self._modules.get("net")  # ``None`` (a plain attribute) when context_dim == 0
+        if net is None:
             s = ensemble_view(self.raw_log_scale, self.ensemble_size, z, 1)
             t = ensemble_view(self.shift, self.ensemble_size, z, 1)
-            return _bound(s, self._inv_bound, self._bound), t
+            return _bounded(self, s, negate), t
         assert context is not None
         batch, cbatch = z.shape[:-1], context.shape[:-1]
         if cbatch != batch and cbatch != batch[:-1]:
             broadcast_context(context, z)  # raises, naming the context's shape (not the MLP output's)
-        out = broadcast_context(self.net(context), z)
-        d = self.dim
-        return _bound(out[..., :d], self._inv_bound, self._bound), out[..., d:]
+        out = broadcast_context(net(context), z)
+        raw, shift = out.split_with_sizes(self._out_halves, dim=-1)
+        return _bounded(self, raw, negate), shift
 
     def forward(self, z: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Map ``z`` to ``x``; returns ``(x, log|det dx/dz|)`` (see :class:`ConditionalAffineCoupling`)."""
         _check_inputs(z, context, self.dim, self.context_dim, self.ensemble_size, type(self).__name__)
-        s, t = self._scale_shift(z, context)
+        s, t = self._scale_shift(z, context, negate=False)
         x = torch.addcmul(t, z, torch.exp(s))
-        return x, s.sum(-1).expand(z.shape[:-1]).contiguous()
+        return x, _full_batch(s.sum(-1), z)
 
     def inverse(self, x: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Map ``x`` back to ``z``; returns ``(z, log|det dz/dx|)``."""
         _check_inputs(x, context, self.dim, self.context_dim, self.ensemble_size, type(self).__name__)
-        s, t = self._scale_shift(x, context)
-        z = (x - t) * torch.exp(-s)
-        return z, (-s.sum(-1)).expand(x.shape[:-1]).contiguous()
+        neg_s, t = self._scale_shift(x, context, negate=True)
+        z = (x - t) * torch.exp(neg_s)
+        return z, _full_batch(neg_s.sum(-1), x)
 
     def extra_repr(self) -> str:
         return (
@@ -382,21 +428,58 @@ class Flow(nn.Module):
         """Map ``z`` to ``x``; returns ``(x, log|det dx/dz|)`` of shape ``z.shape[:-1]``."""
         if len(self.blocks) == 0:
             return z, z.new_zeros(z.shape[:-1])
-        logdet: Tensor | None = None
-        for block in self.blocks:
-            z, ld = block(z, context)
-            logdet = ld if logdet is None else logdet + ld
-        return z, logdet
+        return self._run(self.blocks, z, context, inverse=False)
 
     def inverse(self, x: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Map ``x`` back to ``z``; returns ``(z, log|det dz/dx|)`` of shape ``x.shape[:-1]``."""
         if len(self.blocks) == 0:
             return x, x.new_zeros(x.shape[:-1])
+        return self._run(reversed(self.blocks), x, context, inverse=True)
+
+    @staticmethod
+    def _run(
+        blocks: Iterable[nn.Module], z: Tensor, context: Tensor | None, inverse: bool
+    ) -> tuple[Tensor, Tensor]:
+        """Apply ``blocks`` in order, summing the log-determinants.
+
+        Consecutive :class:`ConditionalAffineCoupling` blocks of the same
+        dimension split their input at the same place, so a run of them passes
+        the two halves from block to block and concatenates once at the end,
+        instead of once per block (the values are the same).
+        """
         logdet: Tensor | None = None
-        for block in reversed(self.blocks):
-            x, ld = block.inverse(x, context)
+        halves: tuple[Tensor, Tensor] | None = None  # (lower, upper) of ``z`` inside a run of couplings
+        for block in blocks:
+            if _runs_on_halves(block, inverse) and (halves is None or block.dim == z.shape[-1]):
+                _check_inputs(
+                    z, context, block.dim, block.context_dim, block.ensemble_size, type(block).__name__
+                )
+                lower, upper = block._split(z) if halves is None else halves
+                step = block._inverse_half if inverse else block._forward_half
+                if block.parity == 0:
+                    upper, ld = step(lower, upper, context)
+                else:
+                    lower, ld = step(upper, lower, context)
+                halves = (lower, upper)
+            else:
+                if halves is not None:
+                    z, halves = torch.cat(halves, dim=-1), None
+                z, ld = block.inverse(z, context) if inverse else block(z, context)
             logdet = ld if logdet is None else logdet + ld
-        return x, logdet
+        if halves is not None:
+            z = torch.cat(halves, dim=-1)
+        assert logdet is not None
+        return z, logdet
+
+
+def _runs_on_halves(block: nn.Module, inverse: bool) -> bool:
+    """Whether :class:`Flow` may run ``block`` on the halves of its input.
+
+    Only plain :class:`ConditionalAffineCoupling` blocks (not subclasses, which
+    may override the map) and, going forward, only when calling the block would
+    just run its ``forward`` (no hooks; see :func:`~oldpf_td.modules.nets.calls_directly`).
+    """
+    return type(block) is ConditionalAffineCoupling and (inverse or calls_directly(block))
 
 
 def realnvp(

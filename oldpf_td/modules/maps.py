@@ -56,6 +56,8 @@ class LinearMap(nn.Module):
         super().__init__()
         self.in_dim, self.out_dim = in_dim, out_dim
         self.layer = EnsembleLinear(in_dim, out_dim, ensemble_size)
+        if weight is not None and weight.is_floating_point():
+            self.layer.to(weight.dtype)  # a known float64 model keeps its precision
         if weight is None and in_dim == out_dim:
             weight = torch.eye(in_dim)
         with torch.no_grad():
@@ -72,6 +74,13 @@ class LinearMap(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layer(x)
+
+    def forward_with_context(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``self(cat([x, c], -1))`` for a context ``c`` shared over ``x``'s last batch dimension.
+
+        See :meth:`oldpf_td.modules.nets.EnsembleLinear.forward_with_context`.
+        """
+        return self.layer.forward_with_context(x, context)
 
 
 class ResidualMLP(nn.Module):
@@ -115,6 +124,25 @@ class ResidualMLP(nn.Module):
         out = self.linear(x)
         if self.correction is not None:
             out = out + self.correction(x)
+        return out
+
+    def forward_with_context(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``self(cat([x, c], -1))`` for a context ``c`` of shape ``(*batch[:-1], k)``.
+
+        The context is shared over ``x``'s last batch dimension (one observation
+        for ``N`` particles); its share of the linear part and of the first
+        layer is computed once per context row. Equal to the concatenated form
+        up to floating-point rounding.
+
+        >>> m = ResidualMLP(5, 3, hidden=(8,), linear_weight=torch.randn(3, 5))
+        >>> x, c = torch.randn(2, 10, 3), torch.randn(2, 2)
+        >>> joint = m(torch.cat([x, c.unsqueeze(-2).expand(2, 10, 2)], -1))
+        >>> torch.allclose(m.forward_with_context(x, c), joint, atol=1e-5)
+        True
+        """
+        out = self.linear.forward_with_context(x, context)
+        if self.correction is not None:
+            out = out + self.correction.forward_with_context(x, context)
         return out
 
 
@@ -179,8 +207,35 @@ class Normalised(nn.Module):
         self.bound = bound
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._output(self.inner(self.normaliser(x)))
+
+    def forward_with_context(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``self(cat([x, c], -1))`` for a context ``c`` shared over ``x``'s last batch dimension.
+
+        When ``inner`` has ``forward_with_context`` (e.g. :class:`ResidualMLP`)
+        and the input normaliser is a :class:`FixedAffine`, the two parts are
+        normalised apart and the context is never expanded over the particles.
+
+        >>> inner = ResidualMLP(3, 2, hidden=(4,), linear_weight=torch.randn(2, 3))
+        >>> joint_norm = FixedAffine(torch.randn(3), torch.rand(3) + 1)
+        >>> m = Normalised(inner, joint_norm, FixedAffine(torch.randn(2), torch.ones(2)), bound=5.0)
+        >>> x, c = torch.randn(2, 6, 2), torch.randn(2, 1)
+        >>> joint = m(torch.cat([x, c.unsqueeze(-2).expand(2, 6, 1)], -1))
+        >>> torch.allclose(m.forward_with_context(x, c), joint, atol=1e-5)
+        True
+        """
+        inner = getattr(self.inner, "forward_with_context", None)
+        normaliser = self.normaliser
+        if inner is None or type(normaliser) is not FixedAffine or context.dim() != x.dim() - 1:
+            if context.dim() != x.dim():
+                context = context.unsqueeze(-2).expand(*x.shape[:-1], context.shape[-1])
+            return self(torch.cat([x, context], dim=-1))
+        k = x.shape[-1]
+        shift, scale = normaliser.shift, normaliser.scale
+        return self._output(inner((x - shift[:k]) / scale[:k], (context - shift[k:]) / scale[k:]))
+
+    def _output(self, u: torch.Tensor) -> torch.Tensor:
         out = self.out_normaliser
-        u = self.inner(self.normaliser(x))
         if self.bound is not None:
             u = self.bound * torch.tanh(u / self.bound)
         return out.shift + out.scale * u

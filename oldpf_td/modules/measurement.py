@@ -72,16 +72,22 @@ class FlowMeasurement(nn.Module):
     def log_prob(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         check_last_dim(y, self.obs_dim, "observation")
         check_last_dim(x, self.state_dim, "state")
-        y = expand_observation(y, x)
+        # One observation per stream: normalise it once and let the subtraction of
+        # the per-particle mean broadcast it (the values are those of the expanded form).
+        if y.dim() < x.dim():
+            y = y.unsqueeze(-2)
         features = x if self.state_encoder is None else self.state_encoder(x)
-        log_det = 0.0
+        log_det = None
         if self.normaliser is not None:
             y = self.normaliser(y)
             log_det = self.normaliser.log_abs_det()
         if self.mean_map is not None:
             y = y - self.mean_map(features)
+        if y.shape[:-1] != x.shape[:-1]:
+            y = y.expand(*x.shape[:-1], y.shape[-1])
         z, log_det_inverse = self.flow.inverse(y, context=features)
-        return standard_normal_log_prob(z) + log_det_inverse + log_det
+        log_p = standard_normal_log_prob(z) + log_det_inverse
+        return log_p if log_det is None else log_p + log_det
 
 
 class GaussianMeasurement(nn.Module):

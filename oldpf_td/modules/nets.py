@@ -13,12 +13,18 @@ With ``ensemble_size=None`` a layer is an ordinary shared layer.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import nn
+from torch.nn.modules.module import (
+    _global_backward_hooks,
+    _global_backward_pre_hooks,
+    _global_forward_hooks,
+    _global_forward_pre_hooks,
+)
 
-__all__ = ["MLP", "EnsembleLinear", "ensemble_view", "member_parameter"]
+__all__ = ["MLP", "EnsembleLinear", "ensemble_view", "load_into_ensemble", "member_parameter"]
 
 
 def ensemble_view(
@@ -68,6 +74,29 @@ def member_parameter(init: torch.Tensor, ensemble_size: int | None) -> nn.Parame
     return nn.Parameter(init.unsqueeze(0).repeat(ensemble_size, *([1] * init.dim())).clone())
 
 
+#: Below this output width an affine layer adds its bias after the matrix product.
+#: CPU ``addmm`` first copies the bias broadcast over every row into the output,
+#: which for narrow outputs costs several times the product itself (e.g. 6400
+#: rows of width 4); the product followed by an add gives the same values.
+_SEPARATE_BIAS_BELOW = 32
+
+
+def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, out_features: int) -> torch.Tensor:
+    """``x W^T + b`` (see ``_SEPARATE_BIAS_BELOW``)."""
+    if out_features < _SEPARATE_BIAS_BELOW and x.dim() > 1:
+        return nn.functional.linear(x, weight) + bias
+    return nn.functional.linear(x, weight, bias)
+
+
+def _batched_affine(
+    flat: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor, out_features: int
+) -> torch.Tensor:
+    """``flat @ weight_t + bias[:, None]`` for ``(E, M, in)``, ``(E, in, out)`` and ``(E, out)``."""
+    if out_features < _SEPARATE_BIAS_BELOW:
+        return torch.bmm(flat, weight_t) + bias.unsqueeze(1)
+    return torch.baddbmm(bias.unsqueeze(1), flat, weight_t)
+
+
 class EnsembleLinear(nn.Module):
     """An affine layer ``y = x W^T + b``, with ``E`` independent copies if asked.
 
@@ -113,8 +142,9 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] != self.in_features:
             raise ValueError(f"expected last dimension {self.in_features}, got shape {tuple(x.shape)}")
+        weight, bias = self._weight_bias()
         if self.ensemble_size is None:
-            return nn.functional.linear(x, self.weight, self.bias)
+            return _affine(x, weight, bias, self.out_features)
         members = self.ensemble_size
         if x.dim() < 2 or x.shape[0] % members:
             raise ValueError(
@@ -123,8 +153,63 @@ class EnsembleLinear(nn.Module):
             )
         lead = x.shape[:-1]
         flat = x.reshape(members, -1, self.in_features)
-        out = torch.baddbmm(self.bias.unsqueeze(1), flat, self.weight.transpose(1, 2))
+        out = _batched_affine(flat, weight.transpose(1, 2), bias, self.out_features)
         return out.reshape(*lead, self.out_features)
+
+    def _weight_bias(self) -> tuple[torch.Tensor, torch.Tensor]:
+        # Read from the parameter dict: ``nn.Module.__getattr__`` costs about half a
+        # microsecond a lookup, a measurable share of a filter step at small sizes.
+        params = self._parameters
+        weight, bias = params.get("weight"), params.get("bias")
+        if weight is None or bias is None:  # e.g. a parametrised weight
+            return self.weight, self.bias
+        return weight, bias
+
+    def forward_with_context(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``self(cat([x, c], -1))`` where the context ``c`` is shared over ``x``'s last batch dimension.
+
+        Args:
+            x: shape ``(*batch, k)``.
+            context: shape ``(*batch[:-1], in_features - k)``: one row for all of
+                ``x``'s rows along ``batch[-1]`` (e.g. one observation for ``N`` particles).
+
+        The weight is split into its ``x`` and context columns, so the context's
+        share (with the bias) is computed once per context row and broadcast,
+        instead of concatenating ``N`` copies of it. Equal to the concatenated
+        form up to floating-point rounding.
+
+        >>> layer = EnsembleLinear(5, 4, ensemble_size=2)
+        >>> x, c = torch.randn(4, 10, 3), torch.randn(4, 2)
+        >>> joint = layer(torch.cat([x, c.unsqueeze(-2).expand(4, 10, 2)], -1))
+        >>> torch.allclose(layer.forward_with_context(x, c), joint, atol=1e-6)
+        True
+        """
+        k = x.shape[-1]
+        if context.dim() != x.dim() - 1 or k + context.shape[-1] != self.in_features:
+            raise ValueError(
+                f"input of shape {tuple(x.shape)} and shared context of shape {tuple(context.shape)}: "
+                f"expected (*batch, k) and (*batch[:-1], {self.in_features} - k)"
+            )
+        members = self.ensemble_size
+        if context.shape[:-1] != x.shape[:-2] or (members is not None and x.dim() < 3):
+            # A context to broadcast, or one row for every member: the concatenated form.
+            expanded = context.unsqueeze(-2).expand(*x.shape[:-1], context.shape[-1])
+            return self(torch.cat([x, expanded], -1))
+        weight, bias = self._weight_bias()
+        if members is None:
+            out = nn.functional.linear(x, weight[:, :k])
+            shared = nn.functional.linear(context, weight[:, k:], bias)
+            return out + shared.unsqueeze(-2)
+        if x.shape[0] % members:
+            raise ValueError(
+                f"input of shape {tuple(x.shape)}: leading dimension must be a multiple of "
+                f"the ensemble size {members}"
+            )
+        flat = x.reshape(members, -1, k)
+        out = torch.bmm(flat, weight[:, :, :k].transpose(1, 2)).reshape(*x.shape[:-1], self.out_features)
+        flat_context = context.reshape(members, -1, context.shape[-1])
+        shared = torch.baddbmm(bias.unsqueeze(1), flat_context, weight[:, :, k:].transpose(1, 2))
+        return out + shared.reshape(*context.shape[:-1], 1, self.out_features)
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, ensemble={self.ensemble_size}"
@@ -162,3 +247,81 @@ class MLP(nn.Sequential):
             if not last:
                 layers.append(activation())
         super().__init__(*layers)
+
+    def forward_with_context(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``self(cat([x, c], -1))`` for a context ``c`` shared over ``x``'s last batch dimension.
+
+        See :meth:`EnsembleLinear.forward_with_context`: only the first layer
+        differs, its context share being computed once per context row.
+
+        >>> mlp = MLP(5, 2, hidden=(8,))
+        >>> x, c = torch.randn(3, 10, 3), torch.randn(3, 2)
+        >>> joint = mlp(torch.cat([x, c.unsqueeze(-2).expand(3, 10, 2)], -1))
+        >>> torch.allclose(mlp.forward_with_context(x, c), joint, atol=1e-6)
+        True
+        """
+        layers = iter(self._modules.values())
+        return _run_layers(layers, next(layers).forward_with_context(x, context))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The layers in order, as ``nn.Sequential`` (see :func:`_run_layers`)."""
+        return _run_layers(self._modules.values(), x)
+
+
+def _run_layers(layers: Iterable[nn.Module], x: torch.Tensor) -> torch.Tensor:
+    """Apply ``layers`` in order, each through its ``forward`` when :func:`calls_directly` allows."""
+    for layer in layers:
+        x = layer.forward(x) if calls_directly(layer) else layer(x)
+    return x
+
+
+def calls_directly(module: nn.Module) -> bool:
+    """Whether calling ``module.forward`` is the same as calling ``module``.
+
+    True when no hook (the module's or a global one) is registered, the module
+    is not compiled and no trace is being recorded: ``nn.Module.__call__`` then
+    only forwards, and its machinery costs about as much as a small layer's
+    arithmetic.
+    """
+    return not (
+        module._forward_hooks
+        or module._forward_pre_hooks
+        or module._backward_hooks
+        or module._backward_pre_hooks
+        or module._compiled_call_impl is not None
+        or _global_forward_hooks
+        or _global_forward_pre_hooks
+        or _global_backward_hooks
+        or _global_backward_pre_hooks
+        or torch._C._get_tracing_state()
+    )
+
+
+def load_into_ensemble(ensemble: nn.Module, single: nn.Module) -> None:
+    """Copy a stand-alone module's parameters and buffers into every member of its ensemble twin.
+
+    ``ensemble`` must have been built like ``single`` but with ``ensemble_size=E``: each of
+    its tensors has the single module's shape, or ``(E, *shape)`` (one copy per member).
+    Use it to start ``E`` independent online learners from one pre-trained filter.
+
+    >>> single, ensemble = EnsembleLinear(3, 2), EnsembleLinear(3, 2, ensemble_size=4)
+    >>> load_into_ensemble(ensemble, single)
+    >>> bool((ensemble.weight == single.weight).all())
+    True
+    """
+    source = dict(single.named_parameters()) | dict(single.named_buffers())
+    target = dict(ensemble.named_parameters()) | dict(ensemble.named_buffers())
+    if source.keys() != target.keys():
+        missing = sorted(source.keys() ^ target.keys())
+        raise ValueError(f"the modules differ in their tensors: {missing}")
+    with torch.no_grad():
+        for name, value in source.items():
+            destination = target[name]
+            if destination.shape == value.shape:
+                destination.copy_(value)
+            elif destination.shape[1:] == value.shape:
+                destination.copy_(value.unsqueeze(0).expand_as(destination))
+            else:
+                raise ValueError(
+                    f"{name}: ensemble shape {tuple(destination.shape)} does not fit {tuple(value.shape)}"
+                )

@@ -92,6 +92,22 @@ class DiagonalGaussianNoise(nn.Module):
         z = residual * torch.exp(-log_scale)
         return standard_normal_log_prob(z) - log_scale.sum(-1)
 
+    def sample_with_log_prob(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(residual, log_prob(residual))`` with ``residual = sample(like)`` (the same draw).
+
+        The log-scale is computed once, and the density is that of the standard
+        normal draw ``eps = residual / scale`` itself, which ``log_prob`` would
+        recover only up to rounding.
+
+        >>> noise = DiagonalGaussianNoise(2, scale=0.5)
+        >>> r, lp = noise.sample_with_log_prob(torch.zeros(3, 2))
+        >>> torch.allclose(lp, noise.log_prob(r))
+        True
+        """
+        log_scale = self.log_scale(like)
+        eps = torch.randn_like(like)
+        return eps * log_scale.exp(), standard_normal_log_prob(eps) - log_scale.sum(-1)
+
 
 class FullGaussianNoise(nn.Module):
     """Fixed zero-mean Gaussian noise ``N(0, cov)`` with a full covariance.

@@ -63,7 +63,25 @@ class FlowProposal(nn.Module):
         return y if self.obs_encoder is None else self.obs_encoder(y)
 
     def _base_mean(self, x_prev: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``base_mean([x_prev, e(y)])``.
+
+        The context is the same for all ``N`` particles of a stream: a base mean
+        with ``forward_with_context`` (:class:`~oldpf_td.modules.maps.ResidualMLP`,
+        :class:`~oldpf_td.modules.maps.Normalised`) takes it unexpanded and
+        computes its share once per stream (equal up to floating-point rounding).
+        """
+        if context.dim() == x_prev.dim() - 1:
+            forward_with_context = getattr(self.base_mean, "forward_with_context", None)
+            if forward_with_context is not None:
+                return forward_with_context(x_prev, context)
         return self.base_mean(torch.cat([x_prev, expand_observation(context, x_prev)], dim=-1))
+
+    def _noise_with_log_prob(self, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sample_with_log_prob = getattr(self.noise, "sample_with_log_prob", None)
+        if sample_with_log_prob is not None:
+            return sample_with_log_prob(mean)
+        residual = self.noise.sample(mean)
+        return residual, self.noise.log_prob(residual)
 
     def sample(self, x_prev: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Draw one particle per ``x_prev`` row and its ``log q``."""
@@ -71,8 +89,7 @@ class FlowProposal(nn.Module):
         check_last_dim(y, self.obs_dim, "observation")
         context = self._context(y)
         mean = self._base_mean(x_prev, context)
-        residual = self.noise.sample(mean)
-        log_q = self.noise.log_prob(residual)
+        residual, log_q = self._noise_with_log_prob(mean)
         base = mean + residual
         if self.flow is None:
             return base, log_q

@@ -21,8 +21,10 @@ import math
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+
+from oldpf_td.modules.components import _new_particles, _set_computed
 
 __all__ = [
     "Resampler",
@@ -76,8 +78,8 @@ def effective_sample_size(log_weight: torch.Tensor) -> torch.Tensor:
     >>> effective_sample_size(torch.zeros(1, 4)).tolist()
     [4.0]
     """
-    normalised = log_weight - torch.logsumexp(log_weight, -1, keepdim=True)
-    return torch.exp(-torch.logsumexp(2 * normalised, -1))
+    weight = torch.softmax(log_weight, -1)
+    return weight.square().sum(-1).reciprocal()
 
 
 def _invert_cdf(log_weight: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
@@ -193,10 +195,10 @@ class Resampler(TensorDictModuleBase):
         log_weight = particles.get("log_weight")
         n = log_weight.shape[-1]
         ess = effective_sample_size(log_weight)
-        tensordict.set(self.ess_key, ess)
+        _set_computed(tensordict, self.ess_key, ess)
         if self.ess_threshold <= 0.0:
             tensordict.set(self.out_key, particles)
-            tensordict.set(self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
+            _set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
             return tensordict
         sampling_log_weight = self._sampling_log_weight(log_weight)
         index = self.scheme(sampling_log_weight)
@@ -212,8 +214,35 @@ class Resampler(TensorDictModuleBase):
             keep = torch.arange(n, device=index.device).expand_as(index)
             index = torch.where(resampled.unsqueeze(-1), index, keep)
             new_log_weight = torch.where(resampled.unsqueeze(-1), new_log_weight, log_weight)
-        out = particles.gather(1, index)
-        out.set("log_weight", new_log_weight)
-        tensordict.set(self.out_key, out)
-        tensordict.set(self.resampled_key, resampled)
+        tensordict.set(self.out_key, _gather_particles(particles, index, new_log_weight))
+        _set_computed(tensordict, self.resampled_key, resampled)
         return tensordict
+
+
+def _gather_particles(
+    particles: TensorDictBase, index: torch.Tensor, log_weight: torch.Tensor
+) -> TensorDictBase:
+    """``particles.gather(1, index)`` with ``log_weight`` replaced by the given one.
+
+    For a plain ``TensorDict`` of tensors (the filter's particle state) each leaf
+    but ``log_weight`` is gathered directly, as ``TensorDict.gather`` would (the
+    index expanded over the leaf's trailing dimensions), skipping the gather of
+    the weights that are replaced anyway and the generic dispatch.
+    """
+    if type(particles) is TensorDict and not any(name is not None for name in particles.names):
+        source: dict[str, torch.Tensor] = {}
+        for key, value in particles.items():
+            if type(value) is not torch.Tensor:
+                break  # a nested TensorDict or non-tensor data: the generic path
+            if key == "log_weight":
+                source[key] = log_weight
+                continue
+            expanded = index
+            while expanded.dim() < value.dim():
+                expanded = expanded.unsqueeze(-1)
+            source[key] = torch.gather(value, 1, expanded.expand(*index.shape[:2], *value.shape[2:]))
+        else:
+            return _new_particles(source, index, particles.device)
+    out = particles.gather(1, index)
+    out.set("log_weight", log_weight)
+    return out

@@ -1,0 +1,118 @@
+"""The reproduction path on a small case: tables, figures, references and method ordering,
+and the vectorised multi-seed filter against stand-alone filters."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.modules.nets import load_into_ensemble
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.reproduction import plot_setting, run_setting, seed_statistics, t_quantile_975, write_tables
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _small_config(settings: list[str]):
+    cfg = OmegaConf.load("configs/reproduce.yaml")
+    cfg.pop("defaults")
+    cfg.pop("hydra")
+    cfg.filter = OmegaConf.load("configs/filter/nf.yaml")
+    cfg.optimizer = {"name": "adamw", "lr": 0.002, "weight_decay": 0.01}
+    cfg.logger = {"kind": "none", "project": "test"}
+    cfg.update(
+        {"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50}
+    )
+    cfg.pretrain.trajectories = 40
+    cfg.pretrain.length = 20
+    cfg.reference.particles = 2000
+    cfg.reference.noise_inflation = 30.0
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def small_runs():
+    torch.manual_seed(0)
+    cfg = _small_config(["lgssm2", "tracking"])
+    return cfg, [run_setting(cfg, setting) for setting in cfg.settings]
+
+
+def test_tables_have_every_setting_method_and_reference(small_runs, tmp_path) -> None:
+    cfg, results = small_runs
+    markdown = write_tables(results, tmp_path, cfg.variant)
+    for setting in ("lgssm2", "tracking"):
+        for method in ("optimal reference", "pretrained", "ol_dpf", "oracle"):
+            assert f"| {setting} | {method} |" in markdown
+    rows = (tmp_path / "table_code.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("setting,method,pooled_mean,pooled_std,seed_mean,seed_std")
+    assert len(rows) == 1 + 2 * 4
+    for result in results:
+        for r in result["methods"].values():
+            assert r["errors"].shape == (2, 200)
+            assert bool(torch.isfinite(r["errors"]).all())
+
+
+def test_the_kalman_reference_beats_every_learned_filter(small_runs) -> None:
+    # The Kalman filter is optimal for the LGSSM: no learned filter can beat it on average,
+    # and with 200 steps x 2 seeds the gap (several times) is far outside Monte Carlo error.
+    _, results = small_runs
+    lgssm = next(r for r in results if r["setting"] == "lgssm2")
+    reference = lgssm["reference"].mean().item()
+    for method, r in lgssm["methods"].items():
+        assert r["errors"].mean().item() > 1.5 * reference, method
+
+
+def test_figures_are_written(small_runs, tmp_path) -> None:
+    _, results = small_runs
+    for result in results:
+        path = tmp_path / f"{result['setting']}.png"
+        plot_setting(result, path, every=25)
+        assert path.stat().st_size > 1000
+
+
+def test_seed_statistics_pool_all_steps() -> None:
+    errors = torch.tensor([[1.0, 2.0, 3.0], [5.0, 6.0, 7.0]])
+    stats = seed_statistics(errors)
+    assert stats["pooled_mean"] == pytest.approx(4.0)
+    assert stats["pooled_std"] == pytest.approx(errors.flatten().std().item())
+    assert stats["seed_std"] == pytest.approx(math.sqrt(8.0))
+
+
+@pytest.mark.parametrize(("df", "exact"), [(10, 2.228139), (20, 2.085963), (49, 2.009575)])
+def test_t_quantile(df: int, exact: float) -> None:
+    assert t_quantile_975(df) == pytest.approx(exact, abs=3e-3)
+
+
+def test_vectorised_members_agree_with_stand_alone_filters() -> None:
+    """E members with the same parameters and data as one stand-alone filter give the same
+    distribution of log-likelihood estimates (their random draws differ, so compare statistically)."""
+    torch.manual_seed(0)
+    d, members, repeats = 2, 16, 16
+    params = lgssm_params(d, "online", "code")
+    stream = simulate_lgssm(params, 1, 30, generator=torch.Generator().manual_seed(1))
+    prior = GaussianPrior(torch.zeros(d), torch.eye(d))
+    single = nf_dpf(d, d, prior, num_particles=50)
+    with torch.no_grad():
+        for p in single.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ensemble = nf_dpf(d, d, prior, num_particles=50, ensemble_size=members)
+    load_into_ensemble(ensemble, single)
+    window = TensorDict({"observation": stream["observation"].expand(members, -1, -1)}, [members, 30])
+    with torch.no_grad():
+        vectorised = ensemble(window)[0]["log_evidence"].sum(-1)
+        alone = torch.cat([single(stream)[0]["log_evidence"].sum(-1) for _ in range(repeats)])
+    difference = vectorised.mean() - alone.mean()
+    standard_error = math.sqrt(vectorised.var() / members + alone.var() / repeats)
+    assert abs(difference.item()) < 4 * standard_error
