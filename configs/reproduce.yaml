@@ -27,6 +27,7 @@ pretrain:
   length: 50
   epochs: 1                   # the published code's budget; raise it for a converged pre-training
   batch_size: 10
+  chunk_size: 2               # trajectories per member per backward pass (memory: 50 seeds at once)
 reference:
   particles: 10000            # bootstrap filter with the true tracking model
   noise_inflation: 10.0

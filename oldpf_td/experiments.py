@@ -229,6 +229,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         grad_clip=cfg.grad_clip,
         ensemble_size=ensemble,
         generator=torch.Generator().manual_seed(seeds[0]),
+        chunk_size=cfg.pretrain.get("chunk_size"),
     )
     if logger is not None:
         for i, value in enumerate(losses):

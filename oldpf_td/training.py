@@ -117,6 +117,7 @@ def pretrain(
     grad_clip: float | None = None,
     generator: torch.Generator | None = None,
     callback: Callable[[int, float], None] | None = None,
+    chunk_size: int | None = None,
 ) -> list[float]:
     """Supervised pre-training on offline trajectories with ground truth.
 
@@ -124,6 +125,11 @@ def pretrain(
     and minimises :class:`SupervisedLoss`. With an ensemble, ``trajectories``
     holds ``E`` member-contiguous blocks of ``M`` trajectories (batch ``[E*M, T]``)
     and each member trains on its own block.
+
+    ``chunk_size`` (trajectories per member per backward pass, dividing
+    ``batch_size``) accumulates the gradient of a mini-batch over several
+    smaller passes: the same MSE gradient, with the memory of the unrolled graph
+    divided by ``batch_size / chunk_size`` (many seeds at once need it).
 
     Returns:
         the loss of every step.
@@ -136,6 +142,12 @@ def pretrain(
     if not 1 <= batch_size <= per_member:
         raise ValueError(f"batch_size must lie in [1, {per_member}], got {batch_size}")
     _check_grad_clip(grad_clip)
+    chunk_size = batch_size if chunk_size is None else chunk_size
+    if chunk_size < 1 or batch_size % chunk_size:
+        raise ValueError(f"chunk_size must divide batch_size {batch_size}, got {chunk_size}")
+    if chunk_size != batch_size and error != "mse":
+        raise ValueError("chunked pre-training needs error='mse' (a mean of chunk means)")
+    chunks = batch_size // chunk_size
     generator = generator or torch.Generator().manual_seed(0)
     loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
@@ -143,10 +155,13 @@ def pretrain(
     for _ in range(epochs):
         for index in _member_batches(members, per_member, batch_size, generator):
             optimizer.zero_grad(set_to_none=True)
-            loss = loss_module(trajectories[index])["loss_supervised"]
             where = f"pre-training step {len(losses)}"
-            _guard(loss.detach(), "loss", where)
-            loss.backward()
+            loss = torch.zeros(())
+            for part in index.reshape(members, chunks, chunk_size).unbind(1):
+                chunk_loss = loss_module(trajectories[part.reshape(-1)])["loss_supervised"] / chunks
+                _guard(chunk_loss.detach(), "loss", where)
+                chunk_loss.backward()
+                loss = loss + chunk_loss.detach()
             _guard(_clip(parameters, grad_clip), "gradient norm", where)
             optimizer.step()
             losses.append(loss.item())
