@@ -21,9 +21,9 @@ from oldpf_td.modules.known import linear_gaussian_model
 F64 = torch.float64
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session", autouse=True)
 def single_thread() -> Iterator[None]:
-    """Run a module on one intra-op thread, restoring the setting afterwards.
+    """Run the whole suite on one intra-op thread, restoring the setting afterwards.
 
     The tensors in these tests are small (at most a few hundred thousand
     elements), so a second thread buys nothing, and on a shared 2-core machine the

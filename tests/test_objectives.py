@@ -21,7 +21,6 @@ must reach every parameter of an NF-DPF after a few optimiser steps.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -43,13 +42,6 @@ F64 = torch.float64
 B, N, L, D = 2, 3, 4, 2
 TOL = dict(rtol=1e-9, atol=1e-9)
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 # --- the model, the data and the hand-written filter -------------------------------------------

@@ -17,14 +17,6 @@ from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.reproduction import plot_setting, run_setting, seed_statistics, t_quantile_975, write_tables
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _small_config(settings: list[str]):
     cfg = OmegaConf.load("configs/reproduce.yaml")
     cfg.pop("defaults")

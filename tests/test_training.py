@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -31,13 +30,6 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 
 D = 2
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 # --- a linear Gaussian model with learnable transition and emission ----------------------------

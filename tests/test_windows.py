@@ -9,7 +9,6 @@ messages that name the problem.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -17,14 +16,6 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.windows import RollingWindows, load_stream, save_stream
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def _stream(batch: int = 2, steps: int = 23, dy: int = 3, with_state: bool = True) -> TensorDict:
