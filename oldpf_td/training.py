@@ -225,7 +225,7 @@ class OnlineLearner:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
         if method != "pretrained" and optimizer is None:
             raise ValueError(f"method {method!r} needs an optimizer")
-        if not isinstance(window_length, int) or window_length < 1:
+        if isinstance(window_length, bool) or not isinstance(window_length, int) or window_length < 1:
             raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
         if steps_per_window < 1:
             raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")

@@ -35,7 +35,7 @@ class RollingWindows:
     def __init__(self, stream: TensorDictBase, window_length: int, start_window: int = 0) -> None:
         if not isinstance(stream, TensorDictBase) or stream.batch_dims != 2:
             raise ValueError("stream: expected a TensorDict with batch size [B, T]")
-        if not isinstance(window_length, int) or window_length < 1:
+        if isinstance(window_length, bool) or not isinstance(window_length, int) or window_length < 1:
             raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
         if isinstance(start_window, bool) or not isinstance(start_window, int) or start_window < 0:
             raise ValueError(f"start_window must be an integer >= 0, got {start_window!r}")

@@ -246,6 +246,17 @@ class ParticleFilter(nn.Module):
             raise ValueError(
                 f"particles: expected batch size {list(expected)}, got {list(particles.batch_size)}"
             )
-        x = particles.get("x")
+        for key in ("x", "log_weight"):
+            if key not in particles.keys():
+                raise KeyError(f"particles: missing key {key!r} (expected 'x' and 'log_weight')")
+        x, log_weight = particles.get("x"), particles.get("log_weight")
         if x.shape[-1] != self.state_dim:
             raise ValueError(f"particles 'x': expected last dimension {self.state_dim}, got {tuple(x.shape)}")
+        reference = self._reference()
+        if reference.numel() and (x.dtype != reference.dtype or x.device != reference.device):
+            raise ValueError(
+                f"particles 'x': expected dtype {reference.dtype} on {reference.device}, "
+                f"got {x.dtype} on {x.device}"
+            )
+        if not bool(torch.isfinite(x).all()) or bool(torch.isnan(log_weight).any()):
+            raise ValueError("particles: non-finite 'x' or NaN 'log_weight' in the carried particle state")
