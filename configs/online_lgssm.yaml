@@ -17,6 +17,10 @@ steps_per_window: 1    # optimiser steps per window (the paper: 1)
 grad_clip: null
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 progress: true
+reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
+checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows
+checkpoint_every: 50
+resume: false           # continue each method from its checkpoint in checkpoint_dir
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 pretrain:
   trajectories: 500

@@ -10,6 +10,7 @@ import copy
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -239,8 +240,12 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     results: dict[str, dict[str, Any]] = {}
     for method in cfg.methods:
         particle_filter.load_state_dict(model_state)
-        optimizer.load_state_dict(optimizer_state)
+        if cfg.get("reset_optimizer", False):
+            optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
+        else:
+            optimizer.load_state_dict(optimizer_state)
         torch.manual_seed(seeds[0] + 1)
+        checkpoint_dir = cfg.get("checkpoint_dir")
         learner = OnlineLearner(
             particle_filter,
             method,
@@ -250,10 +255,12 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             grad_clip=cfg.grad_clip,
             ensemble_size=ensemble,
             logger=logger,
+            checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
+            checkpoint_every=cfg.get("checkpoint_every", 50),
         )
         learn = cfg.get("online_learn", list(COMPONENTS))
         with frozen_components(particle_filter, learn):
-            run = learner.run(stream, progress=progress)
+            run = learner.run(stream, progress=progress, resume=bool(cfg.get("resume", False)))
         ess = [m["ess"] for m in run.metrics]
         evidence = [m["log_evidence"] for m in run.metrics]
         results[method] = {
