@@ -31,7 +31,6 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 D = 2
 
 
-
 # --- a linear Gaussian model with learnable transition and emission ----------------------------
 
 A_TRUE = torch.diag(torch.tensor([0.8, 0.4]))  # distinct eigenvalues: (A, C) locally identifiable
@@ -442,3 +441,51 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
     assert not leaked, f"member 1's data changed member 0's parameters: {leaked}"
     differs_1 = [n for n, p in reference.items() if not torch.equal(p[1], changed[n][1])]
     assert differs_1, "member 1 should depend on its own data"
+
+
+def _row_pattern(shape, dtype=None, device=None, low=0.0, high=1.0) -> torch.Tensor:
+    """A fixed pattern over every axis but the first (the batch), the same for every row."""
+    shape = tuple(shape)
+    tail = shape[1:]
+    count = 1
+    for size in tail:
+        count *= size
+    values = (torch.arange(count, dtype=torch.float64) * 0.618034) % 1.0
+    values = low + (high - low) * values
+    return values.reshape(tail).expand(shape).to(dtype=dtype or torch.float32, device=device).contiguous()
+
+
+def test_chunked_pretraining_takes_the_same_step(monkeypatch) -> None:
+    """With the random draws replaced by a pattern that is the same for every row, accumulating
+    the gradient over chunks gives the same pre-training step as one pass over the batch."""
+    import copy
+
+    from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+    from oldpf_td.modules.nfdpf import nf_dpf
+    from oldpf_td.modules.priors import UniformBoxPrior
+    from oldpf_td.training import pretrain
+
+    def patterned_rand(*size, dtype=None, device=None, **_):
+        shape = size[0] if len(size) == 1 and isinstance(size[0], tuple | list | torch.Size) else size
+        return _row_pattern(shape, dtype, device, 0.05, 0.95)
+
+    def patterned_randn_like(x, **_):
+        return _row_pattern(x.shape, x.dtype, x.device, -1.5, 1.5)
+
+    monkeypatch.setattr(torch, "rand", patterned_rand)
+    monkeypatch.setattr(torch, "randn_like", patterned_randn_like)
+    data = simulate_lgssm(
+        lgssm_params(2, "pretrain", "code"), 8, 5, generator=torch.Generator().manual_seed(0)
+    )
+    prior = UniformBoxPrior.from_states(data["state"])
+    whole = nf_dpf(2, 2, prior, num_particles=6)
+    start = copy.deepcopy(whole)
+    chunked = copy.deepcopy(whole)
+    for model, chunk in ((whole, None), (chunked, 2)):
+        optimizer = torch.optim.SGD(model.parameters(), lr=1e-4)
+        pretrain(
+            model, data, optimizer, batch_size=4, generator=torch.Generator().manual_seed(1), chunk_size=chunk
+        )
+    for (name, a), b in zip(whole.named_parameters(), chunked.parameters()):
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-5), name
+    assert any(not torch.equal(a, b) for a, b in zip(whole.parameters(), start.parameters()))
