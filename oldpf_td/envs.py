@@ -72,7 +72,7 @@ from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import TensorDictPrimer
 
-from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, ParticleFilter
+from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, ParticleFilter, split_missing
 
 __all__ = ["ParticleFilterPolicy", "StreamEnv"]
 
@@ -411,17 +411,9 @@ class ParticleFilterPolicy(TensorDictModuleBase):
             {"x": x, "log_weight": log_weight}, batch_size=[batch, self.filter.num_particles], device=x.device
         )
         root = TensorDict({"particles": particles}, batch_size=[batch], device=x.device)
-        observation = flat.get(self.observation_key)
-        missing = torch.isnan(observation)
-        if bool(missing.any()):
-            row_missing = missing.all(-1)
-            if bool((missing.any(-1) & ~row_missing).any()):
-                raise ValueError(
-                    f"{self.observation_key!r}: partly NaN observation; a missing measurement must be NaN "
-                    "in every component"
-                )
-            root.set("observed", ~row_missing)
-            observation = observation.masked_fill(missing, 0.0)
+        observation, observed = split_missing(flat.get(self.observation_key), self.observation_key)
+        if observed is not None:
+            root.set("observed", observed)
         root.set(self.filter.observation_key, observation)
         root = self.filter.step(root)
         new = root.get("particles")

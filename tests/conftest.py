@@ -77,12 +77,8 @@ def _true_filter(
     ess_threshold: float = 1.0,
     proposal: nn.Module | None = None,
 ) -> ParticleFilter:
-    """The particle filter with the true LGSSM, in float64.
-
-    ``.double()`` is needed because ``linear_gaussian_model`` builds its fixed
-    ``LinearMap`` weights in the default dtype whatever the dtype of ``params``
-    (see ``test_models.py::test_linear_gaussian_model_keeps_the_params_dtype``).
-    """
+    """The particle filter with the true LGSSM, in float64 (``.double()`` also casts any
+    default-dtype tensor of a proposal given alongside)."""
     dynamics, measurement, prior = linear_gaussian_model(params)
     pf = build_filter(
         dynamics=dynamics,

@@ -39,7 +39,6 @@ TINY = [
 EXPERIMENTS = {"online_tracking": [], "online_lgssm": ["experiment.d=2"]}
 
 
-
 def _compose(name: str, overrides: list[str] | None = None):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         return compose(name, overrides=overrides or [])

@@ -43,7 +43,6 @@ B, N, L, D = 2, 3, 4, 2
 TOL = dict(rtol=1e-9, atol=1e-9)
 
 
-
 # --- the model, the data and the hand-written filter -------------------------------------------
 
 

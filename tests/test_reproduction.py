@@ -24,9 +24,7 @@ def _small_config(settings: list[str]):
     cfg.filter = OmegaConf.load("configs/filter/nf.yaml")
     cfg.optimizer = {"name": "adamw", "lr": 0.002, "weight_decay": 0.01}
     cfg.logger = {"kind": "none", "project": "test"}
-    cfg.update(
-        {"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50}
-    )
+    cfg.update({"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50})
     cfg.pretrain.trajectories = 40
     cfg.pretrain.length = 20
     cfg.reference.particles = 2000

@@ -28,7 +28,6 @@ from oldpf_td.modules.tracking_models import (
 F64 = torch.float64
 
 
-
 def _gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 

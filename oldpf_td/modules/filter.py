@@ -32,6 +32,34 @@ __all__ = ["STEP_OUTPUT_KEYS", "FilterStep", "ParticleFilter", "build_filter"]
 STEP_OUTPUT_KEYS = ("estimate", "ess", "log_evidence", "resampled", "degenerate")
 
 
+def split_missing(
+    observation: torch.Tensor, key: str = "observation"
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Separate missing measurements (all-NaN rows over the last dimension) from the data.
+
+    Returns the observations with missing rows zero-filled and the boolean ``observed``
+    mask (shape ``observation.shape[:-1]``), or the observations and ``None`` when nothing
+    is missing. A row that is only partly NaN raises a ``ValueError`` giving its index.
+
+    >>> y, observed = split_missing(torch.tensor([[1.0, 2.0], [float("nan"), float("nan")]]))
+    >>> y.tolist(), observed.tolist()
+    ([[1.0, 2.0], [0.0, 0.0]], [True, False])
+    """
+    missing = torch.isnan(observation)
+    if not bool(missing.any()):
+        return observation, None
+    row_missing = missing.all(-1)
+    partial = missing.any(-1) & ~row_missing
+    if bool(partial.any()):
+        where = tuple(partial.nonzero()[0].tolist())
+        names = ", ".join("bt"[: partial.dim()]) if partial.dim() <= 2 else "index"
+        raise ValueError(
+            f"{key!r}: partly NaN observation at ({names}) = {where}; "
+            "a missing measurement must be NaN in every component"
+        )
+    return observation.masked_fill(missing, 0.0), ~row_missing
+
+
 def build_filter(
     *,
     dynamics: nn.Module,
@@ -228,17 +256,7 @@ class ParticleFilter(nn.Module):
         if bool(torch.isinf(observation).any()):
             where = torch.isinf(observation).nonzero()[0].tolist()
             raise ValueError(f"{self.observation_key!r}: infinite value at (b, t, k) = {tuple(where)}")
-        missing = torch.isnan(observation)
-        if not bool(missing.any()):
-            return observation, None
-        row_missing = missing.all(-1)
-        if bool((missing.any(-1) & ~row_missing).any()):
-            where = (missing.any(-1) & ~row_missing).nonzero()[0].tolist()
-            raise ValueError(
-                f"{self.observation_key!r}: partly NaN observation at (b, t) = {tuple(where)}; a missing "
-                "measurement must be NaN in every component"
-            )
-        return observation.masked_fill(missing, 0.0), ~row_missing
+        return split_missing(observation, self.observation_key)
 
     def _check_particles(self, particles: TensorDictBase, batch: int) -> None:
         expected = (batch, self.num_particles)
