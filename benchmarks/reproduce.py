@@ -4,7 +4,8 @@
     python benchmarks/reproduce.py variant=paper
     python benchmarks/reproduce.py num_seeds=2 steps=300 settings=[lgssm2,tracking]   # a quick look
 
-Writes ``table_<variant>.md``, ``table_<variant>.csv`` and one ``fig_<setting>_<variant>.png``
+Writes ``table_<variant>.md``, ``table_<variant>.csv``, ``seeds_<variant>.csv`` (each seed's
+pooled RMSE), ``errors_<variant>.pt`` (every per-step error) and one ``fig_<setting>_<variant>.png``
 per setting into the hydra run folder. Each setting's seeds run as one vectorised ensemble;
 ``workers`` settings run in parallel processes with ``threads`` torch threads each.
 """
@@ -47,6 +48,17 @@ def main(cfg: DictConfig) -> None:
         plot_setting(result, out_dir / f"fig_{name}_{cfg.variant}.png", title=f"{name} ({cfg.variant})")
         print(f"{name}: {result['seconds']:.0f} s")
     print(write_tables(results, out_dir, cfg.variant))
+    torch.save(
+        {
+            r["setting"]: {
+                "seeds": r["seeds"],
+                "reference": r["reference"],
+                **{m: v.get("errors") for m, v in r["methods"].items()},
+            }
+            for r in results
+        },
+        out_dir / f"errors_{cfg.variant}.pt",
+    )
     print(f"total {time.perf_counter() - started:.0f} s with {cfg.workers} workers; written to {out_dir}")
 
 

@@ -15,6 +15,7 @@ num_particles: 100
 window_length: 10
 steps_per_window: 1    # optimiser steps per window (the paper: 1)
 grad_clip: null
+record_nonfinite: false  # true: a method stopped by a NaN/inf is recorded and the other methods still run
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 progress: true
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)

@@ -16,6 +16,7 @@ num_particles: 100
 window_length: 10
 steps_per_window: 1
 grad_clip: null
+record_nonfinite: true        # a method stopped by a NaN/inf gets a table row saying where; the others go on
 online_learn: [dynamics, proposal, measurement]
 workers: 2                    # settings run in parallel processes, one thread each
 threads: 1

@@ -23,11 +23,11 @@ from oldpf_td.modules.resampling import Resampler
 from oldpf_td.objectives import OnlineELBOLoss
 
 torch.manual_seed(0)
-params = lgssm_params(3, "online", "paper")                       # y = 10 x + noise
-stream = simulate_lgssm(params, batch_size=4, num_steps=500)     # 4 independent streams
-dynamics = linear_gaussian_dynamics(params.transition, params.transition_cov)   # known
-proposal = flow_proposal(3, 3, hidden=(32,), num_blocks=2)                      # learned
-measurement = flow_measurement(3, 3, hidden=(32,), num_blocks=2)                # learned
+params = lgssm_params(3, "online", "paper")  # y = 10 x + noise
+stream = simulate_lgssm(params, batch_size=4, num_steps=500)  # 4 independent streams
+dynamics = linear_gaussian_dynamics(params.transition, params.transition_cov)  # known
+proposal = flow_proposal(3, 3, hidden=(32,), num_blocks=2)  # learned
+measurement = flow_measurement(3, 3, hidden=(32,), num_blocks=2)  # learned
 step = TensorDictSequential(
     c.Propose(proposal, dynamics),
     c.TransitionDensity(dynamics),
@@ -45,7 +45,7 @@ for i, window in enumerate(RollingWindows(stream, window_length=10)):
     optimizer.zero_grad()
     out["loss_elbo"].backward()
     optimizer.step()
-    particles = out["particles"]                                  # carried, detached
+    particles = out["particles"]  # carried, detached
     if i % 10 == 0:
         rmse = (out["estimate"] - window["state"]).norm(dim=-1).mean()
         print(f"window {i:3d}  ELBO {out['elbo']:9.2f}  ESS {out['ess_mean']:5.1f}  RMSE {rmse:.3f}")

@@ -29,7 +29,7 @@ from oldpf_td.modules.tracking_models import (
     tracking_prior,
     tracking_state_normaliser,
 )
-from oldpf_td.training import METHODS, OnlineLearner, make_optimizer, pretrain
+from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 __all__ = ["ExperimentData", "make_data", "make_filter", "run_experiment", "summarise"]
 
@@ -204,6 +204,10 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     """Pre-train once, then run each method of ``cfg.methods`` online from the same
     pre-trained filter, optimiser state and random seed.
 
+    A :class:`~oldpf_td.training.NonFiniteError` in one method stops the run,
+    unless ``cfg.record_nonfinite`` is true: then that method's entry is
+    ``{"stopped": message}`` and the other methods still run.
+
     Returns:
         per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS, wall
         time, the per-step errors ``(B, T)`` (under ``"errors"``) and per-window metrics.
@@ -259,8 +263,14 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             checkpoint_every=cfg.get("checkpoint_every", 50),
         )
         learn = cfg.get("online_learn", list(COMPONENTS))
-        with frozen_components(particle_filter, learn):
-            run = learner.run(stream, progress=progress, resume=bool(cfg.get("resume", False)))
+        try:
+            with frozen_components(particle_filter, learn):
+                run = learner.run(stream, progress=progress, resume=bool(cfg.get("resume", False)))
+        except NonFiniteError as error:
+            if not cfg.get("record_nonfinite", False):
+                raise
+            results[method] = {"stopped": str(error)}
+            continue
         ess = [m["ess"] for m in run.metrics]
         evidence = [m["log_evidence"] for m in run.metrics]
         results[method] = {

@@ -62,11 +62,11 @@ def t_quantile_975(df: int) -> float:
 
 
 def seed_statistics(errors: torch.Tensor) -> dict[str, float]:
-    """Pooled mean ± std over all (seed, step) errors and mean ± std across the seeds' pooled means.
+    """Pooled mean ± std over all (seed, step) errors; mean ± std and median of the seeds' pooled means.
 
-    >>> s = seed_statistics(torch.tensor([[1.0, 1.0], [3.0, 3.0]]))
-    >>> s["pooled_mean"], s["seed_mean"], s["seed_std"]
-    (2.0, 2.0, 1.4142135381698608)
+    >>> s = seed_statistics(torch.tensor([[1.0, 1.0], [3.0, 3.0], [8.0, 8.0]]))
+    >>> s["pooled_mean"], s["seed_mean"], s["seed_median"]
+    (4.0, 4.0, 3.0)
     """
     per_seed = errors.mean(1)
     return {
@@ -74,6 +74,7 @@ def seed_statistics(errors: torch.Tensor) -> dict[str, float]:
         "pooled_std": errors.std().item() if errors.numel() > 1 else 0.0,
         "seed_mean": per_seed.mean().item(),
         "seed_std": per_seed.std().item() if per_seed.numel() > 1 else 0.0,
+        "seed_median": per_seed.median().item(),
         "final_mean": errors[:, -1000:].mean().item(),
     }
 
@@ -126,66 +127,86 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
     )
     out: dict[str, Any] = {"setting": setting, "methods": {}, "reference": reference}
     for method, r in results.items():
-        out["methods"][method] = {"errors": r["errors"], "wall_time": r["wall_time"], "ess": r["ess"]}
+        if "stopped" in r:
+            out["methods"][method] = {"stopped": r["stopped"]}
+        else:
+            out["methods"][method] = {"errors": r["errors"], "wall_time": r["wall_time"], "ess": r["ess"]}
+    out["seeds"] = list(cfg.seeds)
     return out
 
 
-def write_tables(settings: list[dict[str, Any]], out_dir: Path, variant: str) -> str:
-    """Markdown and CSV tables of every setting; returns the markdown."""
+_COLUMNS = ("pooled_mean", "pooled_std", "seed_mean", "seed_std", "seed_median", "final_mean")
+
+
+def _table_rows(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     rows = []
     for s in settings:
         ref = seed_statistics(s["reference"])
-        rows.append((s["setting"], "optimal reference", ref, 1.0, math.nan))
+        rows.append({"setting": s["setting"], "method": "optimal reference", **ref, "ratio": 1.0})
         for method, r in s["methods"].items():
-            stats = seed_statistics(r["errors"])
-            rows.append(
-                (s["setting"], method, stats, stats["pooled_mean"] / ref["pooled_mean"], r["wall_time"])
-            )
+            row: dict[str, Any] = {"setting": s["setting"], "method": method}
+            if "stopped" in r:
+                row["stopped"] = r["stopped"]
+            else:
+                stats = seed_statistics(r["errors"])
+                row.update(stats, ratio=stats["pooled_mean"] / ref["pooled_mean"], wall=r["wall_time"])
+            rows.append(row)
+    return rows
+
+
+def _markdown_row(row: dict[str, Any]) -> str:
+    head = f"| {row['setting']} | {row['method']} |"
+    if "stopped" in row:
+        return f"{head} stopped: {row['stopped']} | | | | | |"
+    wall = row.get("wall")
+    return (
+        f"{head} {row['pooled_mean']:.3f} ± {row['pooled_std']:.3f} | "
+        f"{row['seed_mean']:.3f} ± {row['seed_std']:.3f} | {row['seed_median']:.3f} | "
+        f"{row['final_mean']:.3f} | {row['ratio']:.2f} | {'' if wall is None else f'{wall:.0f}'} |"
+    )
+
+
+def write_tables(settings: list[dict[str, Any]], out_dir: Path, variant: str) -> str:
+    """Markdown and CSV tables of every setting, and each seed's pooled RMSE; returns the markdown.
+
+    Writes ``table_<variant>.md``, ``table_<variant>.csv`` and ``seeds_<variant>.csv``
+    (one row per setting, method and seed). A method stopped by a non-finite
+    value gets a row saying where.
+    """
+    rows = _table_rows(settings)
     lines = [
         f"Variant `{variant}`. Pooled: mean ± std over all seeds and steps (the paper's tables); "
-        "across seeds: mean ± std of each seed's pooled RMSE; ratio: pooled mean / reference's.",
+        "across seeds: mean ± std and median of each seed's pooled RMSE; ratio: pooled mean / reference's.",
         "",
-        "| setting | method | pooled RMSE | across seeds | final-1000 | ratio to optimal | wall time (s) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| setting | method | pooled RMSE | across seeds | median seed | final-1000 | ratio to optimal "
+        "| wall time (s) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        *(_markdown_row(row) for row in rows),
     ]
-    for setting, method, st, ratio, wall in rows:
-        lines.append(
-            f"| {setting} | {method} | {st['pooled_mean']:.3f} ± {st['pooled_std']:.3f} | "
-            f"{st['seed_mean']:.3f} ± {st['seed_std']:.3f} | {st['final_mean']:.3f} | {ratio:.2f} | "
-            f"{'' if math.isnan(wall) else f'{wall:.0f}'} |"
-        )
     markdown = "\n".join(lines)
     (out_dir / f"table_{variant}.md").write_text(markdown + "\n")
+    fields = ["setting", "method", *_COLUMNS, "ratio", "wall", "stopped"]
     with open(out_dir / f"table_{variant}.csv", "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(
-            [
-                "setting",
-                "method",
-                "pooled_mean",
-                "pooled_std",
-                "seed_mean",
-                "seed_std",
-                "final_mean",
-                "ratio_to_optimal",
-                "wall_time_s",
-            ]
-        )
-        for setting, method, st, ratio, wall in rows:
-            writer.writerow(
-                [
-                    setting,
-                    method,
-                    st["pooled_mean"],
-                    st["pooled_std"],
-                    st["seed_mean"],
-                    st["seed_std"],
-                    st["final_mean"],
-                    ratio,
-                    wall,
-                ]
-            )
+        writer = csv.DictWriter(handle, fieldnames=fields, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    _write_seed_table(settings, out_dir / f"seeds_{variant}.csv")
     return markdown
+
+
+def _write_seed_table(settings: list[dict[str, Any]], path: Path) -> None:
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["setting", "method", "seed", "pooled_rmse", "final_rmse"])
+        for s in settings:
+            methods = {"optimal reference": {"errors": s["reference"]}, **s["methods"]}
+            for method, r in methods.items():
+                if "errors" not in r:
+                    continue
+                seeds = s.get("seeds", range(r["errors"].shape[0]))
+                for seed, row in zip(seeds, r["errors"], strict=True):
+                    pooled, final = row.mean().item(), row[-1000:].mean().item()
+                    writer.writerow([s["setting"], method, seed, pooled, final])
 
 
 def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str = "") -> None:
@@ -197,6 +218,8 @@ def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for method, r in result["methods"].items():
+        if "errors" not in r:
+            continue
         errors = r["errors"][:, every - 1 :: every]
         seeds = errors.shape[0]
         mean = errors.mean(0)

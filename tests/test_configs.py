@@ -24,7 +24,7 @@ from omegaconf import OmegaConf
 
 from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
-from oldpf_td.training import METHODS
+from oldpf_td.training import METHODS, NonFiniteError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -125,6 +125,26 @@ def test_run_experiment_is_reproducible() -> None:
         "online_lgssm", [*TINY, "experiment.d=2", "logger=none", "methods=[ol_dpf]", "steps=20", "seed=1"]
     )
     assert not torch.equal(first, run_experiment(other)["ol_dpf"]["errors"])
+
+
+def test_a_non_finite_method_is_recorded_when_asked(monkeypatch) -> None:
+    import oldpf_td.experiments as experiments
+
+    original = experiments.OnlineLearner.run
+
+    def failing_run(self, *args, **kwargs):
+        if self.method == "ol_dpf":
+            raise NonFiniteError("non-finite loss at window 3 (ol_dpf); the update was not applied")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(experiments.OnlineLearner, "run", failing_run)
+    cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "steps=20"])
+    with pytest.raises(NonFiniteError, match="window 3"):
+        run_experiment(cfg)
+    cfg.record_nonfinite = True
+    results = run_experiment(cfg)
+    assert results["ol_dpf"]["stopped"].startswith("non-finite loss at window 3 (ol_dpf)")
+    assert torch.isfinite(results["oracle"]["errors"]).all()
 
 
 def test_run_experiment_rejects_unknown_names() -> None:

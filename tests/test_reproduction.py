@@ -106,3 +106,23 @@ def test_vectorised_members_agree_with_stand_alone_filters() -> None:
     difference = vectorised.mean() - alone.mean()
     standard_error = math.sqrt(vectorised.var() / members + alone.var() / repeats)
     assert abs(difference.item()) < 4 * standard_error
+
+
+def test_seed_table_lists_every_seed(small_runs, tmp_path) -> None:
+    cfg, results = small_runs
+    write_tables(results, tmp_path, cfg.variant)
+    rows = (tmp_path / "seeds_code.csv").read_text().strip().splitlines()
+    assert rows[0] == "setting,method,seed,pooled_rmse,final_rmse"
+    assert len(rows) == 1 + 2 * 4 * 2  # settings x (reference + 3 methods) x seeds
+    first = next(r for r in results if r["setting"] == "lgssm2")
+    pooled = float(rows[1].split(",")[3])
+    assert pooled == pytest.approx(first["reference"][0].mean().item())
+
+
+def test_a_stopped_method_gets_a_row_and_the_others_stay(small_runs, tmp_path) -> None:
+    cfg, results = small_runs
+    stopped = dict(results[0], methods={**results[0]["methods"], "ol_dpf": {"stopped": "non-finite loss"}})
+    markdown = write_tables([stopped], tmp_path, cfg.variant)
+    assert f"| {stopped['setting']} | ol_dpf | stopped: non-finite loss |" in markdown
+    assert f"| {stopped['setting']} | oracle | " in markdown
+    plot_setting(stopped, tmp_path / "fig.png")
