@@ -50,9 +50,11 @@ def best_median(fn: Callable[[], object], repeats: int, inner: int, warmup: int)
     return min(medians)
 
 
-def build(dim: int, particles: int, seed: int) -> ParticleFilter:
+def build(dim: int, particles: int, seed: int, ensemble_size: int | None = None) -> ParticleFilter:
+    """An NF-DPF with ``d_x = d_y = dim`` and perturbed parameters (``ensemble_size`` members)."""
     torch.manual_seed(seed)
-    pf = nf_dpf(dim, dim, GaussianPrior(torch.zeros(dim), torch.eye(dim)), num_particles=particles)
+    prior = GaussianPrior(torch.zeros(dim), torch.eye(dim))
+    pf = nf_dpf(dim, dim, prior, num_particles=particles, ensemble_size=ensemble_size)
     # The flows and residual MLPs start at the identity (zero last layers); perturb
     # every parameter so that no block is trivial (the cost is the same either way).
     with torch.no_grad():
