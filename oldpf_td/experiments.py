@@ -127,9 +127,8 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     if data.name == "tracking":
         measurement = None
         if filter_cfg.measurement == "known":
-            if data.ensemble_size is not None:
-                raise ValueError("filter.measurement=known does not support several seeds in one pass yet")
-            measurement = TrackingMeasurement(tracking_params("pretrain", data.variant), True, True)
+            params = tracking_params("pretrain", data.variant)
+            measurement = TrackingMeasurement(params, True, True, ensemble_size=data.ensemble_size)
         encoder = BearingEncoder()
         return nf_dpf(
             dx,

@@ -147,6 +147,13 @@ def test_a_non_finite_method_is_recorded_when_asked(monkeypatch) -> None:
     assert torch.isfinite(results["oracle"]["errors"]).all()
 
 
+def test_known_tracking_measurement_runs_several_seeds_in_one_pass() -> None:
+    overrides = [*TINY, "logger=none", "filter.measurement=known", "seeds=[0,1]", "methods=[ol_dpf]"]
+    results = run_experiment(_compose("online_tracking", overrides))
+    assert results["ol_dpf"]["errors"].shape == (2, 40)
+    assert torch.isfinite(results["ol_dpf"]["errors"]).all()
+
+
 def test_run_experiment_rejects_unknown_names() -> None:
     cfg = _compose("online_lgssm", [*TINY, "logger=none", "methods=[ol_dpf,bogus]"])
     with pytest.raises(ValueError, match="unknown method 'bogus'"):

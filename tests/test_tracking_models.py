@@ -264,3 +264,29 @@ def test_true_model_filter_beats_the_pretraining_model(seed):
     # (seeds 0, 1, 2: 72 / 67 / 72 against 826 / 818 / 955).
     assert rmse["online"] < 150.0, rmse
     assert rmse["pretrain"] > 3.0 * rmse["online"], rmse
+
+
+def test_ensemble_measurement_members_equal_stand_alone_models():
+    # Each member's sensor, gain and beta act on its own rows only: an ensemble of 3 equals
+    # 3 stand-alone models carrying the members' values, row block by row block.
+    params = tracking_params("online", "code")
+    ensemble = TrackingMeasurement(params, True, True, ensemble_size=3).double()
+    assert ensemble.sensor.shape == (3, 2) and ensemble.gain_db.shape == (3,)
+    with torch.no_grad():
+        ensemble.sensor.add_(torch.tensor([[0.0, 0.0], [50.0, -20.0], [-300.0, 100.0]], dtype=F64))
+        ensemble.gain_db.add_(torch.tensor([0.0, 3.0, -5.0], dtype=F64))
+        ensemble.beta.mul_(torch.tensor([1.0, 1.2, 0.8], dtype=F64))
+    data = simulate_tracking(params, 6, 12, generator=_gen(7), dtype=F64)  # 2 streams per member
+    y = data["observation"][:, 11]
+    x = data["state"][:, 11, None] + 40.0 * torch.randn(6, 8, 5, generator=_gen(8), dtype=F64)
+    got = ensemble.log_prob(y, x)
+    for k in range(3):
+        single = TrackingMeasurement(params, True, True).double()
+        with torch.no_grad():
+            single.sensor.copy_(ensemble.sensor[k])
+            single.gain_db.copy_(ensemble.gain_db[k])
+            single.beta.copy_(ensemble.beta[k])
+        rows = slice(2 * k, 2 * k + 2)
+        torch.testing.assert_close(got[rows], single.log_prob(y[rows], x[rows]))
+    with pytest.raises(ValueError, match="multiple of the ensemble size 3"):
+        ensemble.log_prob(y[:4], x[:4])

@@ -28,6 +28,7 @@ from oldpf_td.data.tracking import TrackingParams, tracking_transition, wrap_ang
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import FixedAffine, check_last_dim
 from oldpf_td.modules.measurement import expand_observation
+from oldpf_td.modules.nets import ensemble_view, member_parameter
 from oldpf_td.modules.priors import UniformBoxPrior
 from oldpf_td.modules.resampling import Resampler
 
@@ -158,6 +159,8 @@ class TrackingMeasurement(nn.Module):
         learn_sensor: learn the sensor position ``r``.
         learn_gain: learn the gain ``g`` (dB) and ``beta``.
         noise_scale: factor ``s > 0`` on the measurement noise (``> 1`` widens it).
+        ensemble_size: ``E`` independent members (each its own learned sensor, gain and
+            ``beta``; see :mod:`oldpf_td.modules.nets`), or ``None`` for one.
 
     >>> from oldpf_td.data.tracking import TrackingParams
     >>> m = TrackingMeasurement(TrackingParams())
@@ -176,9 +179,11 @@ class TrackingMeasurement(nn.Module):
         learn_sensor: bool = False,
         learn_gain: bool = False,
         noise_scale: float = 1.0,
+        ensemble_size: int | None = None,
     ) -> None:
         super().__init__()
         _check_params(params)
+        self.ensemble_size = ensemble_size
         self.params = params
         self.obs_dim, self.state_dim = OBS_DIM, STATE_DIM
         self.noise_scale = _check_float("noise_scale", noise_scale, "positive")
@@ -192,18 +197,28 @@ class TrackingMeasurement(nn.Module):
 
     def _register(self, name: str, value: torch.Tensor, learnable: bool) -> None:
         if learnable:
-            self.register_parameter(name, nn.Parameter(value))
+            self.register_parameter(name, member_parameter(value, self.ensemble_size))
         else:
             self.register_buffer(name, value)
 
+    def _constant(self, name: str, like: torch.Tensor, event_dims: int) -> torch.Tensor:
+        """A constant as a tensor broadcasting against ``like`` (per member when learned in an ensemble)."""
+        value = getattr(self, name).to(like.dtype)
+        members = self.ensemble_size if isinstance(getattr(self, name), nn.Parameter) else None
+        return ensemble_view(value, members, like, event_dims)
+
     def predict(self, x: torch.Tensor) -> torch.Tensor:
-        """The noise-free measurement ``h(x)``: ``(..., 5) -> (..., 2)`` (RSS in dB, bearing in rad)."""
+        """The noise-free measurement ``h(x)``: ``(..., 5) -> (..., 2)`` (RSS in dB, bearing in rad).
+
+        In an ensemble, ``x`` is ``(B, ..., 5)`` with ``B`` a multiple of ``E`` (member-contiguous rows).
+        """
         check_last_dim(x, self.state_dim, "state")
-        sensor = self.sensor.to(x.dtype)
-        diff1 = x[..., 0] - sensor[0]
-        diff2 = x[..., 1] - sensor[1]
+        position = x[..., :2]
+        diff = position - self._constant("sensor", position, 1)
+        diff1, diff2 = diff[..., 0], diff[..., 1]
         sq = (diff1**2 + diff2**2).clamp_min(torch.finfo(x.dtype).tiny)
-        rss = self.gain_db.to(x.dtype) - 5.0 * self.beta.to(x.dtype) * torch.log10(sq)
+        gain, beta = self._constant("gain_db", diff1, 0), self._constant("beta", diff1, 0)
+        rss = gain - 5.0 * beta * torch.log10(sq)
         bearing = torch.atan2(diff2, diff1)
         return torch.stack([rss, bearing], dim=-1)
 
