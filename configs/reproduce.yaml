@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 variant: code                 # code | paper
-settings: [lgssm2, lgssm5, lgssm10, tracking]
+settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned)
 methods: [pretrained, ol_dpf, oracle]
 num_seeds: 50                 # seeds first_seed .. first_seed + num_seeds - 1, one vectorised pass
 first_seed: 0

@@ -32,6 +32,7 @@ from oldpf_td.training import step_errors
 
 __all__ = [
     "SETTINGS",
+    "SETTING_FILTERS",
     "optimal_reference_errors",
     "plot_setting",
     "run_setting",
@@ -46,7 +47,12 @@ SETTINGS: dict[str, tuple[str, int | None, float]] = {
     "lgssm5": ("lgssm", 5, 0.002),
     "lgssm10": ("lgssm", 10, 0.002),
     "tracking": ("tracking", None, 0.005),
+    "tracking_known": ("tracking", None, 0.005),
 }
+
+#: Filter overrides of a setting: ``tracking_known`` gives the tracking filter the true
+#: measurement form, with the sensor position, gain and path-loss exponent learned (not in the paper).
+SETTING_FILTERS: dict[str, dict[str, Any]] = {"tracking_known": {"measurement": "known"}}
 
 
 def t_quantile_975(df: int) -> float:
@@ -87,6 +93,7 @@ def _setting_config(base: DictConfig, setting: str) -> DictConfig:
     cfg = OmegaConf.to_container(base, resolve=True)
     cfg["experiment"] = experiment
     cfg["optimizer"]["lr"] = lr
+    cfg["filter"].update(SETTING_FILTERS.get(setting, {}))
     cfg = OmegaConf.create(cfg)
     cfg.seeds = list(range(base.first_seed, base.first_seed + base.num_seeds))
     return cfg

@@ -126,3 +126,11 @@ def test_a_stopped_method_gets_a_row_and_the_others_stay(small_runs, tmp_path) -
     assert f"| {stopped['setting']} | ol_dpf | stopped: non-finite loss |" in markdown
     assert f"| {stopped['setting']} | oracle | " in markdown
     plot_setting(stopped, tmp_path / "fig.png")
+
+
+def test_tracking_known_setting_injects_the_measurement_form() -> None:
+    from oldpf_td.reproduction import _setting_config
+
+    cfg = _small_config(["tracking_known"])
+    assert _setting_config(cfg, "tracking_known").filter.measurement == "known"
+    assert _setting_config(cfg, "tracking").filter.measurement == "flow"
