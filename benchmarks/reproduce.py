@@ -46,13 +46,17 @@ def main(cfg: DictConfig) -> None:
     for result in results:
         name = result["setting"]
         plot_setting(result, out_dir / f"fig_{name}_{cfg.variant}.png", title=f"{name} ({cfg.variant})")
-        print(f"{name}: {result['seconds']:.0f} s")
+        losses = torch.tensor(result["pretrain_losses"])
+        epochs = losses.reshape(cfg.pretrain.epochs, -1).mean(1) if len(losses) else losses
+        print(f"{name}: {result['seconds']:.0f} s; pre-training loss per epoch (sum over members)", end=" ")
+        print(", ".join(f"{v:.4g}" for v in epochs.tolist()))
     print(write_tables(results, out_dir, cfg.variant))
     torch.save(
         {
             r["setting"]: {
                 "seeds": r["seeds"],
                 "reference": r["reference"],
+                "pretrain_losses": r["pretrain_losses"],
                 **{m: v.get("errors") for m, v in r["methods"].items()},
             }
             for r in results

@@ -209,7 +209,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
 
     Returns:
         per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS, wall
-        time, the per-step errors ``(B, T)`` (under ``"errors"``) and per-window metrics.
+        time, the per-step errors ``(B, T)`` (under ``"errors"``), per-window metrics
+        and every pre-training loss (``"pretrain_losses"``, the same for all methods).
     """
     for method in cfg.methods:
         if method not in METHODS:
@@ -268,7 +269,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         except NonFiniteError as error:
             if not cfg.get("record_nonfinite", False):
                 raise
-            results[method] = {"stopped": str(error)}
+            results[method] = {"stopped": str(error), "pretrain_losses": losses}
             continue
         ess = [m["ess"] for m in run.metrics]
         evidence = [m["log_evidence"] for m in run.metrics]
@@ -278,6 +279,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             "log_evidence": sum(evidence) / len(evidence),
             "wall_time": run.wall_time,
             "pretrain_loss": losses[-1] if losses else math.nan,
+            "pretrain_losses": losses,
             "errors": run.errors.cpu(),
             "metrics": run.metrics,
         }

@@ -133,6 +133,7 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
         data, cfg.variant, base.reference.particles, base.reference.noise_inflation
     )
     out: dict[str, Any] = {"setting": setting, "methods": {}, "reference": reference}
+    out["pretrain_losses"] = next(iter(results.values()))["pretrain_losses"]
     for method, r in results.items():
         if "stopped" in r:
             out["methods"][method] = {"stopped": r["stopped"]}

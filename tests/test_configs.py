@@ -80,6 +80,7 @@ def _check_results(results: dict, steps: int = 40, window: int = 10) -> None:
     for method, r in results.items():
         for key in ("rmse", "rmse_std", "rmse_final", "ess", "wall_time", "pretrain_loss"):
             assert math.isfinite(r[key]), (method, key, r[key])
+        assert r["pretrain_losses"][-1] == r["pretrain_loss"]
         assert r["rmse"] > 0 and r["rmse_std"] >= 0 and r["ess"] >= 1
         assert r["errors"].shape == (1, steps)
         assert torch.isfinite(r["errors"]).all()
