@@ -31,7 +31,9 @@ pretrain:
   chunk_size: 2               # trajectories per member per backward pass (memory: 50 seeds at once)
 reference:
   particles: 10000            # bootstrap filter with the true tracking model
-  noise_inflation: 10.0
+  noise_inflation:             # process-noise factor per variant, converged per docs/results/reference_convergence.md
+    code: 10.0
+    paper: 1.0
 optimizer:
   lr: 0.002                   # replaced per setting (0.002 LGSSM, 0.005 tracking)
 experiment: {}

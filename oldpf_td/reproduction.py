@@ -35,6 +35,7 @@ __all__ = [
     "SETTING_FILTERS",
     "optimal_reference_errors",
     "plot_setting",
+    "reference_inflation",
     "run_setting",
     "seed_statistics",
     "t_quantile_975",
@@ -124,13 +125,27 @@ def optimal_reference_errors(
     return torch.cat(errors, 1)
 
 
+def reference_inflation(reference: Any, variant: str) -> float:
+    """The tracking reference's process-noise inflation: one number, or one per variant.
+
+    >>> reference_inflation(OmegaConf.create({"noise_inflation": {"code": 10.0, "paper": 1.0}}), "paper")
+    1.0
+    """
+    inflation = reference.noise_inflation
+    if isinstance(inflation, (int, float)):
+        return float(inflation)
+    if variant not in inflation:
+        raise KeyError(f"reference.noise_inflation has no entry for variant {variant!r}")
+    return float(inflation[variant])
+
+
 def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
     """All methods of one setting for all seeds (one vectorised pass each), plus the reference."""
     cfg = _setting_config(base, setting)
     results = run_experiment(cfg)
     data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
     reference = optimal_reference_errors(
-        data, cfg.variant, base.reference.particles, base.reference.noise_inflation
+        data, cfg.variant, base.reference.particles, reference_inflation(base.reference, cfg.variant)
     )
     out: dict[str, Any] = {"setting": setting, "methods": {}, "reference": reference}
     out["pretrain_losses"] = next(iter(results.values()))["pretrain_losses"]
