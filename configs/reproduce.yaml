@@ -17,6 +17,7 @@ window_length: 10
 steps_per_window: 1
 grad_clip: null
 record_nonfinite: true        # a method stopped by a NaN/inf gets a table row saying where; the others go on
+online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
 online_learn: [dynamics, proposal, measurement]
 workers: 2                    # settings run in parallel processes, one thread each
 threads: 1

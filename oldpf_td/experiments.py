@@ -185,6 +185,16 @@ def frozen_components(particle_filter: ParticleFilter, learn: Sequence[str]) -> 
             parameter.requires_grad_(True)
 
 
+def _set_online_lr(optimizer: torch.optim.Optimizer, lr: float | None) -> None:
+    """Online learning at ``lr`` (``None``: the pre-training learning rate goes on)."""
+    if lr is None:
+        return
+    if not lr > 0:
+        raise ValueError(f"online_lr must be positive or null, got {lr!r}")
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
 def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
     """Pooled RMSE statistics (the paper's definition: mean and std over all per-step errors).
 
@@ -248,6 +258,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
         else:
             optimizer.load_state_dict(optimizer_state)
+        _set_online_lr(optimizer, cfg.get("online_lr"))
         torch.manual_seed(seeds[0] + 1)
         checkpoint_dir = cfg.get("checkpoint_dir")
         learner = OnlineLearner(

@@ -155,6 +155,17 @@ def test_known_tracking_measurement_runs_several_seeds_in_one_pass() -> None:
     assert torch.isfinite(results["ol_dpf"]["errors"]).all()
 
 
+def test_online_lr_changes_online_learning_only() -> None:
+    overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[pretrained,ol_dpf]", "steps=20"]
+    base = run_experiment(_compose("online_lgssm", overrides))
+    faster = run_experiment(_compose("online_lgssm", [*overrides, "online_lr=0.05"]))
+    assert faster["ol_dpf"]["pretrain_losses"] == base["ol_dpf"]["pretrain_losses"]
+    assert torch.equal(faster["pretrained"]["errors"], base["pretrained"]["errors"])
+    assert not torch.equal(faster["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
+    with pytest.raises(ValueError, match="online_lr must be positive"):
+        run_experiment(_compose("online_lgssm", [*overrides, "online_lr=0.0"]))
+
+
 def test_run_experiment_rejects_unknown_names() -> None:
     cfg = _compose("online_lgssm", [*TINY, "logger=none", "methods=[ol_dpf,bogus]"])
     with pytest.raises(ValueError, match="unknown method 'bogus'"):
