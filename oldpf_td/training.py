@@ -27,6 +27,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from oldpf_td.checks import check_integer
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
@@ -225,13 +226,11 @@ class OnlineLearner:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
         if method != "pretrained" and optimizer is None:
             raise ValueError(f"method {method!r} needs an optimizer")
-        if isinstance(window_length, bool) or not isinstance(window_length, int) or window_length < 1:
-            raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
+        check_integer("window_length", window_length, 1)
         if steps_per_window < 1:
             raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
         _check_grad_clip(grad_clip)
-        if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
+        check_integer("checkpoint_every", checkpoint_every, 1)
         self.particle_filter = particle_filter
         self.method = method
         self.optimizer = optimizer

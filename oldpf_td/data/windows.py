@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from oldpf_td.checks import check_integer
+
 __all__ = ["RollingWindows", "load_stream", "save_stream"]
 
 
@@ -35,10 +37,8 @@ class RollingWindows:
     def __init__(self, stream: TensorDictBase, window_length: int, start_window: int = 0) -> None:
         if not isinstance(stream, TensorDictBase) or stream.batch_dims != 2:
             raise ValueError("stream: expected a TensorDict with batch size [B, T]")
-        if isinstance(window_length, bool) or not isinstance(window_length, int) or window_length < 1:
-            raise ValueError(f"window_length must be an integer >= 1, got {window_length!r}")
-        if isinstance(start_window, bool) or not isinstance(start_window, int) or start_window < 0:
-            raise ValueError(f"start_window must be an integer >= 0, got {start_window!r}")
+        check_integer("window_length", window_length, 1)
+        check_integer("start_window", start_window, 0)
         length = stream.batch_size[1]
         if length < 1:
             raise ValueError("stream: it holds no time steps")

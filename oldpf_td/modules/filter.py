@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential, skip_existing
 from torch import nn
 
+from oldpf_td.checks import check_integer
 from oldpf_td.modules.components import (
     Estimate,
     Likelihood,
@@ -169,8 +170,7 @@ class ParticleFilter(nn.Module):
         observation_key: str = "observation",
     ) -> None:
         super().__init__()
-        if isinstance(num_particles, bool) or not isinstance(num_particles, int) or num_particles < 1:
-            raise ValueError(f"num_particles must be an integer >= 1, got {num_particles!r}")
+        check_integer("num_particles", num_particles, 1)
         self.step = step
         self.prior = prior
         self.num_particles = num_particles
