@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -47,14 +46,6 @@ from oldpf_td.modules.tracking_models import TrackingMeasurement, bootstrap_trac
 from oldpf_td.training import NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 F64 = torch.float64
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def _window(observation: torch.Tensor) -> TensorDict:

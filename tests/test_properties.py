@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -57,14 +56,6 @@ VALID = settings(
     suppress_health_check=[HealthCheck.too_slow],
 )
 INVALID = settings(max_examples=60, deadline=None, derandomize=True, database=None)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def test_the_builtin_schemes_are_registered() -> None:
@@ -185,60 +176,51 @@ def _check_policy(outputs: TensorDict, particles: TensorDict, ess_threshold: flo
         assert torch.allclose(particles["log_weight"][last], uniform)
 
 
-@VALID
-@given(
-    d=st.sampled_from(STATE_DIMS),
-    dy=st.sampled_from(OBS_DIMS),
-    n=st.sampled_from(PARTICLES),
-    length=st.sampled_from(LENGTHS),
-    b=st.sampled_from(BATCHES),
-    dtype=st.sampled_from(DTYPES),
-    scheme=st.sampled_from(SCHEMES),
-    ess_threshold=st.sampled_from(THRESHOLDS),
-    soft_alpha=st.sampled_from((None, 0.5, 1.0)),
-    missing=st.booleans(),
-    seed=st.integers(0, 2**16),
-)
-def test_bootstrap_filter_on_valid_inputs(
-    d, dy, n, length, b, dtype, scheme, ess_threshold, soft_alpha, missing, seed
-) -> None:
-    torch.manual_seed(seed)
-    pf = _bootstrap(d, dy, n, dtype, scheme, ess_threshold, soft_alpha)
-    obs = _observations(b, length, dy, dtype, missing)
-    outputs, particles = pf(_window(obs))
+#: The filter configurations both valid-input properties draw from.
+FILTER_CASES = {
+    "d": st.sampled_from(STATE_DIMS),
+    "dy": st.sampled_from(OBS_DIMS),
+    "n": st.sampled_from(PARTICLES),
+    "length": st.sampled_from(LENGTHS),
+    "b": st.sampled_from(BATCHES),
+    "dtype": st.sampled_from(DTYPES),
+    "scheme": st.sampled_from(SCHEMES),
+    "ess_threshold": st.sampled_from(THRESHOLDS),
+}
+RUN_CASES = {"missing": st.booleans(), "seed": st.integers(0, 2**16)}
+
+
+def _run_two_windows(pf, b, length, n, d, dy, dtype, missing) -> tuple[TensorDict, TensorDict]:
+    """Filter a window (missing rows if asked), then a second one from the returned particles;
+    check both, and return the first window's outputs and particles."""
+    outputs, particles = pf(_window(_observations(b, length, dy, dtype, missing)))
     _check_outputs(pf, outputs, particles, (b, length, n, d, dy), dtype)
-    _check_policy(outputs, particles, ess_threshold, soft_alpha not in (None, 1.0))
     if missing:  # a missing row contributes nothing to the likelihood
         assert (outputs["log_evidence"][0, ::2] == 0).all()
     # the returned particles carry into the next window
     outputs2, particles2 = pf(_window(_observations(b, length, dy, dtype, False)), particles)
     _check_outputs(pf, outputs2, particles2, (b, length, n, d, dy), dtype)
+    return outputs, particles
 
 
 @VALID
-@given(
-    d=st.sampled_from(STATE_DIMS),
-    dy=st.sampled_from(OBS_DIMS),
-    n=st.sampled_from(PARTICLES),
-    length=st.sampled_from(LENGTHS),
-    b=st.sampled_from(BATCHES),
-    dtype=st.sampled_from(DTYPES),
-    scheme=st.sampled_from(SCHEMES),
-    ess_threshold=st.sampled_from(THRESHOLDS),
-    missing=st.booleans(),
-    seed=st.integers(0, 2**16),
-)
+@given(**FILTER_CASES, soft_alpha=st.sampled_from((None, 0.5, 1.0)), **RUN_CASES)
+def test_bootstrap_filter_on_valid_inputs(
+    d, dy, n, length, b, dtype, scheme, ess_threshold, soft_alpha, missing, seed
+) -> None:
+    torch.manual_seed(seed)
+    pf = _bootstrap(d, dy, n, dtype, scheme, ess_threshold, soft_alpha)
+    outputs, particles = _run_two_windows(pf, b, length, n, d, dy, dtype, missing)
+    _check_policy(outputs, particles, ess_threshold, soft_alpha not in (None, 1.0))
+
+
+@VALID
+@given(**FILTER_CASES, **RUN_CASES)
 def test_nf_dpf_on_valid_inputs(d, dy, n, length, b, dtype, scheme, ess_threshold, missing, seed) -> None:
     torch.manual_seed(seed)
     pf = _nf(d, dy, n, dtype, scheme, ess_threshold)
-    obs = _observations(b, length, dy, dtype, missing)
-    outputs, particles = pf(_window(obs))
-    _check_outputs(pf, outputs, particles, (b, length, n, d, dy), dtype)
+    outputs, particles = _run_two_windows(pf, b, length, n, d, dy, dtype, missing)
     _check_policy(outputs, particles, ess_threshold, soft=False)
-    if missing:
-        assert (outputs["log_evidence"][0, ::2] == 0).all()
-    outputs2, particles2 = pf(_window(_observations(b, length, dy, dtype, False)), particles)
-    _check_outputs(pf, outputs2, particles2, (b, length, n, d, dy), dtype)
 
 
 @pytest.mark.parametrize("ess_threshold", THRESHOLDS)
