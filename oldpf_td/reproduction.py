@@ -144,6 +144,8 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
     cfg = _setting_config(base, setting)
     results = run_experiment(cfg)
     data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    # The reference's draws depend only on its own inputs, not on what ran before it.
+    torch.manual_seed(base.first_seed)
     reference = optimal_reference_errors(
         data, cfg.variant, base.reference.particles, reference_inflation(base.reference, cfg.variant)
     )

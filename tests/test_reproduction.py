@@ -134,3 +134,19 @@ def test_tracking_known_setting_injects_the_measurement_form() -> None:
     cfg = _small_config(["tracking_known"])
     assert _setting_config(cfg, "tracking_known").filter.measurement == "known"
     assert _setting_config(cfg, "tracking").filter.measurement == "flow"
+
+
+def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
+    # run_setting seeds the reference's draws, so recomputing it alone (as a re-tabulation
+    # from saved errors does) gives the run's figures exactly.
+    from oldpf_td.experiments import make_data
+    from oldpf_td.reproduction import _setting_config, optimal_reference_errors, reference_inflation
+
+    base, results = small_runs
+    cfg = _setting_config(base, "tracking")
+    data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    torch.manual_seed(base.first_seed)
+    inflation = reference_inflation(base.reference, cfg.variant)
+    alone = optimal_reference_errors(data, cfg.variant, base.reference.particles, inflation)
+    tracking = next(r for r in results if r["setting"] == "tracking")
+    assert torch.equal(alone, tracking["reference"])
