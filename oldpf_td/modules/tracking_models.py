@@ -203,9 +203,8 @@ class TrackingMeasurement(nn.Module):
 
     def _constant(self, name: str, like: torch.Tensor, event_dims: int) -> torch.Tensor:
         """A constant as a tensor broadcasting against ``like`` (per member when learned in an ensemble)."""
-        value = getattr(self, name).to(like.dtype)
-        members = self.ensemble_size if isinstance(getattr(self, name), nn.Parameter) else None
-        return ensemble_view(value, members, like, event_dims)
+        members = self.ensemble_size if name in self._parameters else None
+        return ensemble_view(getattr(self, name).to(like.dtype), members, like, event_dims)
 
     def predict(self, x: torch.Tensor) -> torch.Tensor:
         """The noise-free measurement ``h(x)``: ``(..., 5) -> (..., 2)`` (RSS in dB, bearing in rad).
