@@ -22,52 +22,15 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+
+from oldpf_td.modules.fastpath import new_particles, set_computed
 
 __all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"]
 
 NestedKey = str | tuple[str, ...]
-
-
-def _set_computed(tensordict: TensorDictBase, key: NestedKey, value: torch.Tensor) -> None:
-    """``tensordict.set(key, value)`` for a tensor computed from ``tensordict``'s own entries.
-
-    Such a value has the batch shape and device of its inputs by construction,
-    so on a plain ``TensorDict`` (and a plain nested one for a two-part key) the
-    generic validation of ``set`` is skipped: it costs a few microseconds a
-    call, a measurable share of a filter step at small sizes. Locking is still
-    honoured. Anything else goes through ``set``.
-    """
-    if type(tensordict) is TensorDict:
-        if type(key) is str:
-            tensordict._set_str(key, value, inplace=False, validated=True)
-            return
-        if len(key) == 2:
-            inner = tensordict._get_str(key[0], None)
-            if type(inner) is TensorDict:
-                inner._set_str(key[1], value, inplace=False, validated=True)
-                return
-    tensordict.set(key, value)
-
-
-def _new_particles(source: dict[str, torch.Tensor], like: torch.Tensor, device) -> TensorDict:
-    """``TensorDict(source, batch_size=like.shape[:2], device=device)``, cheaply when it is safe.
-
-    When every value lies on ``device`` (or ``device`` is ``None``) and has the
-    leading shape of ``like``, the generic constructor's per-entry validation
-    (device casts, shape checks) has nothing to do and is skipped.
-    """
-    batch_size = like.shape[:2]
-    if all(
-        type(value) is torch.Tensor
-        and value.shape[:2] == batch_size
-        and (device is None or value.device == device)
-        for value in source.values()
-    ):
-        return TensorDict._new_unsafe(source, batch_size=batch_size, device=device)
-    return TensorDict(source, batch_size=batch_size, device=device)
 
 
 class Propose(TensorDictModuleBase):
@@ -124,7 +87,7 @@ class Propose(TensorDictModuleBase):
         return self._set_candidates(tensordict, x)
 
     def _set_candidates(self, tensordict: TensorDictBase, x: torch.Tensor) -> TensorDictBase:
-        tensordict.set(self.candidates_key, _new_particles({"x": x}, x, tensordict.device))
+        tensordict.set(self.candidates_key, new_particles({"x": x}, x, tensordict.device))
         return tensordict
 
 
@@ -234,9 +197,9 @@ class Weigh(TensorDictModuleBase):
         log_weight = torch.where(
             degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
         )
-        _set_computed(tensordict, self.log_weight_key, log_weight)
-        _set_computed(tensordict, self.log_evidence_key, (total - prev_total).squeeze(-1))
-        _set_computed(tensordict, self.degenerate_key, degenerate.squeeze(-1))
+        set_computed(tensordict, self.log_weight_key, log_weight)
+        set_computed(tensordict, self.log_evidence_key, (total - prev_total).squeeze(-1))
+        set_computed(tensordict, self.degenerate_key, degenerate.squeeze(-1))
         return tensordict
 
 
@@ -253,5 +216,5 @@ class Estimate(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         weight = tensordict.get(self.log_weight_key).exp().unsqueeze(-2)
         estimate = (weight @ tensordict.get(self.x_key)).squeeze(-2)
-        _set_computed(tensordict, self.estimate_key, estimate)
+        set_computed(tensordict, self.estimate_key, estimate)
         return tensordict

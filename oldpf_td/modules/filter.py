@@ -18,14 +18,8 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential, skip_exist
 from torch import nn
 
 from oldpf_td.checks import check_integer
-from oldpf_td.modules.components import (
-    Estimate,
-    Likelihood,
-    Propose,
-    TransitionDensity,
-    Weigh,
-    _set_computed,
-)
+from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
+from oldpf_td.modules.fastpath import set_computed
 from oldpf_td.modules.resampling import Resampler
 
 __all__ = ["STEP_OUTPUT_KEYS", "FilterStep", "ParticleFilter", "build_filter"]
@@ -216,7 +210,7 @@ class ParticleFilter(nn.Module):
         collected: dict[str, list[torch.Tensor]] = {key: [] for key in STEP_OUTPUT_KEYS}
         # Rows of the checked window have batch ``[B]``: unless they must move to the
         # particles' device, they are set without re-validation.
-        set_row = _set_computed if root.device in (None, observation.device) else TensorDict.set
+        set_row = set_computed if root.device in (None, observation.device) else TensorDict.set
         for t in range(length):
             set_row(root, self.observation_key, observation[:, t])
             if observed is not None:

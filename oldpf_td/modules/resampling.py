@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from oldpf_td.modules.components import _new_particles, _set_computed
+from oldpf_td.modules.fastpath import new_particles, set_computed
 
 __all__ = [
     "Resampler",
@@ -195,10 +195,10 @@ class Resampler(TensorDictModuleBase):
         log_weight = particles.get("log_weight")
         n = log_weight.shape[-1]
         ess = effective_sample_size(log_weight)
-        _set_computed(tensordict, self.ess_key, ess)
+        set_computed(tensordict, self.ess_key, ess)
         if self.ess_threshold <= 0.0:
             tensordict.set(self.out_key, particles)
-            _set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
+            set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
             return tensordict
         sampling_log_weight = self._sampling_log_weight(log_weight)
         index = self.scheme(sampling_log_weight)
@@ -215,7 +215,7 @@ class Resampler(TensorDictModuleBase):
             index = torch.where(resampled.unsqueeze(-1), index, keep)
             new_log_weight = torch.where(resampled.unsqueeze(-1), new_log_weight, log_weight)
         tensordict.set(self.out_key, _gather_particles(particles, index, new_log_weight))
-        _set_computed(tensordict, self.resampled_key, resampled)
+        set_computed(tensordict, self.resampled_key, resampled)
         return tensordict
 
 
@@ -242,7 +242,7 @@ def _gather_particles(
                 expanded = expanded.unsqueeze(-1)
             source[key] = torch.gather(value, 1, expanded.expand(*index.shape[:2], *value.shape[2:]))
         else:
-            return _new_particles(source, index, particles.device)
+            return new_particles(source, index, particles.device)
     out = particles.gather(1, index)
     out.set("log_weight", log_weight)
     return out
