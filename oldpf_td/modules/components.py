@@ -30,8 +30,6 @@ from oldpf_td.modules.fastpath import new_particles, set_computed
 
 __all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"]
 
-NestedKey = str | tuple[str, ...]
-
 
 class Propose(TensorDictModuleBase):
     """Draw candidate particles from a proposal (or, bootstrap, from the dynamics).
