@@ -18,6 +18,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.maps import FixedAffine
@@ -31,7 +32,7 @@ from oldpf_td.modules.tracking_models import (
 )
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
-__all__ = ["ExperimentData", "make_data", "make_filter", "run_experiment", "summarise"]
+__all__ = ["ExperimentData", "make_data", "make_filter", "observation_norm", "run_experiment", "summarise"]
 
 
 @dataclass
@@ -195,6 +196,21 @@ def _set_online_lr(optimizer: torch.optim.Optimizer, lr: float | None) -> None:
         group["lr"] = lr
 
 
+def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationNorm | None:
+    """The online re-normalisation of ``cfg.online_obs_norm`` (``None`` when off).
+
+    It maps each stream's observations onto the pre-training observations' mean and
+    standard deviation (see :mod:`oldpf_td.data.normalisation`); the linear
+    Gaussian experiment only: the tracking bearing is an angle.
+    """
+    if not enabled:
+        return None
+    if data.name != "lgssm":
+        raise ValueError(f"online_obs_norm supports the lgssm experiment only, not {data.name!r}")
+    reference = _standardiser(data.pretrain.get("observation"))  # the filter's own normaliser
+    return RunningObservationNorm(reference.shift, reference.scale)
+
+
 def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
     """Pooled RMSE statistics (the paper's definition: mean and std over all per-step errors).
 
@@ -272,6 +288,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             logger=logger,
             checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
             checkpoint_every=cfg.get("checkpoint_every", 50),
+            observation_norm=observation_norm(data, bool(cfg.get("online_obs_norm", False))),
         )
         learn = cfg.get("online_learn", list(COMPONENTS))
         try:

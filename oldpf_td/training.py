@@ -28,6 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from oldpf_td.checks import check_integer
+from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
@@ -205,6 +206,9 @@ class OnlineLearner:
         checkpoint_path: file for checkpoints (``None``: none).
         checkpoint_every: windows between checkpoints.
         metric_prefix: prefix of the logged metric names (default: the method).
+        observation_norm: a causal per-stream re-normalisation of the observations
+            (:class:`~oldpf_td.data.normalisation.RunningObservationNorm`): each window
+            is mapped with the statistics of the windows before it, then added to them.
     """
 
     def __init__(
@@ -221,6 +225,7 @@ class OnlineLearner:
         checkpoint_path: str | Path | None = None,
         checkpoint_every: int = 50,
         metric_prefix: str | None = None,
+        observation_norm: RunningObservationNorm | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
@@ -241,6 +246,7 @@ class OnlineLearner:
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_every = checkpoint_every
         self.prefix = metric_prefix or method
+        self.observation_norm = observation_norm
         if method in ("ol_dpf", "pretrained"):
             # The frozen filter runs the same pass without a step: its ELBO is a metric.
             self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size)
@@ -289,7 +295,10 @@ class OnlineLearner:
         started = time.perf_counter()
         for offset, window in enumerate(iterator):
             index = start_window + offset
-            particles, metrics = self._process(window, particles, result, index)
+            seen = window if self.observation_norm is None else self.observation_norm(window)
+            particles, metrics = self._process(seen, particles, result, index)
+            if self.observation_norm is not None:
+                self.observation_norm.update(window)
             self._log(metrics, index)
             result.metrics.append(metrics)
             done = index + 1
@@ -366,6 +375,7 @@ class OnlineLearner:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "errors": result.errors,
             "metrics": result.metrics,
+            "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
         }
         self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.checkpoint_path.with_suffix(self.checkpoint_path.suffix + ".tmp")
@@ -386,6 +396,12 @@ class OnlineLearner:
         torch.set_rng_state(state["rng"])
         if state.get("cuda_rng") is not None:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
+        norm_state = state.get("observation_norm")
+        if (norm_state is None) != (self.observation_norm is None):
+            saved = "with" if norm_state is not None else "without"
+            raise ValueError(f"checkpoint was saved {saved} an observation_norm; the learner differs")
+        if self.observation_norm is not None:
+            self.observation_norm.load_state_dict(norm_state)
         result.errors.copy_(state["errors"])
         result.metrics.extend(state["metrics"])
         particles = state["particles"]

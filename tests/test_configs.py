@@ -22,7 +22,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from oldpf_td.experiments import run_experiment
+from oldpf_td.experiments import make_data, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
 from oldpf_td.training import METHODS, NonFiniteError
 
@@ -164,6 +164,21 @@ def test_online_lr_changes_online_learning_only() -> None:
     assert not torch.equal(faster["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
     with pytest.raises(ValueError, match="online_lr must be positive"):
         run_experiment(_compose("online_lgssm", [*overrides, "online_lr=0.0"]))
+
+
+def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:
+    cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]"])
+    data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    norm = observation_norm(data, True)
+    normaliser = (
+        make_filter(data, cfg.filter, cfg.num_particles).step.module["likelihood"].measurement.normaliser
+    )
+    torch.testing.assert_close(norm.reference_mean.float(), normaliser.shift)
+    torch.testing.assert_close(norm.reference_std.float(), normaliser.scale)
+    assert observation_norm(data, False) is None
+    tracking = _compose("online_tracking", [*TINY, "logger=none", "+online_obs_norm=true"])
+    with pytest.raises(ValueError, match="online_obs_norm supports the lgssm experiment only"):
+        run_experiment(tracking)
 
 
 def test_run_experiment_rejects_unknown_names() -> None:

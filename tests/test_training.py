@@ -19,6 +19,8 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.normalisation import RunningObservationNorm
+from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import LinearMap
@@ -286,28 +288,38 @@ def _comparable(metrics: list[dict[str, float]]) -> list[dict[str, float]]:
     return [{k: v for k, v in m.items() if k != "wall_time"} for m in metrics]
 
 
-def _learner(method: str, path, every: int = 1) -> tuple[OnlineLearner, ParticleFilter]:
+def _learner(method: str, path, every: int = 1, norm: bool = False) -> tuple[OnlineLearner, ParticleFilter]:
     pf = _nf_filter(seed=0)
+    observation_norm = RunningObservationNorm(torch.zeros(D), torch.ones(D)) if norm else None
     return OnlineLearner(
-        pf, method, _adam(pf, 0.01), window_length=5, checkpoint_path=path, checkpoint_every=every
+        pf,
+        method,
+        _adam(pf, 0.01),
+        window_length=5,
+        checkpoint_path=path,
+        checkpoint_every=every,
+        observation_norm=observation_norm,
     ), pf
 
 
-@pytest.mark.parametrize("method, every", [("ol_dpf", 1), ("oracle", 1), ("ol_dpf", 2)])
-def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int) -> None:
+@pytest.mark.parametrize(
+    "method, every, norm",
+    [("ol_dpf", 1, False), ("oracle", 1, False), ("ol_dpf", 2, False), ("ol_dpf", 2, True)],
+)
+def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int, norm: bool) -> None:
     stream = _short_stream(steps=30)  # 6 windows of 5 steps
-    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every)
+    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm)
     torch.manual_seed(1)
     full = learner_a.run(stream)
     assert (tmp_path / "a.pt").exists()
 
-    learner, _ = _learner(method, tmp_path / "b.pt", every)
+    learner, _ = _learner(method, tmp_path / "b.pt", every, norm)
     torch.manual_seed(1)
     partial = learner.run(stream, stop_after=3)
     assert len(partial.metrics) == 3
     assert torch.isnan(partial.errors[:, 15:]).all()  # interrupted: windows 3-5 never ran
 
-    resumed_learner, pf_b = _learner(method, tmp_path / "b.pt", every)  # a fresh filter and optimiser
+    resumed_learner, pf_b = _learner(method, tmp_path / "b.pt", every, norm)  # a fresh filter and optimiser
     torch.manual_seed(12345)  # the RNG state must come from the checkpoint
     resumed = resumed_learner.run(stream, resume=True)
 
@@ -326,6 +338,38 @@ def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int) 
         assert torch.equal(adam_a[i]["exp_avg_sq"], adam_b[i]["exp_avg_sq"])
     # the checkpoint left at the end belongs to the finished run
     assert torch.load(tmp_path / "b.pt", weights_only=False)["windows_done"] == 6
+
+
+def test_a_checkpoint_without_observation_norm_is_refused_by_a_learner_with_one(tmp_path) -> None:
+    path = tmp_path / "ckpt.pt"
+    learner, _ = _learner("ol_dpf", path)
+    learner.run(_short_stream(steps=10), stop_after=1)
+    normed, _ = _learner("ol_dpf", path, norm=True)
+    with pytest.raises(ValueError, match="saved without an observation_norm"):
+        normed.run(_short_stream(steps=10), resume=True)
+
+
+def test_observation_norm_feeds_the_filter_the_causally_mapped_stream() -> None:
+    """A learner with the norm equals one without it on the stream mapped beforehand."""
+    stream = _short_stream(steps=30)
+    stream.set("observation", 20.0 * stream.get("observation") + 3.0)  # a gain and offset shift
+    reference = RunningObservationNorm(torch.full((D,), 0.5), torch.full((D,), 2.0))
+    mapped = []
+    for window in RollingWindows(stream, 5):
+        mapped.append(reference(window))
+        reference.update(window)
+    premapped = torch.cat([w.get("observation") for w in mapped], 1)
+    runs = []
+    for observations, norm in ((stream.get("observation"), True), (premapped, False)):
+        learner, _ = _learner("ol_dpf", None, norm=norm)
+        if norm:
+            learner.observation_norm = RunningObservationNorm(torch.full((D,), 0.5), torch.full((D,), 2.0))
+        torch.manual_seed(1)
+        runs.append(
+            learner.run(TensorDict({"observation": observations, "state": stream.get("state")}, [2, 30]))
+        )
+    torch.testing.assert_close(runs[0].errors, runs[1].errors)
+    assert _comparable(runs[0].metrics) == _comparable(runs[1].metrics)
 
 
 def test_resume_without_a_checkpoint_starts_afresh(tmp_path) -> None:
