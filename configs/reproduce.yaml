@@ -18,6 +18,7 @@ steps_per_window: 1
 grad_clip: null
 record_nonfinite: true        # a method stopped by a NaN/inf gets a table row saying where; the others go on
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
+anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_obs_norm: false   # true: map each stream's observations onto the pre-training statistics, causally (lgssm settings only; all methods)
 online_learn: [dynamics, proposal, measurement]
 workers: 2                    # settings run in parallel processes, one thread each

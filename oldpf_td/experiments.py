@@ -289,6 +289,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
             checkpoint_every=cfg.get("checkpoint_every", 50),
             observation_norm=observation_norm(data, bool(cfg.get("online_obs_norm", False))),
+            anchor_rate=float(cfg.get("anchor_rate", 0.0)),
         )
         learn = cfg.get("online_learn", list(COMPONENTS))
         try:

@@ -209,6 +209,10 @@ class OnlineLearner:
         observation_norm: a causal per-stream re-normalisation of the observations
             (:class:`~oldpf_td.data.normalisation.RunningObservationNorm`): each window
             is mapped with the statistics of the windows before it, then added to them.
+        anchor_rate: after each optimiser step, move every learned parameter this
+            fraction of the way back to its value when the learner was made (the
+            pre-trained one): ``p <- p + rate * (p0 - p)``. 0 (default): no anchor; 1:
+            nothing learns.
     """
 
     def __init__(
@@ -226,6 +230,7 @@ class OnlineLearner:
         checkpoint_every: int = 50,
         metric_prefix: str | None = None,
         observation_norm: RunningObservationNorm | None = None,
+        anchor_rate: float = 0.0,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
@@ -247,6 +252,9 @@ class OnlineLearner:
         self.checkpoint_every = checkpoint_every
         self.prefix = metric_prefix or method
         self.observation_norm = observation_norm
+        if not 0.0 <= anchor_rate <= 1.0:
+            raise ValueError(f"anchor_rate must be in [0, 1], got {anchor_rate!r}")
+        self.anchor_rate = anchor_rate
         if method in ("ol_dpf", "pretrained"):
             # The frozen filter runs the same pass without a step: its ELBO is a metric.
             self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size)
@@ -257,6 +265,7 @@ class OnlineLearner:
         self.parameters = (
             [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
         )
+        self.anchors = [p.detach().clone() for p in self.parameters] if anchor_rate > 0 else []
 
     def run(
         self,
@@ -351,10 +360,16 @@ class OnlineLearner:
             grad_norm = _clip(self.parameters, self.grad_clip)
             _guard(grad_norm, "gradient norm", where)
             self.optimizer.step()
+            self._pull_to_anchors()
             if first is None:
                 first, first_grad_norm = out, grad_norm
         assert first is not None
         return first, first_grad_norm
+
+    @torch.no_grad()
+    def _pull_to_anchors(self) -> None:
+        for parameter, anchor in zip(self.parameters, self.anchors, strict=False):
+            parameter.lerp_(anchor, self.anchor_rate)
 
     def _log(self, metrics: dict[str, float], index: int) -> None:
         if self.logger is None:
@@ -376,6 +391,7 @@ class OnlineLearner:
             "errors": result.errors,
             "metrics": result.metrics,
             "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
+            "anchors": self.anchors,
         }
         self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.checkpoint_path.with_suffix(self.checkpoint_path.suffix + ".tmp")
@@ -402,6 +418,14 @@ class OnlineLearner:
             raise ValueError(f"checkpoint was saved {saved} an observation_norm; the learner differs")
         if self.observation_norm is not None:
             self.observation_norm.load_state_dict(norm_state)
+        saved_anchors = state.get("anchors") or []
+        if len(saved_anchors) != len(self.anchors):
+            raise ValueError(
+                f"checkpoint holds {len(saved_anchors)} anchors, the learner (anchor_rate="
+                f"{self.anchor_rate}) {len(self.anchors)}: resume with the anchor_rate it was saved with"
+            )
+        for anchor, saved in zip(self.anchors, saved_anchors, strict=True):
+            anchor.copy_(saved)
         result.errors.copy_(state["errors"])
         result.metrics.extend(state["metrics"])
         particles = state["particles"]

@@ -288,7 +288,9 @@ def _comparable(metrics: list[dict[str, float]]) -> list[dict[str, float]]:
     return [{k: v for k, v in m.items() if k != "wall_time"} for m in metrics]
 
 
-def _learner(method: str, path, every: int = 1, norm: bool = False) -> tuple[OnlineLearner, ParticleFilter]:
+def _learner(
+    method: str, path, every: int = 1, norm: bool = False, anchor_rate: float = 0.0
+) -> tuple[OnlineLearner, ParticleFilter]:
     pf = _nf_filter(seed=0)
     observation_norm = RunningObservationNorm(torch.zeros(D), torch.ones(D)) if norm else None
     return OnlineLearner(
@@ -299,6 +301,7 @@ def _learner(method: str, path, every: int = 1, norm: bool = False) -> tuple[Onl
         checkpoint_path=path,
         checkpoint_every=every,
         observation_norm=observation_norm,
+        anchor_rate=anchor_rate,
     ), pf
 
 
@@ -307,19 +310,23 @@ def _learner(method: str, path, every: int = 1, norm: bool = False) -> tuple[Onl
     [("ol_dpf", 1, False), ("oracle", 1, False), ("ol_dpf", 2, False), ("ol_dpf", 2, True)],
 )
 def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int, norm: bool) -> None:
+    """``norm``: with the observation norm and an anchor (both carry state across windows)."""
+    anchor = 0.2 if norm else 0.0
     stream = _short_stream(steps=30)  # 6 windows of 5 steps
-    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm)
+    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm, anchor)
     torch.manual_seed(1)
     full = learner_a.run(stream)
     assert (tmp_path / "a.pt").exists()
 
-    learner, _ = _learner(method, tmp_path / "b.pt", every, norm)
+    learner, _ = _learner(method, tmp_path / "b.pt", every, norm, anchor)
     torch.manual_seed(1)
     partial = learner.run(stream, stop_after=3)
     assert len(partial.metrics) == 3
     assert torch.isnan(partial.errors[:, 15:]).all()  # interrupted: windows 3-5 never ran
 
-    resumed_learner, pf_b = _learner(method, tmp_path / "b.pt", every, norm)  # a fresh filter and optimiser
+    resumed_learner, pf_b = _learner(
+        method, tmp_path / "b.pt", every, norm, anchor
+    )  # a fresh filter and optimiser
     torch.manual_seed(12345)  # the RNG state must come from the checkpoint
     resumed = resumed_learner.run(stream, resume=True)
 
@@ -370,6 +377,43 @@ def test_observation_norm_feeds_the_filter_the_causally_mapped_stream() -> None:
         )
     torch.testing.assert_close(runs[0].errors, runs[1].errors)
     assert _comparable(runs[0].metrics) == _comparable(runs[1].metrics)
+
+
+def test_anchor_rate_one_keeps_the_pre_trained_parameters_and_zero_changes_nothing() -> None:
+    stream = _short_stream(steps=20)
+    runs = {}
+    for rate in (0.0, 0.5, 1.0):
+        pf = _nf_filter(seed=0)
+        before = _state(pf)
+        torch.manual_seed(1)
+        result = OnlineLearner(pf, "ol_dpf", _adam(pf, 0.01), window_length=5, anchor_rate=rate).run(stream)
+        runs[rate] = (before, _state(pf), result)
+    before, after, _ = runs[1.0]
+    assert all(torch.equal(before[k], after[k]) for k in before)  # pulled all the way back each step
+    plain_pf = _nf_filter(seed=0)
+    torch.manual_seed(1)
+    plain = OnlineLearner(plain_pf, "ol_dpf", _adam(plain_pf, 0.01), window_length=5).run(stream)
+    assert torch.equal(plain.errors, runs[0.0][2].errors)
+    # half way: every parameter ends nearer its start than the free run's (each step is halved)
+    free, half = runs[0.0][1], runs[0.5][1]
+    moved = [k for k in before if not torch.equal(before[k], free[k])]
+    assert moved
+    for k in moved:
+        assert (half[k] - before[k]).norm() < (free[k] - before[k]).norm(), k
+    with pytest.raises(ValueError, match=r"anchor_rate must be in \[0, 1\]"):
+        OnlineLearner(plain_pf, "ol_dpf", _adam(plain_pf, 0.01), anchor_rate=1.5)
+
+
+def test_resume_with_another_anchor_rate_is_refused(tmp_path) -> None:
+    path = tmp_path / "ckpt.pt"
+    learner, _ = _learner("ol_dpf", path)
+    learner.run(_short_stream(steps=10), stop_after=1)
+    pf = _nf_filter(seed=0)
+    anchored = OnlineLearner(
+        pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path, anchor_rate=0.1
+    )
+    with pytest.raises(ValueError, match="resume with the anchor_rate it was saved with"):
+        anchored.run(_short_stream(steps=10), resume=True)
 
 
 def test_resume_without_a_checkpoint_starts_afresh(tmp_path) -> None:
