@@ -202,6 +202,11 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     It maps each stream's observations onto the pre-training observations' mean and
     standard deviation (see :mod:`oldpf_td.data.normalisation`); the linear
     Gaussian experiment only: the tracking bearing is an angle.
+
+    >>> from types import SimpleNamespace
+    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="paper"), [0], 30, 4, 5)
+    >>> observation_norm(data, True).reference_std.shape, observation_norm(data, False)
+    (torch.Size([2]), None)
     """
     if not enabled:
         return None
