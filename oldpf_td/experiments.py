@@ -32,7 +32,16 @@ from oldpf_td.modules.tracking_models import (
 )
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
-__all__ = ["ExperimentData", "make_data", "make_filter", "observation_norm", "run_experiment", "summarise"]
+__all__ = [
+    "ExperimentData",
+    "Pretrained",
+    "make_data",
+    "make_filter",
+    "observation_norm",
+    "pretrained_filter",
+    "run_experiment",
+    "summarise",
+]
 
 
 @dataclass
@@ -230,6 +239,44 @@ def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
     }
 
 
+@dataclass
+class Pretrained:
+    """What :func:`pretrained_filter` returns: the data and the pre-trained filter."""
+
+    data: ExperimentData
+    particle_filter: ParticleFilter
+    optimizer: torch.optim.Optimizer
+    losses: list[float]
+
+
+def pretrained_filter(cfg: Any) -> Pretrained:
+    """Simulate ``cfg``'s data and pre-train its filter (the start of :func:`run_experiment`).
+
+    The optimiser is returned with its state, as the online methods carry it on.
+    """
+    seeds = list(cfg.get("seeds") or [cfg.seed])
+    torch.manual_seed(seeds[0])
+    device = torch.device(cfg.device)
+    data = make_data(cfg.experiment, seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    ensemble = data.ensemble_size
+    if ensemble is not None and cfg.grad_clip is not None:
+        raise ValueError("grad_clip couples the members of a multi-seed run; use grad_clip=null with seeds")
+    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
+    optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
+    losses = pretrain(
+        particle_filter,
+        data.pretrain.to(device),
+        optimizer,
+        epochs=cfg.pretrain.epochs,
+        batch_size=cfg.pretrain.batch_size,
+        grad_clip=cfg.grad_clip,
+        ensemble_size=ensemble,
+        generator=torch.Generator().manual_seed(seeds[0]),
+        chunk_size=cfg.pretrain.get("chunk_size"),
+    )
+    return Pretrained(data, particle_filter, optimizer, losses)
+
+
 def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, dict[str, Any]]:
     """Pre-train once, then run each method of ``cfg.methods`` online from the same
     pre-trained filter, optimiser state and random seed.
@@ -247,26 +294,10 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
     seeds = list(cfg.get("seeds") or [cfg.seed])
-    torch.manual_seed(seeds[0])
-    device = torch.device(cfg.device)
-    data = make_data(cfg.experiment, seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    pre = pretrained_filter(cfg)
+    data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
     ensemble = data.ensemble_size
-    if ensemble is not None and cfg.grad_clip is not None:
-        raise ValueError("grad_clip couples the members of a multi-seed run; use grad_clip=null with seeds")
-    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
-    optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
-    train, stream = data.pretrain.to(device), data.stream.to(device)
-    losses = pretrain(
-        particle_filter,
-        train,
-        optimizer,
-        epochs=cfg.pretrain.epochs,
-        batch_size=cfg.pretrain.batch_size,
-        grad_clip=cfg.grad_clip,
-        ensemble_size=ensemble,
-        generator=torch.Generator().manual_seed(seeds[0]),
-        chunk_size=cfg.pretrain.get("chunk_size"),
-    )
+    stream = data.stream.to(torch.device(cfg.device))
     if logger is not None:
         for i, value in enumerate(losses):
             logger.log_scalar("pretrain/loss", value, step=i)
