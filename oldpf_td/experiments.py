@@ -24,6 +24,7 @@ from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.maps import FixedAffine
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import UniformBoxPrior
+from oldpf_td.modules.resampling import Resampler
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
     TrackingMeasurement,
@@ -130,8 +131,11 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         num_blocks=filter_cfg.num_blocks,
         dynamics_scale=scale,
         proposal_scale=scale,
-        resampler=filter_cfg.resampler,
-        ess_threshold=filter_cfg.ess_threshold,
+        resampler=Resampler(
+            filter_cfg.resampler,
+            ess_threshold=filter_cfg.ess_threshold,
+            soft_alpha=filter_cfg.get("soft_alpha"),
+        ),
         ensemble_size=data.ensemble_size,
     )
     if data.name == "tracking":

@@ -181,6 +181,14 @@ def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() 
         run_experiment(tracking)
 
 
+def test_filter_soft_alpha_reaches_the_resampler() -> None:
+    for override, expected in (([], None), (["filter.soft_alpha=0.5"], 0.5)):
+        cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *override])
+        data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+        resampler = make_filter(data, cfg.filter, cfg.num_particles).step.module["resample"]
+        assert resampler.soft_alpha == expected and resampler.ess_threshold == cfg.filter.ess_threshold
+
+
 def test_run_experiment_rejects_unknown_names() -> None:
     cfg = _compose("online_lgssm", [*TINY, "logger=none", "methods=[ol_dpf,bogus]"])
     with pytest.raises(ValueError, match="unknown method 'bogus'"):

@@ -29,6 +29,7 @@ from oldpf_td.modules.maps import FixedAffine, LinearMap, Normalised, ResidualML
 from oldpf_td.modules.measurement import FlowMeasurement
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.proposals import FlowProposal
+from oldpf_td.modules.resampling import Resampler
 
 __all__ = ["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"]
 
@@ -149,7 +150,7 @@ def nf_dpf(
     dynamics: nn.Module | None = None,
     proposal: nn.Module | None = None,
     measurement: nn.Module | None = None,
-    resampler: str = "systematic",
+    resampler: Resampler | str = "systematic",
     ess_threshold: float = 1.0,
     ensemble_size: int | None = None,
 ) -> ParticleFilter:
@@ -171,8 +172,8 @@ def nf_dpf(
         dynamics: a dynamic model replacing the learned one.
         proposal: a proposal replacing the learned one.
         measurement: a measurement model replacing the learned one.
-        resampler: scheme name.
-        ess_threshold: fraction of ``N`` below which to resample (1: every step).
+        resampler: a :class:`~oldpf_td.modules.resampling.Resampler` or a scheme name.
+        ess_threshold: fraction of ``N`` below which to resample (1: every step), with a name.
         ensemble_size: ``E`` independent filters in one pass (see :mod:`oldpf_td.modules.nets`).
 
     >>> from tensordict import TensorDict
