@@ -134,7 +134,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         resampler=Resampler(
             filter_cfg.resampler,
             ess_threshold=filter_cfg.ess_threshold,
-            soft_alpha=filter_cfg.get("soft_alpha"),
+            soft_alpha=getattr(filter_cfg, "soft_alpha", None),
         ),
         ensemble_size=data.ensemble_size,
     )
