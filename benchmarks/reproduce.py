@@ -22,7 +22,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from oldpf_td.reproduction import plot_setting, run_setting, write_tables
+from oldpf_td.reproduction import check_settings, plot_setting, run_setting, write_tables
 
 
 def _run(cfg: DictConfig, setting: str) -> dict:
@@ -37,6 +37,7 @@ def _run(cfg: DictConfig, setting: str) -> dict:
 def main(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     started = time.perf_counter()
+    check_settings(cfg)
     settings = list(cfg.settings)
     if cfg.workers > 1 and len(settings) > 1:
         with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:

@@ -33,6 +33,7 @@ from oldpf_td.training import step_errors
 __all__ = [
     "SETTINGS",
     "SETTING_FILTERS",
+    "check_settings",
     "optimal_reference_errors",
     "plot_setting",
     "reference_inflation",
@@ -84,6 +85,23 @@ def seed_statistics(errors: torch.Tensor) -> dict[str, float]:
         "seed_median": per_seed.median().item(),
         "final_mean": errors[:, -1000:].mean().item(),
     }
+
+
+def check_settings(base: DictConfig) -> None:
+    """Refuse, before anything runs, settings the run could not finish.
+
+    >>> check_settings(OmegaConf.create({"settings": ["lgssm2", "tracking"], "online_obs_norm": True}))
+    Traceback (most recent call last):
+        ...
+    ValueError: online_obs_norm is for lgssm settings only: drop ['tracking'] or set it false
+    """
+    unknown = [s for s in base.settings if s not in SETTINGS]
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
+    if base.get("online_obs_norm", False):
+        tracking = [s for s in base.settings if SETTINGS[s][0] != "lgssm"]
+        if tracking:
+            raise ValueError(f"online_obs_norm is for lgssm settings only: drop {tracking} or set it false")
 
 
 def _setting_config(base: DictConfig, setting: str) -> DictConfig:

@@ -14,7 +14,14 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.nets import load_into_ensemble
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.reproduction import plot_setting, run_setting, seed_statistics, t_quantile_975, write_tables
+from oldpf_td.reproduction import (
+    check_settings,
+    plot_setting,
+    run_setting,
+    seed_statistics,
+    t_quantile_975,
+    write_tables,
+)
 
 
 def _small_config(settings: list[str]):
@@ -150,3 +157,11 @@ def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
     alone = optimal_reference_errors(data, cfg.variant, base.reference.particles, inflation)
     tracking = next(r for r in results if r["setting"] == "tracking")
     assert torch.equal(alone, tracking["reference"])
+
+
+def test_settings_the_run_could_not_finish_are_refused_up_front() -> None:
+    with pytest.raises(ValueError, match=r"unknown settings \['lgssm3'\]"):
+        check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm3"], "online_obs_norm": False}))
+    with pytest.raises(ValueError, match=r"drop \['tracking_known'\]"):
+        check_settings(OmegaConf.create({"settings": ["tracking_known"], "online_obs_norm": True}))
+    check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm10"], "online_obs_norm": True}))
