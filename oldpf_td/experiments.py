@@ -36,6 +36,7 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 __all__ = [
     "ExperimentData",
     "Pretrained",
+    "check_obs_norm_supported",
     "make_data",
     "make_filter",
     "observation_norm",
@@ -209,6 +210,18 @@ def _set_online_lr(optimizer: torch.optim.Optimizer, lr: float | None) -> None:
         group["lr"] = lr
 
 
+def check_obs_norm_supported(experiment: str) -> None:
+    """``online_obs_norm`` is for the linear Gaussian experiment only: the tracking bearing is an angle.
+
+    >>> check_obs_norm_supported("tracking")
+    Traceback (most recent call last):
+        ...
+    ValueError: online_obs_norm supports the lgssm experiment only, not 'tracking'
+    """
+    if experiment != "lgssm":
+        raise ValueError(f"online_obs_norm supports the lgssm experiment only, not {experiment!r}")
+
+
 def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationNorm | None:
     """The online re-normalisation of ``cfg.online_obs_norm`` (``None`` when off).
 
@@ -223,8 +236,7 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     """
     if not enabled:
         return None
-    if data.name != "lgssm":
-        raise ValueError(f"online_obs_norm supports the lgssm experiment only, not {data.name!r}")
+    check_obs_norm_supported(data.name)
     reference = _standardiser(data.pretrain.get("observation"))  # the filter's own normaliser
     return RunningObservationNorm(reference.shift, reference.scale)
 

@@ -26,7 +26,7 @@ from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.data.tracking import tracking_params
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import ExperimentData, make_data, run_experiment
+from oldpf_td.experiments import ExperimentData, check_obs_norm_supported, make_data, run_experiment
 from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
 from oldpf_td.training import step_errors
 
@@ -90,18 +90,23 @@ def seed_statistics(errors: torch.Tensor) -> dict[str, float]:
 def check_settings(base: DictConfig) -> None:
     """Refuse, before anything runs, settings the run could not finish.
 
-    >>> check_settings(OmegaConf.create({"settings": ["lgssm2", "tracking"], "online_obs_norm": True}))
+    >>> bad = OmegaConf.create({"settings": ["lgssm2", "tracking"], "online_obs_norm": True})
+    >>> check_settings(bad)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
         ...
-    ValueError: online_obs_norm is for lgssm settings only: drop ['tracking'] or set it false
+    ValueError: setting 'tracking': online_obs_norm supports the lgssm experiment only, ...
     """
     unknown = [s for s in base.settings if s not in SETTINGS]
     if unknown:
         raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
     if base.get("online_obs_norm", False):
-        tracking = [s for s in base.settings if SETTINGS[s][0] != "lgssm"]
-        if tracking:
-            raise ValueError(f"online_obs_norm is for lgssm settings only: drop {tracking} or set it false")
+        for setting in base.settings:
+            try:
+                check_obs_norm_supported(SETTINGS[setting][0])
+            except ValueError as error:
+                raise ValueError(
+                    f"setting {setting!r}: {error}; drop it or set online_obs_norm=false"
+                ) from None
 
 
 def _setting_config(base: DictConfig, setting: str) -> DictConfig:

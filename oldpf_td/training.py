@@ -360,7 +360,8 @@ class OnlineLearner:
             grad_norm = _clip(self.parameters, self.grad_clip)
             _guard(grad_norm, "gradient norm", where)
             self.optimizer.step()
-            self._pull_to_anchors()
+            if self.anchors:
+                self._pull_to_anchors()
             if first is None:
                 first, first_grad_norm = out, grad_norm
         assert first is not None
@@ -368,7 +369,7 @@ class OnlineLearner:
 
     @torch.no_grad()
     def _pull_to_anchors(self) -> None:
-        for parameter, anchor in zip(self.parameters, self.anchors, strict=False):
+        for parameter, anchor in zip(self.parameters, self.anchors, strict=True):
             parameter.lerp_(anchor, self.anchor_rate)
 
     def _log(self, metrics: dict[str, float], index: int) -> None:
@@ -406,24 +407,25 @@ class OnlineLearner:
             raise RuntimeError(f"checkpoint {self.checkpoint_path} is unreadable: {err}") from err
         if state.get("method") != self.method:
             raise ValueError(f"checkpoint is for method {state.get('method')!r}, not {self.method!r}")
-        self.particle_filter.load_state_dict(state["model"])
-        if self.optimizer is not None:
-            self.optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["rng"])
-        if state.get("cuda_rng") is not None:
-            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        # Refuse a checkpoint of another set-up before anything is loaded from it.
         norm_state = state.get("observation_norm")
         if (norm_state is None) != (self.observation_norm is None):
             saved = "with" if norm_state is not None else "without"
             raise ValueError(f"checkpoint was saved {saved} an observation_norm; the learner differs")
-        if self.observation_norm is not None:
-            self.observation_norm.load_state_dict(norm_state)
         saved_anchors = state.get("anchors") or []
         if len(saved_anchors) != len(self.anchors):
             raise ValueError(
                 f"checkpoint holds {len(saved_anchors)} anchors, the learner (anchor_rate="
                 f"{self.anchor_rate}) {len(self.anchors)}: resume with the anchor_rate it was saved with"
             )
+        self.particle_filter.load_state_dict(state["model"])
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"])
+        if state.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        if self.observation_norm is not None:
+            self.observation_norm.load_state_dict(norm_state)
         for anchor, saved in zip(self.anchors, saved_anchors, strict=True):
             anchor.copy_(saved)
         result.errors.copy_(state["errors"])

@@ -162,6 +162,6 @@ def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
 def test_settings_the_run_could_not_finish_are_refused_up_front() -> None:
     with pytest.raises(ValueError, match=r"unknown settings \['lgssm3'\]"):
         check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm3"], "online_obs_norm": False}))
-    with pytest.raises(ValueError, match=r"drop \['tracking_known'\]"):
+    with pytest.raises(ValueError, match=r"setting 'tracking_known'.*drop it"):
         check_settings(OmegaConf.create({"settings": ["tracking_known"], "online_obs_norm": True}))
     check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm10"], "online_obs_norm": True}))

@@ -126,10 +126,9 @@ class RunningObservationNorm:
         y = self._observations(window)
         if self.count is None:
             return window
-        assert self.mean is not None and self.m2 is not None
-        ready = (self.count >= self.min_count) & self.mapped.to(y.device)
-        std = (self.m2 / (self.count - 1).clamp_min(1)).sqrt()
-        ready = ready & (std > 0)
+        assert self.mean is not None
+        std = self._std()
+        ready = (self.count >= self.min_count) & self.mapped.to(y.device) & (std > 0)
         scale = torch.where(ready, self.reference_std.to(y.device) / std.where(ready, 1.0), 1.0)
         shift = torch.where(ready, self.reference_mean.to(y.device) - self.mean * scale, 0.0)
         mapped = (y.to(torch.float64) * scale.unsqueeze(1) + shift.unsqueeze(1)).to(y.dtype)
@@ -141,9 +140,13 @@ class RunningObservationNorm:
         """Each stream's count, mean and (unbiased) standard deviation so far, ``(B, d_y)``."""
         if self.count is None:
             raise RuntimeError("no window has been added yet (call update first)")
-        assert self.mean is not None and self.m2 is not None
-        std = (self.m2 / (self.count - 1).clamp_min(1)).sqrt()
-        return {"count": self.count, "mean": self.mean, "std": std}
+        assert self.mean is not None
+        return {"count": self.count, "mean": self.mean, "std": self._std()}
+
+    def _std(self) -> torch.Tensor:
+        """The unbiased standard deviation of what each stream has seen (0 below two values)."""
+        assert self.count is not None and self.m2 is not None
+        return (self.m2 / (self.count - 1).clamp_min(1)).sqrt()
 
     def state_dict(self) -> dict[str, torch.Tensor | None]:
         """The running statistics (for checkpoints)."""
