@@ -20,11 +20,14 @@ from torch import nn
 from oldpf_td.checks import check_integer
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import set_computed
-from oldpf_td.modules.resampling import Resampler
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
 
-__all__ = ["STEP_OUTPUT_KEYS", "FilterStep", "ParticleFilter", "build_filter"]
+__all__ = ["OPTIONAL_STEP_OUTPUT_KEYS", "STEP_OUTPUT_KEYS", "FilterStep", "ParticleFilter", "build_filter"]
 
 STEP_OUTPUT_KEYS = ("estimate", "ess", "log_evidence", "resampled", "degenerate")
+#: Per-step outputs collected when the step writes them (a resampler recording its
+#: ancestors' log-probability).
+OPTIONAL_STEP_OUTPUT_KEYS = (ANCESTOR_LOG_PROB_KEY,)
 
 
 def split_missing(
@@ -198,7 +201,8 @@ class ParticleFilter(nn.Module):
         Returns:
             ``(outputs, particles)``: outputs of batch ``[B, L]`` with ``estimate``
             ``(B, L, d_x)``, ``ess``, ``log_evidence``, ``resampled`` and
-            ``degenerate``; and the particle state after the last step.
+            ``degenerate`` (and ``ancestor_log_prob`` when the resampler records
+            it); and the particle state after the last step.
         """
         observation, observed = self._checked_observation(window)
         batch, length = observation.shape[:2]
@@ -216,6 +220,8 @@ class ParticleFilter(nn.Module):
             if observed is not None:
                 set_row(root, "observed", observed[:, t])
             root = self.step(root)
+            if t == 0:
+                collected.update({key: [] for key in OPTIONAL_STEP_OUTPUT_KEYS if key in root.keys()})
             for key, values in collected.items():
                 values.append(root.get(key))
         outputs = TensorDict(

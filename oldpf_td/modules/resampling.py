@@ -12,7 +12,11 @@ falls below a fraction of ``N``, and optionally as *soft resampling* (a
 differentiable option: indices are drawn from a mixture of the weights and
 the uniform distribution and importance-corrected weights are kept, so
 gradients flow through the weights). By default gradients flow through the
-resampled particle values, never through the indices, as in the paper.
+resampled particle values, never through the indices, as in the paper. With
+``record_ancestor_log_prob`` (multinomial draws only) the resampler also writes
+the log-probability of the drawn ancestor indices, which a score-function
+(REINFORCE) term of the loss needs to account for the indices' dependence on the
+weights (see :class:`~oldpf_td.objectives.OnlineELBOLoss`).
 """
 
 from __future__ import annotations
@@ -27,9 +31,11 @@ from tensordict.nn import TensorDictModuleBase
 from oldpf_td.modules.fastpath import new_particles, set_computed
 
 __all__ = [
+    "ANCESTOR_LOG_PROB_KEY",
     "Resampler",
     "effective_sample_size",
     "get_resampler",
+    "independent_schemes",
     "register_resampler",
     "resampler_names",
 ]
@@ -37,9 +43,17 @@ __all__ = [
 Scheme = Callable[[torch.Tensor], torch.Tensor]
 _SCHEMES: dict[str, Scheme] = {}
 
+#: Where :class:`Resampler` writes the ancestor indices' log-probability ``(B,)``.
+ANCESTOR_LOG_PROB_KEY = "ancestor_log_prob"
+_INDEPENDENT: set[str] = set()
 
-def register_resampler(name: str) -> Callable[[Scheme], Scheme]:
+
+def register_resampler(name: str, independent_draws: bool = False) -> Callable[[Scheme], Scheme]:
     """Register a resampling scheme under ``name``.
+
+    ``independent_draws`` declares that the scheme draws each ancestor index
+    independently from the weights, so that the joint log-probability of the
+    indices is ``sum_i log w_{a_i}`` (see :func:`independent_schemes`).
 
     >>> @register_resampler("first_only")
     ... def first_only(log_weight):
@@ -50,6 +64,10 @@ def register_resampler(name: str) -> Callable[[Scheme], Scheme]:
 
     def decorate(fn: Scheme) -> Scheme:
         _SCHEMES[name] = fn
+        if independent_draws:
+            _INDEPENDENT.add(name)
+        else:
+            _INDEPENDENT.discard(name)
         return fn
 
     return decorate
@@ -58,6 +76,15 @@ def register_resampler(name: str) -> Callable[[Scheme], Scheme]:
 def resampler_names() -> list[str]:
     """Names of the registered schemes."""
     return sorted(_SCHEMES)
+
+
+def independent_schemes() -> list[str]:
+    """Names of the schemes that draw ancestors independently from the weights.
+
+    >>> "multinomial" in independent_schemes(), "systematic" in independent_schemes()
+    (True, False)
+    """
+    return sorted(_INDEPENDENT)
 
 
 def get_resampler(name: str) -> Scheme:
@@ -93,7 +120,7 @@ def _uniforms(log_weight: torch.Tensor, shape_last: int) -> torch.Tensor:
     return torch.rand(*log_weight.shape[:-1], shape_last, device=log_weight.device, dtype=log_weight.dtype)
 
 
-@register_resampler("multinomial")
+@register_resampler("multinomial", independent_draws=True)
 def multinomial(log_weight: torch.Tensor) -> torch.Tensor:
     """Independent draws from the weights."""
     return _invert_cdf(log_weight, _uniforms(log_weight, log_weight.shape[-1]))
@@ -150,6 +177,10 @@ class Resampler(TensorDictModuleBase):
         out_key: the resampled particles' key.
         ess_key: where the ESS ``(B,)`` is written.
         resampled_key: where the flag ``(B,)`` is written.
+        record_ancestor_log_prob: also write ``ancestor_log_prob`` ``(B,)``, the
+            log-probability ``sum_i log q(a_i)`` of the drawn ancestor indices under
+            the sampling weights ``q`` (with gradient; ``0`` for a row that was not
+            resampled). Needs independent draws: the ``multinomial`` scheme.
 
     >>> from tensordict import TensorDict
     >>> td = TensorDict({"candidates": TensorDict({"x": torch.randn(2, 5, 3),
@@ -168,8 +199,15 @@ class Resampler(TensorDictModuleBase):
         out_key: str = "particles",
         ess_key: str = "ess",
         resampled_key: str = "resampled",
+        record_ancestor_log_prob: bool = False,
     ) -> None:
         super().__init__()
+        if record_ancestor_log_prob and scheme not in _INDEPENDENT:
+            raise ValueError(
+                "record_ancestor_log_prob needs a scheme with independent ancestor draws "
+                f"({independent_schemes()}), got {scheme!r}"
+            )
+        self.record_ancestor_log_prob = record_ancestor_log_prob
         self.scheme_name = scheme
         self.scheme = get_resampler(scheme)
         if not ess_threshold >= 0.0:
@@ -182,6 +220,8 @@ class Resampler(TensorDictModuleBase):
         self.ess_key, self.resampled_key = ess_key, resampled_key
         self.in_keys = [(in_key, "log_weight")]
         self.out_keys = [out_key, ess_key, resampled_key]
+        if record_ancestor_log_prob:
+            self.out_keys.append(ANCESTOR_LOG_PROB_KEY)
 
     def _sampling_log_weight(self, log_weight: torch.Tensor) -> torch.Tensor:
         alpha = self.soft_alpha
@@ -199,6 +239,8 @@ class Resampler(TensorDictModuleBase):
         if self.ess_threshold <= 0.0:
             tensordict.set(self.out_key, particles)
             set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
+            if self.record_ancestor_log_prob:
+                set_computed(tensordict, ANCESTOR_LOG_PROB_KEY, torch.zeros_like(ess))
             return tensordict
         sampling_log_weight = self._sampling_log_weight(log_weight)
         index = self.scheme(sampling_log_weight)
@@ -214,6 +256,9 @@ class Resampler(TensorDictModuleBase):
             keep = torch.arange(n, device=index.device).expand_as(index)
             index = torch.where(resampled.unsqueeze(-1), index, keep)
             new_log_weight = torch.where(resampled.unsqueeze(-1), new_log_weight, log_weight)
+        if self.record_ancestor_log_prob:
+            drawn = sampling_log_weight.gather(-1, index).sum(-1)
+            set_computed(tensordict, ANCESTOR_LOG_PROB_KEY, torch.where(resampled, drawn, 0.0))
         tensordict.set(self.out_key, _gather_particles(particles, index, new_log_weight))
         set_computed(tensordict, self.resampled_key, resampled)
         return tensordict

@@ -4,14 +4,84 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
+from oldpf_td.checks import check_integer
 from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY
 from oldpf_td.objectives.common import run_window, window_diagnostics
 
-__all__ = ["OnlineELBOLoss"]
+__all__ = ["RESAMPLING_GRADIENTS", "SCORE_BASELINES", "OnlineELBOLoss", "score_function_term"]
+
+#: How the gradient treats resampling: ``values`` (through the resampled particle values
+#: only, as in the paper) or ``score`` (plus a score-function term for the ancestor draws).
+RESAMPLING_GRADIENTS = ("values", "score")
+#: Baselines of the score-function term.
+SCORE_BASELINES = ("none", "leave_one_out")
+
+
+def score_function_term(
+    log_evidence: torch.Tensor,
+    ancestor_log_prob: torch.Tensor,
+    members: int = 1,
+    baseline: str = "none",
+    horizon: int | None = None,
+) -> torch.Tensor:
+    """The score-function (REINFORCE) term of the resampling steps, per stream ``(B,)``.
+
+    The ancestors drawn at step ``t`` change only the later increments
+    ``log_evidence[:, s]``, ``s > t``. The term is
+    ``sum_t (R_t - b_t) * (l_t - stop_grad(l_t))`` with ``l_t = ancestor_log_prob[:, t]``
+    and the reward ``R_t = sum_{s=t+1}^{t+horizon} log_evidence[:, s]`` (detached; within
+    the window, so the effect on later windows is truncated). Its value is exactly zero;
+    its gradient, added to the reparameterised one, makes the ELBO's gradient unbiased
+    for the draws inside the window (``horizon=None``).
+
+    Args:
+        log_evidence: ``(B, L)`` per-step ELBO increments.
+        ancestor_log_prob: ``(B, L)`` log-probability of the ancestors drawn at each step.
+        members: ensemble members ``E``; rows ``[k B/E, (k+1) B/E)`` belong to member ``k``.
+        baseline: ``none``, or ``leave_one_out``: ``b_t`` is the mean reward of the
+            member's other streams (at least two streams per member).
+        horizon: the number of later increments in the reward (``None``: all of the window).
+
+    >>> ev = torch.tensor([[1.0, 2.0, 3.0]])
+    >>> lp = torch.tensor([[0.5, 0.5, 0.5]], requires_grad=True)
+    >>> term = score_function_term(ev, lp)
+    >>> term.tolist(), torch.autograd.grad(term.sum(), lp)[0].tolist()
+    ([0.0], [[5.0, 3.0, 0.0]])
+    """
+    if baseline not in SCORE_BASELINES:
+        raise ValueError(f"unknown score baseline {baseline!r}; known: {list(SCORE_BASELINES)}")
+    if ancestor_log_prob.shape != log_evidence.shape:
+        raise ValueError(
+            f"{ANCESTOR_LOG_PROB_KEY!r}: expected shape {tuple(log_evidence.shape)} (as 'log_evidence'), "
+            f"got {tuple(ancestor_log_prob.shape)}"
+        )
+    if horizon is not None:
+        check_integer("horizon", horizon, 1)
+    length = log_evidence.shape[1]
+    cumulative = log_evidence.detach().cumsum(-1)
+    steps = torch.arange(length, device=log_evidence.device)
+    end = torch.full_like(steps, length - 1) if horizon is None else (steps + horizon).clamp(max=length - 1)
+    reward = cumulative[:, end] - cumulative
+    if baseline == "leave_one_out":
+        reward = reward - _leave_one_out_mean(reward, members)
+    return (reward * (ancestor_log_prob - ancestor_log_prob.detach())).sum(-1)
+
+
+def _leave_one_out_mean(values: torch.Tensor, members: int) -> torch.Tensor:
+    per_member = values.shape[0] // members
+    if per_member < 2:
+        raise ValueError(
+            f"score baseline 'leave_one_out' needs at least 2 streams per ensemble member, got {per_member}"
+        )
+    grouped = values.reshape(members, per_member, -1)
+    others = (grouped.sum(1, keepdim=True) - grouped) / (per_member - 1)
+    return others.reshape_as(values)
 
 
 class OnlineELBOLoss(LossModule):
@@ -25,9 +95,19 @@ class OnlineELBOLoss(LossModule):
     over streams is taken within each member and the members' losses are
     summed, so one optimiser step updates each member as its own run would.
 
+    The paper's gradient flows through the resampled particle values only
+    (``resampling_gradient="values"``); it misses how the drawn ancestors depend on
+    the weights, so it is biased. ``"score"`` adds the score-function term of
+    :func:`score_function_term` (the filter's resampler must record the ancestors'
+    log-probability: ``Resampler("multinomial", record_ancestor_log_prob=True)``);
+    the loss value is unchanged, only its gradient.
+
     Args:
         particle_filter: the filter whose parameters are learned.
         ensemble_size: number of independent members ``E`` (``None``: one).
+        resampling_gradient: ``values`` or ``score`` (see above).
+        score_baseline: the score term's baseline (``none`` or ``leave_one_out``).
+        score_horizon: later steps in the score term's reward (``None``: the window).
 
     Returns (from ``forward``):
         A TensorDict (batch ``[]``) with ``loss_elbo``, ``elbo`` (per stream mean,
@@ -56,10 +136,27 @@ class OnlineELBOLoss(LossModule):
     default_keys = _AcceptedKeys
     deterministic_sampling_mode = ExplorationType.RANDOM
 
-    def __init__(self, particle_filter: ParticleFilter, ensemble_size: int | None = None) -> None:
+    def __init__(
+        self,
+        particle_filter: ParticleFilter,
+        ensemble_size: int | None = None,
+        resampling_gradient: str = "values",
+        score_baseline: str = "none",
+        score_horizon: int | None = None,
+    ) -> None:
         super().__init__()
+        if resampling_gradient not in RESAMPLING_GRADIENTS:
+            raise ValueError(
+                f"unknown resampling_gradient {resampling_gradient!r}; known: {list(RESAMPLING_GRADIENTS)}"
+            )
+        if score_baseline not in SCORE_BASELINES:
+            raise ValueError(f"unknown score_baseline {score_baseline!r}; known: {list(SCORE_BASELINES)}")
+        if score_horizon is not None:
+            check_integer("score_horizon", score_horizon, 1)
         self.particle_filter = particle_filter
         self.ensemble_size = ensemble_size
+        self.resampling_gradient = resampling_gradient
+        self.score_baseline, self.score_horizon = score_baseline, score_horizon
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -70,7 +167,10 @@ class OnlineELBOLoss(LossModule):
         log_evidence = outputs.get("log_evidence")
         per_stream = log_evidence.sum(-1)
         members = self.ensemble_size or 1
-        loss = -per_stream.sum() / (per_stream.shape[0] / members)
+        objective = per_stream
+        if self.resampling_gradient == "score":
+            objective = per_stream + self._score_term(outputs, members)
+        loss = -objective.sum() / (per_stream.shape[0] / members)
         return TensorDict(
             {
                 "loss_elbo": loss,
@@ -81,4 +181,18 @@ class OnlineELBOLoss(LossModule):
                 "particles": final.detach(),
             },
             batch_size=[],
+        )
+
+    def _score_term(self, outputs: TensorDictBase, members: int) -> torch.Tensor:
+        if ANCESTOR_LOG_PROB_KEY not in outputs.keys():
+            raise ValueError(
+                f"resampling_gradient='score' needs the filter outputs' {ANCESTOR_LOG_PROB_KEY!r}: build the "
+                "filter's resampler as Resampler('multinomial', record_ancestor_log_prob=True)"
+            )
+        return score_function_term(
+            outputs.get("log_evidence"),
+            outputs.get(ANCESTOR_LOG_PROB_KEY),
+            members,
+            self.score_baseline,
+            self.score_horizon,
         )
