@@ -24,7 +24,7 @@ from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.maps import FixedAffine
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import UniformBoxPrior
-from oldpf_td.modules.resampling import Resampler
+from oldpf_td.modules.resampling import Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
     TrackingMeasurement,
@@ -37,10 +37,12 @@ __all__ = [
     "ExperimentData",
     "Pretrained",
     "check_obs_norm_supported",
+    "elbo_options",
     "make_data",
     "make_filter",
     "observation_norm",
     "pretrained_filter",
+    "resampling_gradient",
     "run_experiment",
     "summarise",
 ]
@@ -119,6 +121,33 @@ def _standardiser(values: torch.Tensor) -> FixedAffine:
     return FixedAffine(flat.mean(0), flat.std(0).clamp_min(1e-6))
 
 
+def resampling_gradient(filter_cfg: Any) -> str:
+    """The filter config's ``resampling_gradient`` (``values`` when absent); ``score``
+    needs a resampler with independent ancestor draws."""
+    gradient = getattr(filter_cfg, "resampling_gradient", None) or "values"
+    if gradient == "score" and filter_cfg.resampler not in independent_schemes():
+        raise ValueError(
+            f"filter.resampling_gradient=score needs filter.resampler in {independent_schemes()} "
+            f"(independent ancestor draws), got {filter_cfg.resampler!r}"
+        )
+    return gradient
+
+
+def elbo_options(filter_cfg: Any) -> dict[str, Any]:
+    """The :class:`~oldpf_td.objectives.OnlineELBOLoss` options of a filter config.
+
+    >>> from types import SimpleNamespace
+    >>> cfg = SimpleNamespace(resampler="multinomial", resampling_gradient="score", score_horizon=3)
+    >>> elbo_options(cfg)
+    {'resampling_gradient': 'score', 'score_baseline': 'none', 'score_horizon': 3}
+    """
+    return {
+        "resampling_gradient": resampling_gradient(filter_cfg),
+        "score_baseline": getattr(filter_cfg, "score_baseline", None) or "none",
+        "score_horizon": getattr(filter_cfg, "score_horizon", None),
+    }
+
+
 def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> ParticleFilter:
     """The NF-DPF of an experiment; ``filter_cfg.measurement == "known"`` injects the
     true measurement form (sensor position and gain learned) on the tracking task."""
@@ -136,6 +165,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
             filter_cfg.resampler,
             ess_threshold=filter_cfg.ess_threshold,
             soft_alpha=getattr(filter_cfg, "soft_alpha", None),
+            record_ancestor_log_prob=resampling_gradient(filter_cfg) == "score",
         ),
         ensemble_size=data.ensemble_size,
     )
@@ -342,6 +372,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             checkpoint_every=cfg.get("checkpoint_every", 50),
             observation_norm=observation_norm(data, bool(cfg.get("online_obs_norm", False))),
             anchor_rate=float(cfg.get("anchor_rate", 0.0)),
+            elbo_options=elbo_options(cfg.filter),
         )
         learn = cfg.get("online_learn", list(COMPONENTS))
         try:

@@ -19,9 +19,10 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -213,6 +214,8 @@ class OnlineLearner:
             fraction of the way back to its value when the learner was made (the
             pre-trained one): ``p <- p + rate * (p0 - p)``. 0 (default): no anchor; 1:
             nothing learns.
+        elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
+            for ``ol_dpf`` (``resampling_gradient``, ``score_baseline``, ``score_horizon``).
     """
 
     def __init__(
@@ -231,6 +234,7 @@ class OnlineLearner:
         metric_prefix: str | None = None,
         observation_norm: RunningObservationNorm | None = None,
         anchor_rate: float = 0.0,
+        elbo_options: Mapping[str, Any] | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
@@ -257,7 +261,8 @@ class OnlineLearner:
         self.anchor_rate = anchor_rate
         if method in ("ol_dpf", "pretrained"):
             # The frozen filter runs the same pass without a step: its ELBO is a metric.
-            self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size)
+            options = dict(elbo_options or {}) if method == "ol_dpf" else {}
+            self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size, **options)
             self.loss_key = "loss_elbo"
         else:
             self.loss_module = SupervisedLoss(particle_filter, ensemble_size=ensemble_size)

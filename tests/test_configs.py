@@ -22,9 +22,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from oldpf_td.experiments import make_data, make_filter, observation_norm, run_experiment
+from oldpf_td.experiments import elbo_options, make_data, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
-from oldpf_td.training import METHODS, NonFiniteError
+from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -313,3 +313,39 @@ def test_example_script_multirun(example_runs) -> None:
     first, second = (_check_run_folder(p) for p in runs)
     assert OmegaConf.load(runs[1] / ".hydra" / "config.yaml").seed == 1
     assert first["pretrained"]["rmse"] != second["pretrained"]["rmse"]  # different seeds, different data
+
+
+def test_filter_score_gradient_reaches_the_resampler_and_the_loss() -> None:
+    score = ["filter.resampler=multinomial", "filter.resampling_gradient=score", "filter.score_horizon=3"]
+    cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *score])
+    data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    pf = make_filter(data, cfg.filter, cfg.num_particles)
+    assert pf.step.module["resample"].record_ancestor_log_prob
+    learner = OnlineLearner(
+        pf, "ol_dpf", torch.optim.Adam(pf.parameters()), elbo_options=elbo_options(cfg.filter)
+    )
+    assert (learner.loss_module.resampling_gradient, learner.loss_module.score_horizon) == ("score", 3)
+    default = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none"])
+    assert not make_filter(data, default.filter, 10).step.module["resample"].record_ancestor_log_prob
+    assert elbo_options(default.filter)["resampling_gradient"] == "values"
+    systematic = _compose("online_lgssm", [*TINY, "logger=none", "filter.resampling_gradient=score"])
+    with pytest.raises(ValueError, match=r"filter\.resampler in \['multinomial'\]"):
+        make_filter(data, systematic.filter, 10)
+
+
+def test_score_gradient_changes_only_the_learning_method() -> None:
+    base = [
+        *TINY,
+        "experiment.d=2",
+        "logger=none",
+        "methods=[pretrained,ol_dpf]",
+        "filter.resampler=multinomial",
+    ]
+    runs = {
+        gradient: run_experiment(_compose("online_lgssm", [*base, f"filter.resampling_gradient={gradient}"]))
+        for gradient in ("values", "score")
+    }
+    # same pre-training and frozen filter; a different online gradient, still finite
+    assert torch.equal(runs["values"]["pretrained"]["errors"], runs["score"]["pretrained"]["errors"])
+    assert not torch.equal(runs["values"]["ol_dpf"]["errors"], runs["score"]["ol_dpf"]["errors"])
+    assert bool(torch.isfinite(runs["score"]["ol_dpf"]["errors"]).all())
