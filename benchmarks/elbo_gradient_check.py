@@ -3,14 +3,18 @@
     python benchmarks/elbo_gradient_check.py --component proposal -- \
         experiment.variant=paper online_obs_norm=true
 
-Everything after ``--`` is a hydra override of ``configs/online_lgssm.yaml``. The script
+Everything after ``--`` is a hydra override of ``configs/online_lgssm.yaml``; with
+``filter.resampler=multinomial filter.resampling_gradient=score`` the checked gradient includes
+the score-function term of the ancestor draws (``filter.score_baseline=leave_one_out`` uses the
+other draws of the same window as its baseline). The script
 pre-trains the filter, runs it frozen over the stream to collect ``--windows`` windows (every
 second one from window 100) with the particles carried into each, and then, with common random
 numbers (the same seed for each window and draw in every evaluation):
 
 1. averages the gradient ``g`` of the window loss (minus the ELBO) over windows and
-   ``--draws`` draws, with respect to one component's parameters: the gradient online
-   learning follows (through the resampled particle values, not through the resampling);
+   ``--draws`` draws (run as one batch of copies of the window and its carried particles),
+   with respect to one component's parameters: the gradient online learning follows (the
+   cosine between the gradients of the first and second half of the windows measures its noise);
 2. evaluates the mean loss at ``theta - eps * g/|g|`` (the step online learning takes) and at
    ``theta + eps * g/|g|``, for each ``--eps``.
 
@@ -29,7 +33,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import COMPONENTS, observation_norm, pretrained_filter
+from oldpf_td.experiments import COMPONENTS, elbo_options, observation_norm, pretrained_filter
 from oldpf_td.objectives.elbo import OnlineELBOLoss
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -57,19 +61,27 @@ def collect_windows(loss_module, data, window_length: int, norm_enabled: bool, c
     return cases
 
 
-def losses(loss_module, cases, draws: int, params=None) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
-    """Per (window, draw) loss ``(windows * draws,)`` and, with ``params``, the mean gradient."""
+def _copies(tensordict, draws: int):
+    return None if tensordict is None else tensordict.expand(draws, *tensordict.batch_size[1:]).clone()
+
+
+def losses(
+    loss_module, cases, draws: int, params=None, first: int = 0
+) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+    """Per (window, draw) loss ``(windows * draws,)`` and, with ``params``, the mean gradient.
+
+    ``cases`` start at window number ``first`` of the collected ones: window ``i`` is always
+    run with seed ``1000 * i``, so every evaluation sees the same random numbers.
+    """
     values, grads = [], None if params is None else [torch.zeros_like(p) for p in params]
-    for i, (window, particles) in enumerate(cases):
-        for r in range(draws):
-            torch.manual_seed(1000 * i + r)  # common random numbers across evaluations
-            loss = loss_module(window, particles)["loss_elbo"]
-            if grads is not None:
-                for total, grad in zip(grads, torch.autograd.grad(loss, params), strict=True):
-                    total += grad
-            values.append(loss.detach())
-    values_t = torch.stack(values)
-    return values_t, None if grads is None else [g / len(values) for g in grads]
+    for i, (window, particles) in enumerate(cases, start=first):
+        torch.manual_seed(1000 * i)
+        out = loss_module(_copies(window, draws), _copies(particles, draws))
+        if grads is not None:
+            for total, grad in zip(grads, torch.autograd.grad(out["loss_elbo"], params), strict=True):
+                total += grad
+        values.append(-out["log_evidence"].sum(-1))
+    return torch.cat(values), None if grads is None else [g / len(cases) for g in grads]
 
 
 def main() -> None:
@@ -88,22 +100,35 @@ def main() -> None:
     if cfg.get("seeds"):
         raise ValueError("run the check on one seed (seed=...), not an ensemble")
     pre = pretrained_filter(cfg)
-    loss_module = OnlineELBOLoss(pre.particle_filter)
+    loss_module = OnlineELBOLoss(pre.particle_filter, **elbo_options(cfg.filter))
     norm_enabled = bool(cfg.get("online_obs_norm", False))
-    cases = collect_windows(loss_module, pre.data, cfg.window_length, norm_enabled, args.windows)
+    cases = collect_windows(
+        OnlineELBOLoss(pre.particle_filter), pre.data, cfg.window_length, norm_enabled, args.windows
+    )
     module_name, attribute = COMPONENTS[args.component]
     params = list(getattr(pre.particle_filter.step.module[module_name], attribute).parameters())
-    base_values, grad = losses(loss_module, cases, args.draws, params)
-    assert grad is not None
+    half = len(cases) // 2
+    first_values, first = losses(loss_module, cases[:half], args.draws, params)
+    second_values, second = losses(loss_module, cases[half:], args.draws, params, first=half)
+    assert first is not None and second is not None
+    base_values = torch.cat([first_values, second_values])
+    grad = [(half * a + (len(cases) - half) * b) / len(cases) for a, b in zip(first, second, strict=True)]
     norm = torch.sqrt(sum((g**2).sum() for g in grad))
+    agreement = sum((a * b).sum() for a, b in zip(first, second, strict=True)) / torch.sqrt(
+        sum((a**2).sum() for a in first) * sum((b**2).sum() for b in second)
+    )
     start = [p.detach().clone() for p in params]
     print(
         f"LGSSM d={cfg.experiment.d}, variant {cfg.experiment.variant}, online_obs_norm "
         f"{cfg.get('online_obs_norm', False)}, seed {cfg.seed}, N = {cfg.num_particles}; component "
         f"{args.component} ({sum(p.numel() for p in params)} parameters); {args.windows} windows x "
-        f"{args.draws} draws; torch threads {args.threads}"
+        f"{args.draws} draws; resampler {cfg.filter.resampler}, gradient {elbo_options(cfg.filter)}; "
+        f"torch threads {args.threads}"
     )
-    print(f"mean loss (minus ELBO per window) {base_values.mean().item():.4f}, |g| = {norm.item():.3f}")
+    print(
+        f"mean loss (minus ELBO per window) {base_values.mean().item():.4f}, |g| = {norm.item():.3f}, "
+        f"cosine between the two halves' gradients {agreement.item():.3f}"
+    )
     print(f"{'eps':>6} {'predicted along -g':>19} {'measured along -g':>22} {'measured along +g':>22}")
     for eps in args.eps:
         changes = []
