@@ -54,6 +54,24 @@ def test_dynamics_without_noise_is_the_noise_free_transition(variant):
     torch.testing.assert_close(x, expected, rtol=0.0, atol=0.0)
 
 
+def test_learned_turn_matches_fixed_models_per_member_with_the_exact_gradient():
+    x_prev = _pretrain_states(dtype=F64)[:4, :6]  # (4, 6, 5); members of 2 rows each
+    learned = TrackingDynamics(tracking_params("pretrain"), 30.0, learn_turn=True, ensemble_size=2).double()
+    with torch.no_grad():
+        learned.a[1] = -3.0
+    torch.manual_seed(0)
+    x = learned.sample(x_prev)
+    for member, a in ((0, 5.0), (1, -3.0)):
+        fixed = TrackingDynamics(TrackingParams(a=a), 30.0)
+        torch.manual_seed(0)
+        expected = fixed.sample(x_prev)[2 * member : 2 * member + 2]
+        torch.testing.assert_close(x[2 * member : 2 * member + 2], expected, rtol=0.0, atol=1e-12)
+    # omega_t = a / ||v_{t-1}|| + u_omega: d(sum of member k's omega) / d a_k = sum of 1 / speed
+    grad = torch.autograd.grad(x[..., 4].sum(), learned.a)[0]
+    inverse_speed = 1.0 / torch.linalg.vector_norm(x_prev[..., 2:4], dim=-1)
+    torch.testing.assert_close(grad, inverse_speed.reshape(2, -1).sum(-1))
+
+
 @pytest.mark.parametrize("inflation", [1.0, 30.0])
 def test_dynamics_noise_statistics_match_the_params(inflation):
     # In the paper variant the velocity update uses omega_{t-1}, so the velocity change

@@ -284,6 +284,7 @@ def tracking_transition(
     velocity_noise: torch.Tensor,
     turn_noise: torch.Tensor,
     params: TrackingParams,
+    a: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """One transition ``x_{t-1} -> x_t`` of the tracking model.
 
@@ -298,6 +299,8 @@ def tracking_transition(
         velocity_noise: ``u_t``, already scaled (std ``params.velocity_noise_std``), ``(..., 2)``.
         turn_noise: ``u_omega``, already scaled (std ``params.turn_noise_std``), ``(...)``.
         params: the model.
+        a: the turn constant as a tensor broadcasting against the leading shape (a learned
+            one, with gradient); ``None`` uses ``params.a``.
 
     Returns:
         ``x_t``, ``(..., 5)`` (leading shapes broadcast).
@@ -327,7 +330,7 @@ def tracking_transition(
     ts = params.sampling_period
     pos_vel = state[..., :4]
     speed = torch.linalg.vector_norm(state[..., 2:4], dim=-1)
-    omega_new = params.a / speed + turn_noise
+    omega_new = (params.a if a is None else a) / speed + turn_noise
     omega_move = state[..., 4] if params.variant == "paper" else omega_new
     moved = (turn_matrix(omega_move, ts) @ pos_vel[..., None]).squeeze(-1)
     gain = noise_gain(ts, dtype=state.dtype, device=state.device)

@@ -83,9 +83,15 @@ class TrackingDynamics(nn.Module):
     rate is nearly deterministic given the velocity); the transition has no density on the
     5-d state space, and only a bootstrap proposal can use this model.
 
+    With ``learn_turn`` the turn constant ``a`` is an ``nn.Parameter`` (initialised from
+    ``params.a``, one per member in an ensemble): the known kinematic form with its
+    constant learned, which the ELBO can move through the sampled particles.
+
     Args:
         params: the model (``a``, variant, noise levels).
         noise_inflation: factor on both process-noise standard deviations (``>= 0``).
+        learn_turn: learn the turn constant ``a``.
+        ensemble_size: ``E`` independent members (each its own ``a``), or ``None``.
 
     >>> from oldpf_td.data.tracking import initial_state, tracking_params
     >>> dyn = TrackingDynamics(tracking_params("online"), noise_inflation=100.0)
@@ -98,12 +104,21 @@ class TrackingDynamics(nn.Module):
     NotImplementedError: TrackingDynamics has no density: ...
     """
 
-    def __init__(self, params: TrackingParams, noise_inflation: float = 1.0) -> None:
+    def __init__(
+        self,
+        params: TrackingParams,
+        noise_inflation: float = 1.0,
+        learn_turn: bool = False,
+        ensemble_size: int | None = None,
+    ) -> None:
         super().__init__()
         _check_params(params)
         self.params = params
         self.noise_inflation = _check_float("noise_inflation", noise_inflation, "non-negative")
         self.state_dim = STATE_DIM
+        self.learn_turn, self.ensemble_size = bool(learn_turn), ensemble_size
+        if self.learn_turn:
+            self.a = member_parameter(torch.tensor(float(params.a)), ensemble_size)
 
     @property
     def velocity_noise_std(self) -> float:
@@ -122,7 +137,10 @@ class TrackingDynamics(nn.Module):
         kw = {"dtype": x_prev.dtype, "device": x_prev.device}
         velocity_noise = self.velocity_noise_std * torch.randn(*lead, 2, **kw)
         turn_noise = self.turn_noise_std * torch.randn(*lead, **kw)
-        return tracking_transition(x_prev, velocity_noise, turn_noise, self.params)
+        if not self.learn_turn:
+            return tracking_transition(x_prev, velocity_noise, turn_noise, self.params)
+        a = ensemble_view(self.a.to(x_prev.dtype), self.ensemble_size, turn_noise, 0)
+        return tracking_transition(x_prev, velocity_noise, turn_noise, self.params, a=a)
 
     def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
         """Not available: the process noise covariance is singular (see the class)."""
@@ -133,7 +151,8 @@ class TrackingDynamics(nn.Module):
         )
 
     def extra_repr(self) -> str:
-        return f"a={self.params.a}, variant={self.params.variant!r}, noise_inflation={self.noise_inflation}"
+        a = f"learned (from {self.params.a})" if self.learn_turn else self.params.a
+        return f"a={a}, variant={self.params.variant!r}, noise_inflation={self.noise_inflation}"
 
 
 class TrackingMeasurement(nn.Module):
