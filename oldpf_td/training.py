@@ -179,12 +179,16 @@ class OnlineResult:
 
     Attributes:
         errors: per-step errors ``(B, T)`` where ground truth exists (else empty).
+        evidence: each stream's ELBO per window ``(B, K)`` (the window's summed
+            ``log_evidence``; ``NaN`` for windows not run), e.g. for
+            :func:`~oldpf_td.selection.select_by_evidence`.
         metrics: per-window scalar metrics, one dict per window.
         particles: the final particle state.
         wall_time: seconds spent in the run (this process only).
     """
 
     errors: torch.Tensor
+    evidence: torch.Tensor = field(default_factory=lambda: torch.empty(0))
     metrics: list[dict[str, float]] = field(default_factory=list)
     particles: TensorDictBase | None = None
     wall_time: float = 0.0
@@ -300,7 +304,8 @@ class OnlineLearner:
             raise KeyError("method 'oracle' needs the ground-truth key 'state' in the stream")
         batch, total = stream.batch_size
         errors = torch.full((batch, total), math.nan) if has_truth else torch.empty(0)
-        result = OnlineResult(errors=errors)
+        evidence = torch.full((batch, len(RollingWindows(stream, self.window_length))), math.nan)
+        result = OnlineResult(errors=errors, evidence=evidence)
         start_window = 0
         if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
             start_window, particles = self._load_checkpoint(result)
@@ -336,10 +341,12 @@ class OnlineLearner:
         else:
             out, grad_norm = self._learn(window, particles, index)
         _guard(out["estimate"], "state estimate", f"window {index} ({self.method})")
+        window_evidence = out["log_evidence"].sum(-1)
+        result.evidence[:, index] = window_evidence.to(result.evidence.device)
         metrics = {
             "ess": out["ess_mean"].item(),
             "resampling_rate": out["resampling_rate"].item(),
-            "log_evidence": out["log_evidence"].sum(-1).mean().item(),
+            "log_evidence": window_evidence.mean().item(),
             "loss": out[self.loss_key].item(),
             "grad_norm": float(grad_norm),
         }
@@ -395,6 +402,7 @@ class OnlineLearner:
             "rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "errors": result.errors,
+            "evidence": result.evidence,
             "metrics": result.metrics,
             "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
             "anchors": self.anchors,
@@ -434,6 +442,7 @@ class OnlineLearner:
         for anchor, saved in zip(self.anchors, saved_anchors, strict=True):
             anchor.copy_(saved)
         result.errors.copy_(state["errors"])
+        result.evidence.copy_(state["evidence"])
         result.metrics.extend(state["metrics"])
         particles = state["particles"]
         x = particles["x"]

@@ -323,6 +323,7 @@ def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int, 
     partial = learner.run(stream, stop_after=3)
     assert len(partial.metrics) == 3
     assert torch.isnan(partial.errors[:, 15:]).all()  # interrupted: windows 3-5 never ran
+    assert torch.isnan(partial.evidence[:, 3:]).all() and not torch.isnan(partial.evidence[:, :3]).any()
 
     resumed_learner, pf_b = _learner(
         method, tmp_path / "b.pt", every, norm, anchor
@@ -331,6 +332,7 @@ def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int, 
     resumed = resumed_learner.run(stream, resume=True)
 
     assert torch.equal(resumed.errors, full.errors)
+    assert torch.equal(resumed.evidence, full.evidence)
     assert _comparable(resumed.metrics) == _comparable(full.metrics)
     state_a, state_b = pf_a.state_dict(), pf_b.state_dict()
     assert all(torch.equal(state_a[k], state_b[k]) for k in state_a)

@@ -1,0 +1,88 @@
+"""Causal selection among candidate filters by their evidence (ELBO) on the stream.
+
+When the ELBO's landscape has several basins, gradient steps from one start stay in its
+basin. Running several candidate filters on the same stream (different starts, or different
+fixed models: the rows of one ensemble) and following, window by window, the candidate whose
+ELBO has been best so far reaches the best basin without ground truth. The choice for window
+``k`` uses the windows before ``k`` only, so the selected estimates are an online filter's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from oldpf_td.checks import check_integer
+
+__all__ = ["Selection", "select_by_evidence"]
+
+
+@dataclass
+class Selection:
+    """The outcome of :func:`select_by_evidence`.
+
+    Attributes:
+        errors: per-step errors of the selected candidates ``(G, T)``.
+        choices: the candidate followed in each window ``(G, K)`` (0 to ``C - 1``).
+        scores: the discounted evidence each choice was made on ``(G, K, C)``.
+    """
+
+    errors: torch.Tensor
+    choices: torch.Tensor
+    scores: torch.Tensor
+
+
+def select_by_evidence(
+    evidence: torch.Tensor,
+    errors: torch.Tensor,
+    window_length: int,
+    candidates: int,
+    forget: float = 0.9,
+) -> Selection:
+    """Follow, in each window, the candidate with the best discounted ELBO over earlier windows.
+
+    Rows come in groups of ``candidates`` consecutive rows (``G = B / C`` groups: one stream
+    each, seen by ``C`` candidate filters). For window ``k`` of group ``g`` the candidate
+    ``argmax_c sum_{j<k} forget**(k-1-j) evidence[g C + c, j]`` is followed (candidate 0 in
+    window 0, and on ties the lowest index).
+
+    Args:
+        evidence: each row's ELBO per window ``(B, K)`` (:attr:`OnlineResult.evidence`).
+        errors: each row's per-step errors ``(B, T)``, ``T <= K * window_length``.
+        window_length: ``L``, steps per window.
+        candidates: ``C``, rows per group.
+        forget: discount per window, in ``(0, 1]`` (1: the whole past counts equally).
+
+    >>> evidence = torch.tensor([[-5.0, -5.0, -5.0], [-1.0, -1.0, -1.0]])
+    >>> errors = torch.tensor([[9.0, 9.0, 9.0, 9.0, 9.0, 9.0], [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]])
+    >>> out = select_by_evidence(evidence, errors, window_length=2, candidates=2)
+    >>> out.choices.tolist(), out.errors.tolist()
+    ([[0, 1, 1]], [[9.0, 9.0, 1.0, 1.0, 1.0, 1.0]])
+    """
+    check_integer("window_length", window_length, 1)
+    check_integer("candidates", candidates, 1)
+    if not 0.0 < forget <= 1.0:
+        raise ValueError(f"forget must lie in (0, 1], got {forget!r}")
+    if evidence.dim() != 2 or errors.dim() != 2 or evidence.shape[0] != errors.shape[0]:
+        raise ValueError(
+            "evidence (B, K) and errors (B, T) must share B, got "
+            f"{tuple(evidence.shape)} and {tuple(errors.shape)}"
+        )
+    rows, windows = evidence.shape
+    if rows % candidates:
+        raise ValueError(f"evidence: {rows} rows are not a multiple of candidates={candidates}")
+    if errors.shape[1] > windows * window_length:
+        raise ValueError(f"errors: {errors.shape[1]} steps exceed {windows} windows of {window_length} steps")
+    if bool(torch.isnan(evidence).any()):
+        where = tuple(torch.isnan(evidence).nonzero()[0].tolist())
+        raise ValueError(f"evidence: NaN at (row, window) = {where}; every candidate must run every window")
+    grouped = evidence.reshape(-1, candidates, windows).to(torch.float64)
+    scores = torch.zeros(grouped.shape[0], windows, candidates, dtype=torch.float64)
+    for k in range(1, windows):
+        scores[:, k] = forget * scores[:, k - 1] + grouped[:, :, k - 1]
+    choices = scores.argmax(-1)  # the first maximum: candidate 0 in window 0
+    step_choice = choices.repeat_interleave(window_length, dim=1)[:, : errors.shape[1]]
+    per_group = errors.reshape(-1, candidates, errors.shape[1])
+    selected = per_group.gather(1, step_choice.unsqueeze(1)).squeeze(1)
+    return Selection(errors=selected, choices=choices, scores=scores)
