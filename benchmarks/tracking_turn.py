@@ -14,16 +14,18 @@ state's coordinates are pinned and the shift is the paper's real one. For each s
 2. online learning of ``a`` from each of ``--starts`` (default: the pre-training value ``+5``;
    one Adam step per window at each of ``--lrs``), by the ELBO (``ol_dpf``) and supervised
    (``oracle``);
-3. ELBO selection: filters run side by side, and each window's estimate is taken from the one
-   whose ELBO, discounted by ``--forget`` per window, was best over the windows before it
-   (causal; no ground truth): among the grid's frozen filters, and, with several
-   ``--starts``, among the ``ol_dpf`` runs of each learning rate (multi-start learning).
+3. ELBO selection (:func:`~oldpf_td.selection.select_by_evidence`): each window's estimate is
+   taken from the filter whose ELBO, discounted by ``--forget`` per window, was best over the
+   windows before it (causal; no ground truth): among the grid's frozen filters, and, with
+   several ``--starts``, among the ``ol_dpf`` runs of each learning rate (multi-start learning).
+
+The grid's filters, and the starts of each method and learning rate, run as the members of one
+ensemble, in one vectorised pass over copies of the stream.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 
@@ -34,6 +36,7 @@ from oldpf_td.data.tracking import tracking_params
 from oldpf_td.experiments import make_data
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.tracking_models import TrackingDynamics, TrackingMeasurement, tracking_prior
+from oldpf_td.selection import select_by_evidence
 from oldpf_td.training import OnlineLearner, OnlineResult
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -45,48 +48,35 @@ def _data(seed: int, steps: int):
     return make_data(cfg.experiment, seed, steps, cfg.pretrain.trajectories, cfg.pretrain.length)
 
 
-def _filter(a: float, learn: bool, prior, args):
-    params = dataclasses.replace(tracking_params("pretrain"), a=a)
-    dynamics = TrackingDynamics(params, args.inflation, learn_turn=learn)
-    measurement = TrackingMeasurement(tracking_params("pretrain"))
+def _filter(starts: list[float], prior, args):
+    """The known-form bootstrap filter, one ensemble member per start value of ``a``."""
+    params = tracking_params("pretrain")
+    dynamics = TrackingDynamics(params, args.inflation, learn_turn=True, ensemble_size=len(starts))
+    with torch.no_grad():
+        dynamics.a.copy_(torch.tensor(starts))
+    measurement = TrackingMeasurement(params)
     pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=args.particles)
     return pf, dynamics
 
 
-def _run(data, a: float, method: str, lr: float, seed: int, args) -> tuple[OnlineResult, float]:
+def _run(
+    data, starts: list[float], method: str, lr: float, seed: int, args
+) -> tuple[OnlineResult, list[float]]:
+    """One vectorised pass: every start filters (and learns on) its own copy of the stream."""
     torch.manual_seed(seed + 1)
-    pf, dynamics = _filter(a, method != "pretrained", tracking_prior(data.pretrain.get("state")), args)
+    pf, dynamics = _filter(starts, tracking_prior(data.pretrain.get("state")), args)
     optimizer = None if method == "pretrained" else torch.optim.Adam(dynamics.parameters(), lr=lr)
-    result = OnlineLearner(pf, method, optimizer, window_length=args.window).run(data.stream)
-    final_a = dynamics.a.item() if dynamics.learn_turn else a
-    return result, final_a
+    learner = OnlineLearner(pf, method, optimizer, window_length=args.window, ensemble_size=len(starts))
+    copies = data.stream.expand(len(starts), *data.stream.batch_size[1:]).clone()
+    result = learner.run(copies)
+    return result, dynamics.a.detach().tolist()
 
 
-def _summary(result: OnlineResult) -> tuple[float, float, float]:
-    errors = result.errors[0]
+def _summary(errors: torch.Tensor, evidence: torch.Tensor) -> str:
     quarter = errors.shape[0] // 4
-    evidence = torch.tensor([m["log_evidence"] for m in result.metrics])
-    return errors.mean().item(), errors[-quarter:].mean().item(), evidence.mean().item()
-
-
-def elbo_selected_errors(
-    runs: list[OnlineResult], window: int, forget: float
-) -> tuple[torch.Tensor, list[int]]:
-    """Per-step errors of the causal ELBO selection among ``runs`` (one stream each), and the choices.
-
-    Window ``k`` takes the estimate of the run with the best discounted ELBO over windows ``< k``
-    (``sum_j forget**(k - 1 - j) elbo_j``); window 0 takes run 0.
-    """
-    evidence = torch.tensor([[m["log_evidence"] for m in run.metrics] for run in runs])  # (R, K)
-    errors = torch.stack([run.errors[0] for run in runs])  # (R, T)
-    score = torch.zeros(len(runs))
-    chosen, selected = [], torch.empty_like(errors[0])
-    for k in range(evidence.shape[1]):
-        pick = int(score.argmax()) if k else 0
-        chosen.append(pick)
-        selected[k * window : (k + 1) * window] = errors[pick, k * window : (k + 1) * window]
-        score = forget * score + evidence[:, k]
-    return selected, chosen
+    return (
+        f"{errors.mean().item():.1f} | {errors[-quarter:].mean().item():.1f} | {evidence.mean().item():.2f}"
+    )
 
 
 def main() -> None:
@@ -107,44 +97,36 @@ def main() -> None:
         f"tracking (code), known form, bootstrap, N = {args.particles}, process noise x{args.inflation}, "
         f"{args.steps} steps, window {args.window}, torch threads {args.threads}"
     )
-    print("seed | filter | a at the end | pooled RMSE | last-quarter RMSE | ELBO / window | wall s")
+    print("seed | filter | a at the end | pooled RMSE | last-quarter RMSE | ELBO / window")
     for seed in args.seeds:
         data = _data(seed, args.steps)
-        frozen = []
-        for a in args.grid:
-            start = time.perf_counter()
-            result, _ = _run(data, a, "pretrained", 0.0, seed, args)
-            frozen.append(result)
-            print(f"{seed} | frozen | {a:+.2f} | " + _row(result, start))
-        learned: dict[float, list[OnlineResult]] = {lr: [] for lr in args.lrs}
+        tic = time.perf_counter()
+        frozen, _ = _run(data, args.grid, "pretrained", 0.0, seed, args)
+        for row, a in enumerate(args.grid):
+            print(f"{seed} | frozen | {a:+.2f} | " + _summary(frozen.errors[row], frozen.evidence[row]))
+        _print_selection(seed, "the grid's frozen filters", frozen, args.grid, args)
+        print(f"{seed} | ({len(args.grid)} frozen filters in one pass: {time.perf_counter() - tic:.0f} s)")
         for method in ("ol_dpf", "oracle"):
             for lr in args.lrs:
-                for a0 in args.starts:
-                    start = time.perf_counter()
-                    result, final_a = _run(data, a0, method, lr, seed, args)
-                    if method == "ol_dpf":
-                        learned[lr].append(result)
+                result, final = _run(data, args.starts, method, lr, seed, args)
+                for row, a0 in enumerate(args.starts):
                     label = f"{method}, lr {lr:g}, from {a0:+g}"
-                    print(f"{seed} | {label} | {final_a:+.2f} | " + _row(result, start))
-        _print_selection(seed, "the grid's frozen filters", frozen, args)
-        if len(args.starts) > 1:
-            for lr, runs in learned.items():
-                _print_selection(seed, f"the ol_dpf runs, lr {lr:g}", runs, args)
+                    summary = _summary(result.errors[row], result.evidence[row])
+                    print(f"{seed} | {label} | {final[row]:+.2f} | {summary}")
+                if method == "ol_dpf" and len(args.starts) > 1:
+                    _print_selection(seed, f"the ol_dpf runs, lr {lr:g}", result, args.starts, args)
 
 
-def _print_selection(seed: int, among: str, runs: list[OnlineResult], args) -> None:
-    errors, chosen = elbo_selected_errors(runs, args.window, args.forget)
+def _print_selection(seed: int, among: str, result: OnlineResult, values: list[float], args) -> None:
+    selection = select_by_evidence(result.evidence, result.errors, args.window, len(values), args.forget)
+    counts = torch.bincount(selection.choices[0], minlength=len(values)).tolist()
+    share = ", ".join(f"{a:+g}: {n}" for a, n in zip(values, counts, strict=True))
+    errors = selection.errors[0]
     quarter = errors.shape[0] // 4
-    counts = torch.bincount(torch.tensor(chosen), minlength=len(runs))
     print(
-        f"{seed} | ELBO-selected among {among} (forget {args.forget:g}) | windows per run "
-        f"{counts.tolist()} | {errors.mean().item():.1f} | {errors[-quarter:].mean().item():.1f} | |"
+        f"{seed} | ELBO-selected among {among} (forget {args.forget:g}; windows per start {share}) | | "
+        f"{errors.mean().item():.1f} | {errors[-quarter:].mean().item():.1f} |"
     )
-
-
-def _row(result: OnlineResult, start: float) -> str:
-    pooled, last, elbo = _summary(result)
-    return f"{pooled:.1f} | {last:.1f} | {elbo:.2f} | {time.perf_counter() - start:.0f}"
 
 
 if __name__ == "__main__":
