@@ -9,7 +9,7 @@ defaults:
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
 steps: 5000            # online stream length
-methods: [pretrained, ol_dpf, oracle]
+methods: [pretrained, ol_dpf, oracle]   # also: ol_dpf_starts (tracking, filter.dynamics=known)
 device: cpu
 num_particles: 100
 window_length: 10
@@ -19,6 +19,8 @@ record_nonfinite: false  # true: a method stopped by a NaN/inf is recorded and t
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
+turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): turn constants started beside the pre-trained one
+start_forget: 0.9        # ol_dpf_starts: discount per window of the ELBO that picks the candidate followed
 progress: true
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
 checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows

@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 variant: code                 # code | paper
-settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned)
+settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned), tracking_kinematic (true forms of both models, turn learned; adds ol_dpf_starts)
 methods: [pretrained, ol_dpf, oracle]
 num_seeds: 50                 # seeds first_seed .. first_seed + num_seeds - 1, one vectorised pass
 first_seed: 0
@@ -21,6 +21,8 @@ online_lr: null          # learning rate of online learning (null: the pre-train
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_obs_norm: false   # true: map each stream's observations onto the pre-training statistics, causally (lgssm settings only; all methods)
 online_learn: [dynamics, proposal, measurement]
+turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): turn constants started beside the pre-trained one
+start_forget: 0.9        # ol_dpf_starts: discount per window of the ELBO that picks the candidate followed
 workers: 2                    # settings run in parallel processes, one thread each
 threads: 1
 progress: false

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -20,20 +21,24 @@ from torch import nn
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import FixedAffine
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import UniformBoxPrior
 from oldpf_td.modules.resampling import Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
+    TrackingDynamics,
     TrackingMeasurement,
     tracking_prior,
     tracking_state_normaliser,
 )
+from oldpf_td.multistart import replicate_streams, widen_to_starts
+from oldpf_td.selection import select_by_evidence
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 __all__ = [
+    "EXPERIMENT_METHODS",
     "ExperimentData",
     "Pretrained",
     "check_obs_norm_supported",
@@ -63,6 +68,10 @@ class ExperimentData:
     def ensemble_size(self) -> int | None:
         """``E`` for several seeds (one filter each, in one pass), ``None`` for one."""
         return self.num_seeds if self.num_seeds > 1 else None
+
+
+#: The learner's methods and ``ol_dpf_starts`` (see :func:`run_experiment`).
+EXPERIMENT_METHODS = (*METHODS, "ol_dpf_starts")
 
 
 def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length: int):
@@ -169,6 +178,8 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         ),
         ensemble_size=data.ensemble_size,
     )
+    if data.name == "tracking" and getattr(filter_cfg, "dynamics", "flow") == "known":
+        return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
     if data.name == "tracking":
         measurement = None
         if filter_cfg.measurement == "known":
@@ -193,6 +204,27 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         state_normaliser=_standardiser(states),
         obs_normaliser=_standardiser(observations),
         **common,
+    )
+
+
+def _known_tracking_filter(
+    data: ExperimentData, filter_cfg: Any, num_particles: int, resampler: Resampler
+) -> ParticleFilter:
+    """``filter.dynamics=known``: a bootstrap filter with the true tracking models, only the turn
+    constant learned (from the pre-training value). The measurement's constants stay fixed: the
+    shift is in the dynamics, and learning them from a lost filter's gradient moves them off."""
+    if filter_cfg.measurement != "known":
+        raise ValueError(
+            "filter.dynamics=known needs filter.measurement=known (a bootstrap filter, no networks)"
+        )
+    params = tracking_params("pretrain", data.variant)
+    inflation = float(getattr(filter_cfg, "noise_inflation", 100.0))
+    return build_filter(
+        dynamics=TrackingDynamics(params, inflation, learn_turn=True, ensemble_size=data.ensemble_size),
+        measurement=TrackingMeasurement(params),
+        prior=data.prior,
+        num_particles=num_particles,
+        resampler=resampler,
     )
 
 
@@ -323,9 +355,46 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     return Pretrained(data, particle_filter, optimizer, losses)
 
 
+@dataclass
+class _OnlinePlan:
+    """What one online method runs: the filter, its optimiser, the stream and the member count."""
+
+    particle_filter: ParticleFilter
+    optimizer: torch.optim.Optimizer
+    stream: TensorDictBase
+    ensemble: int | None
+    method: str
+    candidates: int = 1
+
+
+def _plan_starts(
+    cfg: Any, data: ExperimentData, pretrained: ParticleFilter, stream: TensorDictBase
+) -> _OnlinePlan:
+    """``ol_dpf_starts``: ``C = 1 + len(cfg.turn_starts)`` candidates per seed, each learning by
+    the ELBO (a fresh optimiser) on its own copy of the stream; see :mod:`oldpf_td.multistart`."""
+    starts = list(cfg.get("turn_starts") or [])
+    if not starts:
+        raise ValueError("method 'ol_dpf_starts' needs turn_starts, a non-empty list of turn constants")
+    candidates, members = 1 + len(starts), data.num_seeds
+    wide_data = dataclasses.replace(data, num_seeds=members * candidates)
+    device = next(pretrained.parameters()).device
+    wide = make_filter(wide_data, cfg.filter, cfg.num_particles).to(device)
+    widen_to_starts(pretrained, wide, members, starts)
+    optimizer = make_optimizer(wide.parameters(), **dict(cfg.optimizer))
+    _set_online_lr(optimizer, cfg.get("online_lr"))
+    return _OnlinePlan(
+        wide, optimizer, replicate_streams(stream, candidates), members * candidates, "ol_dpf", candidates
+    )
+
+
 def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, dict[str, Any]]:
     """Pre-train once, then run each method of ``cfg.methods`` online from the same
     pre-trained filter, optimiser state and random seed.
+
+    Besides the learner's methods, ``ol_dpf_starts`` runs ``ol_dpf`` from the pre-trained
+    turn constant and from each of ``cfg.turn_starts`` (tracking with
+    ``filter.dynamics=known``) and follows the candidate with the best discounted ELBO
+    (``cfg.start_forget`` per window; :func:`~oldpf_td.selection.select_by_evidence`).
 
     A :class:`~oldpf_td.training.NonFiniteError` in one method stops the run,
     unless ``cfg.record_nonfinite`` is true: then that method's entry is
@@ -337,8 +406,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         and every pre-training loss (``"pretrain_losses"``, the same for all methods).
     """
     for method in cfg.methods:
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
+        if method not in EXPERIMENT_METHODS:
+            raise ValueError(f"unknown method {method!r}; known: {list(EXPERIMENT_METHODS)}")
     seeds = list(cfg.get("seeds") or [cfg.seed])
     pre = pretrained_filter(cfg)
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
@@ -358,15 +427,18 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             optimizer.load_state_dict(optimizer_state)
         _set_online_lr(optimizer, cfg.get("online_lr"))
         torch.manual_seed(seeds[0] + 1)
+        plan = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method)
+        if method == "ol_dpf_starts":
+            plan = _plan_starts(cfg, data, particle_filter, stream)
         checkpoint_dir = cfg.get("checkpoint_dir")
         learner = OnlineLearner(
-            particle_filter,
-            method,
-            None if method == "pretrained" else optimizer,
+            plan.particle_filter,
+            plan.method,
+            None if method == "pretrained" else plan.optimizer,
             window_length=cfg.window_length,
             steps_per_window=cfg.steps_per_window,
             grad_clip=cfg.grad_clip,
-            ensemble_size=ensemble,
+            ensemble_size=plan.ensemble,
             logger=logger,
             checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
             checkpoint_every=cfg.get("checkpoint_every", 50),
@@ -376,23 +448,30 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         )
         learn = cfg.get("online_learn", list(COMPONENTS))
         try:
-            with frozen_components(particle_filter, learn):
-                run = learner.run(stream, progress=progress, resume=bool(cfg.get("resume", False)))
+            with frozen_components(plan.particle_filter, learn):
+                run = learner.run(plan.stream, progress=progress, resume=bool(cfg.get("resume", False)))
         except NonFiniteError as error:
             if not cfg.get("record_nonfinite", False):
                 raise
             results[method] = {"stopped": str(error), "pretrain_losses": losses}
             continue
+        errors, extra = run.errors.cpu(), {}
+        if plan.candidates > 1:
+            selection = select_by_evidence(
+                run.evidence, errors, cfg.window_length, plan.candidates, float(cfg.get("start_forget", 0.9))
+            )
+            errors, extra = selection.errors, {"choices": selection.choices}
         ess = [m["ess"] for m in run.metrics]
         evidence = [m["log_evidence"] for m in run.metrics]
         results[method] = {
-            **summarise(run.errors.cpu()),
+            **summarise(errors),
             "ess": sum(ess) / len(ess),
             "log_evidence": sum(evidence) / len(evidence),
             "wall_time": run.wall_time,
             "pretrain_loss": losses[-1] if losses else math.nan,
             "pretrain_losses": losses,
-            "errors": run.errors.cpu(),
+            "errors": errors,
             "metrics": run.metrics,
+            **extra,
         }
     return results

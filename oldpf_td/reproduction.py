@@ -33,6 +33,8 @@ from oldpf_td.training import step_errors
 __all__ = [
     "SETTINGS",
     "SETTING_FILTERS",
+    "SETTING_METHODS",
+    "SETTING_OVERRIDES",
     "check_settings",
     "optimal_reference_errors",
     "plot_setting",
@@ -50,11 +52,26 @@ SETTINGS: dict[str, tuple[str, int | None, float]] = {
     "lgssm10": ("lgssm", 10, 0.002),
     "tracking": ("tracking", None, 0.005),
     "tracking_known": ("tracking", None, 0.005),
+    "tracking_kinematic": ("tracking", None, 0.005),
 }
 
-#: Filter overrides of a setting: ``tracking_known`` gives the tracking filter the true
-#: measurement form, with the sensor position, gain and path-loss exponent learned (not in the paper).
-SETTING_FILTERS: dict[str, dict[str, Any]] = {"tracking_known": {"measurement": "known"}}
+#: Filter overrides of a setting (neither is in the paper): ``tracking_known`` gives the tracking
+#: filter the true measurement form, with the sensor position, gain and path-loss exponent learned;
+#: ``tracking_kinematic`` also the true kinematic form, with the turn constant learned (a bootstrap
+#: filter, no networks).
+SETTING_FILTERS: dict[str, dict[str, Any]] = {
+    "tracking_known": {"measurement": "known"},
+    "tracking_kinematic": {"measurement": "known", "dynamics": "known"},
+}
+
+#: Methods a setting runs besides ``methods``: ``ol_dpf_starts`` needs the learned turn constant.
+SETTING_METHODS: dict[str, list[str]] = {"tracking_kinematic": ["ol_dpf_starts"]}
+
+#: Top-level overrides of a setting. ``tracking_kinematic`` learns one constant in physical
+#: units (the turn ``a``, +5 -> -5): Adam moves a parameter by about its learning rate per
+#: step, so at the tracking rate (0.005) 500 windows move ``a`` by 2.5 at most; every online
+#: method of the setting uses 0.05 instead.
+SETTING_OVERRIDES: dict[str, dict[str, Any]] = {"tracking_kinematic": {"online_lr": 0.05}}
 
 
 def t_quantile_975(df: int) -> float:
@@ -118,6 +135,11 @@ def _setting_config(base: DictConfig, setting: str) -> DictConfig:
     cfg["experiment"] = experiment
     cfg["optimizer"]["lr"] = lr
     cfg["filter"].update(SETTING_FILTERS.get(setting, {}))
+    cfg["methods"] = [
+        *cfg["methods"],
+        *(m for m in SETTING_METHODS.get(setting, []) if m not in cfg["methods"]),
+    ]
+    cfg.update(SETTING_OVERRIDES.get(setting, {}))
     cfg = OmegaConf.create(cfg)
     cfg.seeds = list(range(base.first_seed, base.first_seed + base.num_seeds))
     return cfg

@@ -143,6 +143,18 @@ def test_tracking_known_setting_injects_the_measurement_form() -> None:
     assert _setting_config(cfg, "tracking").filter.measurement == "flow"
 
 
+def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> None:
+    from oldpf_td.reproduction import _setting_config
+
+    cfg = _small_config(["tracking_kinematic"])
+    kinematic = _setting_config(cfg, "tracking_kinematic")
+    assert (kinematic.filter.dynamics, kinematic.filter.measurement) == ("known", "known")
+    assert list(kinematic.methods) == [*cfg.methods, "ol_dpf_starts"] and kinematic.online_lr == 0.05
+    plain = _setting_config(cfg, "tracking")
+    assert "ol_dpf_starts" not in plain.methods and plain.filter.dynamics == "flow"
+    assert plain.online_lr == cfg.online_lr
+
+
 def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
     # run_setting seeds the reference's draws, so recomputing it alone (as a re-tabulation
     # from saved errors does) gives the run's figures exactly.

@@ -8,3 +8,5 @@ resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)
 score_horizon: null      # later steps in the score term's reward (null: the rest of the window)
 measurement: flow        # flow (generic) | known (tracking: true form, sensor and gain learned)
+dynamics: flow           # flow (generic) | known (tracking: the true models, only the turn constant learned; bootstrap; needs measurement=known)
+noise_inflation: 100.0   # dynamics=known: factor on the process noise the filter assumes (about 100 with N = 100)

@@ -1,0 +1,72 @@
+"""Tests of OL-DPF from several starts of the turn constant (oldpf_td.multistart and the
+``ol_dpf_starts`` method of run_experiment)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from oldpf_td.experiments import make_data, make_filter, run_experiment
+from oldpf_td.modules.tracking_models import TrackingDynamics
+from oldpf_td.multistart import widen_to_starts
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+SMALL = [
+    "logger=none",
+    "progress=false",
+    "pretrain.trajectories=20",
+    "pretrain.length=10",
+    "num_particles=50",
+    "filter.measurement=known",
+    "filter.dynamics=known",
+    "online_lr=0.05",
+]
+
+
+def _config(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose("online_tracking", overrides=[*SMALL, *overrides])
+
+
+def test_known_dynamics_builds_a_bootstrap_filter_with_only_the_turn_learned() -> None:
+    cfg = _config(["steps=20"])
+    data = make_data(cfg.experiment, [0, 1], cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    pf = make_filter(data, cfg.filter, cfg.num_particles)
+    dynamics = pf.step.module["propose"].dynamics
+    assert isinstance(dynamics, TrackingDynamics) and pf.step.module["propose"].proposal is None
+    assert [name for name, _ in pf.named_parameters()] == ["step.module.propose.dynamics.a"]
+    assert dynamics.a.tolist() == [5.0, 5.0] and dynamics.noise_inflation == cfg.filter.noise_inflation
+    flow = _config(["steps=20", "filter.measurement=flow"])
+    with pytest.raises(ValueError, match=r"filter\.dynamics=known needs filter\.measurement=known"):
+        make_filter(data, flow.filter, 10)
+
+
+def test_widening_needs_a_learned_turn() -> None:
+    cfg = _config(["steps=20", "filter.dynamics=flow"])
+    data = make_data(cfg.experiment, [0], cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    generic = make_filter(data, cfg.filter, 10)
+    with pytest.raises(ValueError, match="learned turn constant"):
+        widen_to_starts(generic, generic, 1, [0.0])
+
+
+def test_starts_follow_the_true_turn_and_beat_the_frozen_filter() -> None:
+    # With the true turn (-5) among the candidates, its ELBO per window is better than the
+    # pre-trained turn's (+5) by about 1,800 nats (docs/results/tracking-diagnosis.md), so the
+    # selection must follow it in nearly every window after the first few, and the selected
+    # errors must be far below the frozen filter's. Seeded; two seeds in one ensemble.
+    cfg = _config(["steps=400", "seeds=[0,1]", "methods=[pretrained,ol_dpf_starts]", "turn_starts=[-5.0]"])
+    results = run_experiment(cfg)
+    choices = results["ol_dpf_starts"]["choices"]
+    assert choices.shape == (2, 40) and choices[:, 0].eq(0).all()
+    assert choices[:, 5:].float().mean().item() > 0.9
+    frozen, starts = results["pretrained"]["errors"], results["ol_dpf_starts"]["errors"]
+    assert starts.shape == frozen.shape == (2, 400)
+    assert starts[:, 100:].mean() < 0.5 * frozen[:, 100:].mean()
+
+
+def test_starts_need_a_list_of_turns() -> None:
+    cfg = _config(["steps=20", "methods=[ol_dpf_starts]", "turn_starts=[]"])
+    with pytest.raises(ValueError, match="turn_starts"):
+        run_experiment(cfg)
