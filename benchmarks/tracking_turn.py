@@ -7,7 +7,7 @@ The filter is a bootstrap particle filter with the true form of both models
 ``--inflation`` times, and :class:`~oldpf_td.modules.tracking_models.TrackingMeasurement`);
 the only unknown is the turn constant ``a`` (``+5`` in pre-training, ``-5`` online), so the
 state's coordinates are pinned and the shift is the paper's real one. For each seed (the
-``code`` variant's online stream of ``configs/online_tracking.yaml``) it prints:
+``--variant``'s online stream of ``configs/online_tracking.yaml``) it prints:
 
 1. the landscape: mean ELBO per window and pooled RMSE of the filter frozen at each ``a`` of
    ``--grid``;
@@ -42,15 +42,15 @@ from oldpf_td.training import OnlineLearner, OnlineResult
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
-def _data(seed: int, steps: int):
+def _data(seed: int, steps: int, variant: str):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        cfg = compose("online_tracking", overrides=["logger=none"])
+        cfg = compose("online_tracking", overrides=["logger=none", f"experiment.variant={variant}"])
     return make_data(cfg.experiment, seed, steps, cfg.pretrain.trajectories, cfg.pretrain.length)
 
 
 def _filter(starts: list[float], prior, args):
     """The known-form bootstrap filter, one ensemble member per start value of ``a``."""
-    params = tracking_params("pretrain")
+    params = tracking_params("pretrain", args.variant)
     dynamics = TrackingDynamics(params, args.inflation, learn_turn=True, ensemble_size=len(starts))
     with torch.no_grad():
         dynamics.a.copy_(torch.tensor(starts))
@@ -82,6 +82,7 @@ def _summary(errors: torch.Tensor, evidence: torch.Tensor) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--variant", choices=["code", "paper"], default="code")
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--inflation", type=float, default=100.0)
@@ -94,12 +95,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
-        f"tracking (code), known form, bootstrap, N = {args.particles}, process noise x{args.inflation}, "
-        f"{args.steps} steps, window {args.window}, torch threads {args.threads}"
+        f"tracking ({args.variant}), known form, bootstrap, N = {args.particles}, "
+        f"process noise x{args.inflation}, {args.steps} steps, window {args.window}, "
+        f"torch threads {args.threads}"
     )
     print("seed | filter | a at the end | pooled RMSE | last-quarter RMSE | ELBO / window")
     for seed in args.seeds:
-        data = _data(seed, args.steps)
+        data = _data(seed, args.steps, args.variant)
         tic = time.perf_counter()
         frozen, _ = _run(data, args.grid, "pretrained", 0.0, seed, args)
         for row, a in enumerate(args.grid):
