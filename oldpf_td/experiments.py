@@ -34,7 +34,7 @@ from oldpf_td.modules.tracking_models import (
     tracking_state_normaliser,
 )
 from oldpf_td.multistart import replicate_streams, widen_to_starts
-from oldpf_td.selection import select_by_evidence
+from oldpf_td.selection import select_by_evidence, window_scores_from_errors
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 __all__ = [
@@ -70,8 +70,8 @@ class ExperimentData:
         return self.num_seeds if self.num_seeds > 1 else None
 
 
-#: The learner's methods and ``ol_dpf_starts`` (see :func:`run_experiment`).
-EXPERIMENT_METHODS = (*METHODS, "ol_dpf_starts")
+#: The learner's methods, ``ol_dpf_starts`` and ``oracle_starts`` (see :func:`run_experiment`).
+EXPERIMENT_METHODS = (*METHODS, "ol_dpf_starts", "oracle_starts")
 
 
 def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length: int):
@@ -368,10 +368,11 @@ class _OnlinePlan:
 
 
 def _plan_starts(
-    cfg: Any, data: ExperimentData, pretrained: ParticleFilter, stream: TensorDictBase
+    cfg: Any, data: ExperimentData, pretrained: ParticleFilter, stream: TensorDictBase, method: str
 ) -> _OnlinePlan:
-    """``ol_dpf_starts``: ``C = 1 + len(cfg.turn_starts)`` candidates per seed, each learning by
-    the ELBO (a fresh optimiser) on its own copy of the stream; see :mod:`oldpf_td.multistart`."""
+    """``ol_dpf_starts`` / ``oracle_starts``: ``C = 1 + len(cfg.turn_starts)`` candidates per
+    seed, each learning by ``method`` (a fresh optimiser) on its own copy of the stream; see
+    :mod:`oldpf_td.multistart`."""
     starts = list(cfg.get("turn_starts") or [])
     if not starts:
         raise ValueError("method 'ol_dpf_starts' needs turn_starts, a non-empty list of turn constants")
@@ -383,7 +384,7 @@ def _plan_starts(
     optimizer = make_optimizer(wide.parameters(), **dict(cfg.optimizer))
     _set_online_lr(optimizer, cfg.get("online_lr"))
     return _OnlinePlan(
-        wide, optimizer, replicate_streams(stream, candidates), members * candidates, "ol_dpf", candidates
+        wide, optimizer, replicate_streams(stream, candidates), members * candidates, method, candidates
     )
 
 
@@ -394,7 +395,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     Besides the learner's methods, ``ol_dpf_starts`` runs ``ol_dpf`` from the pre-trained
     turn constant and from each of ``cfg.turn_starts`` (tracking with
     ``filter.dynamics=known``) and follows the candidate with the best discounted ELBO
-    (``cfg.start_forget`` per window; :func:`~oldpf_td.selection.select_by_evidence`).
+    (``cfg.start_forget`` per window; :func:`~oldpf_td.selection.select_by_evidence`);
+    ``oracle_starts`` does the same with the oracle, following the lowest discounted error.
 
     A :class:`~oldpf_td.training.NonFiniteError` in one method stops the run,
     unless ``cfg.record_nonfinite`` is true: then that method's entry is
@@ -428,8 +430,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         _set_online_lr(optimizer, cfg.get("online_lr"))
         torch.manual_seed(seeds[0] + 1)
         plan = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method)
-        if method == "ol_dpf_starts":
-            plan = _plan_starts(cfg, data, particle_filter, stream)
+        if method in ("ol_dpf_starts", "oracle_starts"):
+            plan = _plan_starts(cfg, data, particle_filter, stream, method.removesuffix("_starts"))
         checkpoint_dir = cfg.get("checkpoint_dir")
         learner = OnlineLearner(
             plan.particle_filter,
@@ -457,8 +459,11 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             continue
         errors, extra = run.errors.cpu(), {}
         if plan.candidates > 1:
+            scores = run.evidence
+            if plan.method == "oracle":  # the oracle knows the truth: it follows the lowest past error
+                scores = window_scores_from_errors(errors, cfg.window_length)
             selection = select_by_evidence(
-                run.evidence, errors, cfg.window_length, plan.candidates, float(cfg.get("start_forget", 0.9))
+                scores, errors, cfg.window_length, plan.candidates, float(cfg.get("start_forget", 0.9))
             )
             errors, extra = selection.errors, {"choices": selection.choices}
         ess = [m["ess"] for m in run.metrics]

@@ -64,8 +64,8 @@ SETTING_FILTERS: dict[str, dict[str, Any]] = {
     "tracking_kinematic": {"measurement": "known", "dynamics": "known"},
 }
 
-#: Methods a setting runs besides ``methods``: ``ol_dpf_starts`` needs the learned turn constant.
-SETTING_METHODS: dict[str, list[str]] = {"tracking_kinematic": ["ol_dpf_starts"]}
+#: Methods a setting runs besides ``methods``: the ``*_starts`` ones need the learned turn constant.
+SETTING_METHODS: dict[str, list[str]] = {"tracking_kinematic": ["ol_dpf_starts", "oracle_starts"]}
 
 #: Top-level overrides of a setting. ``tracking_kinematic`` learns one constant in physical
 #: units (the turn ``a``, +5 -> -5): Adam moves a parameter by about its learning rate per

@@ -15,7 +15,7 @@ import torch
 
 from oldpf_td.checks import check_integer
 
-__all__ = ["Selection", "select_by_evidence"]
+__all__ = ["Selection", "select_by_evidence", "window_scores_from_errors"]
 
 
 @dataclass
@@ -86,3 +86,18 @@ def select_by_evidence(
     per_group = errors.reshape(-1, candidates, errors.shape[1])
     selected = per_group.gather(1, step_choice.unsqueeze(1)).squeeze(1)
     return Selection(errors=selected, choices=choices, scores=scores)
+
+
+def window_scores_from_errors(errors: torch.Tensor, window_length: int) -> torch.Tensor:
+    """Minus each row's mean error per window ``(B, K)``: a score for :func:`select_by_evidence`
+    when the ground truth is known (the oracle's choice among candidates).
+
+    >>> window_scores_from_errors(torch.tensor([[1.0, 3.0, 5.0]]), 2).tolist()
+    [[-2.0, -5.0]]
+    """
+    check_integer("window_length", window_length, 1)
+    rows, steps = errors.shape
+    windows = -(-steps // window_length)
+    padded = torch.full((rows, windows * window_length), float("nan"), dtype=errors.dtype)
+    padded[:, :steps] = errors
+    return -padded.reshape(rows, windows, window_length).nanmean(-1)

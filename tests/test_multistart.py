@@ -56,13 +56,17 @@ def test_starts_follow_the_true_turn_and_beat_the_frozen_filter() -> None:
     # pre-trained turn's (+5) by about 1,800 nats (docs/results/tracking-diagnosis.md), so the
     # selection must follow it in nearly every window after the first few, and the selected
     # errors must be far below the frozen filter's. Seeded; two seeds in one ensemble.
-    cfg = _config(["steps=400", "seeds=[0,1]", "methods=[pretrained,ol_dpf_starts]", "turn_starts=[-5.0]"])
-    results = run_experiment(cfg)
-    choices = results["ol_dpf_starts"]["choices"]
-    assert choices.shape == (2, 40) and choices[:, 0].eq(0).all()
+    # The oracle's version (following the lowest past error) runs through the same path; its
+    # supervised updates of a lost filter can move the true turn away, so only its form is checked.
+    methods = "methods=[pretrained,ol_dpf_starts,oracle_starts]"
+    results = run_experiment(_config(["steps=400", "seeds=[0,1]", methods, "turn_starts=[-5.0]"]))
+    frozen = results["pretrained"]["errors"]
+    for method in ("ol_dpf_starts", "oracle_starts"):
+        choices, starts = results[method]["choices"], results[method]["errors"]
+        assert choices.shape == (2, 40) and choices[:, 0].eq(0).all()
+        assert starts.shape == frozen.shape == (2, 400) and bool(starts.isfinite().all())
+    choices, starts = results["ol_dpf_starts"]["choices"], results["ol_dpf_starts"]["errors"]
     assert choices[:, 5:].float().mean().item() > 0.9
-    frozen, starts = results["pretrained"]["errors"], results["ol_dpf_starts"]["errors"]
-    assert starts.shape == frozen.shape == (2, 400)
     assert starts[:, 100:].mean() < 0.5 * frozen[:, 100:].mean()
 
 

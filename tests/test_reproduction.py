@@ -149,7 +149,8 @@ def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> Non
     cfg = _small_config(["tracking_kinematic"])
     kinematic = _setting_config(cfg, "tracking_kinematic")
     assert (kinematic.filter.dynamics, kinematic.filter.measurement) == ("known", "known")
-    assert list(kinematic.methods) == [*cfg.methods, "ol_dpf_starts"] and kinematic.online_lr == 0.05
+    assert list(kinematic.methods) == [*cfg.methods, "ol_dpf_starts", "oracle_starts"]
+    assert kinematic.online_lr == 0.05
     plain = _setting_config(cfg, "tracking")
     assert "ol_dpf_starts" not in plain.methods and plain.filter.dynamics == "flow"
     assert plain.online_lr == cfg.online_lr

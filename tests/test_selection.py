@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from oldpf_td.selection import select_by_evidence
+from oldpf_td.selection import select_by_evidence, window_scores_from_errors
 
 
 def _brute_force(evidence, errors, window_length, candidates, forget):
@@ -63,3 +63,10 @@ def test_selection_errors_name_the_problem() -> None:
         select_by_evidence(nan, errors, 2, 2)
     with pytest.raises(ValueError, match="must share B"):
         select_by_evidence(evidence, torch.zeros(3, 6), 2, 2)
+
+
+def test_window_scores_are_minus_the_mean_error_of_each_window() -> None:
+    errors = torch.rand(3, 23, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    scores = window_scores_from_errors(errors, 5)
+    expected = torch.stack([-errors[:, k * 5 : (k + 1) * 5].mean(-1) for k in range(5)], -1)
+    torch.testing.assert_close(scores, expected)  # the last window holds the remaining 3 steps
