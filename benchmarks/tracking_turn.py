@@ -26,50 +26,50 @@ ensemble, in one vectorised pass over copies of the stream.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
 
-from oldpf_td.data.tracking import tracking_params
-from oldpf_td.experiments import make_data
-from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.tracking_models import TrackingDynamics, TrackingMeasurement, tracking_prior
+from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.multistart import replicate_streams
 from oldpf_td.selection import select_by_evidence
 from oldpf_td.training import OnlineLearner, OnlineResult
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
-def _data(seed: int, steps: int, variant: str):
+def _setup(seed: int, args):
+    """The seed's data and the filter config: both models' true forms, only ``a`` learned."""
+    overrides = [
+        "logger=none",
+        f"experiment.variant={args.variant}",
+        "filter.measurement=known",
+        "filter.dynamics=known",
+        f"filter.noise_inflation={args.inflation}",
+    ]
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        cfg = compose("online_tracking", overrides=["logger=none", f"experiment.variant={variant}"])
-    return make_data(cfg.experiment, seed, steps, cfg.pretrain.trajectories, cfg.pretrain.length)
-
-
-def _filter(starts: list[float], prior, args):
-    """The known-form bootstrap filter, one ensemble member per start value of ``a``."""
-    params = tracking_params("pretrain", args.variant)
-    dynamics = TrackingDynamics(params, args.inflation, learn_turn=True, ensemble_size=len(starts))
-    with torch.no_grad():
-        dynamics.a.copy_(torch.tensor(starts))
-    measurement = TrackingMeasurement(params)
-    pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=args.particles)
-    return pf, dynamics
+        cfg = compose("online_tracking", overrides=overrides)
+    data = make_data(cfg.experiment, seed, args.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    return data, cfg.filter
 
 
 def _run(
-    data, starts: list[float], method: str, lr: float, seed: int, args
+    data, filter_cfg, starts: list[float], method: str, lr: float, seed: int, args
 ) -> tuple[OnlineResult, list[float]]:
     """One vectorised pass: every start filters (and learns on) its own copy of the stream."""
     torch.manual_seed(seed + 1)
-    pf, dynamics = _filter(starts, tracking_prior(data.pretrain.get("state")), args)
+    members = dataclasses.replace(data, num_seeds=len(starts))  # one member per start
+    pf = make_filter(members, filter_cfg, args.particles)
+    dynamics = pf.step.module["propose"].dynamics
+    with torch.no_grad():
+        dynamics.a.copy_(torch.tensor(starts).reshape(dynamics.a.shape))
     optimizer = None if method == "pretrained" else torch.optim.Adam(dynamics.parameters(), lr=lr)
     learner = OnlineLearner(pf, method, optimizer, window_length=args.window, ensemble_size=len(starts))
-    copies = data.stream.expand(len(starts), *data.stream.batch_size[1:]).clone()
-    result = learner.run(copies)
-    return result, dynamics.a.detach().tolist()
+    result = learner.run(replicate_streams(data.stream, len(starts)))
+    return result, dynamics.a.detach().reshape(-1).tolist()
 
 
 def _summary(errors: torch.Tensor, evidence: torch.Tensor) -> str:
@@ -101,16 +101,16 @@ def main() -> None:
     )
     print("seed | filter | a at the end | pooled RMSE | last-quarter RMSE | ELBO / window")
     for seed in args.seeds:
-        data = _data(seed, args.steps, args.variant)
+        data, filter_cfg = _setup(seed, args)
         tic = time.perf_counter()
-        frozen, _ = _run(data, args.grid, "pretrained", 0.0, seed, args)
+        frozen, _ = _run(data, filter_cfg, args.grid, "pretrained", 0.0, seed, args)
         for row, a in enumerate(args.grid):
             print(f"{seed} | frozen | {a:+.2f} | " + _summary(frozen.errors[row], frozen.evidence[row]))
         _print_selection(seed, "the grid's frozen filters", frozen, args.grid, args)
         print(f"{seed} | ({len(args.grid)} frozen filters in one pass: {time.perf_counter() - tic:.0f} s)")
         for method in ("ol_dpf", "oracle"):
             for lr in args.lrs:
-                result, final = _run(data, args.starts, method, lr, seed, args)
+                result, final = _run(data, filter_cfg, args.starts, method, lr, seed, args)
                 for row, a0 in enumerate(args.starts):
                     label = f"{method}, lr {lr:g}, from {a0:+g}"
                     summary = _summary(result.errors[row], result.evidence[row])

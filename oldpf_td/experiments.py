@@ -39,6 +39,7 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 
 __all__ = [
     "EXPERIMENT_METHODS",
+    "STARTS_METHODS",
     "ExperimentData",
     "Pretrained",
     "check_obs_norm_supported",
@@ -70,8 +71,10 @@ class ExperimentData:
         return self.num_seeds if self.num_seeds > 1 else None
 
 
-#: The learner's methods, ``ol_dpf_starts`` and ``oracle_starts`` (see :func:`run_experiment`).
-EXPERIMENT_METHODS = (*METHODS, "ol_dpf_starts", "oracle_starts")
+#: ``ol_dpf`` and the oracle from several starts of the turn constant (see :func:`run_experiment`).
+STARTS_METHODS = ("ol_dpf_starts", "oracle_starts")
+#: The learner's methods and :data:`STARTS_METHODS`.
+EXPERIMENT_METHODS = (*METHODS, *STARTS_METHODS)
 
 
 def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length: int):
@@ -375,7 +378,7 @@ def _plan_starts(
     :mod:`oldpf_td.multistart`."""
     starts = list(cfg.get("turn_starts") or [])
     if not starts:
-        raise ValueError("method 'ol_dpf_starts' needs turn_starts, a non-empty list of turn constants")
+        raise ValueError(f"method '{method}_starts' needs turn_starts, a non-empty list of turn constants")
     candidates, members = 1 + len(starts), data.num_seeds
     wide_data = dataclasses.replace(data, num_seeds=members * candidates)
     device = next(pretrained.parameters()).device
@@ -430,7 +433,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         _set_online_lr(optimizer, cfg.get("online_lr"))
         torch.manual_seed(seeds[0] + 1)
         plan = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method)
-        if method in ("ol_dpf_starts", "oracle_starts"):
+        if method in STARTS_METHODS:
             plan = _plan_starts(cfg, data, particle_filter, stream, method.removesuffix("_starts"))
         checkpoint_dir = cfg.get("checkpoint_dir")
         learner = OnlineLearner(
