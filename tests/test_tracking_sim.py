@@ -17,6 +17,7 @@ from oldpf_td.data.tracking import (
     tracking_params,
     tracking_transition,
     turn_matrix,
+    turn_move,
     wrap_angle,
 )
 
@@ -161,6 +162,31 @@ def test_turn_matrix_is_batched():
     batched = turn_matrix(omega, 5.0)
     assert batched.shape == (2, 2, 4, 4)
     torch.testing.assert_close(batched[1, 0], turn_matrix(omega[1, 0], 5.0))
+
+
+def test_turn_move_equals_the_matrix_product_with_its_gradient():
+    g = _gen(3)
+    omega = torch.cat([torch.tensor([0.0, 1e-5, -1.9e-4, 0.0909, -2.0]), 0.2 * torch.randn(20, generator=g)])
+    omega = omega.to(F64).requires_grad_()
+    pos_vel = (50.0 * torch.randn(omega.shape[0], 4, generator=g)).to(F64).requires_grad_()
+    direct = (turn_matrix(omega, 5.0) @ pos_vel[..., None]).squeeze(-1)
+    moved = turn_move(omega, pos_vel, 5.0)
+    torch.testing.assert_close(moved, direct, rtol=1e-13, atol=1e-10)
+    weights = torch.randn(direct.shape, generator=g, dtype=F64)
+    expected = torch.autograd.grad((direct * weights).sum(), (omega, pos_vel))
+    got = torch.autograd.grad((moved * weights).sum(), (omega, pos_vel))
+    for a, b in zip(got, expected):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-9)
+    # omega broadcasts against the particles' leading shape
+    shared = turn_move(torch.tensor([0.1], dtype=F64), pos_vel.detach(), 5.0)
+    torch.testing.assert_close(
+        shared, (turn_matrix(torch.tensor(0.1, dtype=F64), 5.0) @ pos_vel.detach().T).T
+    )
+
+
+def test_turn_move_rejects_a_state_without_four_entries():
+    with pytest.raises(ValueError, match=r"pos_vel: expected shape \(\.\.\., 4\)"):
+        turn_move(torch.zeros(3), torch.zeros(3, 5), 5.0)
 
 
 def test_noise_gain():

@@ -34,6 +34,7 @@ __all__ = [
     "tracking_params",
     "tracking_transition",
     "turn_matrix",
+    "turn_move",
     "wrap_angle",
 ]
 
@@ -236,6 +237,50 @@ def turn_matrix(omega: torch.Tensor, sampling_period: float) -> torch.Tensor:
     >>> turn_matrix(torch.zeros(3, 2), 5.0).shape
     torch.Size([3, 2, 4, 4])
     """
+    s, c, cos, sin = _turn_coefficients(omega, sampling_period)
+    one, zero = torch.ones_like(omega), torch.zeros_like(omega)
+    rows = [
+        torch.stack([one, zero, s, -c], dim=-1),
+        torch.stack([zero, one, -c, s], dim=-1),
+        torch.stack([zero, zero, cos, -sin], dim=-1),
+        torch.stack([zero, zero, sin, cos], dim=-1),
+    ]
+    return torch.stack(rows, dim=-2)
+
+
+def turn_move(omega: torch.Tensor, pos_vel: torch.Tensor, sampling_period: float) -> torch.Tensor:
+    """``A(omega) @ pos_vel`` without forming the matrices: elementwise, for many particles.
+
+    Equal to ``(turn_matrix(omega, Ts) @ pos_vel[..., None]).squeeze(-1)`` (same
+    coefficients, same series near ``omega = 0``), at a fraction of the cost when
+    ``omega`` has one entry per particle.
+
+    Args:
+        omega: turn rates ``(...)``.
+        pos_vel: ``[x1, x2, v1, v2]``, ``(..., 4)`` (leading shapes broadcast).
+        sampling_period: ``Ts``.
+
+    Returns:
+        ``(..., 4)``.
+
+    >>> omega, pos_vel = torch.tensor([0.0, 0.1]), torch.tensor([[1.0, 2.0, 3.0, 4.0]] * 2)
+    >>> direct = (turn_matrix(omega, 5.0) @ pos_vel[..., None]).squeeze(-1)
+    >>> torch.allclose(turn_move(omega, pos_vel, 5.0), direct)
+    True
+    """
+    if not isinstance(pos_vel, torch.Tensor) or pos_vel.dim() < 1 or pos_vel.shape[-1] != 4:
+        raise ValueError(f"pos_vel: expected shape (..., 4), got {_shape(pos_vel)}")
+    s, c, cos, sin = _turn_coefficients(omega, sampling_period)
+    x1, x2, v1, v2 = pos_vel.unbind(-1)
+    return torch.stack(
+        [x1 + s * v1 - c * v2, x2 - c * v1 + s * v2, cos * v1 - sin * v2, sin * v1 + cos * v2], dim=-1
+    )
+
+
+def _turn_coefficients(
+    omega: torch.Tensor, sampling_period: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``s``, ``c``, ``cos(omega Ts)`` and ``sin(omega Ts)`` of :func:`turn_matrix`."""
     if not isinstance(omega, torch.Tensor) or not omega.is_floating_point():
         raise ValueError(f"omega: expected a floating-point tensor, got {type(omega).__name__}")
     ts = float(sampling_period)
@@ -250,15 +295,7 @@ def turn_matrix(omega: torch.Tensor, sampling_period: float) -> torch.Tensor:
     c_series = ts * 0.5 * x * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0))
     s = torch.where(small, s_series, s_direct)
     c = torch.where(small, c_series, c_direct)
-    cos, sin = torch.cos(x), torch.sin(x)
-    one, zero = torch.ones_like(omega), torch.zeros_like(omega)
-    rows = [
-        torch.stack([one, zero, s, -c], dim=-1),
-        torch.stack([zero, one, -c, s], dim=-1),
-        torch.stack([zero, zero, cos, -sin], dim=-1),
-        torch.stack([zero, zero, sin, cos], dim=-1),
-    ]
-    return torch.stack(rows, dim=-2)
+    return s, c, torch.cos(x), torch.sin(x)
 
 
 def noise_gain(
@@ -332,7 +369,7 @@ def tracking_transition(
     speed = torch.linalg.vector_norm(state[..., 2:4], dim=-1)
     omega_new = (params.a if a is None else a) / speed + turn_noise
     omega_move = state[..., 4] if params.variant == "paper" else omega_new
-    moved = (turn_matrix(omega_move, ts) @ pos_vel[..., None]).squeeze(-1)
+    moved = turn_move(omega_move, pos_vel, ts)
     gain = noise_gain(ts, dtype=state.dtype, device=state.device)
     pos_vel_new = moved + velocity_noise @ gain.T
     omega_new = omega_new.expand(pos_vel_new.shape[:-1])
