@@ -22,6 +22,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import UniformBoxPrior
@@ -162,7 +163,9 @@ def elbo_options(filter_cfg: Any) -> dict[str, Any]:
 
 def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> ParticleFilter:
     """The NF-DPF of an experiment; ``filter_cfg.measurement == "known"`` injects the
-    true measurement form (sensor position and gain learned) on the tracking task."""
+    true measurement form (sensor position and gain learned) on the tracking task, and with
+    ``filter_cfg.dynamics == "known"`` the true dynamic form too (tracking: the turn learned;
+    LGSSM: the linear Gaussian form, ``A`` and ``C`` learned)."""
     states = data.pretrain.get("state")
     observations = data.pretrain.get("observation")
     dx, dy = states.shape[-1], observations.shape[-1]
@@ -183,6 +186,8 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     )
     if data.name == "tracking" and getattr(filter_cfg, "dynamics", "flow") == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
+    if data.name == "lgssm" and "known" in (getattr(filter_cfg, "dynamics", "flow"), filter_cfg.measurement):
+        return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
     if data.name == "tracking":
         measurement = None
         if filter_cfg.measurement == "known":
@@ -225,6 +230,32 @@ def _known_tracking_filter(
     return build_filter(
         dynamics=TrackingDynamics(params, inflation, learn_turn=True, ensemble_size=data.ensemble_size),
         measurement=TrackingMeasurement(params),
+        prior=data.prior,
+        num_particles=num_particles,
+        resampler=resampler,
+    )
+
+
+def _known_lgssm_filter(
+    data: ExperimentData, filter_cfg: Any, num_particles: int, resampler: Resampler
+) -> ParticleFilter:
+    """``filter.dynamics=known`` and ``filter.measurement=known`` on the LGSSM: the linear
+    Gaussian form with ``A`` and ``C`` learned from the pre-training model's values, the
+    noise scales fixed at theirs, and the locally optimal proposal (no networks)."""
+    if getattr(filter_cfg, "dynamics", "flow") != "known" or filter_cfg.measurement != "known":
+        raise ValueError(
+            "lgssm: filter.dynamics=known and filter.measurement=known go together (the linear "
+            f"Gaussian form), got dynamics={getattr(filter_cfg, 'dynamics', 'flow')!r}, "
+            f"measurement={filter_cfg.measurement!r}"
+        )
+    d = data.stream.get("state").shape[-1]
+    dynamics, measurement = linear_gaussian_models(
+        lgssm_params(d, "pretrain", data.variant), ensemble_size=data.ensemble_size
+    )
+    return build_filter(
+        dynamics=dynamics,
+        measurement=measurement,
+        proposal=LinearGaussianProposal(dynamics, measurement),
         prior=data.prior,
         num_particles=num_particles,
         resampler=resampler,

@@ -7,6 +7,6 @@ soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / 
 resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled values, the paper) | score (plus a score-function term for the ancestor draws; needs resampler=multinomial)
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)
 score_horizon: null      # later steps in the score term's reward (null: the rest of the window)
-measurement: flow        # flow (generic) | known (tracking: true form, sensor and gain learned)
-dynamics: flow           # flow (generic) | known (tracking: the true models, only the turn constant learned; bootstrap; needs measurement=known)
+measurement: flow        # flow (generic) | known (tracking: true form, sensor and gain learned; lgssm: needs dynamics=known)
+dynamics: flow           # flow (generic) | known, with measurement=known (tracking: the true models, only the turn constant learned, bootstrap; lgssm: the linear Gaussian form, A and C learned, locally optimal proposal)
 noise_inflation: 100.0   # dynamics=known: factor on the process noise the filter assumes (about 100 with N = 100)

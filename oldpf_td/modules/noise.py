@@ -62,7 +62,11 @@ class DiagonalGaussianNoise(nn.Module):
         self.dim = dim
         self.lo, self.hi = float(min_log_scale), float(max_log_scale)
         self.ensemble_size = ensemble_size
-        log_scale = torch.log(torch.as_tensor(scale, dtype=torch.get_default_dtype())).expand(dim).clone()
+        # A floating-point tensor scale keeps its precision (a known float64 model); a number
+        # takes the default dtype.
+        floating = isinstance(scale, torch.Tensor) and scale.is_floating_point()
+        dtype = scale.dtype if floating else torch.get_default_dtype()
+        log_scale = torch.log(torch.as_tensor(scale, dtype=dtype)).expand(dim).clone()
         if bool(((log_scale <= self.lo) | (log_scale >= self.hi)).any()):
             raise ValueError(f"scale {scale} outside the allowed range (exp({self.lo}), exp({self.hi}))")
         unit = (log_scale - self.lo) / (self.hi - self.lo)
@@ -73,10 +77,20 @@ class DiagonalGaussianNoise(nn.Module):
             self.register_buffer("raw", raw)
             self.ensemble_size = None
 
+    def member_log_scale(self) -> torch.Tensor:
+        """The log-scale of each member, ``(E, dim)`` (``(1, dim)`` when shared).
+
+        >>> DiagonalGaussianNoise(3, scale=1.0, ensemble_size=2).member_log_scale().shape
+        torch.Size([2, 3])
+        """
+        return self._log_scale_value().reshape(-1, self.dim)
+
     def log_scale(self, like: torch.Tensor) -> torch.Tensor:
         """Log-scale broadcastable against ``like`` of shape ``(B, ..., dim)``."""
-        value = self.lo + (self.hi - self.lo) * torch.sigmoid(self.raw)
-        return ensemble_view(value, self.ensemble_size, like, 1)
+        return ensemble_view(self._log_scale_value(), self.ensemble_size, like, 1)
+
+    def _log_scale_value(self) -> torch.Tensor:
+        return self.lo + (self.hi - self.lo) * torch.sigmoid(self.raw)
 
     def scale(self, like: torch.Tensor) -> torch.Tensor:
         """Scale broadcastable against ``like``."""
