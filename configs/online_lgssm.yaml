@@ -17,6 +17,7 @@ steps_per_window: 1    # optimiser steps per window (the paper: 1)
 grad_clip: null
 record_nonfinite: false  # true: a method stopped by a NaN/inf is recorded and the other methods still run
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
+online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_obs_norm: false    # true: map each stream's observations onto the pre-training statistics, causally (lgssm only; all methods)
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)

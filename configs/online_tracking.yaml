@@ -17,6 +17,7 @@ steps_per_window: 1    # optimiser steps per window (the paper: 1)
 grad_clip: null
 record_nonfinite: false  # true: a method stopped by a NaN/inf is recorded and the other methods still run
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
+online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): turn constants started beside the pre-trained one

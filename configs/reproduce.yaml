@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 variant: code                 # code | paper
-settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned), tracking_kinematic (true forms of both models, turn learned; adds ol_dpf_starts)
+settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned), tracking_kinematic (true forms of both models, turn learned; adds ol_dpf_starts), lgssm2_known, lgssm5_known, lgssm10_known (linear Gaussian form, A and C learned)
 methods: [pretrained, ol_dpf, oracle]
 num_seeds: 50                 # seeds first_seed .. first_seed + num_seeds - 1, one vectorised pass
 first_seed: 0
@@ -18,6 +18,7 @@ steps_per_window: 1
 grad_clip: null
 record_nonfinite: true        # a method stopped by a NaN/inf gets a table row saying where; the others go on
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
+online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_obs_norm: false   # true: map each stream's observations onto the pre-training statistics, causally (lgssm settings only; all methods)
 online_learn: [dynamics, proposal, measurement]

@@ -51,6 +51,7 @@ __all__ = [
     "pretrained_filter",
     "resampling_gradient",
     "run_experiment",
+    "set_online_hyperparameters",
     "summarise",
 ]
 
@@ -296,14 +297,30 @@ def frozen_components(particle_filter: ParticleFilter, learn: Sequence[str]) -> 
             parameter.requires_grad_(True)
 
 
-def _set_online_lr(optimizer: torch.optim.Optimizer, lr: float | None) -> None:
-    """Online learning at ``lr`` (``None``: the pre-training learning rate goes on)."""
-    if lr is None:
-        return
-    if not lr > 0:
+def set_online_hyperparameters(
+    optimizer: torch.optim.Optimizer, lr: float | None = None, beta2: float | None = None
+) -> None:
+    """Learn online at ``lr``, with Adam's second-moment decay ``beta2``; ``None`` keeps the
+    pre-training value (the paper's behaviour). The optimiser's state carries on.
+
+    >>> opt = make_optimizer([nn.Parameter(torch.zeros(2))], lr=0.002)
+    >>> set_online_hyperparameters(opt, lr=0.05, beta2=0.9)
+    >>> opt.param_groups[0]["lr"], opt.param_groups[0]["betas"]
+    (0.05, (0.9, 0.9))
+    """
+    if lr is not None and not lr > 0:
         raise ValueError(f"online_lr must be positive or null, got {lr!r}")
+    if beta2 is not None and not 0.0 <= beta2 < 1.0:
+        raise ValueError(f"online_beta2 must be in [0, 1) or null, got {beta2!r}")
     for group in optimizer.param_groups:
-        group["lr"] = lr
+        if lr is not None:
+            group["lr"] = lr
+        if beta2 is not None:
+            group["betas"] = (group["betas"][0], beta2)
+
+
+def _set_online(optimizer: torch.optim.Optimizer, cfg: Any) -> None:
+    set_online_hyperparameters(optimizer, cfg.get("online_lr"), cfg.get("online_beta2"))
 
 
 def check_obs_norm_supported(experiment: str) -> None:
@@ -416,7 +433,7 @@ def _plan_starts(
     wide = make_filter(wide_data, cfg.filter, cfg.num_particles).to(device)
     widen_to_starts(pretrained, wide, members, starts)
     optimizer = make_optimizer(wide.parameters(), **dict(cfg.optimizer))
-    _set_online_lr(optimizer, cfg.get("online_lr"))
+    _set_online(optimizer, cfg)
     return _OnlinePlan(
         wide, optimizer, replicate_streams(stream, candidates), members * candidates, method, candidates
     )
@@ -461,7 +478,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
         else:
             optimizer.load_state_dict(optimizer_state)
-        _set_online_lr(optimizer, cfg.get("online_lr"))
+        _set_online(optimizer, cfg)
         torch.manual_seed(seeds[0] + 1)
         plan = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method)
         if method in STARTS_METHODS:

@@ -53,25 +53,35 @@ SETTINGS: dict[str, tuple[str, int | None, float]] = {
     "tracking": ("tracking", None, 0.005),
     "tracking_known": ("tracking", None, 0.005),
     "tracking_kinematic": ("tracking", None, 0.005),
+    "lgssm2_known": ("lgssm", 2, 0.002),
+    "lgssm5_known": ("lgssm", 5, 0.002),
+    "lgssm10_known": ("lgssm", 10, 0.002),
 }
 
 #: Filter overrides of a setting (neither is in the paper): ``tracking_known`` gives the tracking
 #: filter the true measurement form, with the sensor position, gain and path-loss exponent learned;
 #: ``tracking_kinematic`` also the true kinematic form, with the turn constant learned (a bootstrap
-#: filter, no networks).
+#: filter, no networks); ``lgssm<d>_known`` the linear Gaussian form, with ``A`` and ``C`` learned
+#: and the locally optimal proposal (no networks).
+_KNOWN_FORMS = {"measurement": "known", "dynamics": "known"}
 SETTING_FILTERS: dict[str, dict[str, Any]] = {
     "tracking_known": {"measurement": "known"},
-    "tracking_kinematic": {"measurement": "known", "dynamics": "known"},
+    "tracking_kinematic": _KNOWN_FORMS,
+    **{f"lgssm{d}_known": _KNOWN_FORMS for d in (2, 5, 10)},
 }
 
 #: Methods a setting runs besides ``methods``: the ``*_starts`` ones need the learned turn constant.
 SETTING_METHODS: dict[str, list[str]] = {"tracking_kinematic": ["ol_dpf_starts", "oracle_starts"]}
 
-#: Top-level overrides of a setting. ``tracking_kinematic`` learns one constant in physical
-#: units (the turn ``a``, +5 -> -5): Adam moves a parameter by about its learning rate per
-#: step, so at the tracking rate (0.005) 500 windows move ``a`` by 2.5 at most; every online
-#: method of the setting uses 0.05 instead.
-SETTING_OVERRIDES: dict[str, dict[str, Any]] = {"tracking_kinematic": {"online_lr": 0.05}}
+#: Top-level overrides of a setting. The known-form settings learn constants in physical
+#: units (the turn ``a``, +5 -> -5; the emission ``C``, 0.5 I -> 10 I in the ``paper`` variant):
+#: Adam moves a parameter by about its learning rate per step, so at the published rates
+#: (0.005, 0.002) 500 windows move it by 2.5 or 1 at most; every online method of these settings
+#: uses 0.05 instead.
+SETTING_OVERRIDES: dict[str, dict[str, Any]] = {
+    setting: {"online_lr": 0.05}
+    for setting in ("tracking_kinematic", "lgssm2_known", "lgssm5_known", "lgssm10_known")
+}
 
 
 def t_quantile_975(df: int) -> float:

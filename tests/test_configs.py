@@ -22,6 +22,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from oldpf_td import experiments
 from oldpf_td.experiments import elbo_options, make_data, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner
@@ -129,8 +130,6 @@ def test_run_experiment_is_reproducible() -> None:
 
 
 def test_a_non_finite_method_is_recorded_when_asked(monkeypatch) -> None:
-    import oldpf_td.experiments as experiments
-
     original = experiments.OnlineLearner.run
 
     def failing_run(self, *args, **kwargs):
@@ -164,6 +163,27 @@ def test_online_lr_changes_online_learning_only() -> None:
     assert not torch.equal(faster["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
     with pytest.raises(ValueError, match="online_lr must be positive"):
         run_experiment(_compose("online_lgssm", [*overrides, "online_lr=0.0"]))
+
+
+def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
+    overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[pretrained,ol_dpf]", "steps=20"]
+    seen = []
+    original = experiments.OnlineLearner.__init__
+
+    def recording_init(self, particle_filter, method, optimizer, *args, **kwargs):
+        if optimizer is not None:
+            seen.append(optimizer.param_groups[0]["betas"])
+        original(self, particle_filter, method, optimizer, *args, **kwargs)
+
+    base = run_experiment(_compose("online_lgssm", overrides))
+    monkeypatch.setattr(experiments.OnlineLearner, "__init__", recording_init)
+    shorter = run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=0.9"]))
+    assert seen == [(0.9, 0.9)]  # ol_dpf learns with it; the frozen method has no optimiser
+    assert shorter["ol_dpf"]["pretrain_losses"] == base["ol_dpf"]["pretrain_losses"]
+    assert torch.equal(shorter["pretrained"]["errors"], base["pretrained"]["errors"])
+    assert not torch.equal(shorter["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
+    with pytest.raises(ValueError, match=r"online_beta2 must be in \[0, 1\)"):
+        run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=1.0"]))
 
 
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:

@@ -178,3 +178,22 @@ def test_settings_the_run_could_not_finish_are_refused_up_front() -> None:
     with pytest.raises(ValueError, match=r"setting 'tracking_known'.*drop it"):
         check_settings(OmegaConf.create({"settings": ["tracking_known"], "online_obs_norm": True}))
     check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm10"], "online_obs_norm": True}))
+
+
+def test_known_lgssm_form_learns_the_paper_shift_online() -> None:
+    # The paper variant's emission moves from 0.5 I to 10 I: the filter that keeps the
+    # pre-training model is about 18 from the truth (a Kalman filter with those parameters:
+    # 18.0 at d = 2), and 50 windows of ELBO steps at online_lr = 0.05 move C a long way
+    # towards 10 I. The gap is several times the pre-trained filter's error, on each seed.
+    from oldpf_td.reproduction import _setting_config
+
+    cfg = _small_config(["lgssm2_known"])
+    cfg.update({"variant": "paper", "steps": 500})
+    known = _setting_config(cfg, "lgssm2_known")
+    assert (known.filter.dynamics, known.filter.measurement, known.online_lr) == ("known", "known", 0.05)
+    torch.manual_seed(0)
+    result = run_setting(cfg, "lgssm2_known")
+    per_seed = {method: r["errors"].mean(1) for method, r in result["methods"].items()}
+    assert bool((per_seed["pretrained"] > 8.0).all())
+    assert bool((per_seed["ol_dpf"] < 0.7 * per_seed["pretrained"]).all()), per_seed
+    assert bool((result["reference"].mean(1) < 0.1).all())
