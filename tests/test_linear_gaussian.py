@@ -136,6 +136,7 @@ def test_ensemble_members_match_stand_alone_models(lgssm, perturb) -> None:
 def test_filter_with_the_optimal_proposal_matches_the_kalman_filter(lgssm, observations) -> None:
     params = lgssm(3, 2)
     y = observations(params, 15)
+    y[0, 6] = float("nan")  # a missing measurement: both filters only predict there
     kf = kalman_filter(params, y)
     dynamics, measurement = _double_models(params)
     pf = build_filter(
