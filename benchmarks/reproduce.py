@@ -22,7 +22,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from oldpf_td.reproduction import check_settings, plot_setting, run_setting, write_tables
+from oldpf_td.reproduction import check_settings, expected_cost, plot_setting, run_setting, write_tables
 
 
 def _run(cfg: DictConfig, setting: str) -> dict:
@@ -40,8 +40,12 @@ def main(cfg: DictConfig) -> None:
     check_settings(cfg)
     settings = list(cfg.settings)
     if cfg.workers > 1 and len(settings) > 1:
+        # Longest first, so that the last setting to start is a short one (results keep the
+        # order of `settings`).
+        order = sorted(settings, key=expected_cost, reverse=True)
         with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
-            results = list(pool.map(_run, [cfg] * len(settings), settings))
+            by_setting = dict(zip(order, pool.map(_run, [cfg] * len(order), order)))
+        results = [by_setting[setting] for setting in settings]
     else:
         results = [_run(cfg, setting) for setting in settings]
     for result in results:

@@ -36,6 +36,7 @@ __all__ = [
     "SETTING_METHODS",
     "SETTING_OVERRIDES",
     "check_settings",
+    "expected_cost",
     "optimal_reference_errors",
     "plot_setting",
     "reference_inflation",
@@ -112,6 +113,20 @@ def seed_statistics(errors: torch.Tensor) -> dict[str, float]:
         "seed_median": per_seed.median().item(),
         "final_mean": errors[:, -1000:].mean().item(),
     }
+
+
+def expected_cost(setting: str) -> tuple[int, int]:
+    """A sort key ranking settings by their cost, for scheduling them longest first.
+
+    Measured on the `code` protocol (one core each, idle machine): tracking 1,197 s (its
+    10,000-particle reference included), then the LGSSM by dimension: 751, 600, 482 s for
+    d = 10, 5, 2.
+
+    >>> sorted(["lgssm2", "tracking", "lgssm10", "lgssm5"], key=expected_cost, reverse=True)
+    ['tracking', 'lgssm10', 'lgssm5', 'lgssm2']
+    """
+    name, d, _ = SETTINGS[setting]
+    return (1 if name == "tracking" else 0, d or 0)
 
 
 def check_settings(base: DictConfig) -> None:
