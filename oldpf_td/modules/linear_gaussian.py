@@ -111,14 +111,13 @@ class LinearGaussianProposal(nn.Module):
 
     def __init__(self, dynamics: FlowDynamics, measurement: GaussianMeasurement) -> None:
         super().__init__()
-        _parts(dynamics, "dynamics")
-        _parts(measurement, "measurement")
         if measurement.state_dim != dynamics.state_dim:
             raise ValueError(
                 f"measurement: expected state dimension {dynamics.state_dim}, got {measurement.state_dim}"
             )
         self.state_dim, self.obs_dim = dynamics.state_dim, measurement.obs_dim
-        self._models = (dynamics, measurement)  # a tuple: read, not registered as submodules
+        # A tuple: the parts are read, not registered as submodules.
+        self._parts = (*_parts(dynamics, "dynamics"), *_parts(measurement, "measurement"))
 
     def _moments(
         self, x_prev: torch.Tensor, y: torch.Tensor
@@ -126,9 +125,7 @@ class LinearGaussianProposal(nn.Module):
         """Mean ``(E, M * N, d_x)``, Cholesky factor of the precision ``(E, d_x, d_x)``, ``E``."""
         check_last_dim(x_prev, self.state_dim, "previous state")
         check_last_dim(y, self.obs_dim, "observation")
-        dynamics, measurement = self._models
-        transition_map, transition_noise = _parts(dynamics, "dynamics")
-        emission_map, emission_noise = _parts(measurement, "measurement")
+        transition_map, transition_noise, emission_map, emission_noise = self._parts
         emission, emission_bias = _member_linear(emission_map)
         inv_q = torch.exp(-2.0 * transition_noise.member_log_scale())
         inv_r = torch.exp(-2.0 * emission_noise.member_log_scale())
