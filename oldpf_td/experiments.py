@@ -40,6 +40,7 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 
 __all__ = [
     "EXPERIMENT_METHODS",
+    "PROPOSALS",
     "STARTS_METHODS",
     "ExperimentData",
     "Pretrained",
@@ -49,6 +50,7 @@ __all__ = [
     "make_filter",
     "observation_norm",
     "pretrained_filter",
+    "proposal_kind",
     "resampling_gradient",
     "run_experiment",
     "set_online_hyperparameters",
@@ -162,11 +164,28 @@ def elbo_options(filter_cfg: Any) -> dict[str, Any]:
     }
 
 
+PROPOSALS = ("flow", "bootstrap")
+
+
+def proposal_kind(filter_cfg: Any) -> str:
+    """``filter.proposal``: ``flow`` (the learned conditional flow, the default) or ``bootstrap``.
+
+    >>> from types import SimpleNamespace
+    >>> proposal_kind(SimpleNamespace()), proposal_kind(SimpleNamespace(proposal="bootstrap"))
+    ('flow', 'bootstrap')
+    """
+    kind = getattr(filter_cfg, "proposal", None) or "flow"
+    if kind not in PROPOSALS:
+        raise ValueError(f"filter.proposal must be one of {list(PROPOSALS)}, got {kind!r}")
+    return kind
+
+
 def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> ParticleFilter:
     """The NF-DPF of an experiment; ``filter_cfg.measurement == "known"`` injects the
     true measurement form (sensor position and gain learned) on the tracking task, and with
     ``filter_cfg.dynamics == "known"`` the true dynamic form too (tracking: the turn learned;
-    LGSSM: the linear Gaussian form, ``A`` and ``C`` learned)."""
+    LGSSM: the linear Gaussian form, ``A`` and ``C`` learned). ``filter_cfg.proposal ==
+    "bootstrap"`` proposes from the dynamics instead of a learned proposal."""
     states = data.pretrain.get("state")
     observations = data.pretrain.get("observation")
     dx, dy = states.shape[-1], observations.shape[-1]
@@ -184,6 +203,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
             record_ancestor_log_prob=resampling_gradient(filter_cfg) == "score",
         ),
         ensemble_size=data.ensemble_size,
+        bootstrap=proposal_kind(filter_cfg) == "bootstrap",
     )
     if data.name == "tracking" and getattr(filter_cfg, "dynamics", "flow") == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
@@ -242,7 +262,8 @@ def _known_lgssm_filter(
 ) -> ParticleFilter:
     """``filter.dynamics=known`` and ``filter.measurement=known`` on the LGSSM: the linear
     Gaussian form with ``A`` and ``C`` learned from the pre-training model's values, the
-    noise scales fixed at theirs, and the locally optimal proposal (no networks)."""
+    noise scales fixed at theirs, and the locally optimal proposal (no networks; the dynamics
+    with ``filter.proposal=bootstrap``)."""
     if getattr(filter_cfg, "dynamics", "flow") != "known" or filter_cfg.measurement != "known":
         raise ValueError(
             "lgssm: filter.dynamics=known and filter.measurement=known go together (the linear "
@@ -253,10 +274,11 @@ def _known_lgssm_filter(
     dynamics, measurement = linear_gaussian_models(
         lgssm_params(d, "pretrain", data.variant), ensemble_size=data.ensemble_size
     )
+    bootstrap = proposal_kind(filter_cfg) == "bootstrap"
     return build_filter(
         dynamics=dynamics,
         measurement=measurement,
-        proposal=LinearGaussianProposal(dynamics, measurement),
+        proposal=None if bootstrap else LinearGaussianProposal(dynamics, measurement),
         prior=data.prior,
         num_particles=num_particles,
         resampler=resampler,

@@ -209,6 +209,19 @@ def test_filter_soft_alpha_reaches_the_resampler() -> None:
         assert resampler.soft_alpha == expected and resampler.ess_threshold == cfg.filter.ess_threshold
 
 
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_filter_proposal_bootstrap_drops_the_proposal_network(name: str) -> None:
+    for kind, bootstrap in (("flow", False), ("bootstrap", True)):
+        cfg = _compose(name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.proposal={kind}"])
+        data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+        modules = make_filter(data, cfg.filter, cfg.num_particles).step.module
+        assert ("transition" in modules) is not bootstrap
+        assert (modules["propose"].proposal is None) is bootstrap
+    cfg.filter.proposal = "optimal"
+    with pytest.raises(ValueError, match=r"filter\.proposal must be one of"):
+        make_filter(data, cfg.filter, cfg.num_particles)
+
+
 def test_run_experiment_rejects_unknown_names() -> None:
     cfg = _compose("online_lgssm", [*TINY, "logger=none", "methods=[ol_dpf,bogus]"])
     with pytest.raises(ValueError, match="unknown method 'bogus'"):

@@ -292,3 +292,51 @@ def test_gradients_reach_every_nf_dpf_parameter(variant: str) -> None:
             assert all(float(g.abs().sum()) > 0 for g in p.grad), name  # every member learns
         else:
             assert float(p.grad.abs().sum()) > 0, name
+
+
+# --------------------------------------------------------------------------- NF-DPF, bootstrap
+
+
+def test_bootstrap_nf_dpf_weighs_the_dynamics_draws_by_the_likelihood() -> None:
+    """``nf_dpf(bootstrap=True)`` against a bootstrap filter written out with its own models.
+
+    Per step the hand filter draws ``x_t ~ dynamics(x_{t-1})``, weighs by
+    ``measurement.log_prob(y_t, x_t)``, records ``logsumexp - log N`` and resamples
+    systematically, drawing the random numbers in the filter's order (prior, then per step the
+    dynamics' noise and the offset), so every per-step value must agree to rounding.
+    """
+    prior = GaussianPrior(torch.zeros(3), torch.eye(3))
+    pf = nf_dpf(3, 2, prior, num_particles=16, hidden=(8,), bootstrap=True)
+    assert not any(name.startswith("step.module.propose.proposal") for name, _ in pf.named_parameters())
+    with torch.no_grad():
+        for p in pf.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    y = torch.randn(4, 6, 2)
+    torch.manual_seed(5)
+    outputs, _ = pf(TensorDict({"observation": y}, [4, 6]))
+    dynamics = pf.step.module["propose"].dynamics
+    measurement = pf.step.module["likelihood"].measurement
+    torch.manual_seed(5)
+    with torch.no_grad():
+        x = prior.sample(4, 16)
+        evidence, estimates = [], []
+        for t in range(6):
+            x = dynamics.sample(x)
+            log_w = torch.log_softmax(measurement.log_prob(y[:, t], x), -1)
+            evidence.append(torch.logsumexp(measurement.log_prob(y[:, t], x), -1) - math.log(16))
+            estimates.append((log_w.exp().unsqueeze(-1) * x).sum(1))
+            cdf = torch.cumsum(log_w.exp(), -1)
+            offsets = (torch.arange(16.0) + torch.rand(4, 1)) / 16
+            index = torch.searchsorted(cdf / cdf[:, -1:], offsets, right=True).clamp(max=15)
+            x = torch.gather(x, 1, index.unsqueeze(-1).expand(-1, -1, 3))
+    torch.testing.assert_close(outputs["estimate"].detach(), torch.stack(estimates, 1), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(
+        outputs["log_evidence"].detach(), torch.stack(evidence, 1), rtol=1e-4, atol=1e-4
+    )
+
+
+def test_bootstrap_nf_dpf_refuses_a_proposal() -> None:
+    prior = GaussianPrior(torch.zeros(2), torch.eye(2))
+    proposal = nf_dpf(2, 2, prior).step.module["propose"].proposal
+    with pytest.raises(ValueError, match="bootstrap=True proposes from the dynamics"):
+        nf_dpf(2, 2, prior, proposal=proposal, bootstrap=True)

@@ -1,6 +1,7 @@
 # NF-DPF: flow dynamics, conditional flow proposal, conditional flow measurement.
 hidden: [32]
 num_blocks: 2
+proposal: flow           # flow (the learned conditional flow proposal) | bootstrap (the dynamics propose, no proposal network)
 resampler: systematic    # multinomial | systematic | stratified | residual
 ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step)
 soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / N, weights corrected (null: off)

@@ -153,6 +153,7 @@ def nf_dpf(
     resampler: Resampler | str = "systematic",
     ess_threshold: float = 1.0,
     ensemble_size: int | None = None,
+    bootstrap: bool = False,
 ) -> ParticleFilter:
     """Build an NF-DPF; pass ``dynamics``/``proposal``/``measurement`` to inject known structure.
 
@@ -175,6 +176,11 @@ def nf_dpf(
         resampler: a :class:`~oldpf_td.modules.resampling.Resampler` or a scheme name.
         ess_threshold: fraction of ``N`` below which to resample (1: every step), with a name.
         ensemble_size: ``E`` independent filters in one pass (see :mod:`oldpf_td.modules.nets`).
+        bootstrap: propose from the dynamics (no proposal network: the bootstrap filter,
+            weighted by the likelihood alone).
+
+    Raises:
+        ValueError: if ``bootstrap`` is set together with a ``proposal``.
 
     >>> from tensordict import TensorDict
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -182,13 +188,17 @@ def nf_dpf(
     >>> outputs, _ = pf(TensorDict({"observation": torch.randn(1, 10, 5)}, [1, 10]))
     >>> outputs["estimate"].shape
     torch.Size([1, 10, 5])
+    >>> "transition" in nf_dpf(5, 5, GaussianPrior(torch.zeros(5), torch.eye(5)), bootstrap=True).step.module
+    False
     """
+    if bootstrap and proposal is not None:
+        raise ValueError("nf_dpf: bootstrap=True proposes from the dynamics; do not pass a proposal too")
     encoder = obs_encoder if obs_encoder is not None else obs_normaliser
     if dynamics is None:
         dynamics = flow_dynamics(
             state_dim, hidden, num_blocks, dynamics_scale, state_normaliser, ensemble_size
         )
-    if proposal is None:
+    if proposal is None and not bootstrap:
         proposal = flow_proposal(
             state_dim,
             obs_dim,
