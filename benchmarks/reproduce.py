@@ -23,10 +23,11 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from oldpf_td.reproduction import check_settings, expected_cost, plot_setting, run_setting, write_tables
+from oldpf_td.runtime import configure_cpu
 
 
 def _run(cfg: DictConfig, setting: str) -> dict:
-    torch.set_num_threads(cfg.threads)
+    configure_cpu(cfg.threads, cfg.flush_denormal)
     started = time.perf_counter()
     result = run_setting(cfg, setting)
     result["seconds"] = time.perf_counter() - started

@@ -28,6 +28,7 @@ checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_ever
 checkpoint_every: 50
 resume: false           # continue each method from its checkpoint in checkpoint_dir
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
+flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)
 pretrain:
   trajectories: 500
   length: 50

@@ -26,6 +26,7 @@ turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): t
 start_forget: 0.9        # ol_dpf_starts: discount per window of the ELBO that picks the candidate followed
 workers: 2                    # settings run in parallel processes, one thread each
 threads: 1
+flush_denormal: true          # flush subnormal floats to zero in each worker (oldpf_td.runtime)
 progress: false
 seed: 0                       # unused when seeds are set; kept for the shared experiment code
 seeds: null

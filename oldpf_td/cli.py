@@ -4,20 +4,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import close_logger, make_logger
 from oldpf_td.reporting import format_table, plot_rmse, write_results
+from oldpf_td.runtime import configure_cpu
 
 __all__ = ["run_and_report"]
 
 
 def run_and_report(cfg: DictConfig) -> dict:
     """Run ``cfg`` and write ``results.json`` and ``rmse.png`` into the hydra run folder."""
-    torch.set_num_threads(cfg.threads)
+    configure_cpu(cfg.threads, cfg.get("flush_denormal", True))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     config = OmegaConf.to_container(cfg, resolve=True)
     name = f"{cfg.experiment.name}-{cfg.experiment.variant}-seed{cfg.seed}"
