@@ -1,11 +1,10 @@
 """Process-wide CPU settings of a run: torch's thread count and subnormal flushing.
 
-Subnormal (denormal) floats, below about ``1.2e-38`` in float32, take a slow path on x86
-CPUs: ``tanh`` of a tensor of them runs about 50 times slower than of normal numbers. A
-filter meets them where a saturated ``tanh`` (the bounded means and log-scales) passes back
-a gradient of ``1 - tanh(r)**2`` that underflows, e.g. when the observations are much
-larger than in pre-training (``docs/speed.md``). Flushing them to zero changes only values
-that small; the runs measured with and without it gave bit-identical errors.
+Arithmetic that reads or writes subnormal (denormal) floats, below about ``1.2e-38`` in
+float32, takes a slow path on x86 CPUs: a product over 320,000 of them runs 14-24 times
+slower than over normal numbers (``benchmarks/subnormal.py``). Flushing them to zero removes
+that cost and changes only values that small. On the ``paper`` linear Gaussian variant the
+oracle ran 15-25% faster with it, with bit-identical errors (``docs/speed.md``).
 """
 
 from __future__ import annotations
