@@ -27,7 +27,7 @@ from oldpf_td.runtime import configure_cpu
 
 
 def _run(cfg: DictConfig, setting: str) -> dict:
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+    configure_cpu(cfg.threads, cfg.get("flush_denormal", True))
     started = time.perf_counter()
     result = run_setting(cfg, setting)
     result["seconds"] = time.perf_counter() - started
