@@ -21,6 +21,7 @@ online_beta2: null       # Adam's second-moment decay online (null: the pre-trai
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_obs_norm: false    # true: map each stream's observations onto the pre-training statistics, causally (lgssm only; all methods)
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
+oracle_learn: null      # components the oracle updates online instead (null: online_learn)
 progress: true
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
 checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows

@@ -22,6 +22,7 @@ online_beta2: null       # Adam's second-moment decay online (null: the pre-trai
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
 online_obs_norm: false   # true: map each stream's observations onto the pre-training statistics, causally (lgssm settings only; all methods)
 online_learn: [dynamics, proposal, measurement]
+oracle_learn: null       # components the oracle updates online instead (null: online_learn)
 turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): turn constants started beside the pre-trained one
 start_forget: 0.9        # ol_dpf_starts: discount per window of the ELBO that picks the candidate followed
 workers: 2                    # settings run in parallel processes, one thread each

@@ -46,6 +46,7 @@ __all__ = [
     "Pretrained",
     "check_obs_norm_supported",
     "elbo_options",
+    "learned_components",
     "make_data",
     "make_filter",
     "observation_norm",
@@ -293,6 +294,27 @@ COMPONENTS = {
 }
 
 
+def learned_components(cfg: Any, method: str) -> list[str]:
+    """The components ``method`` updates online (see :data:`COMPONENTS`).
+
+    ``online_learn`` (default: all three) for every learning method; for the supervised
+    ``oracle``, ``oracle_learn`` instead when it is set. Labels pin the state's coordinates,
+    so the oracle can learn components that the ELBO alone would let drift.
+
+    >>> from omegaconf import OmegaConf
+    >>> cfg = OmegaConf.create({"online_learn": ["measurement"], "oracle_learn": None})
+    >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
+    (['measurement'], ['measurement'])
+    >>> cfg.oracle_learn = ["dynamics", "measurement"]
+    >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
+    (['measurement'], ['dynamics', 'measurement'])
+    """
+    learn = cfg.get("online_learn", None)
+    if method == "oracle" and cfg.get("oracle_learn", None) is not None:
+        learn = cfg.get("oracle_learn")
+    return list(COMPONENTS) if learn is None else list(learn)
+
+
 @contextlib.contextmanager
 def frozen_components(particle_filter: ParticleFilter, learn: Sequence[str]) -> Iterator[None]:
     """Within the block only the named components (see :data:`COMPONENTS`) learn.
@@ -521,9 +543,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             anchor_rate=float(cfg.get("anchor_rate", 0.0)),
             elbo_options=elbo_options(cfg.filter),
         )
-        learn = cfg.get("online_learn", list(COMPONENTS))
         try:
-            with frozen_components(plan.particle_filter, learn):
+            with frozen_components(plan.particle_filter, learned_components(cfg, plan.method)):
                 run = learner.run(plan.stream, progress=progress, resume=bool(cfg.get("resume", False)))
         except NonFiniteError as error:
             if not cfg.get("record_nonfinite", False):

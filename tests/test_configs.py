@@ -186,6 +186,27 @@ def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
         run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=1.0"]))
 
 
+def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
+    overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[ol_dpf,oracle]", "steps=20"]
+    seen = []
+    original = experiments.frozen_components
+
+    def recording(particle_filter, learn):
+        seen.append(list(learn))
+        return original(particle_filter, learn)
+
+    monkeypatch.setattr(experiments, "frozen_components", recording)
+    run_experiment(_compose("online_lgssm", [*overrides, "online_learn=[measurement]"]))
+    run_experiment(
+        _compose(
+            "online_lgssm", [*overrides, "online_learn=[measurement]", "oracle_learn=[dynamics,proposal]"]
+        )
+    )
+    assert seen == [["measurement"], ["measurement"], ["measurement"], ["dynamics", "proposal"]]
+    with pytest.raises(ValueError, match=r"unknown components \['turn'\]"):
+        run_experiment(_compose("online_lgssm", [*overrides, "oracle_learn=[turn]"]))
+
+
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]"])
     data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
