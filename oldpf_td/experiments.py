@@ -521,7 +521,9 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         if cfg.get("reset_optimizer", False):
             optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
         else:
-            optimizer.load_state_dict(optimizer_state)
+            # A copy: ``load_state_dict`` keeps the given moment tensors, which the method's
+            # steps would then update in place for the methods after it.
+            optimizer.load_state_dict(copy.deepcopy(optimizer_state))
         _set_online(optimizer, cfg)
         torch.manual_seed(seeds[0] + 1)
         plan = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method)

@@ -186,6 +186,15 @@ def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
         run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=1.0"]))
 
 
+def test_a_method_starts_from_the_pretrained_state_whatever_ran_before() -> None:
+    """Each method starts from the pre-trained parameters and optimiser state: the oracle's run
+    is the same alone and after ``ol_dpf`` (whose Adam steps must not leak into it)."""
+    overrides = [*TINY, "experiment.d=2", "logger=none", "steps=30"]
+    alone = run_experiment(_compose("online_lgssm", [*overrides, "methods=[oracle]"]))
+    after = run_experiment(_compose("online_lgssm", [*overrides, "methods=[ol_dpf,oracle]"]))
+    assert torch.equal(alone["oracle"]["errors"], after["oracle"]["errors"])
+
+
 def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
     overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[ol_dpf,oracle]", "steps=20"]
     seen = []
