@@ -151,7 +151,19 @@ def check_settings(base: DictConfig) -> None:
                 ) from None
 
 
-def _setting_config(base: DictConfig, setting: str) -> DictConfig:
+def setting_config(base: DictConfig, setting: str) -> DictConfig:
+    """The experiment config one setting of a reproduction runs: ``base`` (a ``reproduce``
+    config) with the setting's experiment, learning rate, filter, methods and overrides, and
+    the seeds ``first_seed .. first_seed + num_seeds - 1``.
+
+    >>> base = OmegaConf.create({"variant": "paper", "optimizer": {"lr": 1.0}, "filter": {},
+    ...                          "methods": ["pretrained"], "first_seed": 3, "num_seeds": 2})
+    >>> cfg = setting_config(base, "lgssm5")
+    >>> cfg.experiment.d, cfg.optimizer.lr, list(cfg.seeds)
+    (5, 0.002, [3, 4])
+    """
+    if setting not in SETTINGS:
+        raise KeyError(f"unknown setting {setting!r}; known: {list(SETTINGS)}")
     name, d, lr = SETTINGS[setting]
     experiment = {"name": name, "variant": base.variant, "lr": lr}
     if d is not None:
@@ -211,7 +223,7 @@ def reference_inflation(reference: Any, variant: str) -> float:
 
 def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
     """All methods of one setting for all seeds (one vectorised pass each), plus the reference."""
-    cfg = _setting_config(base, setting)
+    cfg = setting_config(base, setting)
     results = run_experiment(cfg)
     data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
     # The reference's draws depend only on its own inputs, not on what ran before it.

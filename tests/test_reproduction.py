@@ -136,22 +136,22 @@ def test_a_stopped_method_gets_a_row_and_the_others_stay(small_runs, tmp_path) -
 
 
 def test_tracking_known_setting_injects_the_measurement_form() -> None:
-    from oldpf_td.reproduction import _setting_config
+    from oldpf_td.reproduction import setting_config
 
     cfg = _small_config(["tracking_known"])
-    assert _setting_config(cfg, "tracking_known").filter.measurement == "known"
-    assert _setting_config(cfg, "tracking").filter.measurement == "flow"
+    assert setting_config(cfg, "tracking_known").filter.measurement == "known"
+    assert setting_config(cfg, "tracking").filter.measurement == "flow"
 
 
 def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> None:
-    from oldpf_td.reproduction import _setting_config
+    from oldpf_td.reproduction import setting_config
 
     cfg = _small_config(["tracking_kinematic"])
-    kinematic = _setting_config(cfg, "tracking_kinematic")
+    kinematic = setting_config(cfg, "tracking_kinematic")
     assert (kinematic.filter.dynamics, kinematic.filter.measurement) == ("known", "known")
     assert list(kinematic.methods) == [*cfg.methods, "ol_dpf_starts", "oracle_starts"]
     assert kinematic.online_lr == 0.05
-    plain = _setting_config(cfg, "tracking")
+    plain = setting_config(cfg, "tracking")
     assert "ol_dpf_starts" not in plain.methods and plain.filter.dynamics == "flow"
     assert plain.online_lr == cfg.online_lr
 
@@ -160,10 +160,10 @@ def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
     # run_setting seeds the reference's draws, so recomputing it alone (as a re-tabulation
     # from saved errors does) gives the run's figures exactly.
     from oldpf_td.experiments import make_data
-    from oldpf_td.reproduction import _setting_config, optimal_reference_errors, reference_inflation
+    from oldpf_td.reproduction import optimal_reference_errors, reference_inflation, setting_config
 
     base, results = small_runs
-    cfg = _setting_config(base, "tracking")
+    cfg = setting_config(base, "tracking")
     data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
     torch.manual_seed(base.first_seed)
     inflation = reference_inflation(base.reference, cfg.variant)
@@ -185,11 +185,11 @@ def test_known_lgssm_form_learns_the_paper_shift_online() -> None:
     # pre-training model is about 18 from the truth (a Kalman filter with those parameters:
     # 18.0 at d = 2), and 50 windows of ELBO steps at online_lr = 0.05 move C a long way
     # towards 10 I. The gap is several times the pre-trained filter's error, on each seed.
-    from oldpf_td.reproduction import _setting_config
+    from oldpf_td.reproduction import setting_config
 
     cfg = _small_config(["lgssm2_known"])
     cfg.update({"variant": "paper", "steps": 500})
-    known = _setting_config(cfg, "lgssm2_known")
+    known = setting_config(cfg, "lgssm2_known")
     assert (known.filter.dynamics, known.filter.measurement, known.online_lr) == ("known", "known", 0.05)
     torch.manual_seed(0)
     result = run_setting(cfg, "lgssm2_known")
