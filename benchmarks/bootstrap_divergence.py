@@ -153,9 +153,8 @@ def main() -> None:
     frozen = _tail(run_chunks(cfg, pre, "pretrained", args.chunk), args.chunk)
     learned = _tail(run_chunks(cfg, pre, "ol_dpf", args.chunk), args.chunk)
     print(
-        f"last {TAIL} steps; reach in the dynamics' normalised units (mean bound {MEAN_BOUND:g}); the true "
-        f"model's "
-        f"exact evidence: {_exact_window_evidence(cfg, pre):.2f} per window"
+        f"last {TAIL} steps; reach in the dynamics' normalised units (mean bound {MEAN_BOUND:g}); "
+        f"the true model's exact evidence: {_exact_window_evidence(cfg, pre):.2f} per window"
     )
     _report(frozen, learned, list(cfg.seeds))
     print(f"total {time.perf_counter() - started:.0f} s")

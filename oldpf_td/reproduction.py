@@ -161,6 +161,10 @@ def setting_config(base: DictConfig, setting: str) -> DictConfig:
     >>> cfg = setting_config(base, "lgssm5")
     >>> cfg.experiment.d, cfg.optimizer.lr, list(cfg.seeds)
     (5, 0.002, [3, 4])
+    >>> setting_config(base, "lgssm3")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    KeyError: "unknown setting 'lgssm3'; known: ['lgssm2', ...]"
     """
     if setting not in SETTINGS:
         raise KeyError(f"unknown setting {setting!r}; known: {list(SETTINGS)}")
