@@ -17,6 +17,16 @@ It prints each seed's figures over the last 1,000 steps, sorted by ``ol_dpf``'s 
 model's exact evidence per window (Kalman) for scale, and a summary: the seeds where ``ol_dpf``
 ends worse than the frozen filter, their ELBO against the others', and the correlations of the
 RMSE with the reach and with the ELBO.
+
+With ``--drift-steps K`` it then asks what holds a far cloud out: it moves each seed's final
+``ol_dpf`` cloud ``K`` steps by the frozen dynamics alone (no observation, no resampling) and by
+the true online dynamics ``x_t = A x_{t-1} + N(0, Q)``, and prints the mean particle's distance
+from the origin (normalised units) after 1, 10 and ``K`` steps, and the same for a cloud started
+at the origin of the normalised coordinates, beside the spectral radius of the linear part of
+the dynamics' mean network (which rules far out, where its tanh units saturate). A cloud that the frozen
+dynamics carry back in a few steps, as the true ones do, is held out by the measurement's
+weights; one they keep out sits at a spurious equilibrium of the pre-trained network, outside
+the states it was trained on.
 """
 
 from __future__ import annotations
@@ -91,18 +101,64 @@ def run_chunks(cfg, pre: Pretrained, method: str, chunk: int) -> dict[str, torch
             records["elbo"].append(result.evidence.nanmean(1))
             records["reach"].append(_reach(particles.get("x"), normaliser))
             records["true_reach"].append(_reach(part.get("state"), normaliser))
-    return {key: torch.stack(values, 1) for key, values in records.items()}
+    out = {key: torch.stack(values, 1) for key, values in records.items()}
+    out["final"] = particles.get("x")
+    return out
 
 
 def _tail(records: dict[str, torch.Tensor], chunk: int) -> dict[str, torch.Tensor]:
     chunks = max(1, TAIL // chunk)
-    return {key: values[:, -chunks:].mean(1) for key, values in records.items()}
+    return {key: values[:, -chunks:].mean(1) for key, values in records.items() if key != "final"}
 
 
 def _exact_window_evidence(cfg, pre: Pretrained) -> float:
     params = lgssm_params(cfg.experiment.d, "online", cfg.variant, dtype=torch.float64)
     increments = kalman_filter(params, pre.data.stream.get("observation").double()).log_likelihood_increments
     return increments[:, -TAIL:].mean().item() * cfg.window_length
+
+
+@torch.no_grad()
+def drift(x: torch.Tensor, move, normaliser: torch.nn.Module, steps: int) -> list[torch.Tensor]:
+    """Mean particle's normalised distance from the origin per stream, after each of ``steps`` moves."""
+    distances = []
+    for _ in range(steps):
+        x = move(x)
+        distances.append(normaliser(x).mean(-2).norm(dim=-1))
+    return distances
+
+
+def _true_move(cfg):
+    params = lgssm_params(cfg.experiment.d, "online", cfg.variant)
+    noise = torch.linalg.cholesky(params.transition_cov)
+    return lambda x: x @ params.transition.T + torch.randn_like(x) @ noise.T
+
+
+def _report_drift(cfg, pre: Pretrained, final: torch.Tensor, seeds: list[int], steps: int) -> None:
+    dynamics = pre.particle_filter.step.module["propose"].dynamics
+    normaliser = dynamics.mean_map.normaliser
+    start = normaliser(final).mean(-2).norm(dim=-1)
+    origin = normaliser.shift.expand_as(final)
+    frozen = drift(final, dynamics.sample, normaliser, steps)
+    from_origin = drift(origin, dynamics.sample, normaliser, steps)
+    true = drift(final, _true_move(cfg), normaliser, steps)
+    linear = dynamics.mean_map.inner.linear.layer.weight.detach()
+    radius = torch.linalg.eigvals(linear).abs().amax(-1)
+    pretrain = torch.linalg.eigvals(lgssm_params(cfg.experiment.d, "pretrain", cfg.variant).transition)
+    marks = sorted({0, min(9, steps - 1), steps - 1})
+    header = " ".join(f"{'step ' + str(k + 1):>8}" for k in marks)
+    print(
+        f"drift by the dynamics alone: the mean particle's normalised distance from 0 after each step; "
+        f"true dynamics from the final cloud: {torch.stack(true)[-1].max():.2f} or less after {steps} steps"
+    )
+    print(
+        f"linear part of the dynamics' mean network (normalised units): spectral radius "
+        f"(the pre-training model's A: {pretrain.abs().max():.2f})"
+    )
+    print(f"{'seed':>4} {'start':>6} | frozen, from the final cloud: {header} | from 0: {header} | radius")
+    for i in start.argsort().tolist():
+        row = " ".join(f"{frozen[k][i]:>8.2f}" for k in marks)
+        ref = " ".join(f"{from_origin[k][i]:>8.2f}" for k in marks)
+        print(f"{seeds[i]:>4} {start[i]:>6.2f} | {'':>29} {row} | {'':>7} {ref} | {radius[i]:>6.2f}")
 
 
 def _report(frozen: dict[str, torch.Tensor], learned: dict[str, torch.Tensor], seeds: list[int]) -> None:
@@ -138,6 +194,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--chunk", type=int, default=250, help="steps between records (a multiple of 10)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--drift-steps", type=int, default=0, help="move the final clouds this many steps (0: skip)"
+    )
     args = parser.parse_args()
     if args.chunk % 10 or args.steps % args.chunk:
         parser.error("--chunk must be a multiple of the window (10) and divide --steps")
@@ -151,12 +210,15 @@ def main() -> None:
         f"{args.threads} thread(s); pre-trained in {time.perf_counter() - started:.0f} s"
     )
     frozen = _tail(run_chunks(cfg, pre, "pretrained", args.chunk), args.chunk)
-    learned = _tail(run_chunks(cfg, pre, "ol_dpf", args.chunk), args.chunk)
+    learned_records = run_chunks(cfg, pre, "ol_dpf", args.chunk)
+    learned = _tail(learned_records, args.chunk)
     print(
         f"last {TAIL} steps; reach in the dynamics' normalised units (mean bound {MEAN_BOUND:g}); "
         f"the true model's exact evidence: {_exact_window_evidence(cfg, pre):.2f} per window"
     )
     _report(frozen, learned, list(cfg.seeds))
+    if args.drift_steps:
+        _report_drift(cfg, pre, learned_records["final"], list(cfg.seeds), args.drift_steps)
     print(f"total {time.perf_counter() - started:.0f} s")
 
 
