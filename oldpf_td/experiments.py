@@ -40,11 +40,13 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 
 __all__ = [
     "EXPERIMENT_METHODS",
+    "LINEAR_INITS",
     "PROPOSALS",
     "STARTS_METHODS",
     "ExperimentData",
     "Pretrained",
     "check_obs_norm_supported",
+    "dynamics_linear_weight",
     "elbo_options",
     "learned_components",
     "make_data",
@@ -166,6 +168,26 @@ def elbo_options(filter_cfg: Any) -> dict[str, Any]:
 
 
 PROPOSALS = ("flow", "bootstrap")
+LINEAR_INITS = ("identity", "zero")
+
+
+def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | None:
+    """``filter.dynamics_linear_init``: the generic dynamics' mean network's starting linear part.
+
+    ``identity`` (the default, ``None`` here) or ``zero``: with ``zero`` the mean starts at the
+    state normaliser's shift and its linear part grows only as far as the data ask, so far
+    outside the training states the mean pulls back toward it (`docs/online-learning-diagnosis.md`).
+
+    >>> from types import SimpleNamespace
+    >>> dynamics_linear_weight(SimpleNamespace(), 2) is None
+    True
+    >>> dynamics_linear_weight(SimpleNamespace(dynamics_linear_init="zero"), 2).tolist()
+    [[0.0, 0.0], [0.0, 0.0]]
+    """
+    kind = getattr(filter_cfg, "dynamics_linear_init", None) or "identity"
+    if kind not in LINEAR_INITS:
+        raise ValueError(f"filter.dynamics_linear_init must be one of {list(LINEAR_INITS)}, got {kind!r}")
+    return None if kind == "identity" else torch.zeros(state_dim, state_dim)
 
 
 def proposal_kind(filter_cfg: Any) -> str:
@@ -205,6 +227,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         ),
         ensemble_size=data.ensemble_size,
         bootstrap=proposal_kind(filter_cfg) == "bootstrap",
+        dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
     )
     if data.name == "tracking" and getattr(filter_cfg, "dynamics", "flow") == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])

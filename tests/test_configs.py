@@ -252,6 +252,29 @@ def test_filter_proposal_bootstrap_drops_the_proposal_network(name: str) -> None
         make_filter(data, cfg.filter, cfg.num_particles)
 
 
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_dynamics_linear_init_sets_only_the_dynamics_linear_part(name: str) -> None:
+    filters = {}
+    for kind in ("identity", "zero"):
+        cfg = _compose(
+            name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.dynamics_linear_init={kind}"]
+        )
+        data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+        torch.manual_seed(0)
+        filters[kind] = make_filter(data, cfg.filter, cfg.num_particles)
+    key = "step.module.propose.dynamics.mean_map.inner.linear.layer.weight"
+    params = {kind: dict(pf.named_parameters()) for kind, pf in filters.items()}
+    d = params["zero"][key].shape[-1]
+    torch.testing.assert_close(params["identity"][key], torch.eye(d), rtol=0, atol=0)
+    torch.testing.assert_close(params["zero"][key], torch.zeros(d, d), rtol=0, atol=0)
+    assert params["identity"].keys() == params["zero"].keys()
+    for other in params["zero"].keys() - {key}:  # the same random draws for everything else
+        torch.testing.assert_close(params["zero"][other], params["identity"][other], rtol=0, atol=0)
+    cfg.filter.dynamics_linear_init = "random"
+    with pytest.raises(ValueError, match=r"filter\.dynamics_linear_init must be one of"):
+        make_filter(data, cfg.filter, cfg.num_particles)
+
+
 def test_run_experiment_rejects_unknown_names() -> None:
     cfg = _compose("online_lgssm", [*TINY, "logger=none", "methods=[ol_dpf,bogus]"])
     with pytest.raises(ValueError, match="unknown method 'bogus'"):

@@ -1,6 +1,7 @@
 # NF-DPF: flow dynamics, conditional flow proposal, conditional flow measurement.
 hidden: [32]
 num_blocks: 2
+dynamics_linear_init: identity  # identity | zero: the starting linear part of the generic dynamics' mean network
 proposal: flow           # flow (the learned conditional flow proposal) | bootstrap (the dynamics propose, no proposal network)
 resampler: systematic    # multinomial | systematic | stratified | residual
 ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step)

@@ -53,14 +53,23 @@ def flow_dynamics(
     scale: float | torch.Tensor = 1.0,
     state_normaliser: FixedAffine | None = None,
     ensemble_size: int | None = None,
+    linear_weight: torch.Tensor | None = None,
 ) -> FlowDynamics:
     """The learned dynamic model (base Gaussian around a residual MLP, flow ``T``).
 
+    ``linear_weight`` starts the mean network's linear part (in normalised units, shape
+    ``(d_x, d_x)``); by default the identity. Far outside the training states the MLP's tanh
+    units saturate and the linear part alone sets how fast the mean pulls a state back.
+
     >>> flow_dynamics(3).sample(torch.zeros(2, 5, 3)).shape
     torch.Size([2, 5, 3])
+    >>> still = flow_dynamics(3, linear_weight=torch.zeros(3, 3))
+    >>> still.mean_map(torch.full((1, 3), 7.0)).tolist()
+    [[0.0, 0.0, 0.0]]
     """
     mean = _normalised(
-        ResidualMLP(state_dim, state_dim, hidden, ensemble_size=ensemble_size), state_normaliser
+        ResidualMLP(state_dim, state_dim, hidden, linear_weight, ensemble_size=ensemble_size),
+        state_normaliser,
     )
     flow = _normalised_flow(
         realnvp(state_dim, 0, num_blocks, hidden, ensemble_size=ensemble_size), state_normaliser
@@ -154,6 +163,7 @@ def nf_dpf(
     ess_threshold: float = 1.0,
     ensemble_size: int | None = None,
     bootstrap: bool = False,
+    dynamics_linear_weight: torch.Tensor | None = None,
 ) -> ParticleFilter:
     """Build an NF-DPF; pass ``dynamics``/``proposal``/``measurement`` to inject known structure.
 
@@ -178,6 +188,8 @@ def nf_dpf(
         ensemble_size: ``E`` independent filters in one pass (see :mod:`oldpf_td.modules.nets`).
         bootstrap: propose from the dynamics (no proposal network: the bootstrap filter,
             weighted by the likelihood alone).
+        dynamics_linear_weight: initial linear part of the learned dynamics' mean network
+            (see :func:`flow_dynamics`; default the identity).
 
     Raises:
         ValueError: if ``bootstrap`` is set together with a ``proposal``.
@@ -196,7 +208,13 @@ def nf_dpf(
     encoder = obs_encoder if obs_encoder is not None else obs_normaliser
     if dynamics is None:
         dynamics = flow_dynamics(
-            state_dim, hidden, num_blocks, dynamics_scale, state_normaliser, ensemble_size
+            state_dim,
+            hidden,
+            num_blocks,
+            dynamics_scale,
+            state_normaliser,
+            ensemble_size,
+            dynamics_linear_weight,
         )
     if proposal is None and not bootstrap:
         proposal = flow_proposal(
