@@ -2,6 +2,7 @@
 
     python benchmarks/bootstrap_divergence.py            # d = 2, 50 seeds: about 12 minutes on one core
     python benchmarks/bootstrap_divergence.py --d 10 --chunk 500
+    python benchmarks/bootstrap_divergence.py --drift-steps 200 filter.dynamics_linear_init=zero
 
 Runs the ``lgssm<d>`` setting of the reproduction's bootstrap table (``variant=paper
 filter.proposal=bootstrap "online_learn=[measurement]" online_beta2=0.9``) for ``--num-seeds``
@@ -64,6 +65,7 @@ def _config(args: argparse.Namespace):
         "online_beta2=0.9",
         f"num_seeds={args.num_seeds}",
         f"steps={args.steps}",
+        *args.overrides,
     ]
     configs = Path(__file__).resolve().parents[1] / "configs"
     with initialize_config_dir(config_dir=str(configs), version_base=None):
@@ -189,6 +191,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument(
+        "overrides",
+        nargs="*",
+        help="further overrides of the reproduction config, e.g. filter.dynamics_linear_init=zero",
+    )
     parser.add_argument("--d", type=int, choices=[2, 5, 10], default=2)
     parser.add_argument("--num-seeds", type=int, default=50)
     parser.add_argument("--steps", type=int, default=5000)
@@ -207,7 +214,8 @@ def main() -> None:
     set_online_hyperparameters(pre.optimizer, cfg.online_lr, cfg.online_beta2)
     print(
         f"paper lgssm{args.d}, bootstrap NF-DPF, measurement learned online; {len(cfg.seeds)} seeds, "
-        f"{args.threads} thread(s); pre-trained in {time.perf_counter() - started:.0f} s"
+        f"{args.threads} thread(s); pre-trained in {time.perf_counter() - started:.0f} s; "
+        f"overrides: {' '.join(args.overrides) or 'none'}"
     )
     frozen = _tail(run_chunks(cfg, pre, "pretrained", args.chunk), args.chunk)
     learned_records = run_chunks(cfg, pre, "ol_dpf", args.chunk)
