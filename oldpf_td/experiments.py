@@ -174,9 +174,11 @@ LINEAR_INITS = ("identity", "zero")
 def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | None:
     """``filter.dynamics_linear_init``: the generic dynamics' mean network's starting linear part.
 
-    ``identity`` (the default, ``None`` here) or ``zero``: with ``zero`` the mean starts at the
-    state normaliser's shift and its linear part grows only as far as the data ask, so far
-    outside the training states the mean pulls back toward it (`docs/online-learning-diagnosis.md`).
+    ``identity`` (the default, ``None`` here) or ``zero``. With ``zero`` the mean starts at the
+    state normaliser's shift; far outside the training states, where the MLP's tanh units
+    saturate, a linear part that stays small pulls a state back, where one left near the
+    identity barely does (``docs/online-learning-diagnosis.md``). Only the generic dynamics
+    have this part: with ``filter.dynamics=known`` anything but ``identity`` is an error.
 
     >>> from types import SimpleNamespace
     >>> dynamics_linear_weight(SimpleNamespace(), 2) is None
@@ -229,6 +231,10 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         bootstrap=proposal_kind(filter_cfg) == "bootstrap",
         dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
     )
+    if getattr(filter_cfg, "dynamics", "flow") == "known" and common["dynamics_linear_weight"] is not None:
+        raise ValueError(
+            "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
+        )
     if data.name == "tracking" and getattr(filter_cfg, "dynamics", "flow") == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
     if data.name == "lgssm" and "known" in (getattr(filter_cfg, "dynamics", "flow"), filter_cfg.measurement):

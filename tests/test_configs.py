@@ -273,6 +273,9 @@ def test_dynamics_linear_init_sets_only_the_dynamics_linear_part(name: str) -> N
     cfg.filter.dynamics_linear_init = "random"
     with pytest.raises(ValueError, match=r"filter\.dynamics_linear_init must be one of"):
         make_filter(data, cfg.filter, cfg.num_particles)
+    cfg.filter.dynamics, cfg.filter.measurement, cfg.filter.dynamics_linear_init = "known", "known", "zero"
+    with pytest.raises(ValueError, match=r"dynamics_linear_init applies to the generic dynamics"):
+        make_filter(data, cfg.filter, cfg.num_particles)
 
 
 def test_run_experiment_rejects_unknown_names() -> None:
