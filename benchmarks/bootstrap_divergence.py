@@ -78,8 +78,11 @@ def _reach(values: torch.Tensor, normaliser: torch.nn.Module) -> torch.Tensor:
     return normaliser(values).abs().flatten(1).amax(1)
 
 
-def run_chunks(cfg, pre: Pretrained, method: str, chunk: int) -> dict[str, torch.Tensor]:
-    """Run ``method`` from the pre-trained state chunk by chunk; per-seed records ``(B, chunks)``."""
+def run_chunks(cfg, pre: Pretrained, method: str, chunk: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Run ``method`` from the pre-trained state chunk by chunk.
+
+    Returns per-seed records ``(B, chunks)`` and the final particles ``(B, N, d)``.
+    """
     pf, optimizer = pre.particle_filter, pre.optimizer
     learner = OnlineLearner(
         pf,
@@ -103,14 +106,12 @@ def run_chunks(cfg, pre: Pretrained, method: str, chunk: int) -> dict[str, torch
             records["elbo"].append(result.evidence.nanmean(1))
             records["reach"].append(_reach(particles.get("x"), normaliser))
             records["true_reach"].append(_reach(part.get("state"), normaliser))
-    out = {key: torch.stack(values, 1) for key, values in records.items()}
-    out["final"] = particles.get("x")
-    return out
+    return {key: torch.stack(values, 1) for key, values in records.items()}, particles.get("x")
 
 
 def _tail(records: dict[str, torch.Tensor], chunk: int) -> dict[str, torch.Tensor]:
     chunks = max(1, TAIL // chunk)
-    return {key: values[:, -chunks:].mean(1) for key, values in records.items() if key != "final"}
+    return {key: values[:, -chunks:].mean(1) for key, values in records.items()}
 
 
 def _exact_window_evidence(cfg, pre: Pretrained) -> float:
@@ -130,6 +131,7 @@ def drift(x: torch.Tensor, move, normaliser: torch.nn.Module, steps: int) -> lis
 
 
 def _true_move(cfg):
+    """One step of the true online dynamics ``x A^T + N(0, Q)``, drawn as the documented figures were."""
     params = lgssm_params(cfg.experiment.d, "online", cfg.variant)
     noise = torch.linalg.cholesky(params.transition_cov)
     return lambda x: x @ params.transition.T + torch.randn_like(x) @ noise.T
@@ -217,8 +219,8 @@ def main() -> None:
         f"{args.threads} thread(s); pre-trained in {time.perf_counter() - started:.0f} s; "
         f"overrides: {' '.join(args.overrides) or 'none'}"
     )
-    frozen = _tail(run_chunks(cfg, pre, "pretrained", args.chunk), args.chunk)
-    learned_records = run_chunks(cfg, pre, "ol_dpf", args.chunk)
+    frozen = _tail(run_chunks(cfg, pre, "pretrained", args.chunk)[0], args.chunk)
+    learned_records, final_cloud = run_chunks(cfg, pre, "ol_dpf", args.chunk)
     learned = _tail(learned_records, args.chunk)
     print(
         f"last {TAIL} steps; reach in the dynamics' normalised units (mean bound {MEAN_BOUND:g}); "
@@ -226,7 +228,7 @@ def main() -> None:
     )
     _report(frozen, learned, list(cfg.seeds))
     if args.drift_steps:
-        _report_drift(cfg, pre, learned_records["final"], list(cfg.seeds), args.drift_steps)
+        _report_drift(cfg, pre, final_cloud, list(cfg.seeds), args.drift_steps)
     print(f"total {time.perf_counter() - started:.0f} s")
 
 
