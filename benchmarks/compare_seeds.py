@@ -1,0 +1,85 @@
+"""Seed-by-seed comparisons from the per-seed files that ``benchmarks/reproduce.py`` writes.
+
+    python benchmarks/compare_seeds.py docs/results/seeds_paper_bootstrap_linear_zero.csv
+    python benchmarks/compare_seeds.py docs/results/seeds_paper_bootstrap_linear_zero.csv \\
+        --against docs/results/seeds_paper_bootstrap_measurement.csv
+
+For each setting of ``seeds_<variant>.csv`` and each pair of methods ``A``, ``B`` in the
+file's order (the optimal reference left out), it prints on how many seeds ``A``'s pooled and
+final-1000 RMSE are below ``B``'s, the paired gain ``B - A`` (mean ± std over seeds, and its
+smallest value), and each method's best and worst seed. With ``--against OTHER`` it also
+prints, for each method found in both files, the same comparison of this file's seeds with the
+other file's, seed by seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+from collections import defaultdict
+from itertools import combinations
+from pathlib import Path
+
+REFERENCE = "optimal reference"
+
+# (setting, method) -> seed -> (pooled, final-1000)
+SeedTable = dict[tuple[str, str], dict[int, tuple[float, float]]]
+
+
+def load_seeds(path: Path) -> SeedTable:
+    """Read a ``seeds_<variant>.csv``; the optimal reference's rows are kept too."""
+    table: SeedTable = defaultdict(dict)
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            key = (row["setting"], row["method"])
+            table[key][int(row["seed"])] = (float(row["pooled_rmse"]), float(row["final_rmse"]))
+    return dict(table)
+
+
+def _methods(table: SeedTable) -> dict[str, list[str]]:
+    methods: dict[str, list[str]] = defaultdict(list)
+    for setting, method in table:
+        if method != REFERENCE:
+            methods[setting].append(method)
+    return methods
+
+
+def _pair_line(a: dict[int, tuple[float, float]], b: dict[int, tuple[float, float]]) -> str:
+    seeds = sorted(a.keys() & b.keys())
+    pooled = sum(a[s][0] < b[s][0] for s in seeds)
+    final = sum(a[s][1] < b[s][1] for s in seeds)
+    gain = [b[s][0] - a[s][0] for s in seeds]
+    spread = statistics.stdev(gain) if len(gain) > 1 else 0.0
+    return (
+        f"below on {pooled} / {len(seeds)} seeds pooled, {final} final-1000; "
+        f"paired gain {statistics.mean(gain):.3f} ± {spread:.3f} (smallest {min(gain):.3f})"
+    )
+
+
+def report(table: SeedTable, against: SeedTable | None) -> None:
+    for setting, methods in _methods(table).items():
+        print(f"{setting}:")
+        for method in methods:
+            pooled = [v[0] for v in table[(setting, method)].values()]
+            print(f"  {method}: seeds {min(pooled):.3f} (best) to {max(pooled):.3f} (worst), pooled")
+        for a, b in combinations(methods, 2):
+            print(f"  {a} vs {b}: {_pair_line(table[(setting, a)], table[(setting, b)])}")
+        for method in methods if against is not None else []:
+            other = against.get((setting, method))
+            if other is not None:
+                print(f"  {method} vs the other file's: {_pair_line(table[(setting, method)], other)}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("seeds", type=Path, help="a seeds_<variant>.csv")
+    parser.add_argument("--against", type=Path, help="a second seeds file to compare method by method")
+    args = parser.parse_args()
+    report(load_seeds(args.seeds), load_seeds(args.against) if args.against else None)
+
+
+if __name__ == "__main__":
+    main()
