@@ -7,7 +7,9 @@
 For each setting of ``seeds_<variant>.csv`` and each pair of methods ``A``, ``B`` in the
 file's order (the optimal reference left out), it prints on how many seeds ``A``'s pooled and
 final-1000 RMSE are below ``B``'s, the paired gain ``B - A`` (mean ± std over seeds, and its
-smallest value), and each method's best and worst seed. With ``--against OTHER`` it also
+smallest value), and each method's best, median (the lower one, as the tables print) and worst
+seed; with ``--lost X``, also how many of its seeds score above ``X`` pooled (the tracking
+sections' "lost" seeds use 3,000). With ``--against OTHER`` it also
 prints, for each method found in both files, the same comparison of this file's seeds with the
 other file's, seed by seed.
 """
@@ -57,12 +59,22 @@ def _pair_line(a: dict[int, tuple[float, float]], b: dict[int, tuple[float, floa
     )
 
 
-def report(table: SeedTable, against: SeedTable | None) -> None:
+def _method_line(seeds: dict[int, tuple[float, float]], lost: float | None) -> str:
+    pooled = sorted(v[0] for v in seeds.values())
+    line = (
+        f"seeds {pooled[0]:.3f} (best), {statistics.median_low(pooled):.3f} (median), "
+        f"{pooled[-1]:.3f} (worst), pooled"
+    )
+    if lost is not None:
+        line += f"; {sum(v > lost for v in pooled)} / {len(pooled)} above {lost:g}"
+    return line
+
+
+def report(table: SeedTable, against: SeedTable | None, lost: float | None = None) -> None:
     for setting, methods in _methods(table).items():
         print(f"{setting}:")
         for method in methods:
-            pooled = [v[0] for v in table[(setting, method)].values()]
-            print(f"  {method}: seeds {min(pooled):.3f} (best) to {max(pooled):.3f} (worst), pooled")
+            print(f"  {method}: {_method_line(table[(setting, method)], lost)}")
         for a, b in combinations(methods, 2):
             print(f"  {a} vs {b}: {_pair_line(table[(setting, a)], table[(setting, b)])}")
         for method in methods if against is not None else []:
@@ -77,8 +89,9 @@ def main() -> None:
     )
     parser.add_argument("seeds", type=Path, help="a seeds_<variant>.csv")
     parser.add_argument("--against", type=Path, help="a second seeds file to compare method by method")
+    parser.add_argument("--lost", type=float, help="also count each method's seeds above this pooled RMSE")
     args = parser.parse_args()
-    report(load_seeds(args.seeds), load_seeds(args.against) if args.against else None)
+    report(load_seeds(args.seeds), load_seeds(args.against) if args.against else None, args.lost)
 
 
 if __name__ == "__main__":
