@@ -7,11 +7,11 @@
 For each setting of ``seeds_<variant>.csv`` and each pair of methods ``A``, ``B`` in the
 file's order (the optimal reference left out), it prints on how many seeds ``A``'s pooled and
 final-1000 RMSE are below ``B``'s, the paired gain ``B - A`` (mean ± std over seeds, and its
-smallest value), and each method's best, median (the lower one, as the tables print) and worst
-seed; with ``--lost X``, also how many of its seeds score above ``X`` pooled (the tracking
-sections' "lost" seeds use 3,000). With ``--against OTHER`` it also
-prints, for each method found in both files, the same comparison of this file's seeds with the
-other file's, seed by seed.
+smallest value) and on how many seeds both figures are identical (a rerun against its first
+run), and each method's best, median (the lower one, as the tables print) and worst seed; with
+``--lost X``, also how many of its seeds score above ``X`` pooled (the tracking sections'
+"lost" seeds use 3,000). With ``--against OTHER`` it also prints, for each method found in
+both files, the same comparison of this file's seeds with the other file's, seed by seed.
 """
 
 from __future__ import annotations
@@ -51,11 +51,13 @@ def _pair_line(a: dict[int, tuple[float, float]], b: dict[int, tuple[float, floa
     seeds = sorted(a.keys() & b.keys())
     pooled = sum(a[s][0] < b[s][0] for s in seeds)
     final = sum(a[s][1] < b[s][1] for s in seeds)
+    same = sum(a[s] == b[s] for s in seeds)
     gain = [b[s][0] - a[s][0] for s in seeds]
     spread = statistics.stdev(gain) if len(gain) > 1 else 0.0
     return (
         f"below on {pooled} / {len(seeds)} seeds pooled, {final} final-1000; "
-        f"paired gain {statistics.mean(gain):.3f} ± {spread:.3f} (smallest {min(gain):.3f})"
+        f"paired gain {statistics.mean(gain):.3f} ± {spread:.3f} (smallest {min(gain):.3f}); "
+        f"identical on {same}"
     )
 
 

@@ -189,7 +189,13 @@ def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | No
     kind = getattr(filter_cfg, "dynamics_linear_init", None) or "identity"
     if kind not in LINEAR_INITS:
         raise ValueError(f"filter.dynamics_linear_init must be one of {list(LINEAR_INITS)}, got {kind!r}")
-    return None if kind == "identity" else torch.zeros(state_dim, state_dim)
+    if kind == "identity":
+        return None
+    if getattr(filter_cfg, "dynamics", "flow") == "known":
+        raise ValueError(
+            "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
+        )
+    return torch.zeros(state_dim, state_dim)
 
 
 def proposal_kind(filter_cfg: Any) -> str:
@@ -231,13 +237,10 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         bootstrap=proposal_kind(filter_cfg) == "bootstrap",
         dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
     )
-    if getattr(filter_cfg, "dynamics", "flow") == "known" and common["dynamics_linear_weight"] is not None:
-        raise ValueError(
-            "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
-        )
-    if data.name == "tracking" and getattr(filter_cfg, "dynamics", "flow") == "known":
+    dynamics = getattr(filter_cfg, "dynamics", "flow")
+    if data.name == "tracking" and dynamics == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
-    if data.name == "lgssm" and "known" in (getattr(filter_cfg, "dynamics", "flow"), filter_cfg.measurement):
+    if data.name == "lgssm" and "known" in (dynamics, filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
     if data.name == "tracking":
         measurement = None
