@@ -1,0 +1,82 @@
+"""``benchmarks/compare_seeds.py``: the seed-by-seed counts the results pages quote.
+
+The per-seed file is written by hand here, so every count below is checked against a figure
+worked out from the rows themselves.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_seeds.py"
+
+# setting, method, seed, pooled, final-1000
+ROWS = [
+    ("lgssm2", "optimal reference", 0, 0.5, 0.5),
+    ("lgssm2", "optimal reference", 1, 0.5, 0.5),
+    ("lgssm2", "optimal reference", 2, 0.5, 0.5),
+    ("lgssm2", "pretrained", 0, 1.0, 1.0),
+    ("lgssm2", "pretrained", 1, 2.0, 1.5),
+    ("lgssm2", "pretrained", 2, 4000.0, 3.0),
+    ("lgssm2", "ol_dpf", 0, 0.8, 1.2),
+    ("lgssm2", "ol_dpf", 1, 2.0, 1.4),
+    ("lgssm2", "ol_dpf", 2, 3.0, 2.0),
+]
+
+
+@pytest.fixture(scope="module")
+def compare_seeds():
+    spec = importlib.util.spec_from_file_location("compare_seeds", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _write(path: Path, rows) -> Path:
+    lines = ["setting,method,seed,pooled_rmse,final_rmse"]
+    lines += [",".join(str(v) for v in row) for row in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_load_seeds_keys_every_row(compare_seeds, tmp_path):
+    table = compare_seeds.load_seeds(_write(tmp_path / "seeds.csv", ROWS))
+    assert set(table) == {("lgssm2", m) for m in ("optimal reference", "pretrained", "ol_dpf")}
+    assert table[("lgssm2", "pretrained")][2] == (4000.0, 3.0)
+
+
+def test_report_counts_match_the_rows(compare_seeds, tmp_path, capsys):
+    compare_seeds.report(compare_seeds.load_seeds(_write(tmp_path / "seeds.csv", ROWS)), None, lost=3000)
+    out = capsys.readouterr().out
+    assert "optimal reference" not in out
+    # pretrained: sorted pooled 1, 2, 4000; the lower median is 2; one seed above 3000.
+    assert "pretrained: seeds 1.000 (best), 2.000 (median), 4000.000 (worst), pooled; 1 / 3 above 3000" in out
+    pair = re.search(r"pretrained vs ol_dpf: (.*)", out).group(1)
+    # pretrained is below ol_dpf pooled on no seed (1.0 > 0.8, tie, 4000 > 3) and final-1000 on
+    # seed 0 only (1.0 < 1.2); gains ol_dpf - pretrained: -0.2, 0, -3997 (mean -1332.4); seed 1
+    # ties pooled but not final-1000, so no seed is identical.
+    gains = [0.8 - 1.0, 0.0, 3.0 - 4000.0]
+    mean = sum(gains) / 3
+    assert pair.startswith("below on 0 / 3 seeds pooled, 1 final-1000; ")
+    assert f"paired gain {mean:.3f} ± " in pair
+    assert f"(smallest {min(gains):.3f}); identical on 0" in pair
+
+
+def test_against_compares_the_same_method_across_files(compare_seeds, tmp_path, capsys):
+    first = compare_seeds.load_seeds(_write(tmp_path / "first.csv", ROWS))
+    rerun_rows = [(s, m, seed, p * 0.5 if (m, seed) == ("ol_dpf", 2) else p, f) for s, m, seed, p, f in ROWS]
+    rerun = compare_seeds.load_seeds(_write(tmp_path / "rerun.csv", rerun_rows))
+    compare_seeds.report(rerun, first)
+    out = capsys.readouterr().out
+    assert "pretrained vs the other file's: below on 0 / 3 seeds pooled, 0 final-1000;" in out
+    assert re.search(r"pretrained vs the other file's: .*identical on 3$", out, re.M)
+    assert re.search(r"ol_dpf vs the other file's: below on 1 / 3 seeds pooled, .*identical on 2$", out, re.M)
+
+
+def test_median_is_the_lower_one_of_an_even_count(compare_seeds):
+    seeds = {0: (4.0, 0.0), 1: (1.0, 0.0), 2: (3.0, 0.0), 3: (2.0, 0.0)}
+    assert "2.000 (median)" in compare_seeds._method_line(seeds, lost=None)
