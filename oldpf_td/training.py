@@ -90,12 +90,21 @@ def _check_grad_clip(grad_clip: float | None) -> None:
 
 
 def _clip(parameters: list[nn.Parameter], max_norm: float | None) -> torch.Tensor:
+    """The gradients' total norm before clipping; with ``max_norm``, scale them down to it.
+
+    The norm is summed in float64: float32 squares overflow once a gradient passes about
+    1e19, which pre-training meets while every gradient is still finite (an elementwise
+    optimiser such as Adam takes such a step in its stride). So the norm is infinite or NaN
+    only when a gradient is.
+    """
     grads = [p.grad for p in parameters if p.grad is not None]
     if not grads:
-        return torch.zeros(())
-    if max_norm is None:
-        return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
-    return torch.nn.utils.clip_grad_norm_(parameters, max_norm)
+        return torch.zeros((), dtype=torch.float64)
+    norms = [torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads]
+    total = torch.linalg.vector_norm(torch.stack(norms))
+    if max_norm is not None:
+        torch.nn.utils.clip_grads_with_norm_(parameters, max_norm, total)
+    return total
 
 
 def _member_batches(

@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from oldpf_td import training
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import initial_state, measurement_function, simulate_tracking, tracking_params
@@ -507,6 +508,45 @@ def test_nan_parameter_raises_non_finite_error_naming_window_and_quantity(method
             assert torch.equal(value.isnan(), after[key].isnan()), key
             value, after[key] = value.nan_to_num(0.0), after[key].nan_to_num(0.0)
         assert torch.equal(value, after[key]), key
+
+
+def test_huge_finite_gradients_are_not_called_non_finite() -> None:
+    """Gradients near 1e20 are finite, but their float32 squares overflow: the guard must not
+    stop pre-training there (it did, on one CPU, at step 34 of the main job), and Adam takes the
+    step. The reported norm is the float64 norm of the gradients the hook let through."""
+    pf = _nf_lgssm()
+    weight = pf.step.module["propose"].proposal.noise.parameters().__next__()
+    seen: list[torch.Tensor] = []
+
+    def inflate(grad: torch.Tensor) -> torch.Tensor:
+        grad = grad * 1e20
+        seen.append(grad.double())
+        return grad
+
+    handle = weight.register_hook(inflate)
+    before = weight.detach().clone()
+    losses = pretrain(pf, _stream(10), make_optimizer(pf.parameters()), batch_size=2, epochs=1)
+    handle.remove()
+    assert len(losses) == 1 and math.isfinite(losses[0])
+    assert torch.isfinite(weight).all() and not torch.equal(weight, before)
+    assert seen[0].abs().max() > 1e19 and torch.isfinite(seen[0]).all()
+
+    learner = OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), window_length=10)
+    handle = weight.register_hook(inflate)
+    result = learner.run(_stream(10))
+    handle.remove()
+    reported = result.metrics[0]["grad_norm"]
+    assert math.isfinite(reported) and reported >= seen[-1].norm().item() * (1 - 1e-6)
+
+
+def test_gradient_norm_is_summed_in_float64() -> None:
+    """Exact: gradients 3e19 and 4e19 have norm 5e19 (float32 squares would overflow)."""
+    a, b = torch.nn.Parameter(torch.zeros(1)), torch.nn.Parameter(torch.zeros(1))
+    a.grad, b.grad = torch.tensor([3e19]), torch.tensor([4e19])
+    assert training._clip([a, b], None).item() == pytest.approx(5e19, rel=1e-7)
+    norm = training._clip([a, b], max_norm=1.0)  # clipped to unit norm, the pre-clip norm reported
+    assert norm.item() == pytest.approx(5e19, rel=1e-7)
+    assert a.grad.item() == pytest.approx(0.6, rel=1e-5) and b.grad.item() == pytest.approx(0.8, rel=1e-5)
 
 
 def test_nan_gradient_midway_is_named_and_the_run_resumes_from_its_checkpoint(tmp_path) -> None:
