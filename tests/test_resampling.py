@@ -109,6 +109,21 @@ def _stratified_variance(weights: torch.Tensor) -> torch.Tensor:
     return (p * (1 - p)).sum(1)
 
 
+def _systematic_variance(weights: torch.Tensor, grid: int = 200_000) -> torch.Tensor:
+    """Count variance of systematic resampling, by quadrature over its one uniform ``u``.
+
+    Particle ``i`` gets the grid points ``(j + u) / N`` in ``[C_{i-1}, C_i)``: a count of
+    ``ceil(N C_i - u) - ceil(N C_{i-1} - u)``, piecewise constant in ``u``, so midpoints of
+    ``grid`` cells give the variance to about ``1 / grid``.
+    """
+    n = weights.numel()
+    upper = torch.cumsum(weights, 0)
+    lower = upper - weights
+    u = (torch.arange(grid, dtype=F64)[:, None] + 0.5) / grid
+    counts = torch.ceil(n * upper - u) - torch.ceil(n * lower - u)
+    return counts.var(0, correction=0)
+
+
 def _residual_variance(weights: torch.Tensor) -> torch.Tensor:
     """Exact count variance of residual resampling: ``floor(N w) + Multinomial(R, r / R)``."""
     n = weights.numel()
@@ -124,11 +139,18 @@ def test_low_variance_schemes_beat_multinomial(scheme: str) -> None:
     per_row = (counts - counts.mean(0)).square().sum(-1)  # its mean is the summed variance
     summed, standard_error = per_row.mean(), per_row.std() / math.sqrt(REPEATS)
     multinomial = (N * WEIGHTS * (1 - WEIGHTS)).sum()  # 8.22 for these weights
-    # The exact values are 1.6 (systematic), 2.5 (stratified, residual): far below 8.22.
-    assert summed + 5 * standard_error < 0.5 * multinomial
-    exact = {"stratified": _stratified_variance, "residual": _residual_variance}.get(scheme)
-    if exact is not None:
-        assert abs(summed - exact(WEIGHTS).sum()) <= 5 * standard_error
+    assert summed + 5 * standard_error < multinomial
+    exact = {
+        "systematic": _systematic_variance,
+        "stratified": _stratified_variance,
+        "residual": _residual_variance,
+    }[scheme]
+    # The exact variance of the weights the scheme sees: their softmax. N w = 3 and 2 sit on
+    # residual resampling's knife-edge, where a last-bit rounding of the softmax (seen on an
+    # AVX2 CPU: 2.999999999999999) turns a deterministic copy into a residual draw: exact 2.5
+    # in real arithmetic, 4.32 there. Systematic (1.6) and stratified (2.5) do not move.
+    seen = torch.softmax(WEIGHTS.log(), -1)
+    assert abs(summed - exact(seen).sum()) <= 5 * standard_error
 
 
 @pytest.mark.parametrize("scheme", SCHEMES)
