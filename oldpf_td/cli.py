@@ -9,7 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import close_logger, make_logger
-from oldpf_td.reporting import format_table, plot_rmse, write_results
+from oldpf_td.reporting import format_table, plot_rmse, pretraining_summary, write_results
 from oldpf_td.runtime import configure_cpu
 
 __all__ = ["run_and_report"]
@@ -26,6 +26,8 @@ def run_and_report(cfg: DictConfig) -> dict:
         results = run_experiment(cfg, logger=logger, progress=cfg.progress)
     finally:
         close_logger(logger)
+    losses = next(iter(results.values()), {}).get("pretrain_losses", [])
+    print(pretraining_summary(list(losses)))
     print(format_table(results))
     write_results(results, out_dir / "results.json")
     plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name)

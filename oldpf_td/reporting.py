@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["format_table", "plot_rmse", "write_results"]
+__all__ = ["format_table", "plot_rmse", "pretraining_summary", "write_results"]
 
 _SUMMARY_KEYS = ("rmse", "rmse_std", "rmse_final", "ess", "log_evidence", "wall_time")
 
@@ -30,6 +30,23 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
             f"{r['ess']:.1f} | {r['wall_time']:.1f} |"
         )
     return "\n".join(lines)
+
+
+def pretraining_summary(losses: list[float]) -> str:
+    """One line on the pre-training loss: first, lowest and last, and how far the last is above
+    the lowest (a loss that ends far above its lowest means pre-training diverged).
+
+    >>> print(pretraining_summary([4.0, 1.0, 2.0]))
+    pre-training loss (3 steps): first 4.000e+00, lowest 1.000e+00 (step 1), last 2.000e+00 = 2.0 x lowest
+    """
+    if not losses:
+        return "pre-training: no steps"
+    lowest = min(range(len(losses)), key=losses.__getitem__)
+    ratio = losses[-1] / losses[lowest] if losses[lowest] > 0 else float("nan")
+    return (
+        f"pre-training loss ({len(losses)} steps): first {losses[0]:.3e}, lowest {losses[lowest]:.3e} "
+        f"(step {lowest}), last {losses[-1]:.3e} = {ratio:.1f} x lowest"
+    )
 
 
 def write_results(results: dict[str, dict[str, Any]], path: str | Path) -> None:
