@@ -27,7 +27,7 @@ def run_and_report(cfg: DictConfig) -> dict:
     finally:
         close_logger(logger)
     losses = next(iter(results.values()), {}).get("pretrain_losses", [])
-    print(pretraining_summary(list(losses)))
+    print(pretraining_summary(losses))
     print(format_table(results))
     write_results(results, out_dir / "results.json")
     plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name)
