@@ -22,6 +22,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from oldpf_td.reporting import member_pretraining_summary
 from oldpf_td.reproduction import check_settings, expected_cost, plot_setting, run_setting, write_tables
 from oldpf_td.runtime import configure_cpu
 
@@ -56,6 +57,7 @@ def main(cfg: DictConfig) -> None:
         epochs = losses.reshape(cfg.pretrain.epochs, -1).mean(1) if len(losses) else losses
         print(f"{name}: {result['seconds']:.0f} s; pre-training loss per epoch (sum over members)", end=" ")
         print(", ".join(f"{v:.4g}" for v in epochs.tolist()))
+        print(f"{name}: {member_pretraining_summary(result['pretrain_member_losses'], result['seeds'])}")
     print(write_tables(results, out_dir, cfg.variant))
     torch.save(
         {
@@ -63,6 +65,7 @@ def main(cfg: DictConfig) -> None:
                 "seeds": r["seeds"],
                 "reference": r["reference"],
                 "pretrain_losses": r["pretrain_losses"],
+                "pretrain_member_losses": r["pretrain_member_losses"],
                 **{m: v.get("errors") for m, v in r["methods"].items()},
             }
             for r in results

@@ -452,6 +452,7 @@ class Pretrained:
     particle_filter: ParticleFilter
     optimizer: torch.optim.Optimizer
     losses: list[float]
+    member_losses: list[list[float]]
 
 
 def pretrained_filter(cfg: Any) -> Pretrained:
@@ -468,6 +469,7 @@ def pretrained_filter(cfg: Any) -> Pretrained:
         raise ValueError("grad_clip couples the members of a multi-seed run; use grad_clip=null with seeds")
     particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
     optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
+    member_losses: list[list[float]] = []
     losses = pretrain(
         particle_filter,
         data.pretrain.to(device),
@@ -478,8 +480,9 @@ def pretrained_filter(cfg: Any) -> Pretrained:
         ensemble_size=ensemble,
         generator=torch.Generator().manual_seed(seeds[0]),
         chunk_size=cfg.pretrain.get("chunk_size"),
+        member_losses=member_losses,
     )
-    return Pretrained(data, particle_filter, optimizer, losses)
+    return Pretrained(data, particle_filter, optimizer, losses, member_losses)
 
 
 @dataclass
@@ -532,7 +535,9 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     Returns:
         per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS, wall
         time, the per-step errors ``(B, T)`` (under ``"errors"``), per-window metrics
-        and every pre-training loss (``"pretrain_losses"``, the same for all methods).
+        and every pre-training loss (``"pretrain_losses"``, summed over the seeds, and
+        ``"pretrain_member_losses"``, per step a list of each seed's loss; the same
+        for all methods).
     """
     for method in cfg.methods:
         if method not in EXPERIMENT_METHODS:
@@ -542,6 +547,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
     ensemble = data.ensemble_size
     stream = data.stream.to(torch.device(cfg.device))
+    pretraining = {"pretrain_losses": losses, "pretrain_member_losses": pre.member_losses}
     if logger is not None:
         for i, value in enumerate(losses):
             logger.log_scalar("pretrain/loss", value, step=i)
@@ -583,7 +589,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         except NonFiniteError as error:
             if not cfg.get("record_nonfinite", False):
                 raise
-            results[method] = {"stopped": str(error), "pretrain_losses": losses}
+            results[method] = {"stopped": str(error), **pretraining}
             continue
         errors, extra = run.errors.cpu(), {}
         if plan.candidates > 1:
@@ -602,7 +608,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             "log_evidence": sum(evidence) / len(evidence),
             "wall_time": run.wall_time,
             "pretrain_loss": losses[-1] if losses else math.nan,
-            "pretrain_losses": losses,
+            **pretraining,
             "errors": errors,
             "metrics": run.metrics,
             **extra,

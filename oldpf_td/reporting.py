@@ -8,7 +8,15 @@ from typing import Any
 
 import torch
 
-__all__ = ["format_table", "plot_rmse", "pretraining_summary", "write_results"]
+__all__ = [
+    "format_table",
+    "last_over_lowest",
+    "member_last_over_lowest",
+    "member_pretraining_summary",
+    "plot_rmse",
+    "pretraining_summary",
+    "write_results",
+]
 
 _SUMMARY_KEYS = ("rmse", "rmse_std", "rmse_final", "ess", "log_evidence", "wall_time")
 
@@ -42,10 +50,53 @@ def pretraining_summary(losses: list[float]) -> str:
     if not losses:
         return "pre-training: no steps"
     lowest = min(range(len(losses)), key=losses.__getitem__)
-    ratio = losses[-1] / losses[lowest] if losses[lowest] > 0 else float("nan")
+    ratio = last_over_lowest(losses)
     return (
         f"pre-training loss ({len(losses)} steps): first {losses[0]:.3e}, lowest {losses[lowest]:.3e} "
         f"(step {lowest}), last {losses[-1]:.3e} = {ratio:.1f} x lowest"
+    )
+
+
+def last_over_lowest(losses: list[float]) -> float:
+    """The last loss over the lowest (``NaN`` when the lowest is not positive): near 1 for a
+    pre-training that settled, far above 1 for one that diverged after its best step.
+
+    >>> last_over_lowest([4.0, 1.0, 2.0])
+    2.0
+    """
+    lowest = min(losses)
+    return losses[-1] / lowest if lowest > 0 else float("nan")
+
+
+def member_last_over_lowest(member_losses: list[list[float]]) -> list[float]:
+    """:func:`last_over_lowest` of each member, from per-step lists of the members' losses
+    (``pretrain(..., member_losses=...)``); empty when there were no steps.
+
+    >>> member_last_over_lowest([[4.0, 3.0], [1.0, 2.0], [2.0, 1.5]])
+    [2.0, 1.0]
+    """
+    return [last_over_lowest(list(member)) for member in zip(*member_losses)]
+
+
+def member_pretraining_summary(
+    member_losses: list[list[float]], seeds: list[int], factor: float = 2.0
+) -> str:
+    """One line on each seed's pre-training: the median of :func:`member_last_over_lowest`
+    and the seeds whose last loss ends above ``factor`` times their lowest.
+
+    >>> print(member_pretraining_summary([[4.0, 3.0, 2.0], [1.0, 2.0, 1.0], [2.0, 1.5, 9.0]], [7, 8, 9]))
+    pre-training last / lowest loss per seed: median 2.00; above 2 on 1 of 3 seeds: 9 (9.0)
+    """
+    growth = member_last_over_lowest(member_losses)
+    if len(growth) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds, but member_losses has {len(growth)} members")
+    if not growth:
+        return "pre-training: no steps"
+    above = [(seed, g) for seed, g in zip(seeds, growth, strict=True) if not g <= factor]
+    listed = ", ".join(f"{seed} ({g:.1f})" for seed, g in above)
+    return (
+        f"pre-training last / lowest loss per seed: median {torch.tensor(growth).median().item():.2f}; "
+        f"above {factor:g} on {len(above)} of {len(growth)} seeds" + (f": {listed}" if above else "")
     )
 
 

@@ -28,6 +28,7 @@ from oldpf_td.data.tracking import tracking_params
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.experiments import ExperimentData, check_obs_norm_supported, make_data, run_experiment
 from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
+from oldpf_td.reporting import member_last_over_lowest
 from oldpf_td.training import step_errors
 
 __all__ = [
@@ -236,7 +237,9 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
         data, cfg.variant, base.reference.particles, reference_inflation(base.reference, cfg.variant)
     )
     out: dict[str, Any] = {"setting": setting, "methods": {}, "reference": reference}
-    out["pretrain_losses"] = next(iter(results.values()))["pretrain_losses"]
+    first = next(iter(results.values()))
+    out["pretrain_losses"] = first["pretrain_losses"]
+    out["pretrain_member_losses"] = first["pretrain_member_losses"]
     for method, r in results.items():
         if "stopped" in r:
             out["methods"][method] = {"stopped": r["stopped"]}
@@ -306,18 +309,24 @@ def write_tables(settings: list[dict[str, Any]], out_dir: Path, variant: str) ->
 
 
 def _write_seed_table(settings: list[dict[str, Any]], path: Path) -> None:
+    """One row per setting, method and seed; ``pretrain_last_over_lowest`` is the seed's
+    last pre-training loss over its lowest (blank for the reference, which is not trained)."""
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["setting", "method", "seed", "pooled_rmse", "final_rmse"])
+        writer.writerow(
+            ["setting", "method", "seed", "pooled_rmse", "final_rmse", "pretrain_last_over_lowest"]
+        )
         for s in settings:
+            growth = member_last_over_lowest(s.get("pretrain_member_losses", []))
             methods = {"optimal reference": {"errors": s["reference"]}, **s["methods"]}
             for method, r in methods.items():
                 if "errors" not in r:
                     continue
                 seeds = s.get("seeds", range(r["errors"].shape[0]))
-                for seed, row in zip(seeds, r["errors"], strict=True):
+                trained = method != "optimal reference" and bool(growth)
+                for i, (seed, row) in enumerate(zip(seeds, r["errors"], strict=True)):
                     pooled, final = row.mean().item(), row[-1000:].mean().item()
-                    writer.writerow([s["setting"], method, seed, pooled, final])
+                    writer.writerow([s["setting"], method, seed, pooled, final, growth[i] if trained else ""])
 
 
 def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str = "") -> None:

@@ -130,6 +130,7 @@ def pretrain(
     generator: torch.Generator | None = None,
     callback: Callable[[int, float], None] | None = None,
     chunk_size: int | None = None,
+    member_losses: list[list[float]] | None = None,
 ) -> list[float]:
     """Supervised pre-training on offline trajectories with ground truth.
 
@@ -143,8 +144,12 @@ def pretrain(
     smaller passes: the same MSE gradient, with the memory of the unrolled graph
     divided by ``batch_size / chunk_size`` (many seeds at once need it).
 
+    ``member_losses``, when given, receives each step's loss per member (a list
+    of ``E`` floats, summing to the step's loss): the sum hides a member whose
+    pre-training diverges among ones that do not.
+
     Returns:
-        the loss of every step.
+        the loss of every step (summed over the members).
     """
     members = ensemble_size or 1
     total = trajectories.batch_size[0]
@@ -168,15 +173,18 @@ def pretrain(
         for index in _member_batches(members, per_member, batch_size, generator):
             optimizer.zero_grad(set_to_none=True)
             where = f"pre-training step {len(losses)}"
-            loss = torch.zeros(())
+            step_losses = torch.zeros(members)
             for part in index.reshape(members, chunks, chunk_size).unbind(1):
-                chunk_loss = loss_module(trajectories[part.reshape(-1)])["loss_supervised"] / chunks
+                out = loss_module(trajectories[part.reshape(-1)])
+                chunk_loss = out["loss_supervised"] / chunks
                 _guard(chunk_loss.detach(), "loss", where)
                 chunk_loss.backward()
-                loss = loss + chunk_loss.detach()
+                step_losses = step_losses + out["loss_per_member"].cpu() / chunks
             _guard(_clip(parameters, grad_clip), "gradient norm", where)
             optimizer.step()
-            losses.append(loss.item())
+            losses.append(step_losses.sum().item())
+            if member_losses is not None:
+                member_losses.append(step_losses.tolist())
             if callback is not None:
                 callback(len(losses), losses[-1])
     return losses

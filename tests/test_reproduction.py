@@ -119,11 +119,16 @@ def test_seed_table_lists_every_seed(small_runs, tmp_path) -> None:
     cfg, results = small_runs
     write_tables(results, tmp_path, cfg.variant)
     rows = (tmp_path / "seeds_code.csv").read_text().strip().splitlines()
-    assert rows[0] == "setting,method,seed,pooled_rmse,final_rmse"
+    assert rows[0] == "setting,method,seed,pooled_rmse,final_rmse,pretrain_last_over_lowest"
     assert len(rows) == 1 + 2 * 4 * 2  # settings x (reference + 3 methods) x seeds
     first = next(r for r in results if r["setting"] == "lgssm2")
     pooled = float(rows[1].split(",")[3])
     assert pooled == pytest.approx(first["reference"][0].mean().item())
+    assert rows[1].split(",")[5] == "", "the reference is not trained"
+    oracle_rows = [row.split(",") for row in rows if row.startswith("lgssm2,oracle,")]
+    second = [step[1] for step in first["pretrain_member_losses"]]  # the second seed's losses
+    assert oracle_rows[1][2] == str(first["seeds"][1])
+    assert float(oracle_rows[1][5]) == pytest.approx(second[-1] / min(second))
 
 
 def test_a_stopped_method_gets_a_row_and_the_others_stay(small_runs, tmp_path) -> None:

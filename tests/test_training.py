@@ -473,9 +473,11 @@ def test_pretrain_reduces_the_supervised_loss() -> None:
         batch_size=10,
         generator=torch.Generator().manual_seed(0),
         callback=lambda step, value: seen.append((step, value)),
+        member_losses=(member_losses := []),
     )
     assert len(losses) == 30
     assert seen == list(enumerate(losses, start=1))
+    assert member_losses == [[value] for value in losses], "one filter: its loss is the member's"
     assert all(math.isfinite(v) for v in losses)
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
     assert last < first, (first, last)
@@ -509,6 +511,7 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
         pf = _nf_filter(seed=0, ensemble_size=members, num_particles=8)
         optimizer = make_optimizer(pf.parameters(), "adamw", lr=0.01)
         torch.manual_seed(2)
+        member_losses: list[list[float]] = []
         losses = pretrain(
             pf,
             trajectories,
@@ -517,12 +520,17 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
             batch_size=3,
             ensemble_size=members,
             generator=torch.Generator().manual_seed(0),
+            member_losses=member_losses,
         )
-        return dict(pf.named_parameters()), losses
+        return dict(pf.named_parameters()), losses, torch.tensor(member_losses)
 
-    reference, losses = train(data)
-    changed, _ = train(perturbed)
+    reference, losses, member_losses = train(data)
+    changed, _, changed_member_losses = train(perturbed)
     assert len(losses) == 2
+    assert member_losses.shape == (2, members)
+    assert member_losses.sum(1).tolist() == pytest.approx(losses, rel=1e-6)
+    assert torch.equal(member_losses[:, 0], changed_member_losses[:, 0]), "member 0's loss moved"
+    assert not torch.equal(member_losses[:, 1], changed_member_losses[:, 1])
     assert all(p.shape[0] == members for p in reference.values()), "every parameter has a member axis"
     initial = dict(_nf_filter(seed=0, ensemble_size=members, num_particles=8).named_parameters())
     moved_0 = [n for n, p in reference.items() if not torch.equal(p[0], initial[n][0])]

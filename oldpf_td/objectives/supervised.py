@@ -26,7 +26,8 @@ class SupervisedLoss(LossModule):
         particle_filter: the filter whose parameters are learned.
         error: ``"mse"`` or ``"rmse"``.
         ensemble_size: number of independent members ``E`` (``None``: one); the
-            members' losses are summed.
+            members' losses are summed into ``loss_supervised``, and each member's
+            share is returned, detached, as ``loss_per_member`` (shape ``(E,)``).
 
     >>> import torch
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
@@ -80,10 +81,12 @@ class SupervisedLoss(LossModule):
         squared = (estimate - state).square().sum(-1)
         members = self.ensemble_size or 1
         per_member = squared.reshape(members, -1).mean(-1)
-        loss = per_member.sum() if self.error == "mse" else per_member.sqrt().sum()
+        if self.error == "rmse":
+            per_member = per_member.sqrt()
         return TensorDict(
             {
-                "loss_supervised": loss,
+                "loss_supervised": per_member.sum(),
+                "loss_per_member": per_member.detach(),
                 **window_diagnostics(outputs),
                 "estimate": estimate.detach(),
                 "log_evidence": outputs.get("log_evidence").detach(),
