@@ -28,6 +28,8 @@ def run_and_report(cfg: DictConfig) -> dict:
         close_logger(logger)
     losses = next(iter(results.values()), {}).get("pretrain_losses", [])
     print(pretraining_summary(losses))
+    if cfg.pretrain.get("keep_best", False):
+        print("keep_best: each seed's filter is the one of its lowest pre-training loss")
     print(format_table(results))
     write_results(results, out_dir / "results.json")
     plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name)

@@ -481,6 +481,7 @@ def pretrained_filter(cfg: Any) -> Pretrained:
         generator=torch.Generator().manual_seed(seeds[0]),
         chunk_size=cfg.pretrain.get("chunk_size"),
         member_losses=member_losses,
+        keep_best=bool(cfg.pretrain.get("keep_best", False)),
     )
     return Pretrained(data, particle_filter, optimizer, losses, member_losses)
 

@@ -28,6 +28,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from oldpf_td.best_members import BestMembers
 from oldpf_td.checks import check_integer
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
@@ -131,6 +132,7 @@ def pretrain(
     callback: Callable[[int, float], None] | None = None,
     chunk_size: int | None = None,
     member_losses: list[list[float]] | None = None,
+    keep_best: bool = False,
 ) -> list[float]:
     """Supervised pre-training on offline trajectories with ground truth.
 
@@ -147,6 +149,11 @@ def pretrain(
     ``member_losses``, when given, receives each step's loss per member (a list
     of ``E`` floats, summing to the step's loss): the sum hides a member whose
     pre-training diverges among ones that do not.
+
+    ``keep_best`` ends each member with the parameters (and optimiser moments) it
+    had at its lowest loss (:class:`~oldpf_td.best_members.BestMembers`), instead
+    of those after the last step: a remedy for a pre-training that diverges. Off
+    by default (the published protocol keeps the last).
 
     Returns:
         the loss of every step (summed over the members).
@@ -168,6 +175,7 @@ def pretrain(
     generator = generator or torch.Generator().manual_seed(0)
     loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
+    best = BestMembers(parameters, optimizer, ensemble_size) if keep_best else None
     losses: list[float] = []
     for _ in range(epochs):
         for index in _member_batches(members, per_member, batch_size, generator):
@@ -181,12 +189,16 @@ def pretrain(
                 chunk_loss.backward()
                 step_losses = step_losses + out["loss_per_member"].cpu() / chunks
             _guard(_clip(parameters, grad_clip), "gradient norm", where)
+            if best is not None:
+                best.record(step_losses)
             optimizer.step()
             losses.append(step_losses.sum().item())
             if member_losses is not None:
                 member_losses.append(step_losses.tolist())
             if callback is not None:
                 callback(len(losses), losses[-1])
+    if best is not None:
+        best.restore()
     return losses
 
 

@@ -18,6 +18,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from oldpf_td.best_members import BestMembers
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
@@ -494,6 +495,22 @@ def test_pretrain_argument_checks() -> None:
         pretrain(pf, _short_stream(batch=4, steps=4), _adam(pf), ensemble_size=2, batch_size=3)
 
 
+def _ensemble_pretrain(pf, trajectories, optimizer, members: int, **options):
+    """Seeded ensemble pre-training; the summed losses and the ``(steps, members)`` member losses."""
+    torch.manual_seed(2)
+    member_losses: list[list[float]] = []
+    losses = pretrain(
+        pf,
+        trajectories,
+        optimizer,
+        ensemble_size=members,
+        generator=torch.Generator().manual_seed(0),
+        member_losses=member_losses,
+        **options,
+    )
+    return losses, torch.tensor(member_losses)
+
+
 def test_ensemble_pretraining_keeps_members_independent() -> None:
     """Perturbing member 1's trajectories must not change member 0's parameters."""
     members, per_member = 2, 6
@@ -510,19 +527,10 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
     def train(trajectories):
         pf = _nf_filter(seed=0, ensemble_size=members, num_particles=8)
         optimizer = make_optimizer(pf.parameters(), "adamw", lr=0.01)
-        torch.manual_seed(2)
-        member_losses: list[list[float]] = []
-        losses = pretrain(
-            pf,
-            trajectories,
-            optimizer,
-            epochs=1,
-            batch_size=3,
-            ensemble_size=members,
-            generator=torch.Generator().manual_seed(0),
-            member_losses=member_losses,
+        losses, member_losses = _ensemble_pretrain(
+            pf, trajectories, optimizer, members, epochs=1, batch_size=3
         )
-        return dict(pf.named_parameters()), losses, torch.tensor(member_losses)
+        return dict(pf.named_parameters()), losses, member_losses
 
     reference, losses, member_losses = train(data)
     changed, _, changed_member_losses = train(perturbed)
@@ -539,6 +547,59 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
     assert not leaked, f"member 1's data changed member 0's parameters: {leaked}"
     differs_1 = [n for n, p in reference.items() if not torch.equal(p[1], changed[n][1])]
     assert differs_1, "member 1 should depend on its own data"
+
+
+def _pretrain_with_snapshots(keep_best: bool, members: int = 2):
+    """Adam pre-training of an ensemble; the parameters and Adam moments before every step and after
+    the last (``snapshots[k]`` is what step ``k`` evaluated), and each step's member losses."""
+    pf = _nf_filter(seed=0, ensemble_size=members, num_particles=8)
+    optimizer = make_optimizer(pf.parameters(), "adam", lr=0.05)  # large: the losses go up and down
+    parameters = list(pf.parameters())
+    snapshots = []
+
+    def snapshot(*_) -> None:
+        moments = ("exp_avg", "exp_avg_sq")
+        states = [optimizer.state.get(p, {}) for p in parameters]
+        snapshots.append(
+            [
+                {"parameter": p.detach().clone(), **{k: state[k].clone() for k in moments if k in state}}
+                for p, state in zip(parameters, states, strict=True)
+            ]
+        )
+
+    snapshot()
+    stream = _short_stream(batch=members * 4, steps=5)
+    options = {"epochs": 3, "batch_size": 1, "callback": snapshot, "keep_best": keep_best}
+    _, member_losses = _ensemble_pretrain(pf, stream, optimizer, members, **options)
+    return parameters, optimizer, snapshots, member_losses
+
+
+def test_keep_best_ends_each_member_at_its_lowest_loss() -> None:
+    """Each member's parameters and Adam moments are those its lowest-loss step evaluated, as recorded
+    by a run without ``keep_best`` (the same draws: keeping the best consumes no randomness)."""
+    _, _, snapshots, reference_losses = _pretrain_with_snapshots(keep_best=False)
+    parameters, optimizer, _, losses = _pretrain_with_snapshots(keep_best=True)
+    assert torch.equal(losses, reference_losses)
+    best_steps = losses.argmin(0)
+    steps = losses.shape[0]
+    interior = (best_steps > 0) & (best_steps < steps - 1)  # not vacuous: neither the start nor the end
+    assert interior.any() and best_steps[0] != best_steps[1], best_steps
+    for member, step in enumerate(best_steps.tolist()):
+        for p, kept in zip(parameters, snapshots[step], strict=True):
+            assert torch.equal(p[member], kept["parameter"][member])
+            for name in ("exp_avg", "exp_avg_sq"):
+                expected = kept[name][member] if name in kept else torch.zeros_like(p[member])
+                assert torch.equal(optimizer.state[p][name][member], expected)
+
+
+def test_keep_best_needs_the_member_axis_and_member_losses() -> None:
+    weight = torch.nn.Parameter(torch.zeros(3, 2))
+    optimizer = torch.optim.SGD([weight], lr=0.1)
+    with pytest.raises(ValueError, match="member axis first \\(2 members\\), got shape \\(3, 2\\)"):
+        BestMembers([weight], optimizer, ensemble_size=2)
+    best = BestMembers([weight], optimizer, ensemble_size=3)
+    with pytest.raises(ValueError, match="expected shape \\(3,\\), got \\(2,\\)"):
+        best.record(torch.zeros(2))
 
 
 def _row_pattern(shape, dtype=None, device=None, low=0.0, high=1.0) -> torch.Tensor:
