@@ -459,30 +459,32 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     """Simulate ``cfg``'s data and pre-train its filter (the start of :func:`run_experiment`).
 
     The optimiser is returned with its state, as the online methods carry it on.
+    ``cfg.pretrain.learn`` names the components pre-training updates (``None``: all of
+    :data:`COMPONENTS`); ``cfg.pretrain.keep_best`` ends each seed at its lowest loss.
     """
     seeds = list(cfg.get("seeds") or [cfg.seed])
     torch.manual_seed(seeds[0])
     device = torch.device(cfg.device)
     data = make_data(cfg.experiment, seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
     ensemble = data.ensemble_size
-    if ensemble is not None and cfg.grad_clip is not None:
-        raise ValueError("grad_clip couples the members of a multi-seed run; use grad_clip=null with seeds")
     particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
     optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
     member_losses: list[list[float]] = []
-    losses = pretrain(
-        particle_filter,
-        data.pretrain.to(device),
-        optimizer,
-        epochs=cfg.pretrain.epochs,
-        batch_size=cfg.pretrain.batch_size,
-        grad_clip=cfg.grad_clip,
-        ensemble_size=ensemble,
-        generator=torch.Generator().manual_seed(seeds[0]),
-        chunk_size=cfg.pretrain.get("chunk_size"),
-        member_losses=member_losses,
-        keep_best=bool(cfg.pretrain.get("keep_best", False)),
-    )
+    learn = cfg.pretrain.get("learn")
+    with frozen_components(particle_filter, list(COMPONENTS) if learn is None else list(learn)):
+        losses = pretrain(
+            particle_filter,
+            data.pretrain.to(device),
+            optimizer,
+            epochs=cfg.pretrain.epochs,
+            batch_size=cfg.pretrain.batch_size,
+            grad_clip=cfg.grad_clip,
+            ensemble_size=ensemble,
+            generator=torch.Generator().manual_seed(seeds[0]),
+            chunk_size=cfg.pretrain.get("chunk_size"),
+            member_losses=member_losses,
+            keep_best=bool(cfg.pretrain.get("keep_best", False)),
+        )
     return Pretrained(data, particle_filter, optimizer, losses, member_losses)
 
 

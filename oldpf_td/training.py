@@ -90,8 +90,14 @@ def _check_grad_clip(grad_clip: float | None) -> None:
         raise ValueError(f"grad_clip must be positive or None, got {grad_clip!r}")
 
 
-def _clip(parameters: list[nn.Parameter], max_norm: float | None) -> torch.Tensor:
+def _clip(
+    parameters: list[nn.Parameter], max_norm: float | None, ensemble_size: int | None = None
+) -> torch.Tensor:
     """The gradients' total norm before clipping; with ``max_norm``, scale them down to it.
+
+    With ``max_norm`` and ``ensemble_size`` (every parameter has the member axis first), each
+    member's gradient is clipped by its own norm, so members stay independent; the total
+    norm over all members is returned.
 
     The norm is summed in float64: float32 squares overflow once a gradient passes about
     1e19, which pre-training meets while every gradient is still finite (an elementwise
@@ -101,11 +107,28 @@ def _clip(parameters: list[nn.Parameter], max_norm: float | None) -> torch.Tenso
     grads = [p.grad for p in parameters if p.grad is not None]
     if not grads:
         return torch.zeros((), dtype=torch.float64)
-    norms = [torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads]
-    total = torch.linalg.vector_norm(torch.stack(norms))
-    if max_norm is not None:
-        torch.nn.utils.clip_grads_with_norm_(parameters, max_norm, total)
-    return total
+    if max_norm is None or ensemble_size is None:
+        norms = [torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads]
+        total = torch.linalg.vector_norm(torch.stack(norms))
+        if max_norm is not None:
+            torch.nn.utils.clip_grads_with_norm_(parameters, max_norm, total)
+        return total
+    member_norms = torch.linalg.vector_norm(torch.stack(_member_norms(grads, ensemble_size)), dim=0)
+    scale = (max_norm / (member_norms + 1e-6)).clamp(max=1.0)  # clip_grad_norm_'s rule, per member
+    for g in grads:
+        g.mul_(scale.to(g.dtype).reshape(-1, *([1] * (g.dim() - 1))))
+    return torch.linalg.vector_norm(member_norms)
+
+
+def _member_norms(grads: list[torch.Tensor], members: int) -> list[torch.Tensor]:
+    """Each gradient's norm per member (float64, shape ``(E,)``); the member axis comes first."""
+    for g in grads:
+        if g.dim() == 0 or g.shape[0] != members:
+            raise ValueError(
+                f"per-member clipping needs the member axis first ({members} members), "
+                f"got a gradient of shape {tuple(g.shape)}"
+            )
+    return [torch.linalg.vector_norm(g.reshape(members, -1), dim=1, dtype=torch.float64) for g in grads]
 
 
 def _member_batches(
@@ -145,6 +168,8 @@ def pretrain(
     ``batch_size``) accumulates the gradient of a mini-batch over several
     smaller passes: the same MSE gradient, with the memory of the unrolled graph
     divided by ``batch_size / chunk_size`` (many seeds at once need it).
+
+    ``grad_clip`` bounds the gradient norm, each member's by itself in an ensemble.
 
     ``member_losses``, when given, receives each step's loss per member (a list
     of ``E`` floats, summing to the step's loss): the sum hides a member whose
@@ -188,7 +213,7 @@ def pretrain(
                 _guard(chunk_loss.detach(), "loss", where)
                 chunk_loss.backward()
                 step_losses = step_losses + out["loss_per_member"].cpu() / chunks
-            _guard(_clip(parameters, grad_clip), "gradient norm", where)
+            _guard(_clip(parameters, grad_clip, ensemble_size), "gradient norm", where)
             if best is not None:
                 best.record(step_losses)
             optimizer.step()
@@ -234,7 +259,8 @@ class OnlineLearner:
         steps_per_window: ``K`` optimiser steps per window (the paper: 1). The
             window's first pass gives the recorded estimates and the particles
             carried on; the further passes only learn.
-        grad_clip: max gradient norm (``None``: no clipping).
+        grad_clip: max gradient norm (``None``: no clipping); with ``ensemble_size``,
+            of each member's gradient, so members stay independent.
         ensemble_size: independent members ``E`` (see :mod:`oldpf_td.modules.nets`).
         logger: a torchrl logger (``log_scalar(name, value, step)``) or ``None``.
         checkpoint_path: file for checkpoints (``None``: none).
@@ -284,6 +310,7 @@ class OnlineLearner:
         self.window_length = window_length
         self.steps_per_window = steps_per_window
         self.grad_clip = grad_clip
+        self.ensemble_size = ensemble_size
         self.logger = logger
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_every = checkpoint_every
@@ -398,7 +425,7 @@ class OnlineLearner:
             where = f"window {index} ({self.method})"
             _guard(out[self.loss_key].detach(), "loss", where)
             out[self.loss_key].backward()
-            grad_norm = _clip(self.parameters, self.grad_clip)
+            grad_norm = _clip(self.parameters, self.grad_clip, self.ensemble_size)
             _guard(grad_norm, "gradient norm", where)
             self.optimizer.step()
             if self.anchors:

@@ -211,9 +211,28 @@ def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
             "online_lgssm", [*overrides, "online_learn=[measurement]", "oracle_learn=[dynamics,proposal]"]
         )
     )
-    assert seen == [["measurement"], ["measurement"], ["measurement"], ["dynamics", "proposal"]]
+    everything = list(experiments.COMPONENTS)  # pre-training learns them all
+    first = [everything, ["measurement"], ["measurement"]]
+    assert seen == [*first, everything, ["measurement"], ["dynamics", "proposal"]]
     with pytest.raises(ValueError, match=r"unknown components \['turn'\]"):
         run_experiment(_compose("online_lgssm", [*overrides, "oracle_learn=[turn]"]))
+
+
+def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() -> None:
+    cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "pretrain.learn=[proposal]"])
+    trained = experiments.pretrained_filter(cfg).particle_filter
+    torch.manual_seed(cfg.seed)  # the draws pretrained_filter makes before pre-training
+    data = make_data(cfg.experiment, [cfg.seed], cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    initial = make_filter(data, cfg.filter, cfg.num_particles)
+    for name, (module, attribute) in experiments.COMPONENTS.items():
+        before = getattr(initial.step.module[module], attribute).parameters()
+        after = getattr(trained.step.module[module], attribute).parameters()
+        same = all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
+        assert same == (name != "proposal"), name
+    with pytest.raises(ValueError, match=r"unknown components \['flow'\]"):
+        experiments.pretrained_filter(
+            _compose("online_lgssm", [*TINY, "experiment.d=2", "pretrain.learn=[flow]"])
+        )
 
 
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:

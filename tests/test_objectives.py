@@ -472,6 +472,8 @@ def test_supervised_loss_ensemble_sums_member_losses() -> None:
     squared = (out["estimate"] - data["state"]).square().sum(-1)
     expected = squared[:2].mean().sqrt() + squared[2:].mean().sqrt()
     assert torch.allclose(out["loss_supervised"], expected, **TOL)
+    members = torch.stack([squared[:2].mean().sqrt(), squared[2:].mean().sqrt()])
+    assert torch.allclose(out["loss_per_member"], members, **TOL) and not out["loss_per_member"].requires_grad
 
 
 def test_supervised_loss_without_state_raises_clear_key_error() -> None:

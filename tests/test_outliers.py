@@ -549,6 +549,21 @@ def test_gradient_norm_is_summed_in_float64() -> None:
     assert a.grad.item() == pytest.approx(0.6, rel=1e-5) and b.grad.item() == pytest.approx(0.8, rel=1e-5)
 
 
+def test_ensemble_gradients_are_clipped_member_by_member() -> None:
+    """Exact: member 0's gradient (3, 4) has norm 5 and is clipped to (0.6, 0.8); member 1's
+    (0.3, 0.4) is under the bound and kept; the reported norm is over both members."""
+    a, b = torch.nn.Parameter(torch.zeros(2, 1)), torch.nn.Parameter(torch.zeros(2, 1))
+    a.grad, b.grad = torch.tensor([[3.0], [0.3]]), torch.tensor([[4.0], [0.4]])
+    norm = training._clip([a, b], max_norm=1.0, ensemble_size=2)
+    assert norm.item() == pytest.approx(math.sqrt(25.0 + 0.25), rel=1e-7)
+    torch.testing.assert_close(a.grad, torch.tensor([[0.6], [0.3]]), rtol=1e-5, atol=0.0)
+    torch.testing.assert_close(b.grad, torch.tensor([[0.8], [0.4]]), rtol=1e-5, atol=0.0)
+    c = torch.nn.Parameter(torch.zeros(3))
+    c.grad = torch.ones(3)
+    with pytest.raises(ValueError, match=r"member axis first \(2 members\), got a gradient of shape \(3,\)"):
+        training._clip([a, c], max_norm=1.0, ensemble_size=2)
+
+
 def test_nan_gradient_midway_is_named_and_the_run_resumes_from_its_checkpoint(tmp_path) -> None:
     """A NaN gradient at window 3: 'non-finite gradient norm at window 3', the parameters are
     those after window 2, the checkpoint holds 3 windows, and resuming from it (without the

@@ -511,8 +511,10 @@ def _ensemble_pretrain(pf, trajectories, optimizer, members: int, **options):
     return losses, torch.tensor(member_losses)
 
 
-def test_ensemble_pretraining_keeps_members_independent() -> None:
-    """Perturbing member 1's trajectories must not change member 0's parameters."""
+@pytest.mark.parametrize("grad_clip", [None, 0.5])
+def test_ensemble_pretraining_keeps_members_independent(grad_clip) -> None:
+    """Perturbing member 1's trajectories must not change member 0's parameters, with gradient
+    clipping too (per member)."""
     members, per_member = 2, 6
     data = simulate_lgssm(
         lgssm_params(D, "pretrain", "paper"),
@@ -527,9 +529,8 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
     def train(trajectories):
         pf = _nf_filter(seed=0, ensemble_size=members, num_particles=8)
         optimizer = make_optimizer(pf.parameters(), "adamw", lr=0.01)
-        losses, member_losses = _ensemble_pretrain(
-            pf, trajectories, optimizer, members, epochs=1, batch_size=3
-        )
+        options = {"epochs": 1, "batch_size": 3, "grad_clip": grad_clip}
+        losses, member_losses = _ensemble_pretrain(pf, trajectories, optimizer, members, **options)
         return dict(pf.named_parameters()), losses, member_losses
 
     reference, losses, member_losses = train(data)
@@ -547,6 +548,28 @@ def test_ensemble_pretraining_keeps_members_independent() -> None:
     assert not leaked, f"member 1's data changed member 0's parameters: {leaked}"
     differs_1 = [n for n, p in reference.items() if not torch.equal(p[1], changed[n][1])]
     assert differs_1, "member 1 should depend on its own data"
+
+
+def test_online_clipping_keeps_members_independent() -> None:
+    """The oracle with a small ``grad_clip`` on two members: perturbing member 1's stream leaves
+    member 0's parameters exactly as they were (each member is clipped by its own norm)."""
+    stream = _short_stream(batch=2, steps=30)
+    perturbed = stream.clone()
+    perturbed["observation"][1] += 1.0
+
+    def learn(data):
+        pf = _nf_filter(seed=0, ensemble_size=2, num_particles=8)
+        optimizer = make_optimizer(pf.parameters(), "adam", lr=0.01)
+        torch.manual_seed(4)
+        learner = OnlineLearner(pf, "oracle", optimizer, window_length=10, grad_clip=0.01, ensemble_size=2)
+        result = learner.run(data)
+        return dict(pf.named_parameters()), result
+
+    reference, result = learn(stream)
+    changed, _ = learn(perturbed)
+    assert all(m["grad_norm"] > 0.01 for m in result.metrics), "not vacuous: every window is clipped"
+    assert all(torch.equal(p[0], changed[n][0]) for n, p in reference.items())
+    assert not all(torch.equal(p[1], changed[n][1]) for n, p in reference.items())
 
 
 def _pretrain_with_snapshots(keep_best: bool, members: int = 2):
