@@ -10,8 +10,10 @@ final-1000 RMSE are below ``B``'s, the paired gain ``B - A`` (mean ± std over s
 smallest value) and on how many seeds both figures are identical (a rerun against its first
 run), and each method's best, median (the lower one, as the tables print) and worst seed; with
 ``--lost X``, also how many of its seeds score above ``X`` pooled (the tracking sections'
-"lost" seeds use 3,000). With ``--against OTHER`` it also prints, for each method found in
-both files, the same comparison of this file's seeds with the other file's, seed by seed.
+"lost" seeds use 3,000), and, where the file has each seed's last / lowest pre-training loss,
+how many of the lost and of the other seeds had a pre-training that ends above ``--diverged``
+times its lowest. With ``--against OTHER`` it also prints, for each method found in both
+files, the same comparison of this file's seeds with the other file's, seed by seed.
 """
 
 from __future__ import annotations
@@ -37,6 +39,29 @@ def load_seeds(path: Path) -> SeedTable:
             key = (row["setting"], row["method"])
             table[key][int(row["seed"])] = (float(row["pooled_rmse"]), float(row["final_rmse"]))
     return dict(table)
+
+
+def load_pretraining(path: Path) -> dict[str, dict[int, float]]:
+    """Each setting's seeds' last / lowest pre-training loss (empty where the file has none)."""
+    ratios: dict[str, dict[int, float]] = defaultdict(dict)
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("pretrain_last_over_lowest"):
+                ratios[row["setting"]][int(row["seed"])] = float(row["pretrain_last_over_lowest"])
+    return dict(ratios)
+
+
+def _diverged_line(
+    seeds: dict[int, tuple[float, float]], ratios: dict[int, float], lost: float, diverged: float
+) -> str:
+    lost_seeds = [s for s, v in seeds.items() if v[0] > lost]
+    others = [s for s in seeds if s not in lost_seeds]
+    on_lost = sum(ratios[s] > diverged for s in lost_seeds)
+    on_others = sum(ratios[s] > diverged for s in others)
+    return (
+        f"pre-training ends above {diverged:g} x its lowest on {on_lost} of the {len(lost_seeds)} lost "
+        f"seeds and on {on_others} of the {len(others)} others"
+    )
 
 
 def _methods(table: SeedTable) -> dict[str, list[str]]:
@@ -72,11 +97,20 @@ def _method_line(seeds: dict[int, tuple[float, float]], lost: float | None) -> s
     return line
 
 
-def report(table: SeedTable, against: SeedTable | None, lost: float | None = None) -> None:
+def report(
+    table: SeedTable,
+    against: SeedTable | None,
+    lost: float | None = None,
+    pretraining: dict[str, dict[int, float]] | None = None,
+    diverged: float = 2.0,
+) -> None:
     for setting, methods in _methods(table).items():
         print(f"{setting}:")
+        ratios = (pretraining or {}).get(setting)
         for method in methods:
             print(f"  {method}: {_method_line(table[(setting, method)], lost)}")
+            if lost is not None and ratios:
+                print(f"    {_diverged_line(table[(setting, method)], ratios, lost, diverged)}")
         for a, b in combinations(methods, 2):
             print(f"  {a} vs {b}: {_pair_line(table[(setting, a)], table[(setting, b)])}")
         for method in methods if against is not None else []:
@@ -92,8 +126,12 @@ def main() -> None:
     parser.add_argument("seeds", type=Path, help="a seeds_<variant>.csv")
     parser.add_argument("--against", type=Path, help="a second seeds file to compare method by method")
     parser.add_argument("--lost", type=float, help="also count each method's seeds above this pooled RMSE")
+    parser.add_argument(
+        "--diverged", type=float, default=2.0, help="a diverged pre-training ends above this x its lowest"
+    )
     args = parser.parse_args()
-    report(load_seeds(args.seeds), load_seeds(args.against) if args.against else None, args.lost)
+    against = load_seeds(args.against) if args.against else None
+    report(load_seeds(args.seeds), against, args.lost, load_pretraining(args.seeds), args.diverged)
 
 
 if __name__ == "__main__":

@@ -88,10 +88,10 @@ def member_pretraining_summary(
     pre-training last / lowest loss per seed: median 2.00; above 2 on 1 of 3 seeds: 9 (9.0)
     """
     growth = member_last_over_lowest(member_losses)
-    if len(growth) != len(seeds):
-        raise ValueError(f"{len(seeds)} seeds, but member_losses has {len(growth)} members")
     if not growth:
         return "pre-training: no steps"
+    if len(growth) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds, but member_losses has {len(growth)} members")
     above = [(seed, g) for seed, g in zip(seeds, growth, strict=True) if not g <= factor]
     listed = ", ".join(f"{seed} ({g:.1f})" for seed, g in above)
     return (

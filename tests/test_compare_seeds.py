@@ -80,3 +80,25 @@ def test_against_compares_the_same_method_across_files(compare_seeds, tmp_path, 
 def test_median_is_the_lower_one_of_an_even_count(compare_seeds):
     seeds = {0: (4.0, 0.0), 1: (1.0, 0.0), 2: (3.0, 0.0), 3: (2.0, 0.0)}
     assert "2.000 (median)" in compare_seeds._method_line(seeds, lost=None)
+
+
+def test_lost_seeds_are_set_against_diverged_pre_trainings(compare_seeds, tmp_path, capsys):
+    """pretrained loses seed 2 only (4000 > 3000); pre-training ends 215 x its lowest on seed 2,
+    3 x on seed 1 and 1.1 x on seed 0: above 2 x on the 1 lost seed and on 1 of the 2 others."""
+    ratios = {0: 1.1, 1: 3.0, 2: 215.0}
+    lines = ["setting,method,seed,pooled_rmse,final_rmse,pretrain_last_over_lowest"]
+    for setting, method, seed, pooled, final in ROWS:
+        ratio = "" if method == "optimal reference" else ratios[seed]
+        lines.append(f"{setting},{method},{seed},{pooled},{final},{ratio}")
+    path = tmp_path / "seeds.csv"
+    path.write_text("\n".join(lines) + "\n")
+    assert compare_seeds.load_pretraining(path) == {"lgssm2": ratios}
+    compare_seeds.report(
+        compare_seeds.load_seeds(path), None, 3000, compare_seeds.load_pretraining(path), 2.0
+    )
+    out = capsys.readouterr().out
+    assert "pretrained: seeds" in out
+    expected = "pre-training ends above 2 x its lowest on 1 of the 1 lost seeds and on 1 of the 2 others"
+    assert out.count(expected) == 1  # pretrained; ol_dpf loses none
+    assert "on 0 of the 0 lost seeds and on 2 of the 3 others" in out
+    assert compare_seeds.load_pretraining(_write(tmp_path / "old.csv", ROWS)) == {}
