@@ -9,7 +9,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import close_logger, make_logger
-from oldpf_td.reporting import format_table, plot_rmse, pretraining_summary, write_results
+from oldpf_td.reporting import (
+    format_table,
+    member_pretraining_summary,
+    plot_rmse,
+    pretraining_summary,
+    write_results,
+)
 from oldpf_td.runtime import configure_cpu
 
 __all__ = ["run_and_report"]
@@ -26,8 +32,10 @@ def run_and_report(cfg: DictConfig) -> dict:
         results = run_experiment(cfg, logger=logger, progress=cfg.progress)
     finally:
         close_logger(logger)
-    losses = next(iter(results.values()), {}).get("pretrain_losses", [])
-    print(pretraining_summary(losses))
+    first = next(iter(results.values()), {})
+    print(pretraining_summary(first.get("pretrain_losses", [])))
+    if cfg.get("seeds"):
+        print(member_pretraining_summary(first.get("pretrain_member_losses", []), list(cfg.seeds)))
     if cfg.pretrain.get("keep_best", False):
         print("keep_best: each seed's filter is the one of its lowest pre-training loss")
     print(format_table(results))
