@@ -15,6 +15,10 @@ from torch import nn
 
 __all__ = ["BestMembers"]
 
+_STEP = "step at best"
+# Adam's moment -> the index of its decay in ``betas``.
+_ADAM_BETA = {"exp_avg": 0, "exp_avg_sq": 1, "max_exp_avg_sq": 1}
+
 
 class BestMembers:
     """The parameters, and the optimiser's per-parameter moments, at each member's lowest loss.
@@ -23,8 +27,13 @@ class BestMembers:
         parameters: the trained parameters. With ``ensemble_size``, each has the member axis
             first, as in a filter built with ``ensemble_size``.
         optimizer: its state tensors shaped like a parameter (Adam's moments) are kept with
-            the parameter; scalar state (Adam's step count) is left as it ends.
+            the parameter; the step count, shared by the members, is left as it ends (see
+            :meth:`restore`).
         ensemble_size: the number of members ``E`` (``None``: one filter).
+
+    Attributes:
+        lowest: each member's lowest loss so far, ``(E,)``.
+        best_steps: the index of the :meth:`record` call that gave it, ``(E,)`` (-1: none yet).
 
     >>> weight = nn.Parameter(torch.tensor([[1.0], [2.0]]))
     >>> best = BestMembers([weight], torch.optim.SGD([weight], lr=1.0), ensemble_size=2)
@@ -33,8 +42,8 @@ class BestMembers:
     >>> best.record(torch.tensor([4.0, 6.0]))   # member 0 improved, member 1 did not
     >>> weight.data += 10.0
     >>> best.restore()
-    >>> weight.detach().flatten().tolist()
-    [11.0, 2.0]
+    >>> weight.detach().flatten().tolist(), best.best_steps.tolist()
+    ([11.0, 2.0], [1, 0])
     """
 
     def __init__(
@@ -52,24 +61,26 @@ class BestMembers:
         self.parameters = parameters
         self.optimizer = optimizer
         self.lowest = torch.full((self.members,), float("inf"), dtype=torch.float64)
-        self.steps = torch.full((self.members,), -1, dtype=torch.long)
+        self.best_steps = torch.full((self.members,), -1, dtype=torch.long)
         self.count = 0
         self.saved = [self._tensors(p) for p in parameters]
 
     def _tensors(self, parameter: nn.Parameter) -> dict[str, torch.Tensor]:
-        """The parameter and its optimiser moments (zeros before the optimiser's first step,
-        which is what Adam starts from)."""
+        """The parameter, its optimiser moments (zeros before the optimiser's first step,
+        which is what Adam starts from) and the optimiser's step count, per member."""
         state = self.optimizer.state.get(parameter, {})
         tensors = {"parameter": parameter.detach().clone()}
         for name, value in state.items():
             if torch.is_tensor(value) and value.shape == parameter.shape:
                 tensors[name] = value.detach().clone()
+        tensors[_STEP] = torch.full((self.members,), float(state.get("step", 0.0)), dtype=torch.float64)
         return tensors
 
-    def _mask(self, improved: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    def _per_member(self, values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """``values`` (one per member) shaped to broadcast over a tensor ``like`` a parameter."""
         if not self.ensemble:
-            return improved.reshape(()).to(like.device)
-        return improved.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
+            return values.reshape(()).to(like.device)
+        return values.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
 
     def record(self, losses: torch.Tensor) -> None:
         """Keep the current parameters of every member whose loss (shape ``(E,)``) is its lowest
@@ -78,21 +89,39 @@ class BestMembers:
             raise ValueError(f"losses: expected shape ({self.members},), got {tuple(losses.shape)}")
         improved = losses.detach().cpu().double() < self.lowest
         self.lowest = torch.where(improved, losses.detach().cpu().double(), self.lowest)
-        self.steps = torch.where(improved, torch.tensor(self.count), self.steps)
+        self.best_steps = torch.where(improved, torch.tensor(self.count), self.best_steps)
         self.count += 1
         for p, saved in zip(self.parameters, self.saved, strict=True):
-            current = self._tensors(p)
-            for name, value in current.items():
-                kept = saved.get(name, torch.zeros_like(value))
-                saved[name] = torch.where(self._mask(improved, value), value, kept)
+            for name, value in self._tensors(p).items():
+                mask = improved if name == _STEP else self._per_member(improved, value)
+                saved[name] = torch.where(mask, value, saved.get(name, torch.zeros_like(value)))
 
     def restore(self) -> None:
         """Write each member's kept parameters and moments back (moments that did not exist at
-        its best step are set to zero)."""
+        its best step are set to zero).
+
+        The step count is shared by the members, so it keeps its last value ``T``; Adam's
+        moments kept at step ``t`` are rescaled by ``(1 - beta^T) / (1 - beta^t)``, so that
+        their bias-corrected values, which Adam's update uses, are those of step ``t``.
+        """
         with torch.no_grad():
             for p, saved in zip(self.parameters, self.saved, strict=True):
                 p.copy_(saved["parameter"])
                 state = self.optimizer.state.get(p, {})
                 for name, value in state.items():
                     if torch.is_tensor(value) and value.shape == p.shape:
-                        value.copy_(saved.get(name, torch.zeros_like(value)))
+                        kept = saved.get(name, torch.zeros_like(value))
+                        value.copy_(kept * self._bias_rescale(p, name, saved[_STEP], value))
+
+    def _bias_rescale(
+        self, parameter: nn.Parameter, name: str, kept_steps: torch.Tensor, like: torch.Tensor
+    ) -> torch.Tensor | float:
+        """``(1 - beta^T) / (1 - beta^t)`` per member for Adam's moments (1 for other state)."""
+        group = next(g for g in self.optimizer.param_groups if any(q is parameter for q in g["params"]))
+        state = self.optimizer.state[parameter]
+        if "betas" not in group or "step" not in state or name not in _ADAM_BETA:
+            return 1.0
+        beta = float(group["betas"][_ADAM_BETA[name]])
+        last = float(state["step"])
+        ratio = torch.where(kept_steps > 0, (1 - beta**last) / (1 - beta**kept_steps), 1.0)
+        return self._per_member(ratio.to(like.dtype), like)

@@ -598,8 +598,9 @@ def _pretrain_with_snapshots(keep_best: bool, members: int = 2):
 
 
 def test_keep_best_ends_each_member_at_its_lowest_loss() -> None:
-    """Each member's parameters and Adam moments are those its lowest-loss step evaluated, as recorded
-    by a run without ``keep_best`` (the same draws: keeping the best consumes no randomness)."""
+    """Each member's parameters and bias-corrected Adam moments are those its lowest-loss step
+    evaluated, as recorded by a run without ``keep_best`` (the same draws: keeping the best
+    consumes no randomness)."""
     _, _, snapshots, reference_losses = _pretrain_with_snapshots(keep_best=False)
     parameters, optimizer, _, losses = _pretrain_with_snapshots(keep_best=True)
     assert torch.equal(losses, reference_losses)
@@ -607,12 +608,16 @@ def test_keep_best_ends_each_member_at_its_lowest_loss() -> None:
     steps = losses.shape[0]
     interior = (best_steps > 0) & (best_steps < steps - 1)  # not vacuous: neither the start nor the end
     assert interior.any() and best_steps[0] != best_steps[1], best_steps
+    beta = dict(zip(("exp_avg", "exp_avg_sq"), optimizer.param_groups[0]["betas"], strict=True))
     for member, step in enumerate(best_steps.tolist()):
         for p, kept in zip(parameters, snapshots[step], strict=True):
             assert torch.equal(p[member], kept["parameter"][member])
-            for name in ("exp_avg", "exp_avg_sq"):
-                expected = kept[name][member] if name in kept else torch.zeros_like(p[member])
-                assert torch.equal(optimizer.state[p][name][member], expected)
+            for name, b in beta.items():
+                # Adam had taken `step` steps there and `steps` at the end: the bias-corrected
+                # moment m / (1 - b^t) must be the best step's.
+                restored = optimizer.state[p][name][member] / (1 - b**steps)
+                expected = kept[name][member] / (1 - b**step) if step else torch.zeros_like(p[member])
+                torch.testing.assert_close(restored, expected, rtol=1e-6, atol=0.0)
 
 
 def test_keep_best_needs_the_member_axis_and_member_losses() -> None:
