@@ -34,7 +34,7 @@ pretrain:
   length: 50
   epochs: 1            # the published code: one epoch of 50 steps with batch 10
   batch_size: 10
-  keep_best: false     # true: end each seed at its lowest-loss parameters (a remedy for diverging pre-training; not the paper)
+  keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
   learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
 
 hydra:

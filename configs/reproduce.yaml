@@ -36,7 +36,7 @@ pretrain:
   length: 50
   epochs: 1                   # the published code's budget; raise it for a converged pre-training
   batch_size: 10
-  keep_best: false     # true: end each seed at its lowest-loss parameters (a remedy for diverging pre-training; not the paper)
+  keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
   learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
   chunk_size: 2               # trajectories per member per backward pass (memory: 50 seeds at once)
 reference:

@@ -177,8 +177,9 @@ def pretrain(
 
     ``keep_best`` ends each member with the parameters (and optimiser moments) it
     had at its lowest loss (:class:`~oldpf_td.best_members.BestMembers`), instead
-    of those after the last step: a remedy for a pre-training that diverges. Off
-    by default (the published protocol keeps the last).
+    of those after the last step, for a pre-training that diverges. Off by default:
+    the published protocol keeps the last, and on the tracking task keeping the best
+    did not lower the lost seeds (``docs/results/README.md``).
 
     Returns:
         the loss of every step (summed over the members).
