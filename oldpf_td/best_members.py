@@ -87,8 +87,9 @@ class BestMembers:
         so far; call it after the loss is computed and before the optimiser steps."""
         if losses.shape != (self.members,):
             raise ValueError(f"losses: expected shape ({self.members},), got {tuple(losses.shape)}")
-        improved = losses.detach().cpu().double() < self.lowest
-        self.lowest = torch.where(improved, losses.detach().cpu().double(), self.lowest)
+        scores = losses.detach().cpu().double()
+        improved = scores < self.lowest
+        self.lowest = torch.where(improved, scores, self.lowest)
         self.best_steps = torch.where(improved, torch.tensor(self.count), self.best_steps)
         self.count += 1
         for p, saved in zip(self.parameters, self.saved, strict=True):

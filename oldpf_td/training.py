@@ -207,13 +207,14 @@ def pretrain(
         for index in _member_batches(members, per_member, batch_size, generator):
             optimizer.zero_grad(set_to_none=True)
             where = f"pre-training step {len(losses)}"
-            step_losses = torch.zeros(members)
+            step_losses = torch.zeros(())  # becomes (E,) on the loss's device
             for part in index.reshape(members, chunks, chunk_size).unbind(1):
                 out = loss_module(trajectories[part.reshape(-1)])
                 chunk_loss = out["loss_supervised"] / chunks
                 _guard(chunk_loss.detach(), "loss", where)
                 chunk_loss.backward()
-                step_losses = step_losses + out["loss_per_member"].cpu() / chunks
+                step_losses = step_losses + out["loss_per_member"] / chunks
+            step_losses = step_losses.cpu()  # one transfer per step, not per chunk
             _guard(_clip(parameters, grad_clip, ensemble_size), "gradient norm", where)
             if best is not None:
                 best.record(step_losses)

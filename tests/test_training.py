@@ -620,7 +620,7 @@ def test_keep_best_ends_each_member_at_its_lowest_loss() -> None:
                 torch.testing.assert_close(restored, expected, rtol=1e-6, atol=0.0)
 
 
-def test_keep_best_needs_the_member_axis_and_member_losses() -> None:
+def test_keep_best_needs_the_member_axis_and_one_loss_per_member() -> None:
     weight = torch.nn.Parameter(torch.zeros(3, 2))
     optimizer = torch.optim.SGD([weight], lr=0.1)
     with pytest.raises(ValueError, match="member axis first \\(2 members\\), got shape \\(3, 2\\)"):
