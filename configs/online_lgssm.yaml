@@ -35,6 +35,7 @@ pretrain:
   epochs: 1            # the published code: one epoch of 50 steps with batch 10
   batch_size: 10
   keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
+  stage: pretrain      # which model simulates the pre-training set: pretrain (the protocol) | online (a control without shift)
   learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
 
 hydra:

@@ -37,6 +37,7 @@ pretrain:
   epochs: 1                   # the published code's budget; raise it for a converged pre-training
   batch_size: 10
   keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
+  stage: pretrain      # which model simulates the pre-training set: pretrain (the protocol) | online (a control without shift)
   learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
   chunk_size: 2               # trajectories per member per backward pass (memory: 50 seeds at once)
 reference:

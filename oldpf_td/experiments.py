@@ -41,6 +41,7 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 __all__ = [
     "EXPERIMENT_METHODS",
     "LINEAR_INITS",
+    "PRETRAIN_STAGES",
     "PROPOSALS",
     "STARTS_METHODS",
     "ExperimentData",
@@ -48,6 +49,7 @@ __all__ = [
     "check_obs_norm_supported",
     "dynamics_linear_weight",
     "elbo_options",
+    "experiment_data",
     "learned_components",
     "make_data",
     "make_filter",
@@ -84,11 +86,18 @@ STARTS_METHODS = ("ol_dpf_starts", "oracle_starts")
 EXPERIMENT_METHODS = (*METHODS, *STARTS_METHODS)
 
 
-def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length: int):
+#: Which model simulates the pre-training trajectories: ``pretrain`` (the protocol) or
+#: ``online`` (the online model itself: a control without distribution shift).
+PRETRAIN_STAGES = ("pretrain", "online")
+
+
+def _simulate(
+    experiment: Any, seed: int, steps: int, trajectories: int, length: int, pretrain_stage: str = "pretrain"
+):
     generator = torch.Generator().manual_seed(seed)
     if experiment.name == "tracking":
         pre, online = (
-            tracking_params("pretrain", experiment.variant),
+            tracking_params(pretrain_stage, experiment.variant),
             tracking_params("online", experiment.variant),
         )
         return (
@@ -96,7 +105,7 @@ def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length:
             simulate_tracking(online, 1, steps, generator=generator),
         )
     if experiment.name == "lgssm":
-        pre = lgssm_params(experiment.d, "pretrain", experiment.variant)
+        pre = lgssm_params(experiment.d, pretrain_stage, experiment.variant)
         online = lgssm_params(experiment.d, "online", experiment.variant)
         return (
             simulate_lgssm(pre, trajectories, length, generator=generator),
@@ -106,9 +115,19 @@ def _simulate(experiment: Any, seed: int, steps: int, trajectories: int, length:
 
 
 def make_data(
-    experiment: Any, seeds: int | Sequence[int], steps: int, trajectories: int, length: int
+    experiment: Any,
+    seeds: int | Sequence[int],
+    steps: int,
+    trajectories: int,
+    length: int,
+    pretrain_stage: str = "pretrain",
 ) -> ExperimentData:
     """Simulate each seed's pre-training set and online stream (``tracking`` or ``lgssm``).
+
+    ``pretrain_stage="online"`` simulates the pre-training trajectories from the online
+    model instead of the pre-training one (:data:`PRETRAIN_STAGES`): a control without
+    distribution shift. The online stream is the same either way (the simulators draw
+    the same random numbers whatever the parameters).
 
     With several seeds the data are stacked member by member: pre-training
     ``[E * M, T0]`` (member ``k`` owns rows ``k*M .. (k+1)*M - 1``) and streams
@@ -120,13 +139,25 @@ def make_data(
     >>> data.pretrain.batch_size, data.stream.batch_size
     (torch.Size([8, 5]), torch.Size([2, 30]))
     """
+    if pretrain_stage not in PRETRAIN_STAGES:
+        raise ValueError(f"pretrain.stage must be one of {list(PRETRAIN_STAGES)}, got {pretrain_stage!r}")
     seeds = [seeds] if isinstance(seeds, int) else list(seeds)
-    pairs = [_simulate(experiment, seed, steps, trajectories, length) for seed in seeds]
+    pairs = [_simulate(experiment, seed, steps, trajectories, length, pretrain_stage) for seed in seeds]
     train = torch.cat([pair[0] for pair in pairs], 0)
     stream = torch.cat([pair[1] for pair in pairs], 0)
     states = train.get("state")
     prior = tracking_prior(states) if experiment.name == "tracking" else UniformBoxPrior.from_states(states)
     return ExperimentData(experiment.name, experiment.variant, train, stream, prior, len(seeds))
+
+
+def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
+    """:func:`make_data` for a run config: its experiment, steps and ``pretrain`` section
+    (``pretrain.stage``: which model simulates the pre-training set, default ``pretrain``)."""
+    pretrain = cfg.pretrain
+    stage = pretrain.get("stage") if hasattr(pretrain, "get") else getattr(pretrain, "stage", None)
+    return make_data(
+        cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, stage or "pretrain"
+    )
 
 
 def _increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
@@ -465,7 +496,7 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     seeds = list(cfg.get("seeds") or [cfg.seed])
     torch.manual_seed(seeds[0])
     device = torch.device(cfg.device)
-    data = make_data(cfg.experiment, seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiment_data(cfg, seeds)
     ensemble = data.ensemble_size
     particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
     optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))

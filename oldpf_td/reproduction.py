@@ -26,7 +26,7 @@ from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.data.tracking import tracking_params
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import ExperimentData, check_obs_norm_supported, make_data, run_experiment
+from oldpf_td.experiments import ExperimentData, check_obs_norm_supported, experiment_data, run_experiment
 from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
 from oldpf_td.reporting import member_last_over_lowest
 from oldpf_td.training import step_errors
@@ -230,7 +230,7 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
     """All methods of one setting for all seeds (one vectorised pass each), plus the reference."""
     cfg = setting_config(base, setting)
     results = run_experiment(cfg)
-    data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiment_data(cfg, cfg.seeds)
     # The reference's draws depend only on its own inputs, not on what ran before it.
     torch.manual_seed(base.first_seed)
     reference = optimal_reference_errors(

@@ -23,6 +23,8 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from oldpf_td import experiments
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.experiments import elbo_options, make_data, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner
@@ -233,6 +235,30 @@ def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() ->
         experiments.pretrained_filter(
             _compose("online_lgssm", [*TINY, "experiment.d=2", "pretrain.learn=[flow]"])
         )
+
+
+@pytest.mark.parametrize("variant", ["code", "paper"])
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(name: str, variant: str) -> None:
+    overrides = [*TINY, *EXPERIMENTS[name], f"experiment.variant={variant}", "seeds=[0,1]"]
+    protocol = experiments.experiment_data(_compose(name, overrides), [0, 1])
+    control = experiments.experiment_data(_compose(name, [*overrides, "pretrain.stage=online"]), [0, 1])
+    assert torch.equal(protocol.stream.get("observation"), control.stream.get("observation"))
+    assert torch.equal(protocol.stream.get("state"), control.stream.get("state"))
+    # Member 1's pre-training set is the online model's, drawn first from seed 1's generator.
+    train = control.pretrain.get("state")[20:]
+    assert not torch.equal(train, protocol.pretrain.get("state")[20:])
+    if name == "online_tracking":
+        expected = simulate_tracking(
+            tracking_params("online", variant), 20, 10, generator=torch.Generator().manual_seed(1)
+        )
+    else:
+        expected = simulate_lgssm(
+            lgssm_params(2, "online", variant), 20, 10, generator=torch.Generator().manual_seed(1)
+        )
+    assert torch.equal(train, expected.get("state"))
+    with pytest.raises(ValueError, match=r"pretrain.stage must be one of \['pretrain', 'online'\]"):
+        experiments.experiment_data(_compose(name, [*overrides, "pretrain.stage=shifted"]), [0])
 
 
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:
