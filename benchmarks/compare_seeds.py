@@ -12,7 +12,9 @@ run), and each method's best, median (the lower one, as the tables print) and wo
 ``--lost X``, also how many of its seeds score above ``X`` pooled (the tracking sections'
 "lost" seeds use 3,000), and, where the file has each seed's last / lowest pre-training loss,
 how many of the lost and of the other seeds had a pre-training that ends above ``--diverged``
-times its lowest. With ``--against OTHER`` it also prints, for each method found in both
+times its lowest. Where the file has each seed's mean online ELBO per window, each pair also
+gets a line saying on how many seeds ``A``'s ELBO is above ``B``'s and the paired difference
+``A - B``. With ``--against OTHER`` it also prints, for each method found in both
 files, the same comparison of this file's seeds with the other file's, seed by seed.
 """
 
@@ -49,6 +51,26 @@ def load_pretraining(path: Path) -> dict[str, dict[int, float]]:
             if row.get("pretrain_last_over_lowest"):
                 ratios[row["setting"]][int(row["seed"])] = float(row["pretrain_last_over_lowest"])
     return dict(ratios)
+
+
+def load_elbo(path: Path) -> dict[tuple[str, str], dict[int, float]]:
+    """Each (setting, method)'s seeds' mean online ELBO per window (where the file has it)."""
+    elbo: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("window_elbo"):
+                elbo[(row["setting"], row["method"])][int(row["seed"])] = float(row["window_elbo"])
+    return dict(elbo)
+
+
+def _elbo_line(a: dict[int, float], b: dict[int, float]) -> str:
+    seeds = sorted(a.keys() & b.keys())
+    difference = [a[s] - b[s] for s in seeds]
+    spread = statistics.stdev(difference) if len(difference) > 1 else 0.0
+    return (
+        f"window ELBO above on {sum(d > 0 for d in difference)} / {len(seeds)} seeds; "
+        f"paired difference {statistics.mean(difference):.3f} ± {spread:.3f}"
+    )
 
 
 def _diverged_line(
@@ -103,7 +125,9 @@ def report(
     lost: float | None = None,
     pretraining: dict[str, dict[int, float]] | None = None,
     diverged: float = 2.0,
+    elbo: dict[tuple[str, str], dict[int, float]] | None = None,
 ) -> None:
+    elbo = elbo or {}
     for setting, methods in _methods(table).items():
         print(f"{setting}:")
         ratios = (pretraining or {}).get(setting)
@@ -113,6 +137,8 @@ def report(
                 print(f"    {_diverged_line(table[(setting, method)], ratios, lost, diverged)}")
         for a, b in combinations(methods, 2):
             print(f"  {a} vs {b}: {_pair_line(table[(setting, a)], table[(setting, b)])}")
+            if (setting, a) in elbo and (setting, b) in elbo:
+                print(f"    {_elbo_line(elbo[(setting, a)], elbo[(setting, b)])}")
         for method in methods if against is not None else []:
             other = against.get((setting, method))
             if other is not None:
@@ -131,7 +157,14 @@ def main() -> None:
     )
     args = parser.parse_args()
     against = load_seeds(args.against) if args.against else None
-    report(load_seeds(args.seeds), against, args.lost, load_pretraining(args.seeds), args.diverged)
+    report(
+        load_seeds(args.seeds),
+        against,
+        args.lost,
+        load_pretraining(args.seeds),
+        args.diverged,
+        load_elbo(args.seeds),
+    )
 
 
 if __name__ == "__main__":

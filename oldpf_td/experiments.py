@@ -644,6 +644,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             "pretrain_loss": losses[-1] if losses else math.nan,
             **pretraining,
             "errors": errors,
+            "window_evidence": run.evidence.cpu(),
             "metrics": run.metrics,
             **extra,
         }

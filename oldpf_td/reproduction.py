@@ -244,9 +244,30 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
         if "stopped" in r:
             out["methods"][method] = {"stopped": r["stopped"]}
         else:
-            out["methods"][method] = {"errors": r["errors"], "wall_time": r["wall_time"], "ess": r["ess"]}
+            out["methods"][method] = {
+                "errors": r["errors"],
+                "wall_time": r["wall_time"],
+                "ess": r["ess"],
+                "log_evidence": r["log_evidence"],
+                "window_elbo": seed_window_elbo(r["window_evidence"], r["errors"].shape[0]),
+            }
     out["seeds"] = list(cfg.seeds)
     return out
+
+
+def seed_window_elbo(window_evidence: torch.Tensor, num_seeds: int) -> torch.Tensor | None:
+    """Each seed's mean online ELBO per window (its filter's log-evidence estimate of the window,
+    with the parameters it had then), ``(num_seeds,)``; ``None`` where the run had another
+    number of filters than seeds (several starts per seed).
+
+    >>> seed_window_elbo(torch.tensor([[1.0, 3.0], [-2.0, float("nan")]]), 2).tolist()
+    [2.0, -2.0]
+    >>> seed_window_elbo(torch.zeros(4, 3), 2) is None
+    True
+    """
+    if window_evidence.shape[0] != num_seeds:
+        return None
+    return window_evidence.nanmean(-1)
 
 
 _COLUMNS = ("pooled_mean", "pooled_std", "seed_mean", "seed_std", "seed_median", "final_mean")
@@ -310,11 +331,21 @@ def write_tables(settings: list[dict[str, Any]], out_dir: Path, variant: str) ->
 
 def _write_seed_table(settings: list[dict[str, Any]], path: Path) -> None:
     """One row per setting, method and seed; ``pretrain_last_over_lowest`` is the seed's
-    last pre-training loss over its lowest (blank for the reference, which is not trained)."""
+    last pre-training loss over its lowest (blank for the reference, which is not trained) and
+    ``window_elbo`` its mean online ELBO per window (:func:`seed_window_elbo`; blank for the
+    reference and for methods of several starts)."""
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(
-            ["setting", "method", "seed", "pooled_rmse", "final_rmse", "pretrain_last_over_lowest"]
+            [
+                "setting",
+                "method",
+                "seed",
+                "pooled_rmse",
+                "final_rmse",
+                "pretrain_last_over_lowest",
+                "window_elbo",
+            ]
         )
         for s in settings:
             growth = member_last_over_lowest(s.get("pretrain_member_losses", []))
@@ -324,9 +355,20 @@ def _write_seed_table(settings: list[dict[str, Any]], path: Path) -> None:
                     continue
                 seeds = s.get("seeds", range(r["errors"].shape[0]))
                 trained = method != "optimal reference" and bool(growth)
+                elbo = r.get("window_elbo")
                 for i, (seed, row) in enumerate(zip(seeds, r["errors"], strict=True)):
                     pooled, final = row.mean().item(), row[-1000:].mean().item()
-                    writer.writerow([s["setting"], method, seed, pooled, final, growth[i] if trained else ""])
+                    writer.writerow(
+                        [
+                            s["setting"],
+                            method,
+                            seed,
+                            pooled,
+                            final,
+                            growth[i] if trained else "",
+                            "" if elbo is None else elbo[i].item(),
+                        ]
+                    )
 
 
 def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str = "") -> None:

@@ -102,3 +102,22 @@ def test_lost_seeds_are_set_against_diverged_pre_trainings(compare_seeds, tmp_pa
     assert out.count(expected) == 1  # pretrained; ol_dpf loses none
     assert "on 0 of the 0 lost seeds and on 2 of the 3 others" in out
     assert compare_seeds.load_pretraining(_write(tmp_path / "old.csv", ROWS)) == {}
+
+
+def test_elbo_pairs_count_the_seeds_where_the_first_method_is_higher(compare_seeds, tmp_path, capsys):
+    """ELBO per window: pretrained -10, -12, -30 and ol_dpf -8, -15, -20 on seeds 0-2, so
+    pretrained is above ol_dpf on seed 1 only; differences -2, 3, -10 (mean -3)."""
+    elbos = {("pretrained", 0): -10.0, ("pretrained", 1): -12.0, ("pretrained", 2): -30.0}
+    elbos |= {("ol_dpf", 0): -8.0, ("ol_dpf", 1): -15.0, ("ol_dpf", 2): -20.0}
+    lines = ["setting,method,seed,pooled_rmse,final_rmse,pretrain_last_over_lowest,window_elbo"]
+    for setting, method, seed, pooled, final in ROWS:
+        lines.append(f"{setting},{method},{seed},{pooled},{final},,{elbos.get((method, seed), '')}")
+    path = tmp_path / "seeds.csv"
+    path.write_text("\n".join(lines) + "\n")
+    elbo = compare_seeds.load_elbo(path)
+    assert set(elbo) == {("lgssm2", "pretrained"), ("lgssm2", "ol_dpf")}, "the reference has none"
+    compare_seeds.report(compare_seeds.load_seeds(path), None, elbo=elbo)
+    out = capsys.readouterr().out
+    spread = (((-2 + 3) ** 2 + (3 + 3) ** 2 + (-10 + 3) ** 2) / 2) ** 0.5
+    assert f"window ELBO above on 1 / 3 seeds; paired difference -3.000 ± {spread:.3f}" in out
+    assert compare_seeds.load_elbo(_write(tmp_path / "old.csv", ROWS)) == {}

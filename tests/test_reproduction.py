@@ -119,7 +119,7 @@ def test_seed_table_lists_every_seed(small_runs, tmp_path) -> None:
     cfg, results = small_runs
     write_tables(results, tmp_path, cfg.variant)
     rows = (tmp_path / "seeds_code.csv").read_text().strip().splitlines()
-    assert rows[0] == "setting,method,seed,pooled_rmse,final_rmse,pretrain_last_over_lowest"
+    assert rows[0] == "setting,method,seed,pooled_rmse,final_rmse,pretrain_last_over_lowest,window_elbo"
     assert len(rows) == 1 + 2 * 4 * 2  # settings x (reference + 3 methods) x seeds
     first = next(r for r in results if r["setting"] == "lgssm2")
     pooled = float(rows[1].split(",")[3])
@@ -129,6 +129,14 @@ def test_seed_table_lists_every_seed(small_runs, tmp_path) -> None:
     second = [step[1] for step in first["pretrain_member_losses"]]  # the second seed's losses
     assert oracle_rows[1][2] == str(first["seeds"][1])
     assert float(oracle_rows[1][5]) == pytest.approx(second[-1] / min(second))
+    assert rows[1].split(",")[6] == "", "the reference has no ELBO"
+    # Each seed's ELBO column, averaged over the seeds, is the learner's own per-window
+    # log-evidence (averaged over the streams as it logs it) averaged over the windows.
+    oracle = first["methods"]["oracle"]
+    column = torch.tensor([float(row[6]) for row in oracle_rows])
+    assert column.shape == (2,) and bool(torch.isfinite(column).all())
+    assert column.mean().item() == pytest.approx(oracle["log_evidence"], rel=1e-5)
+    assert column[0].item() != pytest.approx(column[1].item()), "one value per seed"
 
 
 def test_a_stopped_method_gets_a_row_and_the_others_stay(small_runs, tmp_path) -> None:
