@@ -12,10 +12,11 @@ run), and each method's best, median (the lower one, as the tables print) and wo
 ``--lost X``, also how many of its seeds score above ``X`` pooled (the tracking sections'
 "lost" seeds use 3,000), and, where the file has each seed's last / lowest pre-training loss,
 how many of the lost and of the other seeds had a pre-training that ends above ``--diverged``
-times its lowest. Where the file has each seed's mean online ELBO per window, each pair also
-gets a line saying on how many seeds ``A``'s ELBO is above ``B``'s and the paired difference
-``A - B``. With ``--against OTHER`` it also prints, for each method found in both
-files, the same comparison of this file's seeds with the other file's, seed by seed.
+times its lowest. Where the file has each seed's mean online ELBO per window, each method gets
+the (lower) median of its seeds' ELBOs and each pair a line saying on how many seeds ``A``'s ELBO is
+above ``B``'s and the paired difference ``A - B``. With ``--against OTHER`` it also prints, for
+each method found in both files, the same comparison of this file's seeds with the other
+file's, seed by seed.
 """
 
 from __future__ import annotations
@@ -133,6 +134,10 @@ def report(
         ratios = (pretraining or {}).get(setting)
         for method in methods:
             print(f"  {method}: {_method_line(table[(setting, method)], lost)}")
+            if (setting, method) in elbo:
+                print(
+                    f"    window ELBO: median {statistics.median_low(elbo[(setting, method)].values()):.3f}"
+                )
             if lost is not None and ratios:
                 print(f"    {_diverged_line(table[(setting, method)], ratios, lost, diverged)}")
         for a, b in combinations(methods, 2):

@@ -120,4 +120,5 @@ def test_elbo_pairs_count_the_seeds_where_the_first_method_is_higher(compare_see
     out = capsys.readouterr().out
     spread = (((-2 + 3) ** 2 + (3 + 3) ** 2 + (-10 + 3) ** 2) / 2) ** 0.5
     assert f"window ELBO above on 1 / 3 seeds; paired difference -3.000 ± {spread:.3f}" in out
+    assert "window ELBO: median -12.000" in out and "window ELBO: median -15.000" in out
     assert compare_seeds.load_elbo(_write(tmp_path / "old.csv", ROWS)) == {}
