@@ -22,20 +22,23 @@ _SUMMARY_KEYS = ("rmse", "rmse_std", "rmse_final", "ess", "log_evidence", "wall_
 
 
 def format_table(results: dict[str, dict[str, Any]]) -> str:
-    """A markdown table of the pooled RMSE (mean ± std), final-window RMSE, ESS and time.
+    """A markdown table of the pooled RMSE (mean ± std), final-window RMSE, ESS, the mean online
+    ELBO per window (``log_evidence``: each window's log-evidence estimate, averaged over the
+    streams and windows; blank where a result has none) and time.
 
     >>> print(format_table({"m": {"rmse": 1.0, "rmse_std": 0.5, "rmse_final": 0.9, "ess": 50.0,
-    ...                           "wall_time": 2.0}}).splitlines()[2])
-    | m | 1.000 ± 0.500 | 0.900 | 50.0 | 2.0 |
+    ...                           "log_evidence": -12.25, "wall_time": 2.0}}).splitlines()[2])
+    | m | 1.000 ± 0.500 | 0.900 | 50.0 | -12.2 | 2.0 |
     """
     lines = [
-        "| method | pooled RMSE | final RMSE | mean ESS | wall time (s) |",
-        "| --- | --- | --- | --- | --- |",
+        "| method | pooled RMSE | final RMSE | mean ESS | ELBO / window | wall time (s) |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in results.items():
+        elbo = r.get("log_evidence")
         lines.append(
             f"| {method} | {r['rmse']:.3f} ± {r['rmse_std']:.3f} | {r['rmse_final']:.3f} | "
-            f"{r['ess']:.1f} | {r['wall_time']:.1f} |"
+            f"{r['ess']:.1f} | {'' if elbo is None else f'{elbo:.1f}'} | {r['wall_time']:.1f} |"
         )
     return "\n".join(lines)
 

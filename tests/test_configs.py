@@ -430,9 +430,11 @@ def _check_run_folder(folder: Path) -> dict:
 def test_example_script_single_run(example_runs) -> None:
     completed, folder = example_runs["single"]
     assert completed.returncode == 0, completed.stderr[-3000:]
-    _check_run_folder(folder)
+    results = _check_run_folder(folder)
     for method in METHODS:
-        assert f"| {method} |" in completed.stdout, completed.stdout
+        row = next(line for line in completed.stdout.splitlines() if line.startswith(f"| {method} |"))
+        # The printed ELBO per window is the one results.json records for the method.
+        assert row.split("|")[5].strip() == f"{results[method]['log_evidence']:.1f}", row
     assert (folder / ".hydra" / "config.yaml").exists()
     config = OmegaConf.load(folder / ".hydra" / "config.yaml")
     assert config.steps == 40 and config.logger.kind == "csv"
