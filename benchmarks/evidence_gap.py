@@ -2,6 +2,7 @@
 
     python benchmarks/evidence_gap.py steps=2000 "methods=[pretrained,ol_dpf]"
     python benchmarks/evidence_gap.py experiment.variant=paper "seeds=[0,1,2]"
+    python benchmarks/evidence_gap.py experiment.variant=paper "seeds=[0,1,2]" pretrain.stage=online
 
 Arguments are hydra overrides of ``configs/online_lgssm.yaml``. For each method it prints the
 pooled RMSE and the ELBO per window (the mean over windows of the window's log-evidence
@@ -11,7 +12,9 @@ the pre-training ones. An ELBO is, in expectation, below its own model's log-evi
 average over a long stream is at most the true model's. So a learned filter whose ELBO comes
 within a nat or so of the Kalman figure predicts the observations about as well as the true
 model does; if its RMSE is still far from the Kalman filter's, what it learned is another
-coordinate system for the state, not a worse model of ``y``.
+coordinate system for the state, not a worse model of ``y``. With ``pretrain.stage=online`` the
+filters are pre-trained on the online model itself (the online stream, and so the Kalman
+figures, do not change).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from hydra import compose, initialize_config_dir
 
 from oldpf_td.data.kalman import KalmanResult, kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.experiments import make_data, run_experiment
+from oldpf_td.experiments import experiment_data, run_experiment
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -48,7 +51,7 @@ def main() -> None:
         raise ValueError("the exact evidence is of the raw observations: run with online_obs_norm=false")
     torch.set_num_threads(cfg.threads)
     seeds = list(cfg.get("seeds") or [cfg.seed])
-    data = make_data(cfg.experiment, seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiment_data(cfg, seeds)
     observations, states = data.stream.get("observation"), data.stream.get("state")
     exact, kalman = kalman_evidence_per_window(cfg, observations, "online")
     exact_pretrain, _ = kalman_evidence_per_window(cfg, observations, "pretrain")
