@@ -140,7 +140,9 @@ def make_data(
     (torch.Size([8, 5]), torch.Size([2, 30]))
     """
     if pretrain_stage not in PRETRAIN_STAGES:
-        raise ValueError(f"pretrain.stage must be one of {list(PRETRAIN_STAGES)}, got {pretrain_stage!r}")
+        raise ValueError(
+            f"pretrain_stage (pretrain.stage) must be one of {list(PRETRAIN_STAGES)}, got {pretrain_stage!r}"
+        )
     seeds = [seeds] if isinstance(seeds, int) else list(seeds)
     pairs = [_simulate(experiment, seed, steps, trajectories, length, pretrain_stage) for seed in seeds]
     train = torch.cat([pair[0] for pair in pairs], 0)
@@ -154,10 +156,8 @@ def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
     """:func:`make_data` for a run config: its experiment, steps and ``pretrain`` section
     (``pretrain.stage``: which model simulates the pre-training set, default ``pretrain``)."""
     pretrain = cfg.pretrain
-    stage = pretrain.get("stage") if hasattr(pretrain, "get") else getattr(pretrain, "stage", None)
-    return make_data(
-        cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, stage or "pretrain"
-    )
+    stage = getattr(pretrain, "stage", None) or "pretrain"
+    return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, stage)
 
 
 def _increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
@@ -568,8 +568,10 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
 
     Returns:
         per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS, wall
-        time, the per-step errors ``(B, T)`` (under ``"errors"``), per-window metrics
-        and every pre-training loss (``"pretrain_losses"``, summed over the seeds, and
+        time, the per-step errors ``(B, T)`` (under ``"errors"``), each filter's ELBO
+        per window ``(B', K)`` (``"window_evidence"``: ``B' = B``, or ``B x C`` for the several-starts
+        methods, one row per seed and candidate), per-window metrics and every
+        pre-training loss (``"pretrain_losses"``, summed over the seeds, and
         ``"pretrain_member_losses"``, per step a list of each seed's loss; the same
         for all methods).
     """

@@ -257,7 +257,9 @@ def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(nam
             lgssm_params(2, "online", variant), 20, 10, generator=torch.Generator().manual_seed(1)
         )
     assert torch.equal(train, expected.get("state"))
-    with pytest.raises(ValueError, match=r"pretrain.stage must be one of \['pretrain', 'online'\]"):
+    with pytest.raises(
+        ValueError, match=r"pretrain_stage \(pretrain.stage\) must be one of \['pretrain', 'online'\]"
+    ):
         experiments.experiment_data(_compose(name, [*overrides, "pretrain.stage=shifted"]), [0])
 
 
