@@ -25,7 +25,7 @@ from omegaconf import OmegaConf
 from oldpf_td import experiments
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.experiments import elbo_options, make_data, make_filter, observation_norm, run_experiment
+from oldpf_td.experiments import elbo_options, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner
 
@@ -224,7 +224,7 @@ def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() ->
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "pretrain.learn=[proposal]"])
     trained = experiments.pretrained_filter(cfg).particle_filter
     torch.manual_seed(cfg.seed)  # the draws pretrained_filter makes before pre-training
-    data = make_data(cfg.experiment, [cfg.seed], cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiments.experiment_data(cfg, [cfg.seed])
     initial = make_filter(data, cfg.filter, cfg.num_particles)
     for name, (module, attribute) in experiments.COMPONENTS.items():
         before = getattr(initial.step.module[module], attribute).parameters()
@@ -265,7 +265,7 @@ def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(nam
 
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]"])
-    data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiments.experiment_data(cfg, cfg.seeds)
     norm = observation_norm(data, True)
     normaliser = (
         make_filter(data, cfg.filter, cfg.num_particles).step.module["likelihood"].measurement.normaliser
@@ -281,7 +281,7 @@ def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() 
 def test_filter_soft_alpha_reaches_the_resampler() -> None:
     for override, expected in (([], None), (["filter.soft_alpha=0.5"], 0.5)):
         cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *override])
-        data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+        data = experiments.experiment_data(cfg, cfg.seed)
         resampler = make_filter(data, cfg.filter, cfg.num_particles).step.module["resample"]
         assert resampler.soft_alpha == expected and resampler.ess_threshold == cfg.filter.ess_threshold
 
@@ -290,7 +290,7 @@ def test_filter_soft_alpha_reaches_the_resampler() -> None:
 def test_filter_proposal_bootstrap_drops_the_proposal_network(name: str) -> None:
     for kind, bootstrap in (("flow", False), ("bootstrap", True)):
         cfg = _compose(name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.proposal={kind}"])
-        data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+        data = experiments.experiment_data(cfg, cfg.seed)
         modules = make_filter(data, cfg.filter, cfg.num_particles).step.module
         assert ("transition" in modules) is not bootstrap
         assert (modules["propose"].proposal is None) is bootstrap
@@ -306,7 +306,7 @@ def test_dynamics_linear_init_sets_only_the_dynamics_linear_part(name: str) -> N
         cfg = _compose(
             name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.dynamics_linear_init={kind}"]
         )
-        data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+        data = experiments.experiment_data(cfg, cfg.seed)
         torch.manual_seed(0)
         filters[kind] = make_filter(data, cfg.filter, cfg.num_particles)
     key = "step.module.propose.dynamics.mean_map.inner.linear.layer.weight"
@@ -456,7 +456,7 @@ def test_example_script_multirun(example_runs) -> None:
 def test_filter_score_gradient_reaches_the_resampler_and_the_loss() -> None:
     score = ["filter.resampler=multinomial", "filter.resampling_gradient=score", "filter.score_horizon=3"]
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *score])
-    data = make_data(cfg.experiment, cfg.seed, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiments.experiment_data(cfg, cfg.seed)
     pf = make_filter(data, cfg.filter, cfg.num_particles)
     assert pf.step.module["resample"].record_ancestor_log_prob
     learner = OnlineLearner(

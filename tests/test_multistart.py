@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from oldpf_td.experiments import make_data, make_filter, run_experiment
+from oldpf_td.experiments import experiment_data, make_filter, run_experiment
 from oldpf_td.modules.tracking_models import TrackingDynamics
 from oldpf_td.multistart import widen_to_starts
 
@@ -32,7 +32,7 @@ def _config(overrides: list[str]):
 
 def test_known_dynamics_builds_a_bootstrap_filter_with_only_the_turn_learned() -> None:
     cfg = _config(["steps=20"])
-    data = make_data(cfg.experiment, [0, 1], cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiment_data(cfg, [0, 1])
     pf = make_filter(data, cfg.filter, cfg.num_particles)
     dynamics = pf.step.module["propose"].dynamics
     assert isinstance(dynamics, TrackingDynamics) and pf.step.module["propose"].proposal is None
@@ -45,7 +45,7 @@ def test_known_dynamics_builds_a_bootstrap_filter_with_only_the_turn_learned() -
 
 def test_widening_needs_a_learned_turn() -> None:
     cfg = _config(["steps=20", "filter.dynamics=flow"])
-    data = make_data(cfg.experiment, [0], cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiment_data(cfg, [0])
     generic = make_filter(data, cfg.filter, 10)
     with pytest.raises(ValueError, match="learned turn constant"):
         widen_to_starts(generic, generic, 1, [0.0])

@@ -172,12 +172,12 @@ def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> Non
 def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
     # run_setting seeds the reference's draws, so recomputing it alone (as a re-tabulation
     # from saved errors does) gives the run's figures exactly.
-    from oldpf_td.experiments import make_data
+    from oldpf_td.experiments import experiment_data
     from oldpf_td.reproduction import optimal_reference_errors, reference_inflation, setting_config
 
     base, results = small_runs
     cfg = setting_config(base, "tracking")
-    data = make_data(cfg.experiment, cfg.seeds, cfg.steps, cfg.pretrain.trajectories, cfg.pretrain.length)
+    data = experiment_data(cfg, cfg.seeds)
     torch.manual_seed(base.first_seed)
     inflation = reference_inflation(base.reference, cfg.variant)
     alone = optimal_reference_errors(data, cfg.variant, base.reference.particles, inflation)
