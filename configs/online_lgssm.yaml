@@ -9,7 +9,7 @@ defaults:
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
 steps: 5000            # online stream length
-methods: [pretrained, ol_dpf, oracle]
+methods: [pretrained, ol_dpf, oracle]   # also: replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
 device: cpu
 num_particles: 100
 window_length: 10
@@ -19,6 +19,10 @@ record_nonfinite: false  # true: a method stopped by a NaN/inf is recorded and t
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
 online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
+replay:                   # rehearsal of the labelled pre-training set during online learning (oldpf_td.replay)
+  weight: 0.0             # ol_dpf, oracle: add weight x its supervised loss on fresh pre-training trajectories to each online step (0: off); method replay: that loss alone
+  batch_size: 1           # trajectories per seed per online step
+  length: null            # steps of each replayed slice (null: whole trajectories, as in pre-training)
 online_obs_norm: false    # true: map each stream's observations onto the pre-training statistics, causally (lgssm only; all methods)
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)

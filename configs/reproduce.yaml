@@ -7,7 +7,7 @@ defaults:
 
 variant: code                 # code | paper
 settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned), tracking_kinematic (true forms of both models, turn learned; adds ol_dpf_starts), lgssm2_known, lgssm5_known, lgssm10_known (linear Gaussian form, A and C learned)
-methods: [pretrained, ol_dpf, oracle]
+methods: [pretrained, ol_dpf, oracle]   # also: replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
 num_seeds: 50                 # seeds first_seed .. first_seed + num_seeds - 1, one vectorised pass
 first_seed: 0
 steps: 5000
@@ -20,6 +20,10 @@ record_nonfinite: true        # a method stopped by a NaN/inf gets a table row s
 online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
 online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
+replay:                   # rehearsal of the labelled pre-training set during online learning (oldpf_td.replay)
+  weight: 0.0             # ol_dpf, oracle: add weight x its supervised loss on fresh pre-training trajectories to each online step (0: off); method replay: that loss alone
+  batch_size: 1           # trajectories per seed per online step
+  length: null            # steps of each replayed slice (null: whole trajectories, as in pre-training)
 online_obs_norm: false   # true: map each stream's observations onto the pre-training statistics, causally (lgssm settings only; all methods)
 online_learn: [dynamics, proposal, measurement]
 oracle_learn: null       # components the oracle updates online instead (null: online_learn)

@@ -35,6 +35,7 @@ from oldpf_td.modules.tracking_models import (
     tracking_state_normaliser,
 )
 from oldpf_td.multistart import replicate_streams, widen_to_starts
+from oldpf_td.replay import PretrainReplay
 from oldpf_td.selection import select_by_evidence, window_scores_from_errors
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
@@ -54,6 +55,7 @@ __all__ = [
     "make_data",
     "make_filter",
     "observation_norm",
+    "pretrain_replay",
     "pretrained_filter",
     "proposal_kind",
     "resampling_gradient",
@@ -461,6 +463,38 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     return RunningObservationNorm(reference.shift, reference.scale)
 
 
+def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> PretrainReplay | None:
+    """The replay of ``data``'s pre-training set that ``method`` learns from, or ``None``.
+
+    ``cfg.replay.weight > 0`` gives every learning method (``ol_dpf``, ``oracle``,
+    ``replay``) the same draws (a generator seeded with ``seed + 2``); the frozen filter
+    takes none, and the several-starts methods refuse it.
+
+    >>> from omegaconf import OmegaConf
+    >>> from types import SimpleNamespace
+    >>> cfg = OmegaConf.create({"replay": {"weight": 0.5, "batch_size": 1, "length": None}})
+    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
+    >>> pretrain_replay(cfg, data, "ol_dpf", 0).sample().batch_size
+    torch.Size([2, 5])
+    >>> pretrain_replay(cfg, data, "pretrained", 0) is None
+    True
+    """
+    options = cfg.get("replay") or {}
+    weight = float(options.get("weight", 0.0) or 0.0)
+    if weight == 0.0 or method == "pretrained":
+        return None
+    if method in STARTS_METHODS:
+        raise ValueError(f"replay (replay.weight={weight}) is not supported with method {method!r}")
+    return PretrainReplay(
+        data.pretrain.to(torch.device(cfg.get("device", "cpu"))),
+        weight,
+        data.ensemble_size,
+        batch_size=int(options.get("batch_size", 1)),
+        length=options.get("length"),
+        generator=torch.Generator().manual_seed(seed + 2),
+    )
+
+
 def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
     """Pooled RMSE statistics (the paper's definition: mean and std over all per-step errors).
 
@@ -618,6 +652,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             observation_norm=observation_norm(data, bool(cfg.get("online_obs_norm", False))),
             anchor_rate=float(cfg.get("anchor_rate", 0.0)),
             elbo_options=elbo_options(cfg.filter),
+            replay=pretrain_replay(cfg, data, method, seeds[0]),
         )
         try:
             with frozen_components(plan.particle_filter, learned_components(cfg, plan.method)):

@@ -7,7 +7,11 @@ window. Three methods share it:
 
 - ``pretrained``: the frozen pre-trained filter (no update);
 - ``ol_dpf``: minimise :class:`~oldpf_td.objectives.OnlineELBOLoss` (no ground truth);
-- ``oracle``: minimise :class:`~oldpf_td.objectives.SupervisedLoss` on each window.
+- ``oracle``: minimise :class:`~oldpf_td.objectives.SupervisedLoss` on each window;
+- ``replay``: minimise the supervised loss on replayed pre-training trajectories only
+  (:class:`~oldpf_td.replay.PretrainReplay`; a control: pre-training that goes on).
+
+``ol_dpf`` and ``oracle`` can add that replayed loss to their own (``replay``).
 
 Checkpoints (model, optimiser, particles, RNG state, metrics) are written at
 window boundaries, atomically, and a resumed run continues exactly as the
@@ -34,18 +38,23 @@ from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
+from oldpf_td.replay import PretrainReplay
 
 __all__ = [
     "METHODS",
     "NonFiniteError",
     "OnlineLearner",
     "OnlineResult",
+    "PAPER_METHODS",
     "make_optimizer",
     "pretrain",
     "step_errors",
 ]
 
-METHODS = ("pretrained", "ol_dpf", "oracle")
+#: The paper's three methods (the default of every run config).
+PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
+#: The learner's methods: the paper's and ``replay``.
+METHODS = (*PAPER_METHODS, "replay")
 
 
 class NonFiniteError(FloatingPointError):
@@ -277,6 +286,10 @@ class OnlineLearner:
             nothing learns.
         elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
             for ``ol_dpf`` (``resampling_gradient``, ``score_baseline``, ``score_horizon``).
+        replay: labelled pre-training trajectories; each optimiser step adds
+            ``replay.weight`` times the supervised loss of a fresh draw of them to the
+            method's loss (``ol_dpf``, ``oracle``), or takes that loss alone (``replay``,
+            which needs it). ``None``: no replay.
     """
 
     def __init__(
@@ -296,11 +309,16 @@ class OnlineLearner:
         observation_norm: RunningObservationNorm | None = None,
         anchor_rate: float = 0.0,
         elbo_options: Mapping[str, Any] | None = None,
+        replay: PretrainReplay | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
         if method != "pretrained" and optimizer is None:
             raise ValueError(f"method {method!r} needs an optimizer")
+        if method == "replay" and replay is None:
+            raise ValueError("method 'replay' needs replay trajectories (replay.weight > 0)")
+        if method == "pretrained" and replay is not None:
+            raise ValueError("method 'pretrained' never learns: it takes no replay")
         check_integer("window_length", window_length, 1)
         if steps_per_window < 1:
             raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
@@ -321,7 +339,7 @@ class OnlineLearner:
         if not 0.0 <= anchor_rate <= 1.0:
             raise ValueError(f"anchor_rate must be in [0, 1], got {anchor_rate!r}")
         self.anchor_rate = anchor_rate
-        if method in ("ol_dpf", "pretrained"):
+        if method in ("ol_dpf", "pretrained", "replay"):
             # The frozen filter runs the same pass without a step: its ELBO is a metric.
             options = dict(elbo_options or {}) if method == "ol_dpf" else {}
             self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size, **options)
@@ -333,6 +351,10 @@ class OnlineLearner:
             [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
         )
         self.anchors = [p.detach().clone() for p in self.parameters] if anchor_rate > 0 else []
+        self.replay = replay
+        self.replay_loss = (
+            None if replay is None else SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
+        )
 
     def run(
         self,
@@ -392,12 +414,12 @@ class OnlineLearner:
         self, window: TensorDictBase, particles: TensorDictBase | None, result: OnlineResult, index: int
     ) -> tuple[TensorDictBase, dict[str, float]]:
         tic = time.perf_counter()
-        grad_norm = torch.zeros(())
+        grad_norm, replay_loss = torch.zeros(()), math.nan
         if self.method == "pretrained":
             with torch.no_grad():
                 out = self.loss_module(window, particles)
         else:
-            out, grad_norm = self._learn(window, particles, index)
+            out, grad_norm, replay_loss = self._learn(window, particles, index)
         _guard(out["estimate"], "state estimate", f"window {index} ({self.method})")
         window_evidence = out["log_evidence"].sum(-1)
         result.evidence[:, index] = window_evidence.to(result.evidence.device)
@@ -408,6 +430,8 @@ class OnlineLearner:
             "loss": out[self.loss_key].item(),
             "grad_norm": float(grad_norm),
         }
+        if self.replay is not None:
+            metrics["replay_loss"] = replay_loss
         if "state" in window.keys():
             err = step_errors(out["estimate"], window.get("state"))
             start = index * self.window_length
@@ -418,15 +442,22 @@ class OnlineLearner:
 
     def _learn(
         self, window: TensorDictBase, particles: TensorDictBase | None, index: int
-    ) -> tuple[TensorDict, torch.Tensor]:
+    ) -> tuple[TensorDict, torch.Tensor, float]:
+        """``steps_per_window`` optimiser steps; the first pass's output, gradient norm and
+        replayed loss (``NaN`` without replay)."""
         assert self.optimizer is not None
-        first, first_grad_norm = None, torch.zeros(())
+        first, first_grad_norm, first_replay = None, torch.zeros(()), math.nan
+        where = f"window {index} ({self.method})"
         for _ in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
-            out = self.loss_module(window, particles)
-            where = f"window {index} ({self.method})"
-            _guard(out[self.loss_key].detach(), "loss", where)
-            out[self.loss_key].backward()
+            with torch.set_grad_enabled(self.method != "replay"):
+                out = self.loss_module(window, particles)
+            loss = out[self.loss_key] if self.method != "replay" else torch.zeros(())
+            _guard(loss.detach(), "loss", where)
+            replayed = self._replayed_loss(where)
+            if replayed is not None:
+                loss = loss + self.replay.weight * replayed
+            loss.backward()
             grad_norm = _clip(self.parameters, self.grad_clip, self.ensemble_size)
             _guard(grad_norm, "gradient norm", where)
             self.optimizer.step()
@@ -434,8 +465,17 @@ class OnlineLearner:
                 self._pull_to_anchors()
             if first is None:
                 first, first_grad_norm = out, grad_norm
+                first_replay = math.nan if replayed is None else replayed.item()
         assert first is not None
-        return first, first_grad_norm
+        return first, first_grad_norm, first_replay
+
+    def _replayed_loss(self, where: str) -> torch.Tensor | None:
+        """The supervised loss (summed over members) of a fresh replay draw, or ``None``."""
+        if self.replay is None or self.replay_loss is None:
+            return None
+        loss = self.replay_loss(self.replay.sample())["loss_supervised"]
+        _guard(loss.detach(), "replayed loss", where)
+        return loss
 
     @torch.no_grad()
     def _pull_to_anchors(self) -> None:
@@ -464,6 +504,7 @@ class OnlineLearner:
             "metrics": result.metrics,
             "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
             "anchors": self.anchors,
+            "replay": None if self.replay is None else self.replay.state_dict(),
         }
         self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.checkpoint_path.with_suffix(self.checkpoint_path.suffix + ".tmp")
@@ -483,6 +524,10 @@ class OnlineLearner:
         if (norm_state is None) != (self.observation_norm is None):
             saved = "with" if norm_state is not None else "without"
             raise ValueError(f"checkpoint was saved {saved} an observation_norm; the learner differs")
+        replay_state = state.get("replay")
+        if (replay_state is None) != (self.replay is None):
+            saved = "with" if replay_state is not None else "without"
+            raise ValueError(f"checkpoint was saved {saved} a replay; the learner differs")
         saved_anchors = state.get("anchors") or []
         if len(saved_anchors) != len(self.anchors):
             raise ValueError(
@@ -497,6 +542,8 @@ class OnlineLearner:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
         if self.observation_norm is not None:
             self.observation_norm.load_state_dict(norm_state)
+        if self.replay is not None:
+            self.replay.load_state_dict(replay_state)
         for anchor, saved in zip(self.anchors, saved_anchors, strict=True):
             anchor.copy_(saved)
         result.errors.copy_(state["errors"])

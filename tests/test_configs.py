@@ -27,7 +27,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.experiments import elbo_options, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
-from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner
+from oldpf_td.training import PAPER_METHODS, NonFiniteError, OnlineLearner
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -53,7 +53,7 @@ def _compose(name: str, overrides: list[str] | None = None):
 def test_tracking_config_defaults() -> None:
     cfg = _compose("online_tracking")
     assert cfg.experiment.name == "tracking"
-    assert list(cfg.methods) == list(METHODS)
+    assert list(cfg.methods) == list(PAPER_METHODS)
     assert cfg.window_length == 10 and cfg.num_particles == 100 and cfg.steps == 5000
     assert cfg.optimizer.name == "adamw"
     assert cfg.optimizer.lr == cfg.experiment.lr == 0.005  # interpolated from the experiment
@@ -79,7 +79,7 @@ def test_logger_group(kind: str) -> None:
 
 
 def _check_results(results: dict, steps: int = 40, window: int = 10) -> None:
-    assert list(results) == list(METHODS)
+    assert list(results) == list(PAPER_METHODS)
     for method, r in results.items():
         for key in ("rmse", "rmse_std", "rmse_final", "ess", "wall_time", "pretrain_loss"):
             assert math.isfinite(r[key]), (method, key, r[key])
@@ -110,7 +110,7 @@ def test_run_experiment_with_csv_logger(tmp_path, name: str) -> None:
     _check_results(results)
     scalars = tmp_path / "tiny" / "scalars"
     assert (scalars / "pretrain" / "loss.csv").exists()
-    for method in METHODS:
+    for method in PAPER_METHODS:
         rows = (scalars / method / "rmse.csv").read_text().strip().splitlines()
         assert len(rows) == 4  # one per window
         steps, values = zip(*(row.split(",") for row in rows), strict=True)
@@ -186,6 +186,26 @@ def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
     assert not torch.equal(shorter["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
     with pytest.raises(ValueError, match=r"online_beta2 must be in \[0, 1\)"):
         run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=1.0"]))
+
+
+def test_replay_weight_reaches_the_learning_methods_only() -> None:
+    overrides = [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]", "steps=20"]
+    base = run_experiment(_compose("online_lgssm", [*overrides, "methods=[pretrained,ol_dpf]"]))
+    replayed = run_experiment(
+        _compose("online_lgssm", [*overrides, "methods=[pretrained,ol_dpf,replay]", "replay.weight=2.0"])
+    )
+    assert torch.equal(replayed["pretrained"]["errors"], base["pretrained"]["errors"])
+    assert not torch.equal(replayed["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
+    for method in ("ol_dpf", "replay"):
+        losses = [m["replay_loss"] for m in replayed[method]["metrics"]]
+        assert len(losses) == 2 and all(math.isfinite(v) and v > 0 for v in losses)
+    assert "replay_loss" not in replayed["pretrained"]["metrics"][0]
+    with pytest.raises(ValueError, match="method 'replay' needs replay trajectories"):
+        run_experiment(_compose("online_lgssm", [*overrides, "methods=[replay]"]))
+    cfg = _compose("online_lgssm", [*overrides, "replay.weight=1.0"])
+    data = experiments.experiment_data(cfg, [0, 1])
+    with pytest.raises(ValueError, match="not supported with method 'ol_dpf_starts'"):
+        experiments.pretrain_replay(cfg, data, "ol_dpf_starts", 0)
 
 
 def test_a_method_starts_from_the_pretrained_state_whatever_ran_before() -> None:
@@ -423,7 +443,7 @@ def example_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProces
 def _check_run_folder(folder: Path) -> dict:
     assert (folder / "rmse.png").stat().st_size > 0
     results = json.loads((folder / "results.json").read_text())
-    assert list(results) == list(METHODS)
+    assert list(results) == list(PAPER_METHODS)
     for method, summary in results.items():
         assert math.isfinite(summary["rmse"]) and summary["rmse"] > 0, (method, summary)
     return results
@@ -433,7 +453,7 @@ def test_example_script_single_run(example_runs) -> None:
     completed, folder = example_runs["single"]
     assert completed.returncode == 0, completed.stderr[-3000:]
     results = _check_run_folder(folder)
-    for method in METHODS:
+    for method in PAPER_METHODS:
         row = next(line for line in completed.stdout.splitlines() if line.startswith(f"| {method} |"))
         # The printed ELBO per window is the one results.json records for the method.
         assert row.split("|")[5].strip() == f"{results[method]['log_evidence']:.1f}", row

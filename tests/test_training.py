@@ -29,6 +29,8 @@ from oldpf_td.modules.measurement import GaussianMeasurement
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
+from oldpf_td.replay import PretrainReplay
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 D = 2
@@ -135,9 +137,10 @@ def test_methods_run_end_to_end(method: str) -> None:
     pf = _nf_filter()
     before = _state(pf)
     optimizer = None if method == "pretrained" else _adam(pf, 0.01)
+    replay = PretrainReplay(_short_stream(batch=3, seed=5), weight=1.0) if method == "replay" else None
     logger = _RecordingLogger()
     torch.manual_seed(1)
-    result = OnlineLearner(pf, method, optimizer, window_length=10, logger=logger).run(stream)
+    result = OnlineLearner(pf, method, optimizer, window_length=10, logger=logger, replay=replay).run(stream)
     assert result.errors.shape == (2, 25)
     assert torch.isfinite(result.errors).all() and (result.errors >= 0).all()
     assert len(result.metrics) == 3  # windows of 10, 10 and 5 steps
@@ -290,10 +293,11 @@ def _comparable(metrics: list[dict[str, float]]) -> list[dict[str, float]]:
 
 
 def _learner(
-    method: str, path, every: int = 1, norm: bool = False, anchor_rate: float = 0.0
+    method: str, path, every: int = 1, norm: bool = False, anchor_rate: float = 0.0, replay: bool = False
 ) -> tuple[OnlineLearner, ParticleFilter]:
     pf = _nf_filter(seed=0)
     observation_norm = RunningObservationNorm(torch.zeros(D), torch.ones(D)) if norm else None
+    draws = PretrainReplay(_short_stream(batch=4, seed=5), 0.5, batch_size=2, length=7) if replay else None
     return OnlineLearner(
         pf,
         method,
@@ -303,23 +307,34 @@ def _learner(
         checkpoint_every=every,
         observation_norm=observation_norm,
         anchor_rate=anchor_rate,
+        replay=draws,
     ), pf
 
 
 @pytest.mark.parametrize(
-    "method, every, norm",
-    [("ol_dpf", 1, False), ("oracle", 1, False), ("ol_dpf", 2, False), ("ol_dpf", 2, True)],
+    "method, every, norm, replay",
+    [
+        ("ol_dpf", 1, False, False),
+        ("oracle", 1, False, False),
+        ("ol_dpf", 2, False, False),
+        ("ol_dpf", 2, True, False),
+        ("ol_dpf", 2, False, True),
+        ("replay", 1, False, True),
+    ],
 )
-def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int, norm: bool) -> None:
-    """``norm``: with the observation norm and an anchor (both carry state across windows)."""
+def test_resume_equals_the_uninterrupted_run(
+    tmp_path, method: str, every: int, norm: bool, replay: bool
+) -> None:
+    """``norm``: with the observation norm and an anchor; ``replay``: with replayed pre-training
+    draws (all three carry state across windows)."""
     anchor = 0.2 if norm else 0.0
     stream = _short_stream(steps=30)  # 6 windows of 5 steps
-    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm, anchor)
+    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm, anchor, replay)
     torch.manual_seed(1)
     full = learner_a.run(stream)
     assert (tmp_path / "a.pt").exists()
 
-    learner, _ = _learner(method, tmp_path / "b.pt", every, norm, anchor)
+    learner, _ = _learner(method, tmp_path / "b.pt", every, norm, anchor, replay)
     torch.manual_seed(1)
     partial = learner.run(stream, stop_after=3)
     assert len(partial.metrics) == 3
@@ -327,8 +342,8 @@ def test_resume_equals_the_uninterrupted_run(tmp_path, method: str, every: int, 
     assert torch.isnan(partial.evidence[:, 3:]).all() and not torch.isnan(partial.evidence[:, :3]).any()
 
     resumed_learner, pf_b = _learner(
-        method, tmp_path / "b.pt", every, norm, anchor
-    )  # a fresh filter and optimiser
+        method, tmp_path / "b.pt", every, norm, anchor, replay
+    )  # a fresh filter, optimiser and replay generator
     torch.manual_seed(12345)  # the RNG state must come from the checkpoint
     resumed = resumed_learner.run(stream, resume=True)
 
@@ -676,3 +691,111 @@ def test_chunked_pretraining_takes_the_same_step(monkeypatch) -> None:
     for (name, a), b in zip(whole.named_parameters(), chunked.parameters()):
         assert torch.allclose(a, b, atol=1e-6, rtol=1e-5), name
     assert any(not torch.equal(a, b) for a, b in zip(whole.parameters(), start.parameters()))
+
+
+def _sgd_step_change(pf: ParticleFilter, learn) -> dict[str, torch.Tensor]:
+    """Each parameter's change in one plain SGD step (lr 1) on the loss ``learn()`` builds."""
+    before = {n: p.detach().clone() for n, p in pf.named_parameters()}
+    learn()
+    return {n: p.detach() - before[n] for n, p in pf.named_parameters()}
+
+
+@pytest.mark.parametrize("method", ["ol_dpf", "replay"])
+def test_replay_adds_the_weighted_supervised_gradient_of_its_draw(method: str) -> None:
+    """One learner step equals minus (the window's ELBO gradient, for ``ol_dpf``) plus the
+    weight times the supervised gradient on the same replay draw, built by hand from the same
+    random streams."""
+    window, pretraining = _short_stream(steps=5), _short_stream(batch=4, steps=8, seed=5)
+    weight = 0.3
+
+    def replay() -> PretrainReplay:
+        return PretrainReplay(
+            pretraining, weight, batch_size=2, length=6, generator=torch.Generator().manual_seed(9)
+        )
+
+    pf = _nf_filter(seed=0)
+    learner = OnlineLearner(
+        pf, method, torch.optim.SGD(pf.parameters(), lr=1.0), window_length=5, replay=replay()
+    )
+    torch.manual_seed(1)
+    by_learner = _sgd_step_change(pf, lambda: learner.run(window))
+
+    pf = _nf_filter(seed=0)
+    draws = replay()
+
+    def by_hand() -> None:
+        torch.manual_seed(1)
+        with torch.set_grad_enabled(method == "ol_dpf"):
+            elbo = OnlineELBOLoss(pf)(window)["loss_elbo"]
+        supervised = SupervisedLoss(pf)(draws.sample())["loss_supervised"]
+        loss = (elbo if method == "ol_dpf" else 0.0) + weight * supervised
+        grads = torch.autograd.grad(loss, list(pf.parameters()), allow_unused=True)
+        with torch.no_grad():
+            for p, g in zip(pf.parameters(), grads, strict=True):
+                if g is not None:
+                    p -= g
+
+    expected = _sgd_step_change(pf, by_hand)
+    assert any(change.abs().max() > 1e-4 for change in expected.values())
+    for name, change in expected.items():
+        torch.testing.assert_close(by_learner[name], change, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_replay_draws_each_member_from_its_own_trajectories() -> None:
+    """Two members learning only from replay: changing member 1's pre-training set leaves
+    member 0's parameters bit for bit, and member 1's not."""
+    pretraining = _short_stream(batch=6, steps=8, seed=5)  # member 0: rows 0-2, member 1: rows 3-5
+    perturbed = pretraining.clone()
+    perturbed["state"][3:] += 1.0
+
+    def learn(data):
+        pf = _nf_filter(seed=0, ensemble_size=2, num_particles=8)
+        draws = PretrainReplay(data, 1.0, ensemble_size=2, batch_size=2)
+        torch.manual_seed(4)
+        learner = OnlineLearner(pf, "replay", _adam(pf, 0.01), window_length=5, ensemble_size=2, replay=draws)
+        result = learner.run(_short_stream(batch=2, steps=15))
+        assert all(math.isfinite(m["replay_loss"]) for m in result.metrics)
+        return dict(pf.named_parameters())
+
+    reference, changed = learn(pretraining), learn(perturbed)
+    assert all(torch.equal(p[0], changed[n][0]) for n, p in reference.items())
+    assert not all(torch.equal(p[1], changed[n][1]) for n, p in reference.items())
+
+
+def test_replay_draws_slices_of_the_members_rows() -> None:
+    rows = torch.arange(6.0).reshape(6, 1, 1) * 100 + torch.arange(8.0).reshape(1, 8, 1)  # row * 100 + step
+    data = TensorDict({"observation": torch.zeros(6, 8, 1), "state": rows}, [6, 8])
+    replay = PretrainReplay(data, 1.0, ensemble_size=2, batch_size=3, length=3)
+    starts = set()
+    for _ in range(40):
+        state = replay.sample()["state"][..., 0]
+        row, step = state // 100, state % 100
+        assert sorted(row[:3, 0].tolist()) == [0, 1, 2] and sorted(row[3:, 0].tolist()) == [3, 4, 5]
+        assert torch.equal(step, step[:, :1] + torch.arange(3))  # consecutive steps of one row
+        assert (row == row[:, :1]).all()
+        starts.add(int(step[0, 0]))
+    assert starts == set(range(6))  # every start 0..5 is drawn (40 draws: missing one has p < 6 * (5/6)^40)
+
+
+def test_replay_argument_checks(tmp_path) -> None:
+    data = _short_stream(batch=4, steps=8)
+    with pytest.raises(KeyError, match="'state'"):
+        PretrainReplay(data.exclude("state"), 1.0)
+    with pytest.raises(ValueError, match=r"replay\.weight\) must be positive"):
+        PretrainReplay(data, 0.0)
+    with pytest.raises(ValueError, match="cannot be split among 3"):
+        PretrainReplay(data, 1.0, ensemble_size=3)
+    with pytest.raises(ValueError, match="at most 2 \\(trajectories per member\\)"):
+        PretrainReplay(data, 1.0, ensemble_size=2, batch_size=3)
+    with pytest.raises(ValueError, match="at most the trajectories' 8 steps"):
+        PretrainReplay(data, 1.0, length=9)
+    pf = _nf_filter()
+    with pytest.raises(ValueError, match="method 'replay' needs replay trajectories"):
+        OnlineLearner(pf, "replay", _adam(pf))
+    with pytest.raises(ValueError, match="'pretrained' never learns"):
+        OnlineLearner(pf, "pretrained", replay=PretrainReplay(data, 1.0))
+    learner, _ = _learner("ol_dpf", tmp_path / "ckpt.pt")
+    learner.run(_short_stream(steps=10), stop_after=1)
+    with_replay, _ = _learner("ol_dpf", tmp_path / "ckpt.pt", replay=True)
+    with pytest.raises(ValueError, match="saved without a replay"):
+        with_replay.run(_short_stream(steps=10), resume=True)

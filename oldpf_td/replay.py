@@ -1,0 +1,108 @@
+"""Replay of the labelled pre-training trajectories during online learning.
+
+The online ELBO sees only observations, so it cannot tell the true state coordinates from
+any re-mapping of them that explains the observations as well (``docs/results/README.md``,
+"Without the shift"). The pre-training set has labels: a supervised loss on a few of its
+trajectories, added to each online step, ties the state's meaning to them while the ELBO
+fits the online stream (rehearsal, as in continual learning). :class:`PretrainReplay`
+draws those trajectories; :class:`~oldpf_td.training.OnlineLearner` adds the loss.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from oldpf_td.checks import check_integer
+
+__all__ = ["PretrainReplay"]
+
+
+class PretrainReplay:
+    """Draw mini-batches of labelled pre-training trajectories, each member from its own.
+
+    Args:
+        trajectories: batch ``[E * M, T0]`` with ``observation`` and ``state``: ``E``
+            member-contiguous blocks of ``M`` trajectories, as pre-training takes them.
+        weight: the factor on the replayed supervised loss in each online step (positive).
+        ensemble_size: ``E`` (``None``: one filter).
+        batch_size: trajectories drawn per member per online step.
+        length: steps of each drawn slice (``None``: the whole trajectory, as in
+            pre-training); a shorter slice starts at a uniform time, from fresh prior
+            particles as every pre-training trajectory does.
+        generator: the random draws' generator (default: seeded with 0).
+
+    Raises:
+        KeyError: if ``observation`` or ``state`` is missing.
+        ValueError: for a bad weight, size or length.
+
+    >>> from tensordict import TensorDict
+    >>> rows = torch.arange(6.0).reshape(6, 1, 1).expand(6, 8, 2)  # each trajectory's state: its row
+    >>> data = TensorDict({"observation": torch.randn(6, 8, 2), "state": rows}, [6, 8])
+    >>> replay = PretrainReplay(data, weight=1.0, ensemble_size=2, batch_size=2, length=5)
+    >>> batch = replay.sample()
+    >>> batch.batch_size
+    torch.Size([4, 5])
+    >>> batch["state"][:2].max().item() < 3 <= batch["state"][2:].min().item()  # member 0: rows 0-2
+    True
+    """
+
+    def __init__(
+        self,
+        trajectories: TensorDictBase,
+        weight: float,
+        ensemble_size: int | None = None,
+        batch_size: int = 1,
+        length: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        for key in ("observation", "state"):
+            if key not in trajectories.keys():
+                raise KeyError(f"replayed trajectories need the key {key!r}")
+        if trajectories.batch_dims != 2:
+            raise ValueError(
+                f"trajectories: expected batch size [E * M, T0], got {list(trajectories.batch_size)}"
+            )
+        if not weight > 0:
+            raise ValueError(f"replay weight (replay.weight) must be positive, got {weight!r}")
+        self.members = ensemble_size or 1
+        total, steps = trajectories.batch_size
+        if total % self.members:
+            raise ValueError(f"{total} trajectories cannot be split among {self.members} ensemble members")
+        self.per_member = total // self.members
+        check_integer("batch_size", batch_size, 1)
+        if batch_size > self.per_member:
+            raise ValueError(f"replay batch_size must be at most {self.per_member} (trajectories per member)")
+        self.length = steps if length is None else length
+        check_integer("length", self.length, 1)
+        if self.length > steps:
+            raise ValueError(f"replay length must be at most the trajectories' {steps} steps, got {length}")
+        self.trajectories = trajectories
+        self.weight = float(weight)
+        self.batch_size = batch_size
+        self.generator = generator or torch.Generator().manual_seed(0)
+
+    def sample(self) -> TensorDictBase:
+        """``batch_size`` slices per member, member by member: batch ``[E * batch_size, length]``.
+
+        The rows are drawn without replacement within each member; all slices of one
+        draw start at the same time step.
+        """
+        rows = torch.stack(
+            [
+                torch.randperm(self.per_member, generator=self.generator)[: self.batch_size]
+                for _ in range(self.members)
+            ]
+        )
+        rows = (rows + (torch.arange(self.members) * self.per_member).unsqueeze(1)).reshape(-1)
+        latest_start = self.trajectories.batch_size[1] - self.length
+        start = int(torch.randint(latest_start + 1, (), generator=self.generator))
+        return self.trajectories[rows.to(self.trajectories.device), start : start + self.length]
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The generator's state, for checkpoints."""
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.generator.set_state(state["generator"])
