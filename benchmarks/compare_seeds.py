@@ -16,7 +16,12 @@ times its lowest. Where the file has each seed's mean online ELBO per window, ea
 the (lower) median of its seeds' ELBOs and each pair a line saying on how many seeds ``A``'s ELBO is
 above ``B``'s and the paired difference ``A - B``. With ``--against OTHER`` it also prints, for
 each method found in both files, the same comparison of this file's seeds with the other
-file's, seed by seed.
+file's, seed by seed. ``--join OTHER LABEL`` (repeatable) adds the other file's methods, named
+``<method> (LABEL)`` (its reference rows left out), as if they had run beside this file's: a run
+of other options on the same seeds and CPU can be set against this one method by method:
+
+    python benchmarks/compare_seeds.py docs/results/seeds_paper_noshift_replay_base.csv \
+        --join docs/results/seeds_paper_noshift_replay.csv "replay.weight=1"
 """
 
 from __future__ import annotations
@@ -62,6 +67,18 @@ def load_elbo(path: Path) -> dict[tuple[str, str], dict[int, float]]:
             if row.get("window_elbo"):
                 elbo[(row["setting"], row["method"])][int(row["seed"])] = float(row["window_elbo"])
     return dict(elbo)
+
+
+def joined(table: dict, other: dict, label: str) -> dict:
+    """``table`` with ``other``'s (setting, method) entries added as ``(setting, "<method> (label)")``,
+    the optimal reference's left out; works for :func:`load_seeds` and :func:`load_elbo` tables."""
+    added = {
+        (setting, f"{method} ({label})"): v for (setting, method), v in other.items() if method != REFERENCE
+    }
+    clash = added.keys() & table.keys()
+    if clash:
+        raise ValueError(f"--join label {label!r} gives names the table has already: {sorted(clash)}")
+    return {**table, **added}
 
 
 def _elbo_line(a: dict[int, float], b: dict[int, float]) -> str:
@@ -156,20 +173,25 @@ def main() -> None:
     )
     parser.add_argument("seeds", type=Path, help="a seeds_<variant>.csv")
     parser.add_argument("--against", type=Path, help="a second seeds file to compare method by method")
+    parser.add_argument(
+        "--join",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("OTHER", "LABEL"),
+        help="add another seeds file's methods as '<method> (LABEL)'",
+    )
     parser.add_argument("--lost", type=float, help="also count each method's seeds above this pooled RMSE")
     parser.add_argument(
         "--diverged", type=float, default=2.0, help="a diverged pre-training ends above this x its lowest"
     )
     args = parser.parse_args()
     against = load_seeds(args.against) if args.against else None
-    report(
-        load_seeds(args.seeds),
-        against,
-        args.lost,
-        load_pretraining(args.seeds),
-        args.diverged,
-        load_elbo(args.seeds),
-    )
+    table, elbo = load_seeds(args.seeds), load_elbo(args.seeds)
+    for other, label in args.join:
+        table = joined(table, load_seeds(Path(other)), label)
+        elbo = joined(elbo, load_elbo(Path(other)), label)
+    report(table, against, args.lost, load_pretraining(args.seeds), args.diverged, elbo)
 
 
 if __name__ == "__main__":

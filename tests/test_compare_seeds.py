@@ -122,3 +122,23 @@ def test_elbo_pairs_count_the_seeds_where_the_first_method_is_higher(compare_see
     assert f"window ELBO above on 1 / 3 seeds; paired difference -3.000 ± {spread:.3f}" in out
     assert "window ELBO: median -12.000" in out and "window ELBO: median -15.000" in out
     assert compare_seeds.load_elbo(_write(tmp_path / "old.csv", ROWS)) == {}
+
+
+def test_join_adds_the_other_files_methods_under_their_label(compare_seeds, tmp_path, capsys):
+    """A second run (ol_dpf 0.5 on every seed) joined as ``fast``: its reference is left out and
+    its ``ol_dpf`` is compared with this file's methods seed by seed."""
+    other_rows = [(s, m, seed, 0.5 if m == "ol_dpf" else p, f) for s, m, seed, p, f in ROWS]
+    table = compare_seeds.joined(
+        compare_seeds.load_seeds(_write(tmp_path / "base.csv", ROWS)),
+        compare_seeds.load_seeds(_write(tmp_path / "other.csv", other_rows)),
+        "fast",
+    )
+    assert ("lgssm2", "optimal reference (fast)") not in table
+    assert table[("lgssm2", "ol_dpf (fast)")] == {0: (0.5, 1.2), 1: (0.5, 1.4), 2: (0.5, 2.0)}
+    compare_seeds.report(table, None)
+    out = capsys.readouterr().out
+    # pretrained 1, 2, 4000 against 0.5 on every seed: below on none; gains -0.5, -1.5, -3999.5
+    assert "pretrained vs ol_dpf (fast): below on 0 / 3 seeds pooled" in out
+    assert f"paired gain {(-0.5 - 1.5 - 3999.5) / 3:.3f} ± " in out
+    with pytest.raises(ValueError, match="names the table has already"):
+        compare_seeds.joined(table, compare_seeds.load_seeds(tmp_path / "other.csv"), "fast")
