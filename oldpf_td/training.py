@@ -42,10 +42,10 @@ from oldpf_td.replay import PretrainReplay
 
 __all__ = [
     "METHODS",
+    "PAPER_METHODS",
     "NonFiniteError",
     "OnlineLearner",
     "OnlineResult",
-    "PAPER_METHODS",
     "make_optimizer",
     "pretrain",
     "step_errors",
