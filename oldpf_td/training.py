@@ -3,7 +3,7 @@
 The online loop is the paper's Algorithm 1 on windows: filter ``L`` steps
 with the current parameters (recording the estimates), take ``K`` optimiser
 steps on the window's loss, then carry the particles (detached) into the next
-window. Three methods share it:
+window. The methods (:data:`METHODS`):
 
 - ``pretrained``: the frozen pre-trained filter (no update);
 - ``ol_dpf``: minimise :class:`~oldpf_td.objectives.OnlineELBOLoss` (no ground truth);
