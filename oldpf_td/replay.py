@@ -15,7 +15,20 @@ from tensordict import TensorDictBase
 
 from oldpf_td.checks import check_integer
 
-__all__ = ["PretrainReplay"]
+__all__ = ["PretrainReplay", "member_orders"]
+
+
+def member_orders(members: int, per_member: int, generator: torch.Generator) -> torch.Tensor:
+    """Each member's own rows in a fresh random order, as row indices of the stacked set.
+
+    Member ``k`` owns rows ``k * per_member .. (k + 1) * per_member - 1``; the result has
+    shape ``(members, per_member)`` and one ``randperm`` per member, in member order.
+
+    >>> member_orders(2, 3, torch.Generator().manual_seed(0)).sort(1).values.tolist()
+    [[0, 1, 2], [3, 4, 5]]
+    """
+    orders = torch.stack([torch.randperm(per_member, generator=generator) for _ in range(members)])
+    return orders + (torch.arange(members) * per_member).unsqueeze(1)
 
 
 class PretrainReplay:
@@ -88,13 +101,7 @@ class PretrainReplay:
         The rows are drawn without replacement within each member; all slices of one
         draw start at the same time step.
         """
-        rows = torch.stack(
-            [
-                torch.randperm(self.per_member, generator=self.generator)[: self.batch_size]
-                for _ in range(self.members)
-            ]
-        )
-        rows = (rows + (torch.arange(self.members) * self.per_member).unsqueeze(1)).reshape(-1)
+        rows = member_orders(self.members, self.per_member, self.generator)[:, : self.batch_size].reshape(-1)
         latest_start = self.trajectories.batch_size[1] - self.length
         start = int(torch.randint(latest_start + 1, (), generator=self.generator))
         return self.trajectories[rows.to(self.trajectories.device), start : start + self.length]

@@ -38,7 +38,7 @@ from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
-from oldpf_td.replay import PretrainReplay
+from oldpf_td.replay import PretrainReplay, member_orders
 
 __all__ = [
     "METHODS",
@@ -144,10 +144,9 @@ def _member_batches(
     num_members: int, per_member: int, batch_size: int, generator: torch.Generator
 ) -> list[torch.Tensor]:
     """One epoch of shuffled mini-batches, each member drawing from its own trajectories."""
-    orders = torch.stack([torch.randperm(per_member, generator=generator) for _ in range(num_members)])
-    offsets = (torch.arange(num_members) * per_member).unsqueeze(1)
+    orders = member_orders(num_members, per_member, generator)
     steps = per_member // batch_size
-    return [(orders[:, s * batch_size : (s + 1) * batch_size] + offsets).reshape(-1) for s in range(steps)]
+    return [orders[:, s * batch_size : (s + 1) * batch_size].reshape(-1) for s in range(steps)]
 
 
 def pretrain(
@@ -352,9 +351,7 @@ class OnlineLearner:
         )
         self.anchors = [p.detach().clone() for p in self.parameters] if anchor_rate > 0 else []
         self.replay = replay
-        self.replay_loss = (
-            None if replay is None else SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
-        )
+        self.replay_loss = SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
 
     def run(
         self,
@@ -415,11 +412,12 @@ class OnlineLearner:
     ) -> tuple[TensorDictBase, dict[str, float]]:
         tic = time.perf_counter()
         grad_norm, replay_loss = torch.zeros(()), math.nan
-        if self.method == "pretrained":
+        if self.method in ("pretrained", "replay"):  # the window's pass does not learn
             with torch.no_grad():
                 out = self.loss_module(window, particles)
-        else:
-            out, grad_norm, replay_loss = self._learn(window, particles, index)
+        if self.method != "pretrained":
+            learned, grad_norm, replay_loss = self._learn(window, particles, index)
+            out = out if learned is None else learned
         _guard(out["estimate"], "state estimate", f"window {index} ({self.method})")
         window_evidence = out["log_evidence"].sum(-1)
         result.evidence[:, index] = window_evidence.to(result.evidence.device)
@@ -442,20 +440,22 @@ class OnlineLearner:
 
     def _learn(
         self, window: TensorDictBase, particles: TensorDictBase | None, index: int
-    ) -> tuple[TensorDict, torch.Tensor, float]:
-        """``steps_per_window`` optimiser steps; the first pass's output, gradient norm and
-        replayed loss (``NaN`` without replay)."""
+    ) -> tuple[TensorDict | None, torch.Tensor, float]:
+        """``steps_per_window`` optimiser steps; the first pass's output (``None`` for
+        ``replay``, whose window pass does not learn), gradient norm and replayed loss
+        (``NaN`` without replay)."""
         assert self.optimizer is not None
-        first, first_grad_norm, first_replay = None, torch.zeros(()), math.nan
+        first, first_grad_norm, first_replay = None, None, math.nan
         where = f"window {index} ({self.method})"
         for _ in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
-            with torch.set_grad_enabled(self.method != "replay"):
+            out, loss = None, torch.zeros(())
+            if self.method != "replay":
                 out = self.loss_module(window, particles)
-            loss = out[self.loss_key] if self.method != "replay" else torch.zeros(())
-            _guard(loss.detach(), "loss", where)
+                loss = out[self.loss_key]
+                _guard(loss.detach(), "loss", where)
             replayed = self._replayed_loss(where)
-            if replayed is not None:
+            if self.replay is not None and replayed is not None:
                 loss = loss + self.replay.weight * replayed
             loss.backward()
             grad_norm = _clip(self.parameters, self.grad_clip, self.ensemble_size)
@@ -463,15 +463,15 @@ class OnlineLearner:
             self.optimizer.step()
             if self.anchors:
                 self._pull_to_anchors()
-            if first is None:
+            if first_grad_norm is None:
                 first, first_grad_norm = out, grad_norm
                 first_replay = math.nan if replayed is None else replayed.item()
-        assert first is not None
+        assert first_grad_norm is not None
         return first, first_grad_norm, first_replay
 
     def _replayed_loss(self, where: str) -> torch.Tensor | None:
         """The supervised loss (summed over members) of a fresh replay draw, or ``None``."""
-        if self.replay is None or self.replay_loss is None:
+        if self.replay is None:
             return None
         loss = self.replay_loss(self.replay.sample())["loss_supervised"]
         _guard(loss.detach(), "replayed loss", where)
