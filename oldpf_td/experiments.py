@@ -36,7 +36,7 @@ from oldpf_td.modules.tracking_models import (
 )
 from oldpf_td.multistart import replicate_streams, widen_to_starts
 from oldpf_td.replay import PretrainReplay
-from oldpf_td.selection import select_by_evidence, window_scores_from_errors
+from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 __all__ = [
@@ -601,10 +601,13 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     ``{"stopped": message}`` and the other methods still run.
 
     Returns:
-        per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS, wall
+        per method: pooled RMSE (and std), final-``tail`` RMSE, mean ESS (over every filter
+        run, so over all candidates of a several-starts method), mean ELBO per window, wall
         time, the per-step errors ``(B, T)`` (under ``"errors"``), each filter's ELBO
-        per window ``(B', K)`` (``"window_evidence"``: ``B' = B``, or ``B x C`` for the several-starts
-        methods, one row per seed and candidate), per-window metrics and every
+        per window ``(B, K)`` (``"window_evidence"``; for the several-starts methods the
+        followed candidate's, with every candidate's ``(B x C, K)`` under
+        ``"candidate_window_evidence"`` and the choices ``(B, K)`` under ``"choices"``),
+        per-window metrics and every
         pre-training loss (``"pretrain_losses"``, summed over the seeds, and
         ``"pretrain_member_losses"``, per step a list of each seed's loss; the same
         for all methods).
@@ -662,26 +665,29 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
                 raise
             results[method] = {"stopped": str(error), **pretraining}
             continue
-        errors, extra = run.errors.cpu(), {}
+        errors, window_evidence, extra = run.errors.cpu(), run.evidence.cpu(), {}
+        evidence = [m["log_evidence"] for m in run.metrics]
+        log_evidence = sum(evidence) / len(evidence)
         if plan.candidates > 1:
-            scores = run.evidence
+            scores = window_evidence
             if plan.method == "oracle":  # the oracle knows the truth: it follows the lowest past error
                 scores = window_scores_from_errors(errors, cfg.window_length)
             selection = select_by_evidence(
                 scores, errors, cfg.window_length, plan.candidates, float(cfg.get("start_forget", 0.9))
             )
-            errors, extra = selection.errors, {"choices": selection.choices}
+            extra = {"choices": selection.choices, "candidate_window_evidence": window_evidence}
+            errors, window_evidence = selection.errors, followed_windows(window_evidence, selection.choices)
+            log_evidence = window_evidence.nanmean().item()  # the followed candidate's, not all candidates'
         ess = [m["ess"] for m in run.metrics]
-        evidence = [m["log_evidence"] for m in run.metrics]
         results[method] = {
             **summarise(errors),
             "ess": sum(ess) / len(ess),
-            "log_evidence": sum(evidence) / len(evidence),
+            "log_evidence": log_evidence,
             "wall_time": run.wall_time,
             "pretrain_loss": losses[-1] if losses else math.nan,
             **pretraining,
             "errors": errors,
-            "window_evidence": run.evidence.cpu(),
+            "window_evidence": window_evidence,
             "metrics": run.metrics,
             **extra,
         }

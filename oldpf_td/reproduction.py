@@ -257,8 +257,8 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
 
 def seed_window_elbo(window_evidence: torch.Tensor, num_seeds: int) -> torch.Tensor | None:
     """Each seed's mean online ELBO per window (its filter's log-evidence estimate of the window,
-    with the parameters it had then), ``(num_seeds,)``; ``None`` where the run had another
-    number of filters than seeds (several starts per seed).
+    with the parameters it had then), ``(num_seeds,)``; ``None`` where the rows are not one
+    per seed.
 
     >>> seed_window_elbo(torch.tensor([[1.0, 3.0], [-2.0, float("nan")]]), 2).tolist()
     [2.0, -2.0]
@@ -332,8 +332,8 @@ def write_tables(settings: list[dict[str, Any]], out_dir: Path, variant: str) ->
 def _write_seed_table(settings: list[dict[str, Any]], path: Path) -> None:
     """One row per setting, method and seed; ``pretrain_last_over_lowest`` is the seed's
     last pre-training loss over its lowest (blank for the reference, which is not trained) and
-    ``window_elbo`` its mean online ELBO per window (:func:`seed_window_elbo`; blank for the
-    reference and for methods of several starts)."""
+    ``window_elbo`` its mean online ELBO per window (:func:`seed_window_elbo`; for a method of
+    several starts, that of the candidate followed in each window; blank for the reference)."""
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(

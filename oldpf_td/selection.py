@@ -15,7 +15,7 @@ import torch
 
 from oldpf_td.checks import check_integer
 
-__all__ = ["Selection", "select_by_evidence", "window_scores_from_errors"]
+__all__ = ["Selection", "followed_windows", "select_by_evidence", "window_scores_from_errors"]
 
 
 @dataclass
@@ -86,6 +86,32 @@ def select_by_evidence(
     per_group = errors.reshape(-1, candidates, errors.shape[1])
     selected = per_group.gather(1, step_choice.unsqueeze(1)).squeeze(1)
     return Selection(errors=selected, choices=choices, scores=scores)
+
+
+def followed_windows(values: torch.Tensor, choices: torch.Tensor) -> torch.Tensor:
+    """Each group's per-window value of the candidate it followed: ``(G, K)`` from ``(G C, K)``.
+
+    ``values`` holds one row per candidate, in groups of ``C = values.shape[0] // G``
+    consecutive rows, as :func:`select_by_evidence` reads them; ``choices`` is its
+    :attr:`Selection.choices` ``(G, K)``. For instance the ELBO per window of the filter a
+    several-starts method followed.
+
+    >>> values = torch.tensor([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0]])
+    >>> followed_windows(values, torch.tensor([[0, 1, 1]])).tolist()
+    [[1.0, 20.0, 30.0]]
+    """
+    if values.dim() != 2 or choices.dim() != 2 or values.shape[1] != choices.shape[1]:
+        raise ValueError(
+            "values (G C, K) and choices (G, K) must share K, got "
+            f"{tuple(values.shape)} and {tuple(choices.shape)}"
+        )
+    groups, windows = choices.shape
+    if values.shape[0] % groups:
+        raise ValueError(
+            f"values: {values.shape[0]} rows are not a multiple of the {groups} groups of choices"
+        )
+    per_group = values.reshape(groups, values.shape[0] // groups, windows)
+    return per_group.gather(1, choices.unsqueeze(1)).squeeze(1)
 
 
 def window_scores_from_errors(errors: torch.Tensor, window_length: int) -> torch.Tensor:

@@ -65,6 +65,14 @@ def test_starts_follow_the_true_turn_and_beat_the_frozen_filter() -> None:
         choices, starts = results[method]["choices"], results[method]["errors"]
         assert choices.shape == (2, 40) and choices[:, 0].eq(0).all()
         assert starts.shape == frozen.shape == (2, 400) and bool(starts.isfinite().all())
+        # The recorded ELBO per window is the followed candidate's, row g C + choice of seed g.
+        candidates = results[method]["candidate_window_evidence"]
+        assert candidates.shape == (4, 40)
+        followed = results[method]["window_evidence"]
+        for g in range(2):
+            for k in (0, 7, 39):
+                assert followed[g, k] == candidates[2 * g + choices[g, k], k]
+        assert results[method]["log_evidence"] == pytest.approx(followed.mean().item(), rel=1e-6)
     choices, starts = results["ol_dpf_starts"]["choices"], results["ol_dpf_starts"]["errors"]
     assert choices[:, 5:].float().mean().item() > 0.9
     assert starts[:, 100:].mean() < 0.5 * frozen[:, 100:].mean()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from oldpf_td.selection import select_by_evidence, window_scores_from_errors
+from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
 
 
 def _brute_force(evidence, errors, window_length, candidates, forget):
@@ -70,3 +70,19 @@ def test_window_scores_are_minus_the_mean_error_of_each_window() -> None:
     scores = window_scores_from_errors(errors, 5)
     expected = torch.stack([-errors[:, k * 5 : (k + 1) * 5].mean(-1) for k in range(5)], -1)
     torch.testing.assert_close(scores, expected)  # the last window holds the remaining 3 steps
+
+
+def test_followed_windows_read_the_chosen_candidate_of_each_window() -> None:
+    gen = torch.Generator().manual_seed(2)
+    candidates, groups, windows = 3, 4, 6
+    values = torch.randn(groups * candidates, windows, generator=gen)
+    choices = torch.randint(candidates, (groups, windows), generator=gen)
+    out = followed_windows(values, choices)
+    expected = torch.tensor(
+        [[float(values[g * candidates + choices[g, k], k]) for k in range(windows)] for g in range(groups)]
+    )
+    assert torch.equal(out, expected)
+    with pytest.raises(ValueError, match="must share K"):
+        followed_windows(values, choices[:, :-1])
+    with pytest.raises(ValueError, match="not a multiple of the 5 groups"):
+        followed_windows(values, torch.zeros(5, windows, dtype=torch.long))
