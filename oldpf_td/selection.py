@@ -110,7 +110,10 @@ def followed_windows(values: torch.Tensor, choices: torch.Tensor) -> torch.Tenso
         raise ValueError(
             f"values: {values.shape[0]} rows are not a multiple of the {groups} groups of choices"
         )
-    per_group = values.reshape(groups, values.shape[0] // groups, windows)
+    candidates = values.shape[0] // groups
+    if bool((choices < 0).any() or (choices >= candidates).any()):
+        raise ValueError(f"choices must lie in 0 .. {candidates - 1} (the candidates per group)")
+    per_group = values.reshape(groups, candidates, windows)
     return per_group.gather(1, choices.unsqueeze(1)).squeeze(1)
 
 

@@ -86,3 +86,5 @@ def test_followed_windows_read_the_chosen_candidate_of_each_window() -> None:
         followed_windows(values, choices[:, :-1])
     with pytest.raises(ValueError, match="not a multiple of the 5 groups"):
         followed_windows(values, torch.zeros(5, windows, dtype=torch.long))
+    with pytest.raises(ValueError, match=r"choices must lie in 0 \.\. 2"):
+        followed_windows(values, choices + 1)
