@@ -83,9 +83,7 @@ def select_by_evidence(
         scores[:, k] = forget * scores[:, k - 1] + grouped[:, :, k - 1]
     choices = scores.argmax(-1)  # the first maximum: candidate 0 in window 0
     step_choice = choices.repeat_interleave(window_length, dim=1)[:, : errors.shape[1]]
-    per_group = errors.reshape(-1, candidates, errors.shape[1])
-    selected = per_group.gather(1, step_choice.unsqueeze(1)).squeeze(1)
-    return Selection(errors=selected, choices=choices, scores=scores)
+    return Selection(errors=followed_windows(errors, step_choice), choices=choices, scores=scores)
 
 
 def followed_windows(values: torch.Tensor, choices: torch.Tensor) -> torch.Tensor:
@@ -94,7 +92,8 @@ def followed_windows(values: torch.Tensor, choices: torch.Tensor) -> torch.Tenso
     ``values`` holds one row per candidate, in groups of ``C = values.shape[0] // G``
     consecutive rows, as :func:`select_by_evidence` reads them; ``choices`` is its
     :attr:`Selection.choices` ``(G, K)``. For instance the ELBO per window of the filter a
-    several-starts method followed.
+    several-starts method followed. The columns may be steps as well as windows (the
+    selected errors of :func:`select_by_evidence`).
 
     >>> values = torch.tensor([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0]])
     >>> followed_windows(values, torch.tensor([[0, 1, 1]])).tolist()

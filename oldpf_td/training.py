@@ -455,7 +455,7 @@ class OnlineLearner:
                 loss = out[self.loss_key]
                 _guard(loss.detach(), "loss", where)
             replayed = self._replayed_loss(where)
-            if self.replay is not None and replayed is not None:
+            if replayed is not None:  # only with a replay
                 loss = loss + self.replay.weight * replayed
             loss.backward()
             grad_norm = _clip(self.parameters, self.grad_clip, self.ensemble_size)
