@@ -12,6 +12,8 @@ one call away, and so known structure can be injected into learned filters piece
 - :func:`tracking_state_normaliser`: a fixed normalisation of the 5-d state for networks.
 - :func:`tracking_prior`: the paper's initial particles (the pre-training states' box).
 - :func:`bootstrap_tracking_filter`: a bootstrap particle filter with the true model.
+- :class:`SensorInversionProposal`: a proposal driven by the observation alone (the sensor's
+  form inverted), the defensive share that lets a lost tracking filter find the target again.
 
 See ``notes/paper-protocol.md`` ("What a quick prototype of the tracking task showed") for
 the reasons behind the fixed scales and the process-noise inflation.
@@ -25,6 +27,7 @@ import torch
 from torch import nn
 
 from oldpf_td.data.tracking import TrackingParams, tracking_transition, wrap_angle
+from oldpf_td.modules.defensive import IndependentGaussian
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import FixedAffine, check_last_dim
 from oldpf_td.modules.measurement import expand_observation
@@ -34,9 +37,11 @@ from oldpf_td.modules.resampling import Resampler
 
 __all__ = [
     "BearingEncoder",
+    "SensorInversionProposal",
     "TrackingDynamics",
     "TrackingMeasurement",
     "bootstrap_tracking_filter",
+    "tracking_birth",
     "tracking_prior",
     "tracking_state_normaliser",
 ]
@@ -240,6 +245,18 @@ class TrackingMeasurement(nn.Module):
         bearing = torch.atan2(diff2, diff1)
         return torch.stack([rss, bearing], dim=-1)
 
+    def constants(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(sensor, gain_db, beta)`` broadcasting against ``like`` ``(B, ...)`` (per member).
+
+        Shapes ``(B or 1, 1, ..., 2)``, ``(B or 1, 1, ...)`` and the same: the sensor keeps its
+        last dimension, the two scalars broadcast against ``like[..., 0]``.
+        """
+        return (
+            self._constant("sensor", like, 1),
+            self._constant("gain_db", like[..., 0], 0),
+            self._constant("beta", like[..., 0], 0),
+        )
+
     def residual(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """The residual ``(y1 - h1(x), wrap_angle(y2 - h2(x)))``.
 
@@ -268,6 +285,117 @@ class TrackingMeasurement(nn.Module):
             f"variant={self.params.variant!r}, learn_sensor={self.learn_sensor}, "
             f"learn_gain={self.learn_gain}, noise_scale={self.noise_scale}"
         )
+
+
+class SensorInversionProposal(nn.Module):
+    """A proposal from the observation alone: the sensor's form inverted, then a velocity guess.
+
+    Given ``y_t = (rss, bearing)`` and a :class:`TrackingMeasurement` (its sensor ``r``, gain
+    ``g`` and path-loss exponent ``beta``, read detached: this proposal learns nothing), it
+    draws
+
+    - the log-range ``l ~ N((g - rss) ln 10 / (10 beta), s_l**2)`` with
+      ``s_l = inflation * sigma ln 10 / (10 beta)`` (the RSS noise ``sigma`` mapped to
+      log-range and widened by ``inflation``);
+    - the bearing ``theta ~ N(bearing, (inflation * sigma)**2)``;
+    - the position ``p = r + e^l (cos theta, sin theta)``;
+    - the velocity ``v ~ N((p - p_prev) / Ts, velocity_std**2 I)``: the chord from the
+      particle's previous position, so a particle one step after re-acquisition moves on
+      with the target;
+    - the turn rate ``omega ~ N(omega_prev, turn_std**2)``.
+
+    ``log q`` is exact: ``log N(l) + log N_wrapped(theta) - 2 l`` for the position (the
+    polar change of variables, ``dp = e^{2l} dl dtheta``; the bearing density wraps over
+    ``2 pi``), plus the two Gaussian terms. With the measurement's form known this is the
+    defensive share of :class:`~oldpf_td.modules.defensive.MixtureProposal` that lets a lost
+    filter re-acquire the target in a step or two.
+
+    Args:
+        measurement: the known-form measurement model whose constants are inverted.
+        inflation: widening of the measurement noise (``> 0``; 2 by default).
+        velocity_std: spread of the velocity around the chord (m/s).
+        turn_std: spread of the turn rate around the particle's previous one (rad/s).
+
+    >>> from oldpf_td.data.tracking import TrackingParams
+    >>> q = SensorInversionProposal(TrackingMeasurement(TrackingParams()))
+    >>> y = torch.tensor([[-60.0, 0.5]])                        # 1 km from the sensor
+    >>> x, log_q = q.sample(torch.zeros(1, 4000, 5), y)
+    >>> round((x[..., :2] - 2.0).norm(dim=-1).median().item(), -2)
+    1000.0
+    >>> torch.allclose(log_q, q.log_prob(x, torch.zeros(1, 4000, 5), y), atol=1e-3)
+    True
+    """
+
+    def __init__(
+        self,
+        measurement: TrackingMeasurement,
+        inflation: float = 2.0,
+        velocity_std: float = 20.0,
+        turn_std: float = 0.02,
+    ) -> None:
+        super().__init__()
+        if not isinstance(measurement, TrackingMeasurement):
+            raise ValueError(
+                f"measurement: expected a TrackingMeasurement, got {type(measurement).__name__}"
+            )
+        self._measurement = (measurement,)  # a reference: its constants are not this proposal's
+        self.state_dim, self.obs_dim = STATE_DIM, OBS_DIM
+        self.inflation = _check_float("inflation", inflation, "positive")
+        self.velocity_std = _check_float("velocity_std", velocity_std, "positive")
+        self.turn_std = _check_float("turn_std", turn_std, "positive")
+        self.noise_std = measurement.params.measurement_noise_std * measurement.noise_scale
+        self.period = measurement.params.sampling_period
+
+    def _polar(self, x_prev: torch.Tensor, y: torch.Tensor):
+        """Per particle: the sensor, the log-range mean and spread, the bearing and its spread."""
+        check_last_dim(x_prev, self.state_dim, "previous state")
+        check_last_dim(y, self.obs_dim, "observation")
+        sensor, gain, beta = (c.detach() for c in self._measurement[0].constants(x_prev))
+        y = expand_observation(y, x_prev)
+        log_range_mean = (gain - y[..., 0]) * (math.log(10.0) / 10.0) / beta
+        log_range_std = self.inflation * self.noise_std * (math.log(10.0) / 10.0) / beta
+        return sensor, log_range_mean, log_range_std, y[..., 1], self.inflation * self.noise_std
+
+    def sample(self, x_prev: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draw one particle per row of ``x_prev`` ``(B, N, 5)`` given ``y`` ``(B, 2)``."""
+        sensor, l_mean, l_std, bearing, b_std = self._polar(x_prev, y)
+        noise = torch.randn(*x_prev.shape[:-1], 5, dtype=x_prev.dtype, device=x_prev.device)
+        log_range = l_mean + l_std * noise[..., 0]
+        theta = bearing + b_std * noise[..., 1]
+        position = sensor + log_range.exp().unsqueeze(-1) * torch.stack([theta.cos(), theta.sin()], -1)
+        chord = (position - x_prev[..., :2]) / self.period
+        velocity = chord + self.velocity_std * noise[..., 2:4]
+        omega = x_prev[..., 4] + self.turn_std * noise[..., 4]
+        x = torch.cat([position, velocity, omega.unsqueeze(-1)], -1)
+        return x, self.log_prob(x, x_prev, y)
+
+    def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``log q(x | x_prev, y)`` for ``x`` ``(B, N, 5)``."""
+        check_last_dim(x, self.state_dim, "state")
+        sensor, l_mean, l_std, bearing, b_std = self._polar(x_prev, y)
+        diff = x[..., :2] - sensor
+        sq = (diff[..., 0] ** 2 + diff[..., 1] ** 2).clamp_min(torch.finfo(x.dtype).tiny)
+        log_range = 0.5 * sq.log()
+        theta = wrap_angle(torch.atan2(diff[..., 1], diff[..., 0]) - bearing)
+        position = _normal_log_prob(log_range - l_mean, l_std) + _wrapped_normal_log_prob(theta, b_std)
+        chord = (x[..., :2] - x_prev[..., :2]) / self.period
+        velocity = _normal_log_prob(x[..., 2:4] - chord, self.velocity_std).sum(-1)
+        omega = _normal_log_prob(x[..., 4] - x_prev[..., 4], self.turn_std)
+        return position - 2.0 * log_range + velocity + omega
+
+    def extra_repr(self) -> str:
+        return f"inflation={self.inflation}, velocity_std={self.velocity_std}, turn_std={self.turn_std}"
+
+
+def _normal_log_prob(residual: torch.Tensor, std: torch.Tensor | float) -> torch.Tensor:
+    std = torch.as_tensor(std, dtype=residual.dtype, device=residual.device)
+    return -0.5 * (residual / std) ** 2 - std.log() - 0.5 * math.log(2.0 * math.pi)
+
+
+def _wrapped_normal_log_prob(angle: torch.Tensor, std: float) -> torch.Tensor:
+    """The wrapped normal's log-density at ``angle`` in ``(-pi, pi]`` (three windings)."""
+    terms = torch.stack([_normal_log_prob(angle + k * 2.0 * math.pi, std) for k in (-1, 0, 1)])
+    return torch.logsumexp(terms, 0)
 
 
 class BearingEncoder(nn.Module):
@@ -356,6 +484,25 @@ def _check_states(states: object) -> None:
         raise ValueError("states: expected at least one state")
     if not bool(torch.isfinite(states).all()):
         raise ValueError("states: expected finite values")
+
+
+def tracking_birth(params: TrackingParams, spread: float = 2.0) -> IndependentGaussian:
+    """A broad density over the tracking state: where a target may (re-)appear.
+
+    Centred on the sensor with zero velocity and turn rate; its scales are ``spread`` times
+    the fixed normalisation scales (positions ``1000`` m, velocities ``50`` m/s, turn rate
+    ``0.1`` rad/s): with the default, 2 km around the sensor, whose RSS reach it covers. The
+    birth density of a :class:`~oldpf_td.modules.defensive.RobustTransition`.
+
+    >>> from oldpf_td.data.tracking import TrackingParams
+    >>> tracking_birth(TrackingParams()).scale.tolist()
+    [2000.0, 2000.0, 100.0, 100.0, 0.20000000298023224]
+    """
+    _check_params(params)
+    spread = _check_float("spread", spread, "positive")
+    mean = torch.tensor([*params.sensor, 0.0, 0.0, 0.0])
+    scale = spread * torch.tensor([POSITION_SCALE] * 2 + [VELOCITY_SCALE] * 2 + [OMEGA_SCALE])
+    return IndependentGaussian(mean, scale)
 
 
 def tracking_prior(pretrain_states: torch.Tensor) -> UniformBoxPrior:
