@@ -97,22 +97,25 @@ class BestMembers:
                 mask = improved if name == _STEP else self._per_member(improved, value)
                 saved[name] = torch.where(mask, value, saved.get(name, torch.zeros_like(value)))
 
-    def restore(self) -> None:
+    def restore(self, members: torch.Tensor | None = None) -> None:
         """Write each member's kept parameters and moments back (moments that did not exist at
-        its best step are set to zero).
+        its best step are set to zero); ``members`` (a boolean ``(E,)`` mask) restores only those.
 
         The step count is shared by the members, so it keeps its last value ``T``; Adam's
         moments kept at step ``t`` are rescaled by ``(1 - beta^T) / (1 - beta^t)``, so that
         their bias-corrected values, which Adam's update uses, are those of step ``t``.
         """
+        chosen = torch.ones(self.members, dtype=torch.bool) if members is None else members.cpu()
         with torch.no_grad():
             for p, saved in zip(self.parameters, self.saved, strict=True):
-                p.copy_(saved["parameter"])
+                mask = self._per_member(chosen, p)
+                p.copy_(torch.where(mask, saved["parameter"], p))
                 state = self.optimizer.state.get(p, {})
                 for name, value in state.items():
                     if torch.is_tensor(value) and value.shape == p.shape:
                         kept = saved.get(name, torch.zeros_like(value))
-                        value.copy_(kept * self._bias_rescale(p, name, saved[_STEP], value))
+                        kept = kept * self._bias_rescale(p, name, saved[_STEP], value)
+                        value.copy_(torch.where(mask, kept, value))
 
     def _bias_rescale(
         self, parameter: nn.Parameter, name: str, kept_steps: torch.Tensor, like: torch.Tensor

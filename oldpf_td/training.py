@@ -37,12 +37,20 @@ from oldpf_td.checks import check_integer
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
+from oldpf_td.objectives import ComponentLikelihoodLoss, OnlineELBOLoss, SupervisedLoss
+from oldpf_td.pretrain_guard import (
+    AdaptiveClip,
+    ConvergedOptions,
+    MemberStepScale,
+    PretrainReport,
+    cosine_factor,
+)
 from oldpf_td.replay import PretrainReplay, member_orders
 
 __all__ = [
     "METHODS",
     "PAPER_METHODS",
+    "PRETRAIN_OBJECTIVES",
     "NonFiniteError",
     "OnlineLearner",
     "OnlineResult",
@@ -53,6 +61,8 @@ __all__ = [
 
 #: The paper's three methods (the default of every run config).
 PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
+#: Pre-training objectives: the filtering error (the paper's) or each component's likelihood.
+PRETRAIN_OBJECTIVES = ("filter", "likelihood")
 #: The learner's methods: the paper's and ``replay``.
 METHODS = (*PAPER_METHODS, "replay")
 
@@ -164,6 +174,10 @@ def pretrain(
     chunk_size: int | None = None,
     member_losses: list[list[float]] | None = None,
     keep_best: bool = False,
+    converged: ConvergedOptions | None = None,
+    validation: TensorDictBase | None = None,
+    report: PretrainReport | None = None,
+    objective: str = "filter",
 ) -> list[float]:
     """Supervised pre-training on offline trajectories with ground truth.
 
@@ -189,6 +203,17 @@ def pretrain(
     the published protocol keeps the last, and on the tracking task keeping the best
     did not lower the lost seeds (``docs/results/README.md``).
 
+    ``converged`` (with ``validation``, held-out trajectories laid out like
+    ``trajectories``) adds the converged profile of :mod:`oldpf_td.pretrain_guard`: a cosine
+    schedule, adaptive gradient clipping, the blow-up guard and the choice of each member's
+    parameters by validation loss; ``report`` receives what happened
+    (:class:`~oldpf_td.pretrain_guard.PretrainReport`). The learning rate is put back to its
+    starting value at the end, for the online stage.
+
+    ``objective="likelihood"`` minimises
+    :class:`~oldpf_td.objectives.ComponentLikelihoodLoss` instead of the filtering error
+    (``"filter"``, the paper's): each component fitted by teacher-forced maximum likelihood.
+
     Returns:
         the loss of every step (summed over the members).
     """
@@ -207,18 +232,27 @@ def pretrain(
         raise ValueError("chunked pre-training needs error='mse' (a mean of chunk means)")
     chunks = batch_size // chunk_size
     generator = generator or torch.Generator().manual_seed(0)
-    loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
+    if objective not in PRETRAIN_OBJECTIVES:
+        raise ValueError(f"objective must be one of {list(PRETRAIN_OBJECTIVES)}, got {objective!r}")
+    if objective == "likelihood":
+        loss_module, loss_key = ComponentLikelihoodLoss(particle_filter, ensemble_size), "loss_likelihood"
+    else:
+        loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
+        loss_key = "loss_supervised"
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
     best = BestMembers(parameters, optimizer, ensemble_size) if keep_best else None
+    profile = _Profile(converged, validation, loss_module, parameters, optimizer, ensemble_size, report)
+    total_steps = epochs * (per_member // batch_size)
     losses: list[float] = []
     for _ in range(epochs):
         for index in _member_batches(members, per_member, batch_size, generator):
+            profile.schedule(len(losses), total_steps)
             optimizer.zero_grad(set_to_none=True)
             where = f"pre-training step {len(losses)}"
             step_losses = torch.zeros(())  # becomes (E,) on the loss's device
             for part in index.reshape(members, chunks, chunk_size).unbind(1):
                 out = loss_module(trajectories[part.reshape(-1)])
-                chunk_loss = out["loss_supervised"] / chunks
+                chunk_loss = out[loss_key] / chunks
                 _guard(chunk_loss.detach(), "loss", where)
                 chunk_loss.backward()
                 step_losses = step_losses + out["loss_per_member"] / chunks
@@ -226,7 +260,7 @@ def pretrain(
             _guard(_clip(parameters, grad_clip, ensemble_size), "gradient norm", where)
             if best is not None:
                 best.record(step_losses)
-            optimizer.step()
+            profile.step(len(losses), step_losses)
             losses.append(step_losses.sum().item())
             if member_losses is not None:
                 member_losses.append(step_losses.tolist())
@@ -234,7 +268,114 @@ def pretrain(
                 callback(len(losses), losses[-1])
     if best is not None:
         best.restore()
+    profile.finish(len(losses))
     return losses
+
+
+class _Profile:
+    """The converged profile's hooks in :func:`pretrain` (a plain optimiser step when off)."""
+
+    def __init__(
+        self,
+        options: ConvergedOptions | None,
+        validation: TensorDictBase | None,
+        loss_module: SupervisedLoss,
+        parameters: list[nn.Parameter],
+        optimizer: torch.optim.Optimizer,
+        ensemble_size: int | None,
+        report: PretrainReport | None,
+    ) -> None:
+        if options is not None and validation is None:
+            raise ValueError("the converged pre-training profile needs validation trajectories")
+        self.options, self.validation, self.loss_module = options, validation, loss_module
+        self.parameters, self.optimizer, self.ensemble_size = parameters, optimizer, ensemble_size
+        self.report = report if report is not None else PretrainReport()
+        self.members = ensemble_size or 1
+        self.first: torch.Tensor | None = None
+        self.base_lrs = [group["lr"] for group in optimizer.param_groups]
+        if options is None:
+            return
+        self.scale = MemberStepScale(parameters, self.members)
+        self.clip = None
+        if options.clip_factor is not None:
+            self.clip = AdaptiveClip(options.clip_factor, options.clip_window, self.members)
+        self.train_best = BestMembers(parameters, optimizer, ensemble_size)
+        self.validation_best = BestMembers(parameters, optimizer, ensemble_size)
+
+    def schedule(self, step: int, total: int) -> None:
+        if self.options is None:
+            return
+        factor = cosine_factor(step, total, self.options.min_lr_ratio)
+        for group, base in zip(self.optimizer.param_groups, self.base_lrs, strict=True):
+            group["lr"] = base * factor
+
+    def step(self, step: int, step_losses: torch.Tensor) -> None:
+        """Validate, guard, clip, then take the (per-member scaled) optimiser step."""
+        self.report.train.append(step_losses.tolist())
+        options = self.options
+        if options is None:
+            self.optimizer.step()
+            return
+        if step % options.validate_every == 0:
+            self._validate(step)
+        blown = torch.zeros(self.members, dtype=torch.bool)
+        losses = step_losses.double()
+        if self.first is None:
+            self.first = losses
+        if options.guard_factor is not None:
+            lowest = self.train_best.lowest
+            blown = losses - lowest > (options.guard_factor - 1.0) * (self.first - lowest).clamp_min(0.0)
+            blown &= torch.isfinite(lowest)
+        self.train_best.record(torch.where(blown, torch.inf, losses))
+        if bool(blown.any()):
+            self.train_best.restore(blown)
+            self.scale.factors = torch.where(blown, self.scale.factors / 2, self.scale.factors)
+            self.report.restores += [(step, int(m)) for m in blown.nonzero().flatten()]
+        if self.clip is not None:
+            norms = _member_grad_norms(self.parameters, self.members)
+            limits = self.clip.limits(norms)
+            _scale_member_grads(self.parameters, (limits / (norms + 1e-12)).clamp(max=1.0), self.members)
+        factors = self.scale.factors
+        self.scale.factors = torch.where(blown, 0.0, factors)  # a restored member skips this step
+        self.scale.step(self.optimizer)
+        self.scale.factors = factors
+
+    def _validate(self, step: int) -> None:
+        with torch.no_grad():
+            out = self.loss_module(self.validation)
+        losses = out["loss_per_member"].cpu().double()
+        self.report.validation.append((step, losses.tolist()))
+        self.validation_best.record(losses)
+
+    def finish(self, steps: int) -> None:
+        for group, base in zip(self.optimizer.param_groups, self.base_lrs, strict=True):
+            group["lr"] = base
+        if self.options is None:
+            return
+        self._validate(steps)
+        self.validation_best.restore()
+        passes = [s for s, _ in self.report.validation]
+        self.report.chosen_steps = [passes[i] for i in self.validation_best.best_steps.tolist()]
+
+
+def _member_grad_norms(parameters: list[nn.Parameter], members: int) -> torch.Tensor:
+    """Each member's gradient norm ``(E,)`` (float64); the member axis first when ``E > 1``."""
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return torch.zeros(members, dtype=torch.float64)
+    if members == 1:
+        return torch.linalg.vector_norm(
+            torch.stack([torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads])
+        ).reshape(1).cpu()
+    return torch.linalg.vector_norm(torch.stack(_member_norms(grads, members)), dim=0).cpu()
+
+
+def _scale_member_grads(parameters: list[nn.Parameter], factors: torch.Tensor, members: int) -> None:
+    for p in parameters:
+        if p.grad is None:
+            continue
+        shape = (-1, *([1] * (p.grad.dim() - 1))) if members > 1 else ()
+        p.grad.mul_(factors.to(p.grad.dtype).to(p.grad.device).reshape(shape))
 
 
 @dataclass

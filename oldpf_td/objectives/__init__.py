@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from oldpf_td.objectives.elbo import OnlineELBOLoss
+from oldpf_td.objectives.likelihood import ComponentLikelihoodLoss
 from oldpf_td.objectives.supervised import SupervisedLoss
 
-__all__ = ["OnlineELBOLoss", "SupervisedLoss"]
+__all__ = ["ComponentLikelihoodLoss", "OnlineELBOLoss", "SupervisedLoss"]

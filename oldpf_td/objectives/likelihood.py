@@ -1,0 +1,113 @@
+"""Teacher-forced maximum likelihood of a filter's components on labelled trajectories."""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from oldpf_td.modules.filter import ParticleFilter
+
+__all__ = ["ComponentLikelihoodLoss", "filter_components"]
+
+
+def filter_components(particle_filter: ParticleFilter) -> dict[str, torch.nn.Module | None]:
+    """The filter's models by role: ``dynamics``, ``proposal``, ``measurement``.
+
+    A :class:`~oldpf_td.modules.defensive.RobustTransition` gives its inner dynamics (the jump
+    is a fixed part of the model) and a :class:`~oldpf_td.modules.defensive.MixtureProposal`
+    its main component; a bootstrap filter has no proposal of its own.
+    """
+    modules = particle_filter.step.module
+    dynamics = modules["propose"].dynamics
+    dynamics = getattr(dynamics, "dynamics", dynamics) if hasattr(dynamics, "birth") else dynamics
+    proposal = modules["propose"].proposal
+    proposal = getattr(proposal, "main", proposal)
+    if proposal is not None and getattr(proposal, "dynamics", None) is dynamics:
+        proposal = None  # the dynamics proposing: no parameters of its own
+    return {"dynamics": dynamics, "proposal": proposal, "measurement": modules["likelihood"].measurement}
+
+
+class ComponentLikelihoodLoss(LossModule):
+    """Minus the mean log-density of each labelled transition, observation and proposal draw.
+
+    With ground truth every component of a filter can be fitted on its own, without running
+    the filter: ``-log p(x_t | x_{t-1})`` for the dynamics, ``-log p(y_t | x_t)`` for the
+    measurement model and ``-log q(x_t | x_{t-1}, y_t)`` for a learned proposal (the proposal
+    then approximates the posterior of one step given the true previous state), each averaged
+    over the window's ``T - 1`` labelled steps and summed. It is in nats per step whatever the
+    units of the state, it needs no particles, and it does not suffer from the chaos of
+    unrolled filtering, so it converges reliably; a component without a density
+    (``log_prob``) is skipped.
+
+    Args:
+        particle_filter: the filter whose components are fitted.
+        ensemble_size: ``E`` independent members (member-contiguous rows), or ``None``.
+
+    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> from oldpf_td.modules.filter import build_filter
+    >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
+    ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=10)
+    >>> window = TensorDict({"observation": torch.zeros(3, 5, 2), "state": torch.zeros(3, 5, 2)}, [3, 5])
+    >>> round(ComponentLikelihoodLoss(pf)(window)["loss_likelihood"].item(), 4)  # two N(0, I) terms
+    3.6758
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys: ``observation`` and the ground-truth ``state``."""
+
+        observation: str = "observation"
+        state: str = "state"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, particle_filter: ParticleFilter, ensemble_size: int | None = None) -> None:
+        super().__init__()
+        self.particle_filter = particle_filter
+        self.ensemble_size = ensemble_size
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_likelihood`` (summed over members) and ``loss_per_member`` ``(E,)``, detached."""
+        keys = self.tensor_keys
+        for key in (keys.state, keys.observation):
+            if key not in tensordict.keys(include_nested=True):
+                raise KeyError(f"ComponentLikelihoodLoss needs {key!r} in the trajectories")
+        if tensordict.batch_dims != 2 or tensordict.batch_size[1] < 2:
+            raise ValueError(
+                f"trajectories: expected batch size [B, T] with T >= 2, got {list(tensordict.batch_size)}"
+            )
+        state, observation = tensordict.get(keys.state), tensordict.get(keys.observation)
+        batch, steps = state.shape[:2]
+        # Rows (B * (T - 1), 1, d): every labelled step is one stream of one particle, so the
+        # models' (B, N, d) conventions and member-contiguous ensembles apply unchanged.
+        x_prev = state[:, :-1].reshape(-1, 1, state.shape[-1])
+        x = state[:, 1:].reshape(-1, 1, state.shape[-1])
+        y = observation[:, 1:].reshape(-1, observation.shape[-1])
+        terms = []
+        components = filter_components(self.particle_filter)
+        with contextlib.suppress(NotImplementedError):  # a dynamic model without a density
+            terms.append(components["dynamics"].log_prob(x, x_prev))
+        if components["proposal"] is not None:
+            terms.append(components["proposal"].log_prob(x, x_prev, y))
+        terms.append(components["measurement"].log_prob(y, x))
+        log_density = torch.stack(terms).sum(0).reshape(batch, steps - 1)
+        learnable = any(p.requires_grad for p in self.particle_filter.parameters())
+        if torch.is_grad_enabled() and learnable and not log_density.requires_grad:
+            raise ValueError(
+                "ComponentLikelihoodLoss: no learned parameter of this filter enters a density "
+                "(e.g. known dynamics without log_prob and a fixed measurement model); pre-train it "
+                "with the filtering objective (pretrain.objective=filter, or pretrain=paper)"
+            )
+        members = self.ensemble_size or 1
+        per_member = -log_density.reshape(members, -1).mean(-1)
+        return TensorDict(
+            {"loss_likelihood": per_member.sum(), "loss_per_member": per_member.detach()}, batch_size=[]
+        )
