@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from oldpf_td.modules.fastpath import new_particles, set_computed
+from oldpf_td.modules.gradients import current_mode, marginal_log_density
 
 __all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"]
 
@@ -59,9 +60,11 @@ class Propose(TensorDictModuleBase):
         observation_key: str = "observation",
         observed_key: str = "observed",
         log_proposal_key: str = "log_proposal",
+        log_transition_key: str = "log_transition",
     ) -> None:
         super().__init__()
         self.proposal, self.dynamics = proposal, dynamics
+        self.log_transition_key = log_transition_key
         self.x_prev_key = (particles_key, "x")
         self.candidates_key = candidates_key
         self.observation_key, self.observed_key = observation_key, observed_key
@@ -75,14 +78,36 @@ class Propose(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x_prev = tensordict.get(self.x_prev_key)
+        mode = current_mode()
         if self.proposal is None:
-            return self._set_candidates(tensordict, self.dynamics.sample(x_prev))
-        x, log_q = self.proposal.sample(x_prev, tensordict.get(self.observation_key))
+            x = self.dynamics.sample(x_prev)
+            if mode != "values":
+                self._bootstrap_densities(tensordict, x.detach(), mode)
+                x = x.detach()
+            return self._set_candidates(tensordict, x)
+        y = tensordict.get(self.observation_key)
+        x, log_q = self.proposal.sample(x_prev, y)
         observed = tensordict.get(self.observed_key, None)
         if observed is not None:
             x = torch.where(observed[:, None, None], x, self.dynamics.sample(x_prev))
+        if mode != "values":  # particle values are constants; the proposal density a constant too
+            x = x.detach()
+            if mode == "marginal":
+                particles = tensordict.get(self.x_prev_key[0])
+                log_q = marginal_log_density(lambda a, b: self.proposal.log_prob(a, b, y), x, particles)
+            log_q = log_q.detach()
         tensordict.set(self.log_proposal_key, log_q)
         return self._set_candidates(tensordict, x)
+
+    def _bootstrap_densities(self, tensordict: TensorDictBase, x: torch.Tensor, mode: str) -> None:
+        """Bootstrap proposal, gradient modes: the transition density (with its gradient) and
+        the same density as a constant proposal density (see :mod:`~oldpf_td.modules.gradients`)."""
+        if mode == "marginal":
+            log_p = marginal_log_density(self.dynamics.log_prob, x, tensordict.get(self.x_prev_key[0]))
+        else:
+            log_p = self.dynamics.log_prob(x, tensordict.get(self.x_prev_key))
+        tensordict.set(self.log_transition_key, log_p)
+        tensordict.set(self.log_proposal_key, log_p.detach())
 
     def _set_candidates(self, tensordict: TensorDictBase, x: torch.Tensor) -> TensorDictBase:
         tensordict.set(self.candidates_key, new_particles({"x": x}, x, tensordict.device))
@@ -107,7 +132,12 @@ class TransitionDensity(TensorDictModuleBase):
         self.out_keys = [log_transition_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        log_p = self.dynamics.log_prob(tensordict.get(self.x_key), tensordict.get(self.x_prev_key))
+        x = tensordict.get(self.x_key)
+        if current_mode() == "marginal":
+            particles = tensordict.get(self.x_prev_key[0])
+            log_p = marginal_log_density(self.dynamics.log_prob, x, particles)
+        else:
+            log_p = self.dynamics.log_prob(x, tensordict.get(self.x_prev_key))
         tensordict.set(self.log_transition_key, log_p)
         return tensordict
 
@@ -179,13 +209,21 @@ class Weigh(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         prev = tensordict.get(self.prev_log_weight_key)
         increment = tensordict.get(self.log_likelihood_key)
-        if not self.bootstrap:
+        # Where nothing is observed the increment is zero in value; in the gradient modes it
+        # keeps the transition density's gradient (log p - stop_grad(log p)).
+        unobserved = None
+        if current_mode() != "values":
+            log_p = tensordict.get(self.log_transition_key)
+            increment = increment + log_p - tensordict.get(self.log_proposal_key).detach()
+            unobserved = log_p - log_p.detach()
+        elif not self.bootstrap:
             increment = (
                 increment + tensordict.get(self.log_transition_key) - tensordict.get(self.log_proposal_key)
             )
         observed = tensordict.get(self.observed_key, None)
         if observed is not None:
-            increment = torch.where(observed.unsqueeze(-1), increment, torch.zeros_like(increment))
+            fallback = torch.zeros_like(increment) if unobserved is None else unobserved
+            increment = torch.where(observed.unsqueeze(-1), increment, fallback)
         unnormalised = prev + increment
         # Both normalisers in one call: at a few hundred particles logsumexp's fixed
         # cost is several times its arithmetic (the rows are reduced independently,
@@ -195,6 +233,10 @@ class Weigh(TensorDictModuleBase):
         log_weight = torch.where(
             degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
         )
+        if unobserved is not None:
+            # Gradient modes: the previous weights' normaliser is a constant, so the summed
+            # increments' gradient is exactly the weighted sum over the ancestral paths.
+            prev_total = prev_total.detach()
         set_computed(tensordict, self.log_weight_key, log_weight)
         set_computed(tensordict, self.log_evidence_key, (total - prev_total).squeeze(-1))
         set_computed(tensordict, self.degenerate_key, degenerate.squeeze(-1))

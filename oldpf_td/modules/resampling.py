@@ -29,6 +29,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from oldpf_td.modules.fastpath import new_particles, set_computed
+from oldpf_td.modules.gradients import CLOUD_DIAGONAL, CLOUD_LOG_WEIGHT, CLOUD_X, current_mode
 
 __all__ = [
     "ANCESTOR_LOG_PROB_KEY",
@@ -259,9 +260,31 @@ class Resampler(TensorDictModuleBase):
         if self.record_ancestor_log_prob:
             drawn = sampling_log_weight.gather(-1, index).sum(-1)
             set_computed(tensordict, ANCESTOR_LOG_PROB_KEY, torch.where(resampled, drawn, 0.0))
-        tensordict.set(self.out_key, _gather_particles(particles, index, new_log_weight))
+        mode = current_mode()
+        if mode == "stop_gradient":
+            # Each resampled particle carries its ancestor's factor w_a / stop_grad(w_a).
+            ancestor = log_weight.gather(-1, index)
+            carried = new_log_weight.detach() + ancestor - ancestor.detach()
+            new_log_weight = torch.where(resampled.unsqueeze(-1), carried, log_weight)
+        resampled_particles = _gather_particles(particles, index, new_log_weight)
+        if mode == "marginal":
+            _keep_cloud(resampled_particles, particles, resampled, self.soft_alpha)
+        tensordict.set(self.out_key, resampled_particles)
         set_computed(tensordict, self.resampled_key, resampled)
         return tensordict
+
+
+def _keep_cloud(
+    resampled: TensorDictBase, cloud: TensorDictBase, rows: torch.Tensor, soft_alpha: float | None
+) -> None:
+    """The ``marginal`` mode's record of the cloud before resampling (its weights with their
+    gradient) in the resampled particle state; rows not resampled use their own ancestors."""
+    if soft_alpha is not None:
+        raise ValueError("the marginal resampling gradient does not support soft resampling (soft_alpha)")
+    x = cloud.get("x")
+    resampled.set(CLOUD_X, x)
+    resampled.set(CLOUD_LOG_WEIGHT, cloud.get("log_weight"))
+    resampled.set(CLOUD_DIAGONAL, (~rows).unsqueeze(-1).expand(x.shape[:2]))
 
 
 def _gather_particles(

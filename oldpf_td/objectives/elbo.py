@@ -11,14 +11,17 @@ from torchrl.objectives import LossModule
 
 from oldpf_td.checks import check_integer
 from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.gradients import FILTER_MODES, resampling_gradient_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY
 from oldpf_td.objectives.common import run_window, window_diagnostics
 
 __all__ = ["RESAMPLING_GRADIENTS", "SCORE_BASELINES", "OnlineELBOLoss", "score_function_term"]
 
 #: How the gradient treats resampling: ``values`` (through the resampled particle values
-#: only, as in the paper) or ``score`` (plus a score-function term for the ancestor draws).
-RESAMPLING_GRADIENTS = ("values", "score")
+#: only, as in the paper), ``score`` (plus a score-function term for the ancestor draws),
+#: ``stop_gradient`` (Scibior and Wood's estimator) or ``marginal`` (Poyiadjis, Doucet and
+#: Singh's O(N^2) estimator); see :mod:`oldpf_td.modules.gradients`.
+RESAMPLING_GRADIENTS = ("values", "score", "stop_gradient", "marginal")
 #: Baselines of the score-function term.
 SCORE_BASELINES = ("none", "leave_one_out")
 
@@ -100,7 +103,12 @@ class OnlineELBOLoss(LossModule):
     the weights, so it is biased. ``"score"`` adds the score-function term of
     :func:`score_function_term` (the filter's resampler must record the ancestors'
     log-probability: ``Resampler("multinomial", record_ancestor_log_prob=True)``);
-    the loss value is unchanged, only its gradient.
+    the loss value is unchanged, only its gradient. ``"stop_gradient"`` and ``"marginal"``
+    run the window in that mode of :mod:`oldpf_td.modules.gradients`: the Fisher identity's
+    estimate of the log-evidence's gradient (through the ancestral paths, or through the
+    marginal mixture at O(N^2) a step), consistent for the model's parameters; the proposal
+    gets no gradient from them, since the likelihood does not depend on it. Same forward
+    values, same random draws, for every choice.
 
     Args:
         particle_filter: the filter whose parameters are learned.
@@ -163,7 +171,11 @@ class OnlineELBOLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase, particles: TensorDictBase | None = None) -> TensorDict:
         """Run the window and return the loss, diagnostics and the carried particles."""
-        outputs, final = run_window(self.particle_filter, tensordict, self.tensor_keys.observation, particles)
+        mode = self.resampling_gradient if self.resampling_gradient in FILTER_MODES else "values"
+        with resampling_gradient_mode(mode):
+            outputs, final = run_window(
+                self.particle_filter, tensordict, self.tensor_keys.observation, particles
+            )
         log_evidence = outputs.get("log_evidence")
         per_stream = log_evidence.sum(-1)
         members = self.ensemble_size or 1

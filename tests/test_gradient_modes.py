@@ -1,0 +1,166 @@
+"""The resampling-gradient estimators (oldpf_td.modules.gradients) against exact references."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from oldpf_td.gradient_check import (
+    PARAMETER_GROUPS,
+    cosine,
+    estimated_gradients,
+    exact_gradient,
+    gradient_filter,
+    simulate_observations,
+)
+from oldpf_td.modules.gradients import CLOUD_LOG_WEIGHT, CLOUD_X, resampling_gradient_mode
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.objectives import OnlineELBOLoss
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+MODES = ("values", "stop_gradient", "marginal")
+F64 = torch.float64
+
+
+def _window(steps: int, seed: int = 0, missing: bool = False) -> TensorDict:
+    y = simulate_observations(steps, seed).expand(3, -1, -1).clone()
+    if missing:
+        y[1, 2] = float("nan")
+    return TensorDict({"observation": y}, [3, steps])
+
+
+def _parameters(pf) -> list[torch.Tensor]:
+    return [p for p in pf.parameters() if p.requires_grad]
+
+
+@pytest.mark.parametrize("kind", ["bootstrap", "flow proposal, adaptive, missing row"])
+def test_forward_values_do_not_depend_on_the_estimator(kind):
+    """Same seed, same draws, same values in every mode, across two carried windows."""
+    values = {}
+    for mode in MODES:
+        torch.manual_seed(0)
+        if kind == "bootstrap":
+            pf = gradient_filter(40)
+        else:
+            prior = GaussianPrior(torch.zeros(3, dtype=F64), torch.eye(3, dtype=F64))
+            pf = nf_dpf(
+                3, 2, prior, num_particles=20, hidden=(8,), resampler="multinomial", ess_threshold=0.5
+            )
+            pf = pf.double()
+        loss = OnlineELBOLoss(pf, resampling_gradient=mode)
+        window = _window(8, missing=kind != "bootstrap")
+        first = loss(window[:, :4])
+        second = loss(window[:, 4:], first["particles"])
+        values[mode] = torch.cat([first["log_evidence"], second["log_evidence"]], 1)
+        torch.autograd.grad(first["loss_elbo"] + second["loss_elbo"], _parameters(pf), allow_unused=True)
+    for mode in MODES[1:]:
+        torch.testing.assert_close(values[mode], values["values"], rtol=1e-10, atol=1e-10)
+
+
+def _fisher(pf, y, x_prev, x, log_weight):
+    """``sum_i W_i grad [log p(x_i | x_prev_i) + log g(y | x_i)]`` from the models directly."""
+    dynamics = pf.step.module["propose"].dynamics
+    measurement = pf.step.module["likelihood"].measurement
+    weight = log_weight.detach().exp()
+    terms = dynamics.log_prob(x.detach(), x_prev.detach()) + measurement.log_prob(y, x.detach())
+    return torch.autograd.grad((weight * terms).sum(), _parameters(pf))
+
+
+def test_stop_gradient_of_one_step_is_the_fisher_identity():
+    torch.manual_seed(1)
+    pf = gradient_filter(50)
+    pf.step.module["resample"].ess_threshold = 0.0  # keep the weighted candidates
+    y = simulate_observations(1, seed=2)
+    start = pf.init_particles(1)
+    with resampling_gradient_mode("stop_gradient"):
+        outputs, final = pf(TensorDict({"observation": y}, [1, 1]), start)
+    got = torch.autograd.grad(outputs["log_evidence"].sum(), _parameters(pf))
+    expected = _fisher(pf, y[:, 0], start["x"], final["x"], final["log_weight"])
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, rtol=1e-9, atol=1e-9)
+
+
+def test_marginal_second_step_uses_the_mixture_over_the_weighted_cloud():
+    # Two steps: the second weight is g(y2 | x2_i) sum_j W1_j p(x2_i | x1_j) / stop_grad(same
+    # mixture), with the first step's normalised weights W1 carrying their own gradient.
+    # Rebuilt from the models' densities.
+    torch.manual_seed(3)
+    pf = gradient_filter(30)
+    dynamics = pf.step.module["propose"].dynamics
+    measurement = pf.step.module["likelihood"].measurement
+    y = simulate_observations(2, seed=4)
+    start = pf.init_particles(1)
+    with resampling_gradient_mode("marginal"):
+        first, middle = pf(TensorDict({"observation": y[:, :1]}, [1, 1]), start)
+        pf.step.module["resample"].ess_threshold = 0.0
+        second, final = pf(TensorDict({"observation": y[:, 1:]}, [1, 1]), middle)
+    got = torch.autograd.grad((first["log_evidence"] + second["log_evidence"]).sum(), _parameters(pf))
+    x0, x1, x2 = start["x"], middle[CLOUD_X], final["x"]
+    # The first step (from the prior, no cloud yet) weighs each particle by its own ancestor:
+    # g in value, with the gradient of log p(x1 | x0) as well.
+    transition_1 = dynamics.log_prob(x1, x0)
+    increment_1 = measurement.log_prob(y[:, 0], x1) + transition_1 - transition_1.detach()
+    log_w1 = torch.log_softmax(increment_1, -1)
+    torch.testing.assert_close(log_w1, middle[CLOUD_LOG_WEIGHT])  # the cloud the filter kept
+    n = x1.shape[1]
+    pairs = dynamics.log_prob(
+        x2.unsqueeze(2).expand(1, n, n, 3).reshape(1, n * n, 3),
+        x1.unsqueeze(1).expand(1, n, n, 3).reshape(1, n * n, 3),
+    ).reshape(1, n, n)
+    mixture = torch.logsumexp(pairs + log_w1.unsqueeze(1), -1)
+    increment_2 = measurement.log_prob(y[:, 1], x2) + mixture - mixture.detach()
+    log_z = torch.logsumexp(increment_1, -1) + torch.logsumexp(increment_2 - torch.log(torch.tensor(n)), -1)
+    expected = torch.autograd.grad(log_z.sum(), _parameters(pf))
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8)
+
+
+@pytest.fixture(scope="module")
+def gradients_20_steps():
+    """Each estimator's gradients on one 20-step sequence (8 filters each), and the exact one."""
+    y = simulate_observations(20, seed=0)
+    runs = {}
+    for estimator, particles in [
+        ("values", 2000),
+        ("stop_gradient", 250),
+        ("stop_gradient", 2000),
+        ("marginal", 250),
+    ]:
+        torch.manual_seed(1)
+        runs[estimator, particles] = estimated_gradients(y, estimator, particles, members=8)
+    return exact_gradient(y), runs
+
+
+def _relative_error(estimate: torch.Tensor, exact: torch.Tensor) -> float:
+    return ((estimate - exact).norm(dim=-1).mean() / exact.norm()).item()
+
+
+def test_consistent_estimators_approach_the_kalman_gradient_and_values_does_not(gradients_20_steps):
+    # Measured (seed 0, 8 filters): stop_gradient's mean relative error 0.79 at N = 250 and
+    # 0.26 at N = 2000 (sqrt(8) = 2.8 expected for a consistent estimator); marginal 0.35 at
+    # N = 250; values keeps a norm 1.65 times the exact one for A at N = 2000 (its bias).
+    exact, runs = gradients_20_steps
+    coarse, fine = runs["stop_gradient", 250], runs["stop_gradient", 2000]
+    assert _relative_error(fine, exact) < 0.5 * _relative_error(coarse, exact)
+    a = PARAMETER_GROUPS["A"]
+    for estimate in (fine, runs["marginal", 250]):
+        assert abs(estimate[:, a].norm(dim=-1).mean() / exact[a].norm() - 1) < 0.15
+        assert cosine(estimate[:, a], exact[a]).mean() > 0.9
+    values = runs["values", 2000]
+    assert values[:, a].norm(dim=-1).mean() / exact[a].norm() > 1.3  # biased, at 8 times the particles
+    assert _relative_error(runs["marginal", 250], exact) < _relative_error(coarse, exact)
+
+
+def test_the_estimators_are_accepted_by_the_loss_and_refused_when_unknown():
+    pf = gradient_filter(10)
+    for mode in ("stop_gradient", "marginal"):
+        assert OnlineELBOLoss(pf, resampling_gradient=mode).resampling_gradient == mode
+    with pytest.raises(ValueError, match="unknown resampling_gradient"):
+        OnlineELBOLoss(pf, resampling_gradient="pathwise")
+    with (
+        pytest.raises(ValueError, match="unknown resampling gradient mode"),
+        resampling_gradient_mode("other"),
+    ):
+        pass
