@@ -3,6 +3,7 @@ defaults:
   - experiment: lgssm
   - filter: nf
   - optimizer: adamw
+  - pretrain: paper
   - logger: wandb
   - _self_
 
@@ -33,14 +34,11 @@ checkpoint_every: 50
 resume: false           # continue each method from its checkpoint in checkpoint_dir
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)
-pretrain:
-  trajectories: 500
-  length: 50
-  epochs: 1            # the published code: one epoch of 50 steps with batch 10
-  batch_size: 10
-  keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
-  stage: pretrain      # which model simulates the pre-training set: pretrain (the protocol) | online (a control without shift)
-  learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
+
+baselines:               # rows printed beside the methods, on the same streams (oldpf_td.baselines)
+  references:            # tracking: bootstrap filters with the true online model; lgssm: the Kalman filter
+    - {particles: 100, noise_inflation: 100.0}
+    - {particles: 10000, noise_inflation: 10.0}
 
 hydra:
   job:

@@ -3,8 +3,10 @@ defaults:
   - experiment: tracking
   - filter: nf
   - optimizer: adamw
+  - pretrain: converged
   - logger: wandb
   - _self_
+  - setup: sensor        # what the filter knows of the task: sensor (the default) | generic (the paper's NF-DPF); after _self_, so it sets its keys
 
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
@@ -34,14 +36,11 @@ checkpoint_every: 50
 resume: false           # continue each method from its checkpoint in checkpoint_dir
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)
-pretrain:
-  trajectories: 500
-  length: 50
-  epochs: 1            # the published code: one epoch of 50 steps with batch 10
-  batch_size: 10
-  keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
-  stage: pretrain      # which model simulates the pre-training set: pretrain (the protocol) | online (a control without shift)
-  learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
+
+baselines:               # rows printed beside the methods, on the same streams (oldpf_td.baselines)
+  references:            # tracking: bootstrap filters with the true online model; lgssm: the Kalman filter
+    - {particles: 100, noise_inflation: 100.0}
+    - {particles: 10000, noise_inflation: 10.0}
 
 hydra:
   job:

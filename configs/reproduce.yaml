@@ -2,6 +2,7 @@
 defaults:
   - filter: nf
   - optimizer: adamw
+  - pretrain: paper
   - logger: none
   - _self_
 
@@ -36,13 +37,6 @@ progress: false
 seed: 0                       # unused when seeds are set; kept for the shared experiment code
 seeds: null
 pretrain:
-  trajectories: 500
-  length: 50
-  epochs: 1                   # the published code's budget; raise it for a converged pre-training
-  batch_size: 10
-  keep_best: false     # true: end each seed at its lowest-loss parameters (not the paper; did not help tracking, docs/results)
-  stage: pretrain      # which model simulates the pre-training set: pretrain (the protocol) | online (a control without shift)
-  learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
   chunk_size: 2               # trajectories per member per backward pass (memory: 50 seeds at once)
 reference:
   particles: 10000            # bootstrap filter with the true tracking model

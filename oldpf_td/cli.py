@@ -7,9 +7,12 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from oldpf_td.experiments import run_experiment
+from oldpf_td.baselines import baseline_errors
+from oldpf_td.experiments import experiment_data, run_experiment
 from oldpf_td.loggers import close_logger, make_logger
 from oldpf_td.reporting import (
+    baseline_summaries,
+    format_baselines,
     format_table,
     member_pretraining_summary,
     plot_rmse,
@@ -33,13 +36,23 @@ def run_and_report(cfg: DictConfig) -> dict:
     finally:
         close_logger(logger)
     first = next(iter(results.values()), {})
-    print(pretraining_summary(first.get("pretrain_losses", [])))
+    print(first.get("pretrain_summary") or pretraining_summary(first.get("pretrain_losses", [])))
     if cfg.get("seeds"):
         print(member_pretraining_summary(first.get("pretrain_member_losses", []), list(cfg.seeds)))
     if cfg.pretrain.get("keep_best", False):
         print("keep_best: each seed's filter is the one of its lowest pre-training loss")
+    seeds = list(cfg.get("seeds") or [cfg.seed])
+    baselines = run_baselines(cfg, seeds)
     print(format_table(results))
-    write_results(results, out_dir / "results.json")
+    print(format_baselines(baselines))
+    write_results(results, out_dir / "results.json", seeds, baselines)
     plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name)
     print(f"results written to {out_dir}")
     return results
+
+
+def run_baselines(cfg: DictConfig, seeds: list[int]) -> dict:
+    """The summaries of :func:`~oldpf_td.baselines.baseline_errors` on the run's streams."""
+    references = list((cfg.get("baselines") or {}).get("references") or [])
+    data = experiment_data(cfg, seeds)
+    return baseline_summaries(baseline_errors(data, cfg.experiment.variant, references))

@@ -21,20 +21,24 @@ from torch import nn
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
+from oldpf_td.modules.defensive import defend
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
-from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.nfdpf import flow_dynamics, flow_proposal, nf_dpf
 from oldpf_td.modules.priors import UniformBoxPrior
 from oldpf_td.modules.resampling import Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
+    SensorInversionProposal,
     TrackingDynamics,
     TrackingMeasurement,
+    tracking_birth,
     tracking_prior,
     tracking_state_normaliser,
 )
 from oldpf_td.multistart import replicate_streams, widen_to_starts
+from oldpf_td.pretrain_guard import ConvergedOptions, PretrainReport
 from oldpf_td.replay import PretrainReplay
 from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
@@ -276,22 +280,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     if data.name == "lgssm" and "known" in (dynamics, filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
     if data.name == "tracking":
-        measurement = None
-        if filter_cfg.measurement == "known":
-            params = tracking_params("pretrain", data.variant)
-            measurement = TrackingMeasurement(params, True, True, ensemble_size=data.ensemble_size)
-        encoder = BearingEncoder()
-        return nf_dpf(
-            dx,
-            dy,
-            data.prior,
-            state_normaliser=tracking_state_normaliser(states),
-            obs_normaliser=FixedAffine(torch.tensor([-60.0, 0.0]), torch.tensor([10.0, 1.0])),
-            obs_encoder=encoder,
-            obs_features=encoder.out_features,
-            measurement=measurement,
-            **common,
-        )
+        return _tracking_filter(data, filter_cfg, common)
     return nf_dpf(
         dx,
         dy,
@@ -300,6 +289,64 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         obs_normaliser=_standardiser(observations),
         **common,
     )
+
+
+def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, Any]) -> ParticleFilter:
+    """The tracking NF-DPF: generic networks, the measurement's physical form with
+    ``filter.measurement=known``, and a defensive share with ``filter.defensive_fraction``
+    (see :func:`defensive_components`)."""
+    states = data.pretrain.get("state")
+    dx, dy = states.shape[-1], data.pretrain.get("observation").shape[-1]
+    measurement = None
+    if filter_cfg.measurement == "known":
+        params = tracking_params("pretrain", data.variant)
+        measurement = TrackingMeasurement(params, True, True, ensemble_size=data.ensemble_size)
+    encoder = BearingEncoder()
+    state_normaliser = (
+        tracking_state_normaliser()
+        if getattr(filter_cfg, "state_scaling", "data") == "fixed"
+        else tracking_state_normaliser(states)
+    )
+    networks = dict(
+        state_normaliser=state_normaliser,
+        obs_normaliser=FixedAffine(torch.tensor([-60.0, 0.0]), torch.tensor([10.0, 1.0])),
+        obs_encoder=encoder,
+        obs_features=encoder.out_features,
+        measurement=measurement,
+    )
+    fraction = getattr(filter_cfg, "defensive_fraction", None)
+    if fraction:
+        common = dict(common)
+        bootstrap = common.pop("bootstrap")
+        dynamics = flow_dynamics(
+            dx,
+            tuple(filter_cfg.hidden),
+            filter_cfg.num_blocks,
+            common.pop("dynamics_scale"),
+            state_normaliser,
+            data.ensemble_size,
+            common.pop("dynamics_linear_weight"),
+        )
+        proposal = None
+        if not bootstrap:
+            proposal = flow_proposal(
+                dx,
+                dy,
+                tuple(filter_cfg.hidden),
+                filter_cfg.num_blocks,
+                common.pop("proposal_scale"),
+                state_normaliser,
+                encoder,
+                encoder.out_features,
+                data.ensemble_size,
+            )
+        common.pop("proposal_scale", None)
+        params = tracking_params("pretrain", data.variant)
+        defensive = tracking_birth(params) if measurement is None else SensorInversionProposal(measurement)
+        networks["dynamics"], networks["proposal"] = defend(
+            dynamics, proposal, defensive, tracking_birth(params), float(fraction), float(filter_cfg.jump)
+        )
+    return nf_dpf(dx, dy, data.prior, **networks, **common)
 
 
 def _known_tracking_filter(
@@ -518,6 +565,7 @@ class Pretrained:
     optimizer: torch.optim.Optimizer
     losses: list[float]
     member_losses: list[list[float]]
+    report: PretrainReport = dataclasses.field(default_factory=PretrainReport)
 
 
 def pretrained_filter(cfg: Any) -> Pretrained:
@@ -536,10 +584,12 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
     member_losses: list[list[float]] = []
     learn = cfg.pretrain.get("learn")
+    converged, train, validation = converged_profile(cfg.pretrain, data)
+    report = PretrainReport()
     with frozen_components(particle_filter, list(COMPONENTS) if learn is None else list(learn)):
         losses = pretrain(
             particle_filter,
-            data.pretrain.to(device),
+            train.to(device),
             optimizer,
             epochs=cfg.pretrain.epochs,
             batch_size=cfg.pretrain.batch_size,
@@ -549,8 +599,54 @@ def pretrained_filter(cfg: Any) -> Pretrained:
             chunk_size=cfg.pretrain.get("chunk_size"),
             member_losses=member_losses,
             keep_best=bool(cfg.pretrain.get("keep_best", False)),
+            converged=converged,
+            validation=None if validation is None else validation.to(device),
+            report=report,
+            objective=cfg.pretrain.get("objective", "filter") or "filter",
         )
-    return Pretrained(data, particle_filter, optimizer, losses, member_losses)
+    return Pretrained(data, particle_filter, optimizer, losses, member_losses, report)
+
+
+#: ``pretrain.profile``: ``paper`` (the published 50-step protocol) or ``converged``.
+PRETRAIN_PROFILES = ("paper", "converged")
+
+
+def converged_profile(
+    pretrain_cfg: Any, data: ExperimentData
+) -> tuple[ConvergedOptions | None, TensorDictBase, TensorDictBase | None]:
+    """``(options, training set, validation set)`` of a ``pretrain`` config section.
+
+    ``profile=paper`` trains on every trajectory, with no options or validation set;
+    ``profile=converged`` holds out the last ``validation_fraction`` of each seed's
+    trajectories (the member-contiguous layout of :func:`make_data` is kept in both sets).
+
+    >>> from types import SimpleNamespace
+    >>> from omegaconf import OmegaConf
+    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 10, 5)
+    >>> cfg = OmegaConf.create({"profile": "converged", "validation_fraction": 0.2})
+    >>> options, train, validation = converged_profile(cfg, data)
+    >>> train.batch_size, validation.batch_size
+    (torch.Size([16, 5]), torch.Size([4, 5]))
+    """
+    profile = pretrain_cfg.get("profile", "paper") or "paper"
+    if profile not in PRETRAIN_PROFILES:
+        raise ValueError(f"pretrain.profile must be one of {list(PRETRAIN_PROFILES)}, got {profile!r}")
+    if profile == "paper":
+        return None, data.pretrain, None
+    fields = {f.name for f in dataclasses.fields(ConvergedOptions)}
+    options = ConvergedOptions(**{k: v for k, v in pretrain_cfg.items() if k in fields})
+    members = data.num_seeds
+    per_member = data.pretrain.batch_size[0] // members
+    held = max(1, round(options.validation_fraction * per_member))
+    if held >= per_member:
+        raise ValueError(
+            f"pretrain.validation_fraction={options.validation_fraction} leaves no training trajectory "
+            f"of {per_member} per seed"
+        )
+    rows = torch.arange(data.pretrain.batch_size[0]).reshape(members, per_member)
+    train = data.pretrain[rows[:, : per_member - held].reshape(-1)]
+    validation = data.pretrain[rows[:, per_member - held :].reshape(-1)]
+    return options, train, validation
 
 
 @dataclass
@@ -620,7 +716,11 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
     ensemble = data.ensemble_size
     stream = data.stream.to(torch.device(cfg.device))
-    pretraining = {"pretrain_losses": losses, "pretrain_member_losses": pre.member_losses}
+    pretraining = {
+        "pretrain_losses": losses,
+        "pretrain_member_losses": pre.member_losses,
+        "pretrain_summary": pre.report.summary() if pre.report.validation else None,
+    }
     if logger is not None:
         for i, value in enumerate(losses):
             logger.log_scalar("pretrain/loss", value, step=i)

@@ -9,10 +9,13 @@ from typing import Any
 import torch
 
 __all__ = [
+    "baseline_summaries",
+    "format_baselines",
     "format_table",
     "last_over_lowest",
     "member_last_over_lowest",
     "member_pretraining_summary",
+    "per_seed_rmse",
     "plot_rmse",
     "pretraining_summary",
     "write_results",
@@ -103,10 +106,60 @@ def member_pretraining_summary(
     )
 
 
-def write_results(results: dict[str, dict[str, Any]], path: str | Path) -> None:
-    """Write the per-method summary (no per-step arrays) as JSON."""
-    summary = {m: {k: float(r[k]) for k in _SUMMARY_KEYS if k in r} for m, r in results.items()}
-    Path(path).write_text(json.dumps(summary, indent=2))
+def per_seed_rmse(errors: torch.Tensor) -> list[float]:
+    """Each stream's mean per-step error (its pooled RMSE), in the order of the seeds.
+
+    >>> per_seed_rmse(torch.tensor([[1.0, 3.0], [2.0, float("nan")]]))
+    [2.0, 2.0]
+    """
+    return [row[torch.isfinite(row)].mean().item() for row in errors]
+
+
+def baseline_summaries(baselines: dict[str, torch.Tensor]) -> dict[str, dict[str, Any]]:
+    """``rmse`` (pooled), ``rmse_final`` (last 1,000 steps) and ``rmse_per_seed`` of each baseline.
+
+    >>> baseline_summaries({"zero": torch.tensor([[1.0, 3.0]])})["zero"]["rmse_per_seed"]
+    [2.0]
+    """
+    return {
+        name: {
+            "rmse": errors[torch.isfinite(errors)].mean().item(),
+            "rmse_final": errors[:, -1000:].mean().item(),
+            "rmse_per_seed": per_seed_rmse(errors),
+        }
+        for name, errors in baselines.items()
+    }
+
+
+def write_results(
+    results: dict[str, dict[str, Any]],
+    path: str | Path,
+    seeds: list[int] | None = None,
+    baselines: dict[str, dict[str, Any]] | None = None,
+) -> None:
+    """Write ``{"seeds", "methods", "baselines"}`` as JSON (no per-step arrays).
+
+    ``methods.<name>`` holds the pooled ``rmse`` and the other summaries, with
+    ``rmse_per_seed`` in the order of ``seeds``; ``baselines.<name>`` the same keys.
+    """
+    methods = {}
+    for method, r in results.items():
+        methods[method] = {k: float(r[k]) for k in _SUMMARY_KEYS if k in r}
+        if "errors" in r:
+            methods[method]["rmse_per_seed"] = per_seed_rmse(r["errors"])
+    document = {"seeds": seeds or [], "methods": methods, "baselines": baselines or {}}
+    Path(path).write_text(json.dumps(document, indent=2))
+
+
+def format_baselines(baselines: dict[str, dict[str, Any]]) -> str:
+    """Rows of the baselines below :func:`format_table`'s (the ``*`` row is not attainable).
+
+    >>> print(format_baselines({"zero": {"rmse": 2.0, "rmse_final": 1.0}}))
+    | zero | 2.000 | 1.000 | | | |
+    """
+    return "\n".join(
+        f"| {name} | {b['rmse']:.3f} | {b['rmse_final']:.3f} | | | |" for name, b in baselines.items()
+    )
 
 
 def plot_rmse(

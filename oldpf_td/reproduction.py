@@ -22,14 +22,9 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.data.tracking import tracking_params
-from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import ExperimentData, check_obs_norm_supported, experiment_data, run_experiment
-from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
+from oldpf_td.baselines import constant_errors, optimal_reference_errors
+from oldpf_td.experiments import check_obs_norm_supported, experiment_data, run_experiment
 from oldpf_td.reporting import member_last_over_lowest
-from oldpf_td.training import step_errors
 
 __all__ = [
     "SETTINGS",
@@ -187,31 +182,6 @@ def setting_config(base: DictConfig, setting: str) -> DictConfig:
     return cfg
 
 
-def optimal_reference_errors(
-    data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int = 100
-) -> torch.Tensor:
-    """Per-step errors ``(E, T)`` of the optimal reference on each seed's stream.
-
-    The Kalman filter (float64) for the linear Gaussian model; for tracking, a
-    bootstrap filter with the true online model, ``particles`` particles and
-    process noise inflated by ``noise_inflation``, started from the same box as
-    the learned filters.
-    """
-    stream = data.stream
-    if data.name == "lgssm":
-        d = stream.get("state").shape[-1]
-        params = lgssm_params(d, "online", variant, dtype=torch.float64)
-        result = kalman_filter(params, stream.get("observation").double())
-        return step_errors(result.means, stream.get("state").double()).float()
-    pf = bootstrap_tracking_filter(tracking_params("online", variant), particles, data.prior, noise_inflation)
-    errors, state = [], None
-    with torch.no_grad():
-        for chunk in RollingWindows(stream, window):
-            outputs, state = pf(chunk, state)
-            errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
-    return torch.cat(errors, 1)
-
-
 def reference_inflation(reference: Any, variant: str) -> float:
     """The tracking reference's process-noise inflation: one number, or one per variant.
 
@@ -237,6 +207,7 @@ def run_setting(base: DictConfig, setting: str) -> dict[str, Any]:
         data, cfg.variant, base.reference.particles, reference_inflation(base.reference, cfg.variant)
     )
     out: dict[str, Any] = {"setting": setting, "methods": {}, "reference": reference}
+    out["baselines"] = constant_errors(data)
     first = next(iter(results.values()))
     out["pretrain_losses"] = first["pretrain_losses"]
     out["pretrain_member_losses"] = first["pretrain_member_losses"]
@@ -278,6 +249,10 @@ def _table_rows(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for s in settings:
         ref = seed_statistics(s["reference"])
         rows.append({"setting": s["setting"], "method": "optimal reference", **ref, "ratio": 1.0})
+        for name, errors in s.get("baselines", {}).items():
+            stats = seed_statistics(errors)
+            ratio = stats["pooled_mean"] / ref["pooled_mean"]
+            rows.append({"setting": s["setting"], "method": name, **stats, "ratio": ratio})
         for method, r in s["methods"].items():
             row: dict[str, Any] = {"setting": s["setting"], "method": method}
             if "stopped" in r:

@@ -39,7 +39,7 @@ TINY = [
     "window_length=10",
     "progress=false",
 ]
-EXPERIMENTS = {"online_tracking": [], "online_lgssm": ["experiment.d=2"]}
+EXPERIMENTS = {"online_tracking": ["setup=generic"], "online_lgssm": ["experiment.d=2"]}
 
 
 def _compose(name: str, overrides: list[str] | None = None):
@@ -59,6 +59,14 @@ def test_tracking_config_defaults() -> None:
     assert cfg.optimizer.lr == cfg.experiment.lr == 0.005  # interpolated from the experiment
     assert cfg.logger.kind in LOGGER_KINDS
     assert cfg.filter.resampler == "systematic"
+    # The default knows the sensor's form, defends against a lost cloud and learns the dynamics.
+    assert cfg.filter.measurement == "known" and cfg.filter.proposal == "bootstrap"
+    assert cfg.filter.defensive_fraction == 0.1 and list(cfg.online_learn) == ["dynamics"]
+    assert cfg.pretrain.profile == "converged" and cfg.pretrain.objective == "likelihood"
+    generic = _compose("online_tracking", ["setup=generic"])  # the paper's NF-DPF, one override away
+    assert generic.filter.measurement == "flow" and generic.filter.proposal == "flow"
+    assert generic.filter.defensive_fraction is None and generic.pretrain.profile == "paper"
+    assert list(generic.online_learn) == ["dynamics", "proposal", "measurement"]
 
 
 def test_lgssm_config_defaults_and_overrides() -> None:
@@ -442,10 +450,33 @@ def example_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProces
 
 def _check_run_folder(folder: Path) -> dict:
     assert (folder / "rmse.png").stat().st_size > 0
-    results = json.loads((folder / "results.json").read_text())
+    document = json.loads((folder / "results.json").read_text())
+    config = OmegaConf.load(folder / ".hydra" / "config.yaml")
+    assert document["seeds"] == [config.seed]
+    results = document["methods"]
     assert list(results) == list(PAPER_METHODS)
     for method, summary in results.items():
         assert math.isfinite(summary["rmse"]) and summary["rmse"] > 0, (method, summary)
+        # one seed: its pooled RMSE is the only per-seed figure
+        assert summary["rmse_per_seed"] == pytest.approx([summary["rmse"]], rel=1e-5)
+    baselines = document["baselines"]
+    assert sorted(baselines) == [
+        "constant_prior_mean",
+        "constant_stream_mean*",
+        "reference_N100",
+        "reference_N10000",
+    ]
+    # The constants against a computation of their own on the run's stream.
+    data = experiments.experiment_data(config, [config.seed])
+    state = data.stream.get("state")[0]
+    box_centre = (data.prior.low + data.prior.high) / 2
+    expected = {
+        "constant_prior_mean": (state - box_centre).norm(dim=-1).mean().item(),
+        "constant_stream_mean*": (state - state.mean(0)).norm(dim=-1).mean().item(),
+    }
+    for name, value in expected.items():
+        assert baselines[name]["rmse"] == pytest.approx(value, rel=1e-5)
+        assert baselines[name]["rmse_per_seed"] == pytest.approx([value], rel=1e-5)
     return results
 
 

@@ -14,6 +14,7 @@ from oldpf_td.multistart import widen_to_starts
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SMALL = [
+    "setup=generic",  # the paper's protocol, with the known forms below
     "logger=none",
     "progress=false",
     "pretrain.trajectories=20",

@@ -11,6 +11,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.experiments import experiment_data
 from oldpf_td.modules.nets import load_into_ensemble
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
@@ -19,6 +20,7 @@ from oldpf_td.reproduction import (
     plot_setting,
     run_setting,
     seed_statistics,
+    setting_config,
     t_quantile_975,
     write_tables,
 )
@@ -29,6 +31,7 @@ def _small_config(settings: list[str]):
     cfg.pop("defaults")
     cfg.pop("hydra")
     cfg.filter = OmegaConf.load("configs/filter/nf.yaml")
+    cfg.pretrain = OmegaConf.merge(OmegaConf.load("configs/pretrain/paper.yaml"), cfg.pretrain)
     cfg.optimizer = {"name": "adamw", "lr": 0.002, "weight_decay": 0.01}
     cfg.logger = {"kind": "none", "project": "test"}
     cfg.update({"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50})
@@ -50,11 +53,17 @@ def test_tables_have_every_setting_method_and_reference(small_runs, tmp_path) ->
     cfg, results = small_runs
     markdown = write_tables(results, tmp_path, cfg.variant)
     for setting in ("lgssm2", "tracking"):
-        for method in ("optimal reference", "pretrained", "ol_dpf", "oracle"):
+        methods = ("optimal reference", "constant_prior_mean", "constant_stream_mean*")
+        for method in (*methods, "pretrained", "ol_dpf", "oracle"):
             assert f"| {setting} | {method} |" in markdown
     rows = (tmp_path / "table_code.csv").read_text().strip().splitlines()
     assert rows[0].startswith("setting,method,pooled_mean,pooled_std,seed_mean,seed_std")
-    assert len(rows) == 1 + 2 * 4
+    assert len(rows) == 1 + 2 * 6
+    for result in results:  # the constants against their definition, on the setting's own streams
+        setting = setting_config(cfg, result["setting"])
+        state = experiment_data(setting, list(result["seeds"])).stream["state"]
+        at_mean = (state - state.mean(1, keepdim=True)).norm(dim=-1)
+        torch.testing.assert_close(result["baselines"]["constant_stream_mean*"], at_mean)
     for result in results:
         for r in result["methods"].values():
             assert r["errors"].shape == (2, 200)

@@ -1,0 +1,13 @@
+# A pre-training that converges: held-out validation (parameters chosen by it), a cosine
+# schedule, adaptive gradient clipping and a guard against blow-ups (oldpf_td.pretrain_guard).
+defaults:
+  - paper
+  - _self_
+profile: converged
+objective: likelihood      # each component fitted by teacher-forced maximum likelihood (fast, converges)
+epochs: 20
+validation_fraction: 0.1   # share of each seed's trajectories held out
+validate_every: 20         # optimiser steps between validation passes
+min_lr_ratio: 0.05         # the schedule's last learning rate over its first
+clip_factor: 3.0           # clip at this multiple of the recent median gradient norm (null: off)
+guard_factor: 4.0          # a loss climbing above its lowest by 3x its fall so far restores the best parameters and halves the rate (null: off)
