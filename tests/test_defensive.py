@@ -19,8 +19,14 @@ from oldpf_td.modules.defensive import (
     defend,
 )
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_dynamics, linear_gaussian_model, random_walk_dynamics
+from oldpf_td.modules.known import (
+    identity_measurement,
+    linear_gaussian_dynamics,
+    linear_gaussian_model,
+    random_walk_dynamics,
+)
 from oldpf_td.modules.nfdpf import flow_dynamics
+from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.tracking_models import (
     SensorInversionProposal,
     TrackingMeasurement,
@@ -216,3 +222,28 @@ def test_defended_tracking_filter_runs_in_an_ensemble():
     window = TensorDict({"observation": stream.get("observation").expand(2, 20, 2)}, [2, 20])
     outputs, _ = pf(window)
     assert bool(torch.isfinite(outputs["log_evidence"]).all())
+
+
+def test_the_defended_bootstrap_filter_evaluates_the_dynamics_density_once_a_step(monkeypatch):
+    # The mixture proposal and the robust transition both need log p(x_t | x_{t-1}) at the
+    # same particles: the TransitionProposal hands the second its value (same tensors only).
+    calls = []
+    dynamics = random_walk_dynamics(2)
+    original = type(dynamics).log_prob
+    monkeypatch.setattr(type(dynamics), "log_prob", lambda self, *a: calls.append(1) or original(self, *a))
+    broad = IndependentGaussian(torch.zeros(2), torch.full((2,), 10.0))
+    robust, proposal = defend(dynamics, None, broad, broad)
+    pf = build_filter(
+        dynamics=robust,
+        proposal=proposal,
+        measurement=identity_measurement(2),
+        prior=GaussianPrior(torch.zeros(2), torch.eye(2)),
+        num_particles=20,
+    )
+    pf(TensorDict({"observation": torch.randn(2, 6, 2)}, [2, 6]))
+    assert len(calls) == 6
+    x, x_prev = torch.randn(1, 3, 2), torch.randn(1, 3, 2)
+    first = proposal.main.log_prob(x, x_prev, None)
+    assert proposal.main.log_prob(x, x_prev, None) is first  # the very same tensors: no recomputation
+    torch.testing.assert_close(proposal.main.log_prob(x.clone(), x_prev, None), first)
+    assert len(calls) == 8

@@ -6,7 +6,7 @@ proposal: flow           # flow (the learned conditional flow proposal) | bootst
 resampler: systematic    # multinomial | systematic | stratified | residual
 ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step)
 soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / N, weights corrected (null: off)
-resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled values, the paper) | score (plus a score-function term for the ancestor draws; needs resampler=multinomial)
+resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled values, the paper) | score (plus a score-function term for the ancestor draws; needs resampler=multinomial) | stop_gradient (Scibior and Wood) | marginal (Poyiadjis et al., O(N^2) a step)
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)
 score_horizon: null      # later steps in the score term's reward (null: the rest of the window)
 measurement: flow        # flow (generic) | known (tracking: true form, sensor and gain learned; lgssm: needs dynamics=known)

@@ -124,12 +124,17 @@ class RobustTransition(nn.Module):
     True
     """
 
-    def __init__(self, dynamics: nn.Module, birth: nn.Module, jump: float) -> None:
+    def __init__(
+        self, dynamics: nn.Module, birth: nn.Module, jump: float, density: nn.Module | None = None
+    ) -> None:
         super().__init__()
         self.dynamics = dynamics
         self.birth = birth
         self.jump = _check_probability("jump", jump)
         self.state_dim = int(dynamics.state_dim)
+        # Where the dynamics' density comes from: a TransitionProposal of the same dynamics
+        # (see :func:`defend`) hands back the value it computed for the mixture proposal.
+        self._density = (density,) if density is not None else None
 
     def sample(self, x_prev: torch.Tensor) -> torch.Tensor:
         """``x_t`` from the mixture: a birth draw with probability ``jump`` per particle."""
@@ -139,10 +144,11 @@ class RobustTransition(nn.Module):
 
     def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
         """``log p_r(x | x_prev)`` in log space (a logaddexp of the two terms)."""
-        return torch.logaddexp(
-            math.log1p(-self.jump) + self.dynamics.log_prob(x, x_prev),
-            math.log(self.jump) + self.birth.log_prob(x),
-        )
+        if self._density is None:
+            log_p = self.dynamics.log_prob(x, x_prev)
+        else:
+            log_p = self._density[0].log_prob(x, x_prev, None)
+        return torch.logaddexp(math.log1p(-self.jump) + log_p, math.log(self.jump) + self.birth.log_prob(x))
 
     def extra_repr(self) -> str:
         return f"jump={self.jump}"
@@ -166,6 +172,7 @@ class TransitionProposal(nn.Module):
         super().__init__()
         self._dynamics = (dynamics,)
         self.state_dim = int(dynamics.state_dim)
+        self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     @property
     def dynamics(self) -> nn.Module:
@@ -178,8 +185,15 @@ class TransitionProposal(nn.Module):
         x = self.dynamics.sample(x_prev)
         return x, self.dynamics.log_prob(x, x_prev)
 
-    def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return self.dynamics.log_prob(x, x_prev)
+    def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor, y: torch.Tensor | None) -> torch.Tensor:
+        """``log p(x | x_prev)``; asked again for the very same tensors (the filter step's
+        transition density after the mixture's), it returns the value it computed."""
+        last = self._last
+        if last is not None and last[0] is x and last[1] is x_prev:
+            return last[2]
+        log_p = self.dynamics.log_prob(x, x_prev)
+        self._last = (x, x_prev, log_p)
+        return log_p
 
 
 class MixtureProposal(nn.Module):
@@ -249,5 +263,8 @@ def defend(
     >>> type(dynamics).__name__, type(proposal.main).__name__
     ('RobustTransition', 'TransitionProposal')
     """
-    main = TransitionProposal(dynamics) if proposal is None else proposal
-    return RobustTransition(dynamics, birth, jump), MixtureProposal(main, defensive, fraction)
+    if proposal is None:
+        main = TransitionProposal(dynamics)
+        robust = RobustTransition(dynamics, birth, jump, density=main)
+        return robust, MixtureProposal(main, defensive, fraction)
+    return RobustTransition(dynamics, birth, jump), MixtureProposal(proposal, defensive, fraction)
