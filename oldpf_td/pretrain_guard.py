@@ -160,18 +160,23 @@ class PretrainReport:
     def summary(self) -> str:
         """One printed paragraph: losses first, lowest, last; validation; restores.
 
-        >>> print(PretrainReport([[4.0], [2.0]], [(1, [3.0])], [], [1]).summary())
-        pre-training (2 steps): training loss first 4.000e+00, lowest 2.000e+00, last 2.000e+00 = 1.0 x lowest
+        >>> lines = PretrainReport([[4.0], [2.0], [3.0]], [(1, [3.0])], [], [1]).summary().splitlines()
+        >>> print(lines[0].split(", ")[-1])
+        last 3.000e+00 (lowest + 1.00e+00: 50.0% of the fall)
+        >>> print(lines[1])
         validation loss: lowest 3.000e+00 (pass at step 1); ended at each member's best: steps [1]
-        guard restores: none
         """
         if not self.train:
             return "pre-training: no steps"
         totals = [sum(values) for values in self.train]
         lowest = min(totals)
+        # The likelihood loss is in nats and may be near zero or negative: the rise from the
+        # lowest is shown as a difference, and against the fall from the first loss.
+        fall, rise = totals[0] - lowest, totals[-1] - lowest
+        share = f"{rise / fall:.1%} of the fall" if fall > 0 else "no fall"
         lines = [
             f"pre-training ({len(totals)} steps): training loss first {totals[0]:.3e}, "
-            f"lowest {lowest:.3e}, last {totals[-1]:.3e} = {totals[-1] / lowest:.1f} x lowest"
+            f"lowest {lowest:.3e}, last {totals[-1]:.3e} (lowest + {rise:.2e}: {share})"
         ]
         if self.validation:
             best = min(self.validation, key=lambda item: sum(item[1]))
