@@ -21,11 +21,10 @@ from torch import nn
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.modules.defensive import defend
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
-from oldpf_td.modules.nfdpf import flow_dynamics, flow_proposal, nf_dpf
+from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import UniformBoxPrior
 from oldpf_td.modules.resampling import Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
@@ -294,7 +293,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
 def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, Any]) -> ParticleFilter:
     """The tracking NF-DPF: generic networks, the measurement's physical form with
     ``filter.measurement=known``, and a defensive share with ``filter.defensive_fraction``
-    (see :func:`defensive_components`)."""
+    (:func:`~oldpf_td.modules.defensive.defend`)."""
     states = data.pretrain.get("state")
     dx, dy = states.shape[-1], data.pretrain.get("observation").shape[-1]
     measurement = None
@@ -316,35 +315,12 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     )
     fraction = getattr(filter_cfg, "defensive_fraction", None)
     if fraction:
-        common = dict(common)
-        bootstrap = common.pop("bootstrap")
-        dynamics = flow_dynamics(
-            dx,
-            tuple(filter_cfg.hidden),
-            filter_cfg.num_blocks,
-            common.pop("dynamics_scale"),
-            state_normaliser,
-            data.ensemble_size,
-            common.pop("dynamics_linear_weight"),
-        )
-        proposal = None
-        if not bootstrap:
-            proposal = flow_proposal(
-                dx,
-                dy,
-                tuple(filter_cfg.hidden),
-                filter_cfg.num_blocks,
-                common.pop("proposal_scale"),
-                state_normaliser,
-                encoder,
-                encoder.out_features,
-                data.ensemble_size,
-            )
-        common.pop("proposal_scale", None)
         params = tracking_params("pretrain", data.variant)
-        defensive = tracking_birth(params) if measurement is None else SensorInversionProposal(measurement)
-        networks["dynamics"], networks["proposal"] = defend(
-            dynamics, proposal, defensive, tracking_birth(params), float(fraction), float(filter_cfg.jump)
+        networks["defensive"] = (
+            tracking_birth(params) if measurement is None else SensorInversionProposal(measurement)
+        )
+        networks.update(
+            birth=tracking_birth(params), defensive_fraction=float(fraction), jump=float(filter_cfg.jump)
         )
     return nf_dpf(dx, dy, data.prior, **networks, **common)
 

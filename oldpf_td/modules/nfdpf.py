@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from oldpf_td.modules.defensive import defend
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.flows import ConditionalElementwiseAffine, Flow, NormalisedFlow, realnvp
@@ -164,6 +165,10 @@ def nf_dpf(
     ensemble_size: int | None = None,
     bootstrap: bool = False,
     dynamics_linear_weight: torch.Tensor | None = None,
+    defensive: nn.Module | None = None,
+    birth: nn.Module | None = None,
+    defensive_fraction: float = 0.1,
+    jump: float = 0.01,
 ) -> ParticleFilter:
     """Build an NF-DPF; pass ``dynamics``/``proposal``/``measurement`` to inject known structure.
 
@@ -190,6 +195,11 @@ def nf_dpf(
             weighted by the likelihood alone).
         dynamics_linear_weight: initial linear part of the learned dynamics' mean network
             (see :func:`flow_dynamics`; default the identity).
+        defensive: a defensive proposal; with ``birth`` the dynamics and proposal are wrapped
+            by :func:`~oldpf_td.modules.defensive.defend` (``defensive_fraction``, ``jump``).
+        birth: the robust transition's birth density (needed with ``defensive``).
+        defensive_fraction: the defensive share of the particles.
+        jump: the robust transition's per-step re-draw probability.
 
     Raises:
         ValueError: if ``bootstrap`` is set together with a ``proposal``.
@@ -228,6 +238,10 @@ def nf_dpf(
             obs_features,
             ensemble_size,
         )
+    if defensive is not None:
+        if birth is None:
+            raise ValueError("nf_dpf: a defensive proposal needs a birth density (birth=...)")
+        dynamics, proposal = defend(dynamics, proposal, defensive, birth, defensive_fraction, jump)
     if measurement is None:
         measurement = flow_measurement(
             obs_dim, state_dim, hidden, num_blocks, state_normaliser, obs_normaliser, ensemble_size
