@@ -25,6 +25,7 @@ from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.flows import ConditionalAffineCoupling, Flow
 from oldpf_td.modules.maps import LinearMap
 from oldpf_td.modules.measurement import GaussianMeasurement
 from oldpf_td.modules.noise import DiagonalGaussianNoise, FullGaussianNoise
@@ -36,7 +37,11 @@ __all__ = [
     "PARAMETER_GROUPS",
     "cosine",
     "estimated_gradients",
+    "exact_flow_log_likelihood",
     "exact_gradient",
+    "flow_bias_gradients",
+    "flow_filter",
+    "flow_finite_difference",
     "gradient_filter",
     "simulate_observations",
     "true_params",
@@ -150,3 +155,102 @@ def cosine(estimate: torch.Tensor, exact: torch.Tensor) -> torch.Tensor:
     [1.0, 0.7071067690849304]
     """
     return torch.nn.functional.cosine_similarity(estimate, exact.expand_as(estimate), dim=-1)
+
+
+# --- through a flow dynamics layer -------------------------------------------------------------
+
+#: The flow's last-layer biases (two coupling blocks, ``[raw log-scale, shift]`` each): with
+#: zero last-layer weights each block is the affine map ``x_trans -> x_trans exp(s) + t``, so
+#: the model stays linear Gaussian and its likelihood exact at any value of these biases.
+FLOW_BIAS = ((0.3, -0.4), (-0.2, 0.25, 0.15, -0.3))
+
+
+def _flow_dynamics(members: int | None, biases: tuple[torch.Tensor, ...] | None = None) -> FlowDynamics:
+    p = true_params()
+    blocks = [ConditionalAffineCoupling(3, hidden=(4,), parity=k, ensemble_size=members) for k in (0, 1)]
+    values = biases or tuple(torch.tensor(b, dtype=F64) for b in FLOW_BIAS)
+    with torch.no_grad():
+        for block, value in zip(blocks, values, strict=True):
+            last = block.net[-1]
+            last.to(F64)
+            last.bias.copy_(value.expand_as(last.bias))
+    mean_map = LinearMap(3, 3, weight=p.transition, learnable=False)
+    return FlowDynamics(3, mean_map, FullGaussianNoise(p.transition_cov), Flow(blocks)).double()
+
+
+def _flow_biases(dynamics: FlowDynamics) -> list[torch.Tensor]:
+    return [block.net[-1].bias for block in dynamics.flow.blocks]
+
+
+def exact_flow_log_likelihood(y: torch.Tensor, biases: tuple[torch.Tensor, ...]) -> float:
+    """The exact log-likelihood of the flow dynamics model at the given last-layer biases.
+
+    The flow ``T`` is affine there, ``T(z) = D z + c``: ``D`` and ``c`` are read off by
+    probing ``T`` at ``0`` and the unit vectors. Then ``x_t = D A x_{t-1} + D e_t + c``, a
+    linear Gaussian model with an offset; with ``m_t = D A m_{t-1} + c`` (``m_0 = 0``) the
+    centred state ``x_t - m_t`` is a plain one observed through ``y_t - C m_t``, which the
+    Kalman filter scores exactly.
+    """
+    dynamics = _flow_dynamics(None, biases)
+    with torch.no_grad():
+        probes = torch.cat([torch.zeros(1, 3, dtype=F64), torch.eye(3, dtype=F64)]).unsqueeze(0)
+        mapped = dynamics.flow(probes)[0][0]
+        offset, linear = mapped[0], (mapped[1:] - mapped[0]).T
+        p = true_params()
+        transition = linear @ p.transition
+        centre, centres = torch.zeros(3, dtype=F64), []
+        for _ in range(y.shape[1]):
+            centre = transition @ centre + offset
+            centres.append(centre)
+        shifted = y.to(F64) - (torch.stack(centres) @ p.emission.T).unsqueeze(0)
+        params = LGSSMParams(
+            transition,
+            linear @ p.transition_cov @ linear.T,
+            p.emission,
+            p.emission_cov,
+            p.initial_mean,
+            p.initial_cov,
+        )
+        return kalman_filter(params, shifted).log_likelihood.sum().item()
+
+
+def flow_finite_difference(y: torch.Tensor, step: float = 1e-5) -> torch.Tensor:
+    """Central finite differences of :func:`exact_flow_log_likelihood` in each bias ``(6,)``."""
+    base = [torch.tensor(b, dtype=F64) for b in FLOW_BIAS]
+    gradient = []
+    for which, values in enumerate(base):
+        for i in range(values.numel()):
+            shifted = []
+            for sign in (1.0, -1.0):
+                moved = [b.clone() for b in base]
+                moved[which][i] += sign * step
+                shifted.append(exact_flow_log_likelihood(y, tuple(moved)))
+            gradient.append((shifted[0] - shifted[1]) / (2 * step))
+    return torch.tensor(gradient, dtype=F64)
+
+
+def flow_filter(num_particles: int, members: int | None = None) -> ParticleFilter:
+    """A bootstrap filter in float64 with the flow dynamics of :data:`FLOW_BIAS` (``A`` and ``Q``
+    the model's, fixed) and the model's measurement, known."""
+    p = true_params()
+    noise = DiagonalGaussianNoise(2, p.emission_cov.diagonal().sqrt(), learnable=False)
+    measurement = GaussianMeasurement(2, 3, LinearMap(3, 2, weight=p.emission, learnable=False), noise)
+    pf = build_filter(
+        dynamics=_flow_dynamics(members),
+        measurement=measurement,
+        prior=GaussianPrior(p.initial_mean, p.initial_cov),
+        num_particles=num_particles,
+        resampler="systematic",
+    )
+    return pf.double()
+
+
+def flow_bias_gradients(y: torch.Tensor, estimator: str, num_particles: int, members: int) -> torch.Tensor:
+    """Each of ``members`` bootstrap filters' gradient of its log-evidence estimate with respect
+    to the flow's last-layer biases ``(E, 6)`` (:func:`flow_filter`)."""
+    pf = flow_filter(num_particles, members)
+    loss = OnlineELBOLoss(pf, ensemble_size=members, resampling_gradient=estimator)
+    stream = TensorDict({"observation": y.to(F64).expand(members, -1, -1)}, batch_size=[members, y.shape[1]])
+    out = loss(stream, None)
+    dynamics = pf.step.module["propose"].dynamics
+    return _flat(list(torch.autograd.grad(-out["loss_elbo"], _flow_biases(dynamics))), members)

@@ -10,10 +10,14 @@ from oldpf_td.gradient_check import (
     PARAMETER_GROUPS,
     cosine,
     estimated_gradients,
+    exact_flow_log_likelihood,
     exact_gradient,
+    flow_bias_gradients,
+    flow_finite_difference,
     gradient_filter,
     simulate_observations,
 )
+from oldpf_td.modules import gradients
 from oldpf_td.modules.gradients import CLOUD_LOG_WEIGHT, CLOUD_X, resampling_gradient_mode
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
@@ -164,3 +168,71 @@ def test_the_estimators_are_accepted_by_the_loss_and_refused_when_unknown():
         resampling_gradient_mode("other"),
     ):
         pass
+
+
+def test_the_recomputed_mixture_gives_the_graph_kept_mixtures_gradient(monkeypatch):
+    """``marginal`` recomputes its N x N pairs in the backward pass (to fit long windows in
+    memory): the gradient is the one of the plain graph to float64 round-off."""
+    y = simulate_observations(6, seed=2)
+    torch.manual_seed(3)
+    recomputed = estimated_gradients(y, "marginal", 60, members=2)
+    monkeypatch.setattr(gradients, "checkpoint", lambda fn, *args, use_reentrant: fn(*args))
+    torch.manual_seed(3)
+    kept = estimated_gradients(y, "marginal", 60, members=2)
+    torch.testing.assert_close(recomputed, kept, rtol=1e-10, atol=1e-10)
+
+
+def test_the_flow_models_exact_likelihood_matches_a_large_particle_filter():
+    """The affine-flow reference (:func:`exact_flow_log_likelihood`) against the bootstrap
+    filter's evidence at N = 20,000 (4 filters; their spread, about 0.15 nats, sets the bound)."""
+    from oldpf_td.gradient_check import FLOW_BIAS, flow_filter
+
+    y = simulate_observations(10, seed=0)
+    exact = exact_flow_log_likelihood(y, tuple(torch.tensor(b, dtype=F64) for b in FLOW_BIAS))
+    pf = flow_filter(20000)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        out, _ = pf(TensorDict({"observation": y.to(F64).expand(4, -1, -1)}, [4, 10]))
+    estimates = out["log_evidence"].sum(-1)
+    assert abs(estimates.mean().item() - exact) < 0.3
+    # A wrong offset or scale would move the likelihood by nats, not tenths.
+    moved = tuple(torch.tensor(b, dtype=F64) + 0.2 for b in FLOW_BIAS)
+    assert abs(exact_flow_log_likelihood(y, moved) - exact) > 1.0
+
+
+@pytest.fixture(scope="module")
+def flow_gradients():
+    """The flow biases' gradients (10 steps) and the finite difference of the exact likelihood."""
+    y = simulate_observations(10, seed=0)
+    runs = {}
+    for estimator, particles, members in [
+        ("values", 1000, 16),
+        ("stop_gradient", 1000, 64),
+        ("marginal", 160, 8),
+    ]:
+        torch.manual_seed(1)
+        runs[estimator] = flow_bias_gradients(y, estimator, particles, members)
+    return flow_finite_difference(y), runs
+
+
+def _mean_error_in_standard_errors(estimates: torch.Tensor, exact: torch.Tensor) -> float:
+    """``|mean - exact|`` over the estimates' own standard error of the mean (both as norms)."""
+    error = (estimates.mean(0) - exact).norm()
+    standard_error = estimates.std(0).norm() / estimates.shape[0] ** 0.5
+    return (error / (standard_error + 0.02 * exact.norm())).item()
+
+
+def test_the_estimators_through_a_flow_dynamics_layer_against_a_finite_difference(flow_gradients):
+    """Through a RealNVP dynamics layer: the mean of ``stop_gradient`` and of ``marginal`` lies
+    within 4 of its own standard errors (plus 2% of the norm for the finite difference and the
+    O(1/N) bias) of the exact likelihood's finite difference; ``values`` does not.
+
+    Measured (seed 1): the mean's error is 1.1 standard errors for stop_gradient (N = 1,000,
+    64 filters; cosine 0.995), 1.8 for marginal (N = 160, 8 filters; cosine 0.95) and 13 for
+    values, whose mean has 4.6 times the exact norm.
+    """
+    exact, runs = flow_gradients
+    for estimator in ("stop_gradient", "marginal"):
+        assert _mean_error_in_standard_errors(runs[estimator], exact) < 4.0, estimator
+        assert cosine(runs[estimator].mean(0, keepdim=True), exact).item() > 0.9, estimator
+    assert _mean_error_in_standard_errors(runs["values"], exact) > 10.0

@@ -38,6 +38,7 @@ from contextvars import ContextVar
 
 import torch
 from tensordict import TensorDictBase
+from torch.utils.checkpoint import checkpoint
 
 __all__ = [
     "CLOUD_DIAGONAL",
@@ -105,13 +106,23 @@ def marginal_log_density(log_prob, x: torch.Tensor, particles: TensorDictBase) -
     if CLOUD_X not in particles.keys():
         return log_prob(x, particles.get("x"))
     prev_x, prev_log_weight = particles.get(CLOUD_X), particles.get(CLOUD_LOG_WEIGHT)
+    if torch.is_grad_enabled():
+        # The N x M pairs are recomputed in the backward pass instead of kept in the graph:
+        # memory O(N d) a step instead of O(N M d), for about one more forward pass.
+        mixture = checkpoint(_mixture, log_prob, x, prev_x, prev_log_weight, use_reentrant=False)
+    else:
+        mixture = _mixture(log_prob, x, prev_x, prev_log_weight)
+    own = log_prob(x, particles.get("x")) if x.shape[1] == prev_x.shape[1] else mixture
+    diagonal = particles.get(CLOUD_DIAGONAL)
+    return torch.where(diagonal, own, mixture)
+
+
+def _mixture(log_prob, x: torch.Tensor, prev_x: torch.Tensor, prev_log_weight: torch.Tensor) -> torch.Tensor:
+    """``log sum_j exp(prev_log_weight_j) k(x_i | prev_x_j)`` over all N x M pairs: ``(B, N)``."""
     batch, n, d = x.shape
     m = prev_x.shape[1]
     pairs = log_prob(
         x.unsqueeze(2).expand(batch, n, m, d).reshape(batch, n * m, d),
         prev_x.unsqueeze(1).expand(batch, n, m, d).reshape(batch, n * m, d),
     ).reshape(batch, n, m)
-    mixture = torch.logsumexp(pairs + prev_log_weight.unsqueeze(1), -1)
-    own = log_prob(x, particles.get("x")) if n == m else mixture
-    diagonal = particles.get(CLOUD_DIAGONAL)
-    return torch.where(diagonal, own, mixture)
+    return torch.logsumexp(pairs + prev_log_weight.unsqueeze(1), -1)
