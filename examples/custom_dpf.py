@@ -12,15 +12,23 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictSequential
 
-from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.data.windows import RollingWindows
-from oldpf_td.modules import components as c
-from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.modules.known import linear_gaussian_dynamics
-from oldpf_td.modules.nfdpf import flow_measurement, flow_proposal
-from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.modules.resampling import Resampler
-from oldpf_td.objectives import OnlineELBOLoss
+from oldpf_td import (
+    Estimate,
+    GaussianPrior,
+    Likelihood,
+    OnlineELBOLoss,
+    ParticleFilter,
+    Propose,
+    Resampler,
+    RollingWindows,
+    TransitionDensity,
+    Weigh,
+    flow_measurement,
+    flow_proposal,
+    lgssm_params,
+    linear_gaussian_dynamics,
+    simulate_lgssm,
+)
 
 torch.manual_seed(0)
 params = lgssm_params(3, "online", "paper")  # y = 10 x + noise
@@ -29,11 +37,11 @@ dynamics = linear_gaussian_dynamics(params.transition, params.transition_cov)  #
 proposal = flow_proposal(3, 3, hidden=(32,), num_blocks=2)  # learned
 measurement = flow_measurement(3, 3, hidden=(32,), num_blocks=2)  # learned
 step = TensorDictSequential(
-    c.Propose(proposal, dynamics),
-    c.TransitionDensity(dynamics),
-    c.Likelihood(measurement),
-    c.Weigh(bootstrap=False),
-    c.Estimate(),
+    Propose(proposal, dynamics),
+    TransitionDensity(dynamics),
+    Likelihood(measurement),
+    Weigh(bootstrap=False),
+    Estimate(),
     Resampler("stratified", ess_threshold=0.5),
 )
 pf = ParticleFilter(step, GaussianPrior(torch.zeros(3), torch.eye(3)), 100, state_dim=3, obs_dim=3)

@@ -1,5 +1,60 @@
-"""oldpf_td: online-learning differentiable particle filters as TorchRL/tensordict components."""
+"""oldpf_td: online-learning differentiable particle filters as TorchRL/tensordict components.
+
+The names a user needs are importable from the package itself; a custom filter takes a handful
+of imports (see ``examples/custom_dpf.py``):
+
+>>> import torch
+>>> from oldpf_td import OnlineELBOLoss, RollingWindows, build_filter
+>>> from oldpf_td import lgssm_params, linear_gaussian_model, simulate_lgssm
+>>> params = lgssm_params(2, "online", "paper")
+>>> dynamics, measurement, prior = linear_gaussian_model(params)
+>>> pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=50)
+>>> stream = simulate_lgssm(params, batch_size=3, num_steps=20)
+>>> out = OnlineELBOLoss(pf)(next(iter(RollingWindows(stream, window_length=10))))
+>>> out["estimate"].shape
+torch.Size([3, 10, 2])
+"""
 
 from __future__ import annotations
 
+from oldpf_td._exports import lazy_exports
+
 __version__ = "0.1.0"
+
+_MODULES = "oldpf_td.modules"
+_EXPORTS = {
+    # the filter and its step's parts
+    **dict.fromkeys(["ParticleFilter", "build_filter"], f"{_MODULES}.filter"),
+    **dict.fromkeys(
+        ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"], f"{_MODULES}.components"
+    ),
+    **dict.fromkeys(["Resampler", "register_resampler", "resampler_names"], f"{_MODULES}.resampling"),
+    "resampling_gradient_mode": f"{_MODULES}.gradients",
+    # models
+    **dict.fromkeys(["GaussianPrior", "UniformBoxPrior"], f"{_MODULES}.priors"),
+    "FlowDynamics": f"{_MODULES}.dynamics",
+    "FlowProposal": f"{_MODULES}.proposals",
+    **dict.fromkeys(["FlowMeasurement", "GaussianMeasurement"], f"{_MODULES}.measurement"),
+    **dict.fromkeys(["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"], f"{_MODULES}.nfdpf"),
+    **dict.fromkeys(
+        ["linear_gaussian_dynamics", "linear_gaussian_measurement", "linear_gaussian_model"],
+        f"{_MODULES}.known",
+    ),
+    **dict.fromkeys(["Flow", "realnvp"], f"{_MODULES}.flows"),
+    **dict.fromkeys(["DiagonalGaussianNoise", "FullGaussianNoise"], f"{_MODULES}.noise"),
+    **dict.fromkeys(["LinearMap", "ResidualMLP"], f"{_MODULES}.maps"),
+    **dict.fromkeys(["MixtureProposal", "RobustTransition", "defend"], f"{_MODULES}.defensive"),
+    # objectives
+    **dict.fromkeys(["ComponentLikelihoodLoss", "OnlineELBOLoss", "SupervisedLoss"], "oldpf_td.objectives"),
+    # data
+    **dict.fromkeys(["RollingWindows", "load_stream", "save_stream"], "oldpf_td.data.windows"),
+    **dict.fromkeys(["LGSSMParams", "lgssm_params", "simulate_lgssm"], "oldpf_td.data.lgssm"),
+    "kalman_filter": "oldpf_td.data.kalman",
+    **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),
+    # online learning and its surroundings
+    **dict.fromkeys(["OnlineLearner", "OnlineResult", "make_optimizer", "pretrain"], "oldpf_td.training"),
+    **dict.fromkeys(["ParticleFilterPolicy", "StreamEnv"], "oldpf_td.envs"),
+    "make_logger": "oldpf_td.loggers",
+}
+
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
