@@ -6,8 +6,9 @@ T it runs ``--members`` independent bootstrap filters on one observation sequenc
 per parameter group, the mean cosine with the exact gradient, the ratio of the mean gradient's
 norm to the exact norm (bias), the spread of the estimates relative to the exact norm
 (variance), and the seconds per filter step relative to ``values`` at the same N and T, measured
-in the same run. ``marginal`` keeps an N x N graph a step: combinations above ``--max-pairs``
-(N^2 T members) are skipped and say so.
+in the same run. ``marginal`` evaluates N x N pairs a step (recomputed in the backward pass, so
+its memory is that of ``values``): combinations above ``--max-pairs`` (N^2 T members) are
+skipped and say so.
 
     python benchmarks/gradient_estimators.py                       # N = 100, 1000; T = 10, 50, 200
     python benchmarks/gradient_estimators.py --particles 100 --steps 10 --members 4
@@ -44,7 +45,7 @@ def main() -> None:
     parser.add_argument("--particles", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--steps", type=int, nargs="+", default=[10, 50, 200])
     parser.add_argument("--members", type=int, default=8)
-    parser.add_argument("--max-pairs", type=float, default=2e8, help="largest N^2 T members for marginal")
+    parser.add_argument("--max-pairs", type=float, default=2e9, help="largest N^2 T members for marginal")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

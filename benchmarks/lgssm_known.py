@@ -1,7 +1,7 @@
 """What online learning does to a linear Gaussian filter that knows the model's form.
 
     python benchmarks/lgssm_known.py --d 2 --variant paper --seeds 0 1 2 [--learn measurement]
-        [--lr 0.05] [--weight-decay 0.01] [--segment 500]
+        [--lr 0.05] [--weight-decay 0.01] [--segment 500] [--resampling-gradient marginal]
 
 Builds the ``lgssm<d>_known`` filter of the reproduction (``filter.dynamics=known``,
 ``filter.measurement=known``: ``A`` and ``C`` learned, the noises fixed, the locally optimal
@@ -50,6 +50,7 @@ def _config(args: argparse.Namespace):
         f"optimizer.weight_decay={args.weight_decay}",
         f"online_learn=[{','.join(args.learn)}]",
         "progress=false",
+        f"filter.resampling_gradient={args.resampling_gradient}",
     ]
     configs = Path(__file__).resolve().parents[1] / "configs"
     with initialize_config_dir(config_dir=str(configs), version_base=None):
@@ -80,6 +81,9 @@ def main() -> None:
     parser.add_argument(
         "--beta2", type=float, default=None, help="Adam's second-moment decay online (default: kept, 0.999)"
     )
+    parser.add_argument(
+        "--resampling-gradient", default="values", choices=["values", "stop_gradient", "marginal"]
+    )
     parser.add_argument("--segment", type=int, default=500, help="steps between reports")
     parser.add_argument("--steps", type=int, default=5000)
     args = parser.parse_args()
@@ -97,7 +101,8 @@ def main() -> None:
     true_evidence = kalman_filter(truth, observations).log_likelihood.mean().item() / EVIDENCE_STEPS
     print(
         f"d={args.d} variant={args.variant} seeds={args.seeds} method={args.method} learn={args.learn} "
-        f"lr={args.lr} weight_decay={args.weight_decay} beta2={args.beta2}; "
+        f"lr={args.lr} weight_decay={args.weight_decay} beta2={args.beta2} "
+        f"resampling_gradient={args.resampling_gradient}; "
         f"true model's log-likelihood per step {true_evidence:.3f}"
     )
     print("steps | RMSE | learned log-lik/step | C scale | C rotation (deg)")

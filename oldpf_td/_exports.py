@@ -25,7 +25,7 @@ def lazy_exports(
     AttributeError: module 'demo' has no attribute 'cbrt'
     """
 
-    def __getattr__(name: str) -> Any:
+    def get_attribute(name: str) -> Any:
         module = exports.get(name)
         if module is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
@@ -33,7 +33,7 @@ def lazy_exports(
 
     names = sorted(exports)
 
-    def __dir__() -> list[str]:
+    def list_names() -> list[str]:
         return names
 
-    return __getattr__, __dir__, names
+    return get_attribute, list_names, names

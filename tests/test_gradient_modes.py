@@ -182,6 +182,25 @@ def test_the_recomputed_mixture_gives_the_graph_kept_mixtures_gradient(monkeypat
     torch.testing.assert_close(recomputed, kept, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("gradient_check", ["linear Gaussian", "flow dynamics"])
+def test_the_pairwise_mixture_equals_the_mixture_over_expanded_pairs(monkeypatch, gradient_check):
+    """``FlowDynamics.pairwise_log_prob`` (one matrix product for all pairs) against the generic
+    path, ``log_prob`` on the N x M expanded pairs: the same marginal gradient, to round-off."""
+    from oldpf_td.modules.dynamics import FlowDynamics
+
+    y = simulate_observations(6, seed=4)
+
+    def gradient() -> torch.Tensor:
+        torch.manual_seed(5)
+        if gradient_check == "linear Gaussian":
+            return estimated_gradients(y, "marginal", 40, members=2)
+        return flow_bias_gradients(y, "marginal", 40, members=2)
+
+    pairwise = gradient()
+    monkeypatch.delattr(FlowDynamics, "pairwise_log_prob")
+    torch.testing.assert_close(pairwise, gradient(), rtol=1e-9, atol=1e-9)
+
+
 def test_the_flow_models_exact_likelihood_matches_a_large_particle_filter():
     """The affine-flow reference (:func:`exact_flow_log_likelihood`) against the bootstrap
     filter's evidence at N = 20,000 (4 filters; their spread, about 0.15 nats, sets the bound)."""

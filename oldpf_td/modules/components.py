@@ -103,7 +103,7 @@ class Propose(TensorDictModuleBase):
         """Bootstrap proposal, gradient modes: the transition density (with its gradient) and
         the same density as a constant proposal density (see :mod:`~oldpf_td.modules.gradients`)."""
         if mode == "marginal":
-            log_p = marginal_log_density(self.dynamics.log_prob, x, tensordict.get(self.x_prev_key[0]))
+            log_p = _marginal_transition(self.dynamics, x, tensordict.get(self.x_prev_key[0]))
         else:
             log_p = self.dynamics.log_prob(x, tensordict.get(self.x_prev_key))
         tensordict.set(self.log_transition_key, log_p)
@@ -112,6 +112,12 @@ class Propose(TensorDictModuleBase):
     def _set_candidates(self, tensordict: TensorDictBase, x: torch.Tensor) -> TensorDictBase:
         tensordict.set(self.candidates_key, new_particles({"x": x}, x, tensordict.device))
         return tensordict
+
+
+def _marginal_transition(dynamics: nn.Module, x: torch.Tensor, particles: TensorDictBase) -> torch.Tensor:
+    """The ``marginal`` mode's transition density, all pairs at once where the dynamics can."""
+    pairwise = getattr(dynamics, "pairwise_log_prob", None)
+    return marginal_log_density(dynamics.log_prob, x, particles, pairwise)
 
 
 class TransitionDensity(TensorDictModuleBase):
@@ -134,8 +140,7 @@ class TransitionDensity(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x = tensordict.get(self.x_key)
         if current_mode() == "marginal":
-            particles = tensordict.get(self.x_prev_key[0])
-            log_p = marginal_log_density(self.dynamics.log_prob, x, particles)
+            log_p = _marginal_transition(self.dynamics, x, tensordict.get(self.x_prev_key[0]))
         else:
             log_p = self.dynamics.log_prob(x, tensordict.get(self.x_prev_key))
         tensordict.set(self.log_transition_key, log_p)

@@ -70,6 +70,28 @@ class FlowDynamics(nn.Module):
         x, log_det = self.flow(base)
         return x, log_prob - log_det
 
+    def pairwise_log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+        """``log p(x_i | x_prev_j)`` for every pair: ``(B, N, d)`` and ``(B, M, d)`` give ``(B, N, M)``.
+
+        ``T^{-1}`` does not depend on ``x_prev``: the flow runs on the ``N`` particles and the mean
+        on the ``M`` previous ones, and only the Gaussian base density is evaluated per pair
+        (one matrix product), for the ``marginal`` resampling gradient's mixture.
+
+        >>> from oldpf_td.modules.maps import LinearMap
+        >>> from oldpf_td.modules.noise import DiagonalGaussianNoise
+        >>> from oldpf_td.modules.flows import realnvp
+        >>> dyn = FlowDynamics(2, LinearMap(2, 2), DiagonalGaussianNoise(2), realnvp(2, identity_init=False))
+        >>> x, x_prev = torch.randn(1, 3, 2), torch.randn(1, 4, 2)
+        >>> direct = dyn.log_prob(x[:, 1:2].expand(1, 4, 2), x_prev)
+        >>> torch.allclose(dyn.pairwise_log_prob(x, x_prev)[:, 1], direct, atol=1e-5)
+        True
+        """
+        check_last_dim(x, self.state_dim, "state")
+        if self.flow is None:
+            return self.noise.pairwise_log_prob(x, self.mean_map(x_prev))
+        base, log_det_inverse = self.flow.inverse(x)
+        return self.noise.pairwise_log_prob(base, self.mean_map(x_prev)) + log_det_inverse.unsqueeze(-1)
+
     def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
         """``log p(x | x_prev)`` by change of variables through ``T^{-1}``."""
         check_last_dim(x, self.state_dim, "state")

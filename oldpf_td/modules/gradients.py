@@ -87,13 +87,18 @@ def detaches_values() -> bool:
 CLOUD_X, CLOUD_LOG_WEIGHT, CLOUD_DIAGONAL = "cloud_x", "cloud_log_weight", "cloud_diagonal"
 
 
-def marginal_log_density(log_prob, x: torch.Tensor, particles: TensorDictBase) -> torch.Tensor:
+def marginal_log_density(
+    log_prob, x: torch.Tensor, particles: TensorDictBase, pairwise_log_prob=None
+) -> torch.Tensor:
     """``log sum_j W_j k(x_i | x_j)`` for each new particle ``x_i`` ``(B, N, d)``: ``(B, N)``.
 
     ``log_prob(x, x_prev)`` is the kernel ``k`` (shapes ``(B, M, d)`` each); the cloud is
     the particle state's ``cloud_*`` leaves (see :data:`CLOUD_X`). Without them (particles
     from the prior, or carried from a run in another mode) and in rows marked
     ``cloud_diagonal``, each particle's own ancestor is used: ``k(x_i | x_i^prev)``.
+    ``pairwise_log_prob(x, x_prev)``, when the kernel has one (``(B, N, d)`` and ``(B, M, d)``
+    to ``(B, N, M)``, as :meth:`~oldpf_td.modules.dynamics.FlowDynamics.pairwise_log_prob`),
+    computes all pairs at once; otherwise ``log_prob`` runs on the ``N M`` expanded pairs.
 
     >>> from tensordict import TensorDict
     >>> kernel = lambda x, x_prev: -0.5 * ((x - x_prev) ** 2).sum(-1)
@@ -109,20 +114,27 @@ def marginal_log_density(log_prob, x: torch.Tensor, particles: TensorDictBase) -
     if torch.is_grad_enabled():
         # The N x M pairs are recomputed in the backward pass instead of kept in the graph:
         # memory O(N d) a step instead of O(N M d), for about one more forward pass.
-        mixture = checkpoint(_mixture, log_prob, x, prev_x, prev_log_weight, use_reentrant=False)
+        mixture = checkpoint(
+            _mixture, log_prob, pairwise_log_prob, x, prev_x, prev_log_weight, use_reentrant=False
+        )
     else:
-        mixture = _mixture(log_prob, x, prev_x, prev_log_weight)
+        mixture = _mixture(log_prob, pairwise_log_prob, x, prev_x, prev_log_weight)
     own = log_prob(x, particles.get("x")) if x.shape[1] == prev_x.shape[1] else mixture
     diagonal = particles.get(CLOUD_DIAGONAL)
     return torch.where(diagonal, own, mixture)
 
 
-def _mixture(log_prob, x: torch.Tensor, prev_x: torch.Tensor, prev_log_weight: torch.Tensor) -> torch.Tensor:
+def _mixture(
+    log_prob, pairwise_log_prob, x: torch.Tensor, prev_x: torch.Tensor, prev_log_weight: torch.Tensor
+) -> torch.Tensor:
     """``log sum_j exp(prev_log_weight_j) k(x_i | prev_x_j)`` over all N x M pairs: ``(B, N)``."""
-    batch, n, d = x.shape
-    m = prev_x.shape[1]
-    pairs = log_prob(
-        x.unsqueeze(2).expand(batch, n, m, d).reshape(batch, n * m, d),
-        prev_x.unsqueeze(1).expand(batch, n, m, d).reshape(batch, n * m, d),
-    ).reshape(batch, n, m)
+    if pairwise_log_prob is not None:
+        pairs = pairwise_log_prob(x, prev_x)
+    else:
+        batch, n, d = x.shape
+        m = prev_x.shape[1]
+        pairs = log_prob(
+            x.unsqueeze(2).expand(batch, n, m, d).reshape(batch, n * m, d),
+            prev_x.unsqueeze(1).expand(batch, n, m, d).reshape(batch, n * m, d),
+        ).reshape(batch, n, m)
     return torch.logsumexp(pairs + prev_log_weight.unsqueeze(1), -1)

@@ -16,9 +16,29 @@ from torch import nn
 
 from oldpf_td.modules.nets import ensemble_view, member_parameter
 
-__all__ = ["DiagonalGaussianNoise", "FullGaussianNoise", "standard_normal_log_prob"]
+__all__ = [
+    "DiagonalGaussianNoise",
+    "FullGaussianNoise",
+    "pairwise_standard_normal_log_prob",
+    "standard_normal_log_prob",
+]
 
 _LOG_2PI = math.log(2 * math.pi)
+
+
+def pairwise_standard_normal_log_prob(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``log N(u_i - v_j; 0, I)`` for every pair: ``u`` ``(..., N, d)``, ``v`` ``(..., M, d)`` give
+    ``(..., N, M)``, through one matrix product (``|u|^2 + |v|^2 - 2 u v^T``) instead of N M
+    differences.
+
+    >>> u, v = torch.randn(2, 4, 3), torch.randn(2, 5, 3)
+    >>> direct = standard_normal_log_prob(u.unsqueeze(-2) - v.unsqueeze(-3))
+    >>> torch.allclose(pairwise_standard_normal_log_prob(u, v), direct, atol=1e-5)
+    True
+    """
+    norms = u.square().sum(-1).unsqueeze(-1) + v.square().sum(-1).unsqueeze(-2)
+    squared = norms - 2 * u @ v.transpose(-1, -2)
+    return -0.5 * (squared + u.shape[-1] * _LOG_2PI)
 
 
 def standard_normal_log_prob(z: torch.Tensor) -> torch.Tensor:
@@ -106,6 +126,21 @@ class DiagonalGaussianNoise(nn.Module):
         z = residual * torch.exp(-log_scale)
         return standard_normal_log_prob(z) - log_scale.sum(-1)
 
+    def pairwise_log_prob(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``log_prob(a_i - b_j)`` for every pair ``(..., N, M)`` (see
+        :func:`pairwise_standard_normal_log_prob`); the scale broadcasts against ``a``.
+
+        >>> noise = DiagonalGaussianNoise(2, scale=0.5)
+        >>> a, b = torch.randn(1, 3, 2), torch.randn(1, 4, 2)
+        >>> pairs = noise.pairwise_log_prob(a, b)
+        >>> torch.allclose(pairs[0, 1, 2], noise.log_prob(a[0, 1] - b[0, 2]), atol=1e-5)
+        True
+        """
+        log_scale = self.log_scale(a)
+        inverse_scale = torch.exp(-log_scale)
+        pairs = pairwise_standard_normal_log_prob(a * inverse_scale, b * inverse_scale)
+        return pairs - log_scale.sum(-1, keepdim=True)
+
     def sample_with_log_prob(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(residual, log_prob(residual))`` with ``residual = sample(like)`` (the same draw).
 
@@ -143,5 +178,23 @@ class FullGaussianNoise(nn.Module):
         return torch.randn_like(like) @ self.scale_tril.T
 
     def log_prob(self, residual: torch.Tensor) -> torch.Tensor:
-        z = torch.linalg.solve_triangular(self.scale_tril, residual.unsqueeze(-1), upper=False).squeeze(-1)
-        return standard_normal_log_prob(z) - self.half_log_det
+        """Log-density of ``residual``, summed over the last dimension."""
+        return standard_normal_log_prob(self.whiten(residual)) - self.half_log_det
+
+    def whiten(self, residual: torch.Tensor) -> torch.Tensor:
+        """``L^{-1} residual`` for each row, ``cov = L L^T``: one matrix product with the inverse
+        factor (a ``d x d`` triangular solve a call), not one solve per row."""
+        eye = torch.eye(self.dim, dtype=self.scale_tril.dtype, device=self.scale_tril.device)
+        whitener = torch.linalg.solve_triangular(self.scale_tril, eye, upper=False)
+        return residual @ whitener.T
+
+    def pairwise_log_prob(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``log_prob(a_i - b_j)`` for every pair ``(..., N, M)``.
+
+        >>> noise = FullGaussianNoise(torch.tensor([[1.0, 0.5], [0.5, 2.0]]))
+        >>> a, b = torch.randn(1, 3, 2), torch.randn(1, 4, 2)
+        >>> pairs = noise.pairwise_log_prob(a, b)
+        >>> torch.allclose(pairs[0, 2, 1], noise.log_prob(a[0, 2] - b[0, 1]), atol=1e-5)
+        True
+        """
+        return pairwise_standard_normal_log_prob(self.whiten(a), self.whiten(b)) - self.half_log_det
