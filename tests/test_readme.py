@@ -1,0 +1,36 @@
+"""The README's quickstart runs as written, and its filter's evidence matches the Kalman filter's."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from oldpf_td.data.kalman import kalman_filter
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _quickstart() -> str:
+    text = README.read_text()
+    section = text.split("## Quickstart", 1)[1]
+    match = re.search(r"```python\n(.*?)```", section, re.DOTALL)
+    assert match, "README: no python block under '## Quickstart'"
+    return match.group(1).replace("print(", "_ = (")
+
+
+@pytest.mark.usefixtures("single_thread")
+def test_the_quickstart_runs_and_estimates_the_exact_log_likelihood():
+    torch.manual_seed(0)
+    names: dict = {}
+    exec(compile(_quickstart(), str(README), "exec"), names)
+    estimate = names["outputs"]["log_evidence"].sum(-1)
+    exact = kalman_filter(names["params"], names["stream"]["observation"]).log_likelihood
+    # 2,000 particles over 100 steps (measured on seeds 0-2, 24 streams): the estimate sits
+    # below the exact value (log Z-hat is biased low) by a median 0.6 nats, with a spread of
+    # about 1 nat and a heavy left tail (one stream at -3.8). A wrong model is tens of nats off.
+    difference = estimate - exact
+    assert -1.5 < difference.median().item() < 0.5
+    assert difference.abs().max().item() < 6.0
