@@ -9,6 +9,7 @@ messages that name the problem.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -270,3 +271,81 @@ def test_pt_saved_tensordict_loads_or_raises_a_clear_error(tmp_path) -> None:
         assert "td.pt" in str(err)
     else:
         assert torch.equal(loaded["observation"], stream["observation"])
+
+
+# --- every loader's error names the file -------------------------------------------------------
+
+
+def _write(path, content: bytes):
+    path.write_bytes(content)
+    return path
+
+
+def test_npy_of_junk_bytes_is_named_and_not_unpickled(tmp_path) -> None:
+    path = _write(tmp_path / "junk.npy", b"\x00 these are not numpy bytes " * 8)
+    with pytest.raises(ValueError, match=r"junk\.npy: not a \.npy file \(no numpy header\)") as info:
+        load_stream(path)
+    assert "pickle" not in str(info.value)  # numpy's message suggested allow_pickle
+
+
+def test_npy_of_python_objects_is_refused_without_unpickling(tmp_path) -> None:
+    path = tmp_path / "objects.npy"
+    np.save(path, np.array([{"a": 1}, None], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match=r"objects\.npy: an array of Python objects, not numbers"):
+        load_stream(path)
+
+
+def test_npy_of_strings_truncated_or_zipped_is_named(tmp_path) -> None:
+    strings = tmp_path / "strings.npy"
+    np.save(strings, np.array(["1.0", "2.0"]))
+    with pytest.raises(ValueError, match=r"strings\.npy: 'observation' is an array of dtype <U3"):
+        load_stream(strings)
+    truncated = tmp_path / "half.npy"
+    np.save(truncated, np.zeros((100, 2)))
+    truncated.write_bytes(truncated.read_bytes()[:300])
+    with pytest.raises(ValueError, match=r"half\.npy: unreadable \.npy array \(.*200 elements"):
+        load_stream(truncated)
+    zipped = tmp_path / "zipped.npy"
+    with zipped.open("wb") as handle:
+        np.savez(handle, observation=np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"zipped\.npy: a \.npz archive, not one \.npy array"):
+        load_stream(zipped)
+
+
+def test_binary_csv_and_non_numeric_pt_entries_are_named(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"bytes\.csv: not a text file"):
+        load_stream(_write(tmp_path / "bytes.csv", bytes(range(256))))
+    text = tmp_path / "text.pt"
+    torch.save({"observation": "1, 2, 3"}, text)
+    with pytest.raises(ValueError, match=r"text\.pt: 'observation' is not an array of numbers \(a str\)"):
+        load_stream(text)
+    complex_pt = tmp_path / "complex.pt"
+    torch.save({"observation": torch.zeros(3, 2, dtype=torch.complex64)}, complex_pt)
+    with pytest.raises(ValueError, match=r"complex\.pt: 'observation' holds complex values"):
+        load_stream(complex_pt)
+    with pytest.raises(ValueError, match=r"junk\.pt: cannot read it as a dict of tensors"):
+        load_stream(_write(tmp_path / "junk.pt", b"not a torch file"))
+
+
+def test_a_folder_or_an_unreadable_file_is_named(tmp_path, monkeypatch) -> None:
+    folder = tmp_path / "folder.csv"
+    folder.mkdir()
+    with pytest.raises(ValueError, match=r"folder\.csv: not a file"):
+        load_stream(folder)
+
+    def denied(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Path, "read_text", denied)  # chmod does not stop root
+    with pytest.raises(OSError, match=r"locked\.csv: cannot read it \(Permission denied\)"):
+        load_stream(_write(tmp_path / "locked.csv", b"1,2\n"))
+
+
+def test_save_stream_writes_whole_pt_files_only(tmp_path) -> None:
+    stream = _stream(steps=6)
+    with pytest.raises(ValueError, match=r"stream\.npy: save_stream writes \.pt files"):
+        save_stream(stream, tmp_path / "stream.npy")
+    save_stream(stream, tmp_path / "stream.pt")
+    save_stream(_stream(steps=9), tmp_path / "stream.pt")  # replaced, no temporary left behind
+    assert [p.name for p in tmp_path.iterdir()] == ["stream.pt"]
+    assert load_stream(tmp_path / "stream.pt").batch_size == torch.Size([2, 9])

@@ -9,6 +9,7 @@ last one is shorter when ``L`` does not divide ``T`` (it is kept, not dropped).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -55,10 +56,14 @@ class RollingWindows:
             yield self.stream[:, start : start + self.window_length]
 
 
-def _read_csv(path: Path) -> np.ndarray:
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
     """Rows of numbers; an empty cell or ``nan`` is a missing value, anything else an error."""
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file; a .csv stream has one row of numbers a step") from None
     rows: list[list[float]] = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -74,12 +79,75 @@ def _read_csv(path: Path) -> np.ndarray:
         rows.append(row)
     if not rows:
         raise ValueError(f"{path}: no observations")
-    return np.asarray(rows, dtype=np.float64)
+    return {"observation": np.asarray(rows, dtype=np.float64)}
+
+
+def _read_npy(path: Path) -> dict[str, np.ndarray]:
+    """A plain numeric array; never unpickled."""
+    with path.open("rb") as handle:
+        magic = handle.read(len(_NPY_MAGIC))
+    if magic.startswith(b"PK"):  # a zip: an .npz archive under an .npy name
+        raise ValueError(f"{path}: a .npz archive, not one .npy array; save observations with numpy.save")
+    if magic != _NPY_MAGIC:
+        raise ValueError(f"{path}: not a .npy file (no numpy header); save observations with numpy.save")
+    try:
+        array = np.load(path, allow_pickle=False)
+    except (ValueError, EOFError) as err:  # numpy's own message names no file
+        if "pickle" in str(err):
+            raise ValueError(f"{path}: an array of Python objects, not numbers (not unpickled)") from None
+        raise ValueError(f"{path}: unreadable .npy array ({err})") from err
+    return {"observation": array}
+
+
+def _read_pt(path: Path) -> dict:
+    """The dict of tensors :func:`save_stream` writes."""
+    try:
+        content = torch.load(path, weights_only=True)
+    except Exception as err:  # not a plain dict of tensors, or a corrupted file
+        raise ValueError(
+            f"{path}: cannot read it as a dict of tensors ({type(err).__name__}); "
+            "save streams with oldpf_td.data.windows.save_stream"
+        ) from err
+    if not isinstance(content, dict) or "observation" not in content:
+        raise ValueError(f"{path}: expected a dict with key 'observation'")
+    return content
+
+
+_NPY_MAGIC = b"\x93NUMPY"
+_READERS = {".pt": _read_pt, ".npy": _read_npy, ".csv": _read_csv}
+
+
+def _numbers(path: Path, key: str, value: object, dtype: torch.dtype) -> torch.Tensor:
+    """``value`` as a real tensor of ``dtype``, or a ``ValueError`` naming the file and key."""
+    if isinstance(value, np.ndarray) and value.dtype.kind not in "biuf":
+        raise ValueError(f"{path}: {key!r} is an array of dtype {value.dtype}, expected real numbers")
+    try:
+        tensor = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{path}: {key!r} is not an array of numbers (a {type(value).__name__})") from err
+    if tensor.is_complex():
+        raise ValueError(f"{path}: {key!r} holds complex values, expected real numbers")
+    return tensor.to(dtype)
 
 
 def save_stream(stream: TensorDictBase, path: str | Path) -> None:
-    """Save a stream TensorDict to ``path`` (a ``.pt`` file) for :func:`load_stream`."""
-    torch.save(stream.to_dict(), Path(path))
+    """Save a stream TensorDict to ``path`` (a ``.pt`` file) for :func:`load_stream`.
+
+    The file is written whole or not at all (a temporary file, then a rename), so a process
+    following a growing recording (``examples/follow_growing_file.py``) never reads half of one.
+
+    >>> import tempfile, os
+    >>> path = os.path.join(tempfile.mkdtemp(), "stream.pt")
+    >>> save_stream(TensorDict({"observation": torch.zeros(1, 4, 2)}, [1, 4]), path)
+    >>> load_stream(path).batch_size
+    torch.Size([1, 4])
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".pt":
+        raise ValueError(f"{path}: save_stream writes .pt files, got suffix {path.suffix!r}")
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(stream.to_dict(), tmp)
+    os.replace(tmp, path)
 
 
 def load_stream(
@@ -91,9 +159,12 @@ def load_stream(
 
     - ``.pt``: a dict (or TensorDict) saved by :func:`save_stream`, with
       ``observation`` ``(B, T, d_y)`` and optionally ``state``;
-    - ``.npy``: a plain array of observations, ``(T, d_y)`` or ``(B, T, d_y)``;
+    - ``.npy``: a plain numeric array of observations, ``(T, d_y)`` or ``(B, T, d_y)``
+      (never unpickled);
     - ``.csv``: one time step per row, one column per observation dimension
       (``#`` comments allowed). Empty cells or ``nan`` mark missing measurements.
+
+    Every error names the file.
 
     Args:
         path: the file.
@@ -110,23 +181,15 @@ def load_stream(
     if not path.exists():
         raise FileNotFoundError(f"no recorded stream at {path}")
     suffix = path.suffix.lower()
-    if suffix == ".pt":
-        try:
-            content = torch.load(path, weights_only=True)
-        except Exception as err:  # not a plain dict of tensors, or a corrupted file
-            raise ValueError(
-                f"{path}: cannot read it as a dict of tensors ({type(err).__name__}); "
-                "save streams with oldpf_td.data.windows.save_stream"
-            ) from err
-        if not isinstance(content, dict) or "observation" not in content:
-            raise ValueError(f"{path}: expected a dict with key 'observation'")
-        entries = {k: torch.as_tensor(v).to(dtype) for k, v in content.items()}
-    elif suffix == ".npy":
-        entries = {"observation": torch.as_tensor(np.load(path)).to(dtype)}
-    elif suffix == ".csv":
-        entries = {"observation": torch.as_tensor(_read_csv(path)).to(dtype)}
-    else:
+    if suffix not in _READERS:
         raise ValueError(f"{path}: unsupported file type {suffix!r}; use .pt, .npy or .csv")
+    if not path.is_file():
+        raise ValueError(f"{path}: not a file")
+    try:
+        content = _READERS[suffix](path)
+    except OSError as err:  # permissions, a disk error
+        raise OSError(f"{path}: cannot read it ({err.strerror or err})") from err
+    entries = {k: _numbers(path, k, v, dtype) for k, v in content.items()}
     observation = entries["observation"]
     if observation.dim() == 2:
         entries = {k: v.unsqueeze(0) for k, v in entries.items()}
