@@ -3,7 +3,7 @@
 Run from the repository root::
 
     .venv/bin/python benchmarks/long_stream_memory.py [--steps 100000] [--threads 1]
-        [--mode chunked|single] [--chunk 1000] [--tracemalloc] [--checkpoint-every K]
+        [--mode chunked|single|filter] [--chunk 1000] [--tracemalloc] [--checkpoint-every K]
 
 It pre-trains a small NF-DPF briefly on the LGSSM (d = 2, ``code`` variant, N = 100, hidden
 32, two coupling blocks, ``experiments.make_filter``) and runs ``OnlineLearner`` (method
@@ -27,6 +27,10 @@ Two ways to run the stream:
   ``run``) and the per-window metrics list (one dict of 7 floats per window). With
   ``--checkpoint-every K`` a checkpoint is written every K windows and its size is reported:
   it holds the whole error tensor and metrics list, so each write grows with the stream too.
+- ``filter``: one ``ParticleFilter`` call over the whole stream (the same stream) under
+  ``torch.no_grad``, with the pre-trained filter and no learning; memory is sampled from a
+  forward hook on the filter step. The per-step outputs are written into tensors made at
+  the first step, so only the ``(B, T, ...)`` outputs and the stream grow with it.
 """
 
 from __future__ import annotations
@@ -44,13 +48,15 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params
 from oldpf_td.experiments import make_data, make_filter
-from oldpf_td.training import OnlineLearner, make_optimizer, pretrain
+from oldpf_td.training import OnlineLearner, make_optimizer, pretrain, step_errors
 
 MIB = 2**20
+FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "filter" / "nf.yaml"
 REPORT_AT = (1_000, 10_000, 100_000)
 
 
@@ -98,7 +104,7 @@ def build_learner(args) -> OnlineLearner:
     torch.manual_seed(args.seed)
     experiment = SimpleNamespace(name="lgssm", d=2, variant="code")
     data = make_data(experiment, args.seed, args.window, 20, 20)  # pre-training set and normalisers
-    cfg = SimpleNamespace(hidden=[32], num_blocks=2, resampler="systematic", ess_threshold=1.0)
+    cfg = OmegaConf.load(FILTER_CONFIG)  # hidden 32, two coupling blocks, systematic resampling
     pf = make_filter(data, cfg, args.particles)
     optimizer = make_optimizer(pf.parameters(), "adam", lr=0.005)
     pretrain(pf, data.pretrain, optimizer, epochs=args.pretrain_epochs, batch_size=10)
@@ -205,11 +211,15 @@ class MemoryLogger:
             self.reporter.record(steps, kept)
 
 
+def whole_stream(args, simulator: StreamSimulator) -> TensorDict:
+    """The same slices as the chunked mode's, so every mode filters the same stream."""
+    sizes = [min(args.chunk, args.steps - start) for start in range(0, args.steps, args.chunk)]
+    return torch.cat([simulator.next(size) for size in sizes], 1)
+
+
 def run_single(args, learner: OnlineLearner, simulator: StreamSimulator, reporter: Reporter) -> dict:
     learner.logger = MemoryLogger(args, reporter, learner)
-    # the same slices as the chunked mode, so both modes filter the same stream
-    sizes = [min(args.chunk, args.steps - start) for start in range(0, args.steps, args.chunk)]
-    stream = torch.cat([simulator.next(size) for size in sizes], 1)
+    stream = whole_stream(args, simulator)
     result = learner.run(stream)
     rmse = result.errors.square().mean().sqrt().item()
     ess = sum(m["ess"] for m in result.metrics) / len(result.metrics)
@@ -225,11 +235,35 @@ def run_single(args, learner: OnlineLearner, simulator: StreamSimulator, reporte
     return {"rmse": rmse, "ess": ess, "windows": len(result.metrics)}
 
 
+def run_filter(args, learner: OnlineLearner, simulator: StreamSimulator, reporter: Reporter) -> dict:
+    """One ``ParticleFilter`` call over the whole stream, without a gradient."""
+    stream = whole_stream(args, simulator)
+    kept = f"stream {stream.bytes() / MIB:.2f} MiB and its (B, T, ...) outputs"
+    steps = [0]
+
+    def sample(module, inputs, output) -> None:
+        steps[0] += 1
+        if reporter.due(steps[0]):
+            reporter.record(steps[0], kept)
+
+    handle = learner.particle_filter.step.register_forward_hook(sample)
+    with torch.no_grad():
+        outputs, _ = learner.particle_filter(stream)
+    handle.remove()
+    errors = step_errors(outputs["estimate"], stream["state"])
+    print(f"outputs {outputs.bytes() / MIB:.2f} MiB")
+    reporter.heap_growth()
+    return {"rmse": errors.square().mean().sqrt().item(), "ess": outputs["ess"].mean().item(), "windows": 1}
+
+
+RUNNERS = {"chunked": run_chunked, "single": run_single, "filter": run_filter}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--mode", choices=["chunked", "single"], default="chunked")
+    parser.add_argument("--mode", choices=list(RUNNERS), default="chunked")
     parser.add_argument("--chunk", type=int, default=1000, help="steps per run call (chunked mode)")
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--window", type=int, default=10)
@@ -258,12 +292,15 @@ def main() -> None:
     started = time.perf_counter()
     reporter = Reporter(args, started)
     print("\n".join(reporter.rows), flush=True)
-    runner = run_chunked if args.mode == "chunked" else run_single
+    runner = RUNNERS[args.mode]
     summary = runner(args, learner, simulator, reporter)
     wall = time.perf_counter() - started
+    pace = f"{1e3 * wall / summary['windows']:.1f} ms a window"
+    if args.mode == "filter":
+        pace = f"one call, {1e3 * wall / args.steps:.2f} ms a step"
     print(
-        f"done: {summary['windows']} windows in {wall:.1f} s ({1e3 * wall / summary['windows']:.1f} ms a "
-        f"window); RMSE {summary['rmse']:.6f}, mean ESS {summary['ess']:.4f}"
+        f"done: {summary['windows']} windows in {wall:.1f} s ({pace}); RMSE {summary['rmse']:.6f}, "
+        f"mean ESS {summary['ess']:.4f}"
     )
 
 

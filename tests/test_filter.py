@@ -8,6 +8,7 @@ in float64.
 
 from __future__ import annotations
 
+import gc
 import math
 
 import pytest
@@ -564,3 +565,40 @@ def test_ensemble_members_are_independent() -> None:
     for key in ("estimate", "ess", "log_evidence"):
         assert torch.equal(after[key][0], before[key][0]), key  # stream 0 uses member 0 only
     assert not torch.equal(after["estimate"][1], before["estimate"][1])
+
+
+# --------------------------------------------------------------------------- long windows
+
+
+def _live_tensors() -> int:
+    gc.collect()
+    return sum(1 for obj in gc.get_objects() if issubclass(type(obj), torch.Tensor))
+
+
+def test_a_long_window_without_gradient_keeps_no_tensor_per_step() -> None:
+    """Without a gradient the per-step outputs are copied into tensors made at the first step:
+    the live tensors at step 60 are those at step 10 (with a gradient they grow, as the graph
+    must be kept), and the outputs equal the stacked ones bit for bit."""
+    pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=20, hidden=(8,))
+    window = TensorDict({"observation": torch.randn(2, 60, 2)}, [2, 60])
+    counts: dict[int, int] = {}
+
+    def count(module, inputs, output) -> None:
+        counts[len(counts) + 1] = _live_tensors() if len(counts) + 1 in (10, 60) else 0
+
+    handle = pf.step.register_forward_hook(count)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        flat, flat_last = pf(window)
+    no_grad = counts.copy()
+    counts.clear()
+    torch.manual_seed(3)
+    stacked, stacked_last = pf(window)
+    handle.remove()
+    assert no_grad[60] == no_grad[10]
+    assert counts[60] >= counts[10] + 50 * len(flat.keys())  # the check sees per-step tensors
+    assert set(flat.keys()) == set(stacked.keys())
+    for key in stacked.keys():
+        assert flat[key].shape == stacked[key].shape and flat[key].dtype == stacked[key].dtype, key
+        assert torch.equal(flat[key], stacked[key].detach()), key
+    assert torch.equal(flat_last["x"], stacked_last["x"].detach())

@@ -11,6 +11,7 @@ caller decides whether to detach the particles it carries to the next window.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -145,6 +146,38 @@ def _obs_dim(measurement: nn.Module) -> int:
     return int(measurement.obs_dim)
 
 
+class _StepOutputs:
+    """The per-step outputs of one window, gathered into ``(B, L, ...)`` tensors.
+
+    With a gradient, each step's outputs are kept and stacked at the end (they hold the
+    graph anyway). Without one (``torch.no_grad``), they are copied into tensors allocated
+    at the first step, so a long window keeps ``L`` rows of numbers rather than ``L`` small
+    tensors a key, whose allocator and object overhead came to about 6 KiB a step
+    (``docs/reliability.md``, memory over long streams).
+    """
+
+    def __init__(self, length: int, preallocate: bool) -> None:
+        self.length, self.preallocate = length, preallocate
+        self.values: dict[str, Any] = {}  # a (B, L, ...) tensor, or a list of (B, ...) ones
+
+    def record(self, t: int, root: TensorDictBase) -> None:
+        if t == 0:
+            keys = [*STEP_OUTPUT_KEYS, *(k for k in OPTIONAL_STEP_OUTPUT_KEYS if k in root.keys())]
+            for key in keys:
+                value = root.get(key)
+                shape = (value.shape[0], self.length, *value.shape[1:])
+                self.values[key] = value.new_empty(shape) if self.preallocate else []
+        for key, kept in self.values.items():
+            if self.preallocate:
+                kept[:, t] = root.get(key)
+            else:
+                kept.append(root.get(key))
+
+    def tensordict(self, batch: int, device: torch.device | None) -> TensorDict:
+        stacked = {k: v if self.preallocate else torch.stack(v, 1) for k, v in self.values.items()}
+        return TensorDict(stacked, batch_size=[batch, self.length], device=device)
+
+
 class ParticleFilter(nn.Module):
     """Run a filter step over windows of observations.
 
@@ -211,7 +244,7 @@ class ParticleFilter(nn.Module):
         else:
             self._check_particles(particles, batch)
         root = TensorDict({"particles": particles}, batch_size=[batch], device=particles.device)
-        collected: dict[str, list[torch.Tensor]] = {key: [] for key in STEP_OUTPUT_KEYS}
+        outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled())
         # Rows of the checked window have batch ``[B]``: unless they must move to the
         # particles' device, they are set without re-validation.
         set_row = set_computed if root.device in (None, observation.device) else TensorDict.set
@@ -220,16 +253,8 @@ class ParticleFilter(nn.Module):
             if observed is not None:
                 set_row(root, "observed", observed[:, t])
             root = self.step(root)
-            if t == 0:
-                collected.update({key: [] for key in OPTIONAL_STEP_OUTPUT_KEYS if key in root.keys()})
-            for key, values in collected.items():
-                values.append(root.get(key))
-        outputs = TensorDict(
-            {key: torch.stack(values, 1) for key, values in collected.items()},
-            batch_size=[batch, length],
-            device=particles.device,
-        )
-        return outputs, root.get("particles")
+            outputs.record(t, root)
+        return outputs.tensordict(batch, particles.device), root.get("particles")
 
     def _checked_observation(self, window: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         if not isinstance(window, TensorDictBase) or window.batch_dims != 2:
