@@ -14,14 +14,15 @@ window. The methods (:data:`METHODS`):
 ``ol_dpf`` and ``oracle`` can add that replayed loss to their own (``replay``).
 
 Checkpoints (model, optimiser, particles, RNG state, metrics) are written at
-window boundaries, atomically, and a resumed run continues exactly as the
-uninterrupted run would.
+window boundaries, atomically and checksummed (:mod:`oldpf_td.checkpoints`), and a
+resumed run continues exactly as the uninterrupted run would: over the same stream, or
+over one that has grown since (a live recording). A checkpoint of another set-up, or of
+another stream, is refused with every differing value named.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -33,6 +34,14 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from oldpf_td.best_members import BestMembers
+from oldpf_td.checkpoints import (
+    SetupMismatchError,
+    StreamFingerprint,
+    module_structure,
+    read_checkpoint,
+    setup_differences,
+    write_checkpoint,
+)
 from oldpf_td.checks import check_integer
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
@@ -479,9 +488,10 @@ class OnlineLearner:
         if not 0.0 <= anchor_rate <= 1.0:
             raise ValueError(f"anchor_rate must be in [0, 1], got {anchor_rate!r}")
         self.anchor_rate = anchor_rate
+        self.elbo_options = dict(elbo_options or {}) if method == "ol_dpf" else {}
         if method in ("ol_dpf", "pretrained", "replay"):
             # The frozen filter runs the same pass without a step: its ELBO is a metric.
-            options = dict(elbo_options or {}) if method == "ol_dpf" else {}
+            options = self.elbo_options
             self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size, **options)
             self.loss_key = "loss_elbo"
         else:
@@ -507,9 +517,20 @@ class OnlineLearner:
         Args:
             stream: observations, and ``state`` for evaluation and the oracle.
             particles: initial particle state (``None``: from the prior).
-            resume: continue from ``checkpoint_path`` if it exists.
+            resume: continue from ``checkpoint_path`` if it exists. The checkpoint must be
+                of this set-up (:meth:`setup`) and of the start of ``stream``: the stream it
+                was saved over, or that stream grown since (same first steps, more of
+                them), which continues at the first window the checkpoint has not seen. A
+                checkpoint ending on a shorter last window continues only over the same
+                stream; follow a growing stream in whole windows.
             progress: show a progress bar.
             stop_after: stop after this many windows (simulates an interruption).
+
+        Raises:
+            oldpf_td.checkpoints.CheckpointError: the checkpoint is unreadable, corrupted
+                or of another format version.
+            oldpf_td.checkpoints.SetupMismatchError: it is of another set-up or stream;
+                the message lists each differing value, and nothing was loaded.
         """
         if stream.batch_dims != 2:
             raise ValueError(f"stream: expected batch size [B, T], got {list(stream.batch_size)}")
@@ -520,13 +541,14 @@ class OnlineLearner:
         has_truth = "state" in stream.keys()
         if self.method == "oracle" and not has_truth:
             raise KeyError("method 'oracle' needs the ground-truth key 'state' in the stream")
+        setup = self.setup(stream)
         batch, total = stream.batch_size
         errors = torch.full((batch, total), math.nan) if has_truth else torch.empty(0)
         evidence = torch.full((batch, len(RollingWindows(stream, self.window_length))), math.nan)
         result = OnlineResult(errors=errors, evidence=evidence)
-        start_window = 0
+        fingerprint, start_window = StreamFingerprint(), 0
         if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
-            start_window, particles = self._load_checkpoint(result)
+            start_window, particles = self._resume(stream, setup, fingerprint, result)
         windows = RollingWindows(stream, self.window_length, start_window)
         iterator = _progress(windows, progress, self.method)
         started = time.perf_counter()
@@ -536,17 +558,57 @@ class OnlineLearner:
             particles, metrics = self._process(seen, particles, result, index)
             if self.observation_norm is not None:
                 self.observation_norm.update(window)
+            fingerprint.update(window.get(self._observation_key))
             self._log(metrics, index)
             result.metrics.append(metrics)
             done = index + 1
             last = done == len(windows) + start_window
             if self.checkpoint_path is not None and (done % self.checkpoint_every == 0 or last):
-                self._save_checkpoint(done, particles, result)
+                steps = min(done * self.window_length, total)
+                self._save_checkpoint(done, steps, particles, result, setup, fingerprint)
             if stop_after is not None and offset + 1 >= stop_after:
                 break
         result.particles = particles
         result.wall_time = time.perf_counter() - started
         return result
+
+    @property
+    def _observation_key(self) -> str:
+        return self.particle_filter.observation_key
+
+    def setup(self, stream: TensorDictBase) -> dict[str, Any]:
+        """The set-up a run over ``stream`` checkpoints, and a resume must match.
+
+        Plain values: the method and its settings, the stream's shape (streams, observation
+        dimension and dtype, ground truth or not), the filter's particles, state dimension and
+        structure (each state-dict entry's shape and dtype).
+        """
+        if self._observation_key not in stream.keys():
+            raise KeyError(f"stream: missing key {self._observation_key!r}")
+        observation = stream.get(self._observation_key)
+        replay = None
+        if self.replay is not None:
+            replay = {"weight": self.replay.weight, "batch_size": self.replay.batch_size}
+            replay["length"] = self.replay.length
+        return {
+            "method": self.method,
+            "window_length": self.window_length,
+            "steps_per_window": self.steps_per_window,
+            "streams": stream.batch_size[0],
+            "particles": self.particle_filter.num_particles,
+            "state_dim": self.particle_filter.state_dim,
+            "obs_dim": observation.shape[-1],
+            "observation dtype": str(observation.dtype),
+            "ground truth ('state')": "state" in stream.keys(),
+            "ensemble_size": self.ensemble_size,
+            "grad_clip": self.grad_clip,
+            "anchor_rate": self.anchor_rate,
+            "observation_norm": self.observation_norm is not None,
+            "replay": replay,
+            "elbo_options": dict(sorted(self.elbo_options.items())),
+            "optimizer": None if self.optimizer is None else type(self.optimizer).__name__,
+            "filter structure": module_structure(self.particle_filter),
+        }
 
     def _process(
         self, window: TensorDictBase, particles: TensorDictBase | None, result: OnlineResult, index: int
@@ -630,51 +692,81 @@ class OnlineLearner:
             if math.isfinite(value):
                 self.logger.log_scalar(f"{self.prefix}/{name}", value, step=index)
 
-    def _save_checkpoint(self, windows_done: int, particles: TensorDictBase, result: OnlineResult) -> None:
+    def _save_checkpoint(
+        self,
+        windows_done: int,
+        steps_done: int,
+        particles: TensorDictBase,
+        result: OnlineResult,
+        setup: dict[str, Any],
+        fingerprint: StreamFingerprint,
+    ) -> None:
         assert self.checkpoint_path is not None
+        errors = result.errors[:, :steps_done].clone() if result.errors.dim() == 2 else result.errors
         state = {
             "windows_done": windows_done,
-            "method": self.method,
+            "steps_done": steps_done,
+            "setup": setup,
+            "stream_sha256": fingerprint.hexdigest(),
             "model": self.particle_filter.state_dict(),
             "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
             "particles": particles.to_dict(),
             "rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "errors": result.errors,
-            "evidence": result.evidence,
+            "errors": errors,  # the steps done only: a longer stream continues them
+            "evidence": result.evidence[:, :windows_done].clone(),
             "metrics": result.metrics,
             "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
             "anchors": self.anchors,
             "replay": None if self.replay is None else self.replay.state_dict(),
         }
-        self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint_path.with_suffix(self.checkpoint_path.suffix + ".tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, self.checkpoint_path)
+        write_checkpoint(self.checkpoint_path, state)
 
-    def _load_checkpoint(self, result: OnlineResult) -> tuple[int, TensorDictBase]:
+    def _resume(
+        self,
+        stream: TensorDictBase,
+        setup: dict[str, Any],
+        fingerprint: StreamFingerprint,
+        result: OnlineResult,
+    ) -> tuple[int, TensorDictBase]:
+        """Check the checkpoint against this set-up and stream, then load it."""
         assert self.checkpoint_path is not None
-        try:
-            state = torch.load(self.checkpoint_path, weights_only=False)
-        except Exception as err:  # a truncated or corrupted file
-            raise RuntimeError(f"checkpoint {self.checkpoint_path} is unreadable: {err}") from err
-        if state.get("method") != self.method:
-            raise ValueError(f"checkpoint is for method {state.get('method')!r}, not {self.method!r}")
-        # Refuse a checkpoint of another set-up before anything is loaded from it.
-        norm_state = state.get("observation_norm")
-        if (norm_state is None) != (self.observation_norm is None):
-            saved = "with" if norm_state is not None else "without"
-            raise ValueError(f"checkpoint was saved {saved} an observation_norm; the learner differs")
-        replay_state = state.get("replay")
-        if (replay_state is None) != (self.replay is None):
-            saved = "with" if replay_state is not None else "without"
-            raise ValueError(f"checkpoint was saved {saved} a replay; the learner differs")
-        saved_anchors = state.get("anchors") or []
-        if len(saved_anchors) != len(self.anchors):
-            raise ValueError(
-                f"checkpoint holds {len(saved_anchors)} anchors, the learner (anchor_rate="
-                f"{self.anchor_rate}) {len(self.anchors)}: resume with the anchor_rate it was saved with"
+        state = read_checkpoint(self.checkpoint_path)
+        problems = setup_differences(state["setup"], setup)
+        if not any(p.startswith(("window_length:", "streams:")) for p in problems):
+            problems += self._stream_differences(stream, state, fingerprint)
+        if problems:
+            raise SetupMismatchError(
+                f"checkpoint {self.checkpoint_path} was saved with another set-up or stream; nothing "
+                "was loaded from it:\n  " + "\n  ".join(problems)
             )
+        return self._restore(state, result)
+
+    def _stream_differences(
+        self, stream: TensorDictBase, state: dict[str, Any], fingerprint: StreamFingerprint
+    ) -> list[str]:
+        """Whether ``stream`` starts with the steps the checkpoint consumed (fed to ``fingerprint``)."""
+        total, length = stream.batch_size[1], self.window_length
+        done, steps = int(state["windows_done"]), int(state["steps_done"])
+        if total < steps:
+            return [f"stream steps: saved {steps} consumed, given {total} (fewer than the checkpoint saw)"]
+        if steps < done * length and total > steps:
+            return [
+                f"stream steps: saved {steps} consumed, ending on a shorter last window ({steps % length} of "
+                f"{length} steps), given {total}: a longer stream cannot continue that window as the "
+                "uninterrupted run would; follow a growing stream in whole windows"
+            ]
+        for window in RollingWindows(stream[:, :steps], length):
+            fingerprint.update(window.get(self._observation_key))
+        saved, given = state["stream_sha256"], fingerprint.hexdigest()
+        if saved == given:
+            return []
+        return [
+            f"stream (sha256 of the observations of the {done} windows done): saved {saved[:16]}..., "
+            f"given {given[:16]}... (another stream, or another start of it)"
+        ]
+
+    def _restore(self, state: dict[str, Any], result: OnlineResult) -> tuple[int, TensorDictBase]:
         self.particle_filter.load_state_dict(state["model"])
         if self.optimizer is not None:
             self.optimizer.load_state_dict(state["optimizer"])
@@ -682,18 +774,18 @@ class OnlineLearner:
         if state.get("cuda_rng") is not None:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
         if self.observation_norm is not None:
-            self.observation_norm.load_state_dict(norm_state)
+            self.observation_norm.load_state_dict(state["observation_norm"])
         if self.replay is not None:
-            self.replay.load_state_dict(replay_state)
-        for anchor, saved in zip(self.anchors, saved_anchors, strict=True):
+            self.replay.load_state_dict(state["replay"])
+        for anchor, saved in zip(self.anchors, state["anchors"], strict=True):
             anchor.copy_(saved)
-        result.errors.copy_(state["errors"])
-        result.evidence.copy_(state["evidence"])
+        done, steps = int(state["windows_done"]), int(state["steps_done"])
+        if result.errors.dim() == 2:
+            result.errors[:, :steps].copy_(state["errors"])
+        result.evidence[:, :done].copy_(state["evidence"])
         result.metrics.extend(state["metrics"])
         particles = state["particles"]
-        x = particles["x"]
-        restored = TensorDict(particles, batch_size=x.shape[:2])
-        return int(state["windows_done"]), restored
+        return done, TensorDict(particles, batch_size=particles["x"].shape[:2])
 
 
 def _progress(windows: RollingWindows, enabled: bool, name: str):

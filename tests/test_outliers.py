@@ -34,7 +34,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from oldpf_td import training
+from oldpf_td import checkpoints, training
+from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import initial_state, measurement_function, simulate_tracking, tracking_params
@@ -595,7 +596,7 @@ def test_nan_gradient_midway_is_named_and_the_run_resumes_from_its_checkpoint(tm
     handle.remove()
     after = _snapshot(pf)
     assert all(torch.equal(seen[k], after[k]) for k in seen)  # the failing step was not taken
-    assert torch.load(path, weights_only=False)["windows_done"] == 3
+    assert read_checkpoint(path)["windows_done"] == 3
 
     resumed_pf = _nf_lgssm(seed=123)  # different weights: all state must come from the checkpoint
     resumed_learner = OnlineLearner(
@@ -621,16 +622,16 @@ def test_crash_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path, monke
     reference = OnlineLearner(reference_pf, "ol_dpf", make_optimizer(reference_pf.parameters())).run(stream)
 
     path = tmp_path / "run.pt"
-    real_save, writes = torch.save, [0]
+    real_write, writes = checkpoints._write_file, [0]
 
-    def dying_save(obj, f, *args, **kwargs):
+    def dying_write(tmp: Path, parts: list[bytes]) -> None:
         writes[0] += 1
         if writes[0] == 3:
-            Path(f).write_bytes(b"\x80\x02partial")
+            tmp.write_bytes(b"\x80\x02partial")
             raise OSError("No space left on device (simulated)")
-        return real_save(obj, f, *args, **kwargs)
+        real_write(tmp, parts)
 
-    monkeypatch.setattr(torch, "save", dying_save)
+    monkeypatch.setattr(checkpoints, "_write_file", dying_write)
     pf = _nf_lgssm()
     learner = OnlineLearner(
         pf, "ol_dpf", make_optimizer(pf.parameters()), checkpoint_path=path, checkpoint_every=1
@@ -638,16 +639,16 @@ def test_crash_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path, monke
     torch.manual_seed(7)
     with pytest.raises(OSError, match="simulated"):
         learner.run(stream)
-    monkeypatch.setattr(torch, "save", real_save)
+    monkeypatch.setattr(checkpoints, "_write_file", real_write)
     assert path.with_suffix(".pt.tmp").read_bytes() == b"\x80\x02partial"
-    assert torch.load(path, weights_only=False)["windows_done"] == 2
+    assert read_checkpoint(path)["windows_done"] == 2
 
     resumed_pf = _nf_lgssm(seed=123)
     resumed = OnlineLearner(
         resumed_pf, "ol_dpf", make_optimizer(resumed_pf.parameters()), checkpoint_path=path
     ).run(stream, resume=True)
     assert torch.equal(resumed.errors, reference.errors)
-    assert torch.load(path, weights_only=False)["windows_done"] == 5  # the stale .tmp was overwritten
+    assert read_checkpoint(path)["windows_done"] == 5  # the stale .tmp was overwritten
 
 
 def test_wandb_that_cannot_start_falls_back_to_csv(tmp_path, monkeypatch, capsys) -> None:

@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.best_members import BestMembers
+from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
@@ -362,7 +363,7 @@ def test_resume_equals_the_uninterrupted_run(
         assert torch.equal(adam_a[i]["exp_avg"], adam_b[i]["exp_avg"])
         assert torch.equal(adam_a[i]["exp_avg_sq"], adam_b[i]["exp_avg_sq"])
     # the checkpoint left at the end belongs to the finished run
-    assert torch.load(tmp_path / "b.pt", weights_only=False)["windows_done"] == 6
+    assert read_checkpoint(tmp_path / "b.pt")["windows_done"] == 6
 
 
 def test_a_checkpoint_without_observation_norm_is_refused_by_a_learner_with_one(tmp_path) -> None:
@@ -370,7 +371,7 @@ def test_a_checkpoint_without_observation_norm_is_refused_by_a_learner_with_one(
     learner, _ = _learner("ol_dpf", path)
     learner.run(_short_stream(steps=10), stop_after=1)
     normed, _ = _learner("ol_dpf", path, norm=True)
-    with pytest.raises(ValueError, match="saved without an observation_norm"):
+    with pytest.raises(ValueError, match="observation_norm: saved False, given True"):
         normed.run(_short_stream(steps=10), resume=True)
 
 
@@ -430,7 +431,7 @@ def test_resume_with_another_anchor_rate_is_refused(tmp_path) -> None:
     anchored = OnlineLearner(
         pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path, anchor_rate=0.1
     )
-    with pytest.raises(ValueError, match="resume with the anchor_rate it was saved with"):
+    with pytest.raises(ValueError, match=r"anchor_rate: saved 0\.0, given 0\.1"):
         anchored.run(_short_stream(steps=10), resume=True)
 
 
@@ -469,7 +470,7 @@ def test_checkpoint_of_another_method_raises_value_error(tmp_path) -> None:
     learner, _ = _learner("ol_dpf", path)
     learner.run(_short_stream(steps=10), stop_after=1)
     oracle, _ = _learner("oracle", path)
-    with pytest.raises(ValueError, match="method 'ol_dpf', not 'oracle'"):
+    with pytest.raises(ValueError, match="method: saved 'ol_dpf', given 'oracle'"):
         oracle.run(_short_stream(steps=10), resume=True)
 
 
@@ -797,5 +798,5 @@ def test_replay_argument_checks(tmp_path) -> None:
     learner, _ = _learner("ol_dpf", tmp_path / "ckpt.pt")
     learner.run(_short_stream(steps=10), stop_after=1)
     with_replay, _ = _learner("ol_dpf", tmp_path / "ckpt.pt", replay=True)
-    with pytest.raises(ValueError, match="saved without a replay"):
+    with pytest.raises(ValueError, match=r"replay: saved None, given \{'weight': 0.5, "):
         with_replay.run(_short_stream(steps=10), resume=True)
