@@ -29,9 +29,9 @@ online_learn: [dynamics, proposal, measurement]   # components updated online (o
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)
 progress: true
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
-checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows
+checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows, and save the pre-trained filter (pretraining.pt)
 checkpoint_every: 50
-resume: false           # continue each method from its checkpoint in checkpoint_dir
+resume: false           # continue each method from its checkpoint in checkpoint_dir, from the pre-trained filter saved there (not trained again)
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)
 

@@ -31,9 +31,9 @@ turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): t
 start_forget: 0.9        # ol_dpf_starts: discount per window of the ELBO that picks the candidate followed
 progress: true
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
-checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows
+checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows, and save the pre-trained filter (pretraining.pt)
 checkpoint_every: 50
-resume: false           # continue each method from its checkpoint in checkpoint_dir
+resume: false           # continue each method from its checkpoint in checkpoint_dir, from the pre-trained filter saved there (not trained again)
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)
 

@@ -21,7 +21,7 @@ from oldpf_td.reporting import (
 )
 from oldpf_td.runtime import configure_cpu
 
-__all__ = ["run_and_report"]
+__all__ = ["pretraining_time", "run_and_report"]
 
 
 def run_and_report(cfg: DictConfig) -> dict:
@@ -37,6 +37,7 @@ def run_and_report(cfg: DictConfig) -> dict:
         close_logger(logger)
     first = next(iter(results.values()), {})
     print(first.get("pretrain_summary") or pretraining_summary(first.get("pretrain_losses", [])))
+    print(pretraining_time(first))
     if cfg.get("seeds"):
         print(member_pretraining_summary(first.get("pretrain_member_losses", []), list(cfg.seeds)))
     if cfg.pretrain.get("keep_best", False):
@@ -49,6 +50,20 @@ def run_and_report(cfg: DictConfig) -> dict:
     plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name)
     print(f"results written to {out_dir}")
     return results
+
+
+def pretraining_time(result: dict) -> str:
+    """How long the pre-trained filter took to get: trained, or loaded from the checkpoint folder.
+
+    >>> pretraining_time({"pretrain_wall_time": 0.01, "pretrain_loaded_from": "ckpt/pretraining.pt"})
+    'pre-training: loaded from ckpt/pretraining.pt in 0.01 s, not trained again'
+    >>> pretraining_time({"pretrain_wall_time": 42.0, "pretrain_loaded_from": None})
+    'pre-training: 42.0 s'
+    """
+    seconds, source = result.get("pretrain_wall_time", float("nan")), result.get("pretrain_loaded_from")
+    if source:
+        return f"pre-training: loaded from {source} in {seconds:.2f} s, not trained again"
+    return f"pre-training: {seconds:.1f} s"
 
 
 def run_baselines(cfg: DictConfig, seeds: list[int]) -> dict:

@@ -9,6 +9,7 @@ import contextlib
 import copy
 import dataclasses
 import math
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,13 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from oldpf_td.checkpoints import (
+    SetupMismatchError,
+    module_structure,
+    read_checkpoint,
+    setup_differences,
+    write_checkpoint,
+)
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
@@ -45,6 +53,8 @@ from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optim
 __all__ = [
     "EXPERIMENT_METHODS",
     "LINEAR_INITS",
+    "PRETRAINED_FILE",
+    "PRETRAIN_CONFIG_KEYS",
     "PRETRAIN_STAGES",
     "PROPOSALS",
     "STARTS_METHODS",
@@ -58,11 +68,13 @@ __all__ = [
     "make_data",
     "make_filter",
     "observation_norm",
+    "pretrain_config",
     "pretrain_replay",
     "pretrained_filter",
     "proposal_kind",
     "resampling_gradient",
     "run_experiment",
+    "saved_pretraining",
     "set_online_hyperparameters",
     "summarise",
 ]
@@ -534,7 +546,11 @@ def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
 
 @dataclass
 class Pretrained:
-    """What :func:`pretrained_filter` returns: the data and the pre-trained filter."""
+    """What :func:`pretrained_filter` returns: the data and the pre-trained filter.
+
+    ``wall_time`` is the seconds this process spent getting the filter (training it, or
+    loading it), ``loaded_from`` the file it was loaded from (``None``: trained here).
+    """
 
     data: ExperimentData
     particle_filter: ParticleFilter
@@ -542,6 +558,17 @@ class Pretrained:
     losses: list[float]
     member_losses: list[list[float]]
     report: PretrainReport = dataclasses.field(default_factory=PretrainReport)
+    wall_time: float = 0.0
+    loaded_from: Path | None = None
+
+
+def _untrained(cfg: Any) -> tuple[list[int], ExperimentData, ParticleFilter, torch.optim.Optimizer]:
+    """The seeds, the data, and the filter and optimiser before pre-training."""
+    seeds = list(cfg.get("seeds") or [cfg.seed])
+    torch.manual_seed(seeds[0])
+    data = experiment_data(cfg, seeds)
+    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(torch.device(cfg.device))
+    return seeds, data, particle_filter, make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
 
 
 def pretrained_filter(cfg: Any) -> Pretrained:
@@ -551,13 +578,10 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     ``cfg.pretrain.learn`` names the components pre-training updates (``None``: all of
     :data:`COMPONENTS`); ``cfg.pretrain.keep_best`` ends each seed at its lowest loss.
     """
-    seeds = list(cfg.get("seeds") or [cfg.seed])
-    torch.manual_seed(seeds[0])
+    started = time.perf_counter()
+    seeds, data, particle_filter, optimizer = _untrained(cfg)
     device = torch.device(cfg.device)
-    data = experiment_data(cfg, seeds)
     ensemble = data.ensemble_size
-    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(device)
-    optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
     member_losses: list[list[float]] = []
     learn = cfg.pretrain.get("learn")
     converged, train, validation = converged_profile(cfg.pretrain, data)
@@ -580,7 +604,101 @@ def pretrained_filter(cfg: Any) -> Pretrained:
             report=report,
             objective=cfg.pretrain.get("objective", "filter") or "filter",
         )
-    return Pretrained(data, particle_filter, optimizer, losses, member_losses, report)
+    wall_time = time.perf_counter() - started
+    return Pretrained(data, particle_filter, optimizer, losses, member_losses, report, wall_time)
+
+
+#: The file in ``checkpoint_dir`` holding the pre-trained filter the methods start from.
+PRETRAINED_FILE = "pretraining.pt"  # not a method name: the methods' checkpoints are <method>.pt
+#: The config entries pre-training depends on: a saved pre-trained filter is reused while they stay.
+PRETRAIN_CONFIG_KEYS = (
+    "experiment",
+    "filter",
+    "optimizer",
+    "pretrain",
+    "num_particles",
+    "seed",
+    "seeds",
+    "grad_clip",
+    "device",
+)
+
+
+def pretrain_config(cfg: Any) -> dict[str, Any]:
+    """The entries of ``cfg`` that pre-training depends on, flattened to dotted names.
+
+    >>> from omegaconf import OmegaConf
+    >>> pretrain_config(OmegaConf.create({"seed": 0, "pretrain": {"epochs": 1}, "steps": 9}))
+    {'pretrain.epochs': 1, 'seed': 0}
+    """
+    from omegaconf import OmegaConf
+
+    flat: dict[str, Any] = {}
+
+    def walk(name: str, value: Any) -> None:
+        if not isinstance(value, dict):
+            flat[name] = value
+            return
+        for key, inner in value.items():
+            walk(f"{name}.{key}", inner)
+
+    container = OmegaConf.to_container(cfg, resolve=True)
+    for key in PRETRAIN_CONFIG_KEYS:
+        if key in container:
+            walk(key, container[key])
+    return dict(sorted(flat.items()))
+
+
+def saved_pretraining(cfg: Any) -> Pretrained:
+    """:func:`pretrained_filter`, saved once: with ``cfg.checkpoint_dir`` the pre-trained filter
+    and optimiser are written to :data:`PRETRAINED_FILE` there, and a resume
+    (``cfg.resume``) loads them instead of training again.
+
+    Raises:
+        oldpf_td.checkpoints.SetupMismatchError: the saved filter was pre-trained with
+            another config (:func:`pretrain_config`) or has another structure; the message
+            lists each differing entry.
+    """
+    folder = cfg.get("checkpoint_dir")
+    if folder is None:
+        return pretrained_filter(cfg)
+    path = Path(folder) / PRETRAINED_FILE
+    if cfg.get("resume", False) and path.exists():
+        return _load_pretrained(cfg, path)
+    pre = pretrained_filter(cfg)
+    state = {
+        "setup": _pretrain_setup(cfg, pre.particle_filter),
+        "model": pre.particle_filter.state_dict(),
+        "optimizer": pre.optimizer.state_dict(),
+        "losses": pre.losses,
+        "member_losses": pre.member_losses,
+        "report": dataclasses.asdict(pre.report),
+    }
+    write_checkpoint(path, state)
+    return pre
+
+
+def _pretrain_setup(cfg: Any, particle_filter: ParticleFilter) -> dict[str, Any]:
+    return {**pretrain_config(cfg), "filter structure": module_structure(particle_filter)}
+
+
+def _load_pretrained(cfg: Any, path: Path) -> Pretrained:
+    started = time.perf_counter()
+    state = read_checkpoint(path)
+    _, data, particle_filter, optimizer = _untrained(cfg)
+    problems = setup_differences(state["setup"], _pretrain_setup(cfg, particle_filter))
+    if problems:
+        raise SetupMismatchError(
+            f"pre-trained filter {path} was saved with another pre-training config; not loaded "
+            "(resume=false pre-trains afresh):\n  " + "\n  ".join(problems)
+        )
+    particle_filter.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    report = PretrainReport(**state["report"])
+    wall_time = time.perf_counter() - started
+    return Pretrained(
+        data, particle_filter, optimizer, state["losses"], state["member_losses"], report, wall_time, path
+    )
 
 
 #: ``pretrain.profile``: ``paper`` (the published 50-step protocol) or ``converged``.
@@ -688,7 +806,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         if method not in EXPERIMENT_METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(EXPERIMENT_METHODS)}")
     seeds = list(cfg.get("seeds") or [cfg.seed])
-    pre = pretrained_filter(cfg)
+    pre = saved_pretraining(cfg)
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
     ensemble = data.ensemble_size
     stream = data.stream.to(torch.device(cfg.device))
@@ -696,6 +814,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         "pretrain_losses": losses,
         "pretrain_member_losses": pre.member_losses,
         "pretrain_summary": pre.report.summary() if pre.report.validation else None,
+        "pretrain_wall_time": pre.wall_time,
+        "pretrain_loaded_from": None if pre.loaded_from is None else str(pre.loaded_from),
     }
     if logger is not None:
         for i, value in enumerate(losses):

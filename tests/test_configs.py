@@ -23,6 +23,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from oldpf_td import experiments
+from oldpf_td.checkpoints import SetupMismatchError
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.experiments import elbo_options, make_filter, observation_norm, run_experiment
@@ -538,3 +539,63 @@ def test_score_gradient_changes_only_the_learning_method() -> None:
     assert torch.equal(runs["values"]["pretrained"]["errors"], runs["score"]["pretrained"]["errors"])
     assert not torch.equal(runs["values"]["ol_dpf"]["errors"], runs["score"]["ol_dpf"]["errors"])
     assert bool(torch.isfinite(runs["score"]["ol_dpf"]["errors"]).all())
+
+
+# --- checkpoint_dir: the pre-trained filter saved once ------------------------------------------
+
+
+def _comparable(result: dict) -> dict:
+    """A method's result without its wall times and where the pre-training came from."""
+    skip = ("wall_time", "pretrain_wall_time", "pretrain_loaded_from", "errors", "window_evidence", "metrics")
+    kept = {k: v for k, v in result.items() if k not in skip}
+    kept["metrics"] = [{k: v for k, v in m.items() if k != "wall_time"} for m in result["metrics"]]
+    return kept
+
+
+def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(tmp_path, monkeypatch) -> None:
+    """The job is killed in its third method (oracle, not started) after ``ol_dpf`` stopped at 2 of
+    4 windows; its resume does not pre-train (``pretrain`` raises if called), reports the file it
+    loaded, and gives the uninterrupted job's results: the oracle, which starts afresh, from the
+    loaded pre-trained filter and optimiser."""
+    methods = "methods=[pretrained,ol_dpf,oracle]"
+    overrides = [*TINY, "experiment.d=2", "logger=none", methods, "checkpoint_every=1"]
+    reference = run_experiment(_compose("online_lgssm", overrides))
+    folder = tmp_path / "checkpoints"
+    job = [*overrides, f"checkpoint_dir={folder}"]
+    original = experiments.OnlineLearner.run
+
+    def killed(self, stream, **kwargs):
+        if self.method == "oracle":
+            raise KeyboardInterrupt("the job was killed (simulated)")
+        return original(self, stream, **kwargs, stop_after=2 if self.method == "ol_dpf" else None)
+
+    monkeypatch.setattr(experiments.OnlineLearner, "run", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_experiment(_compose("online_lgssm", job))
+    assert sorted(p.name for p in folder.iterdir()) == ["ol_dpf.pt", "pretrained.pt", "pretraining.pt"]
+    monkeypatch.setattr(experiments.OnlineLearner, "run", original)
+
+    def pretrain_again(*args, **kwargs):
+        raise AssertionError("pre-training ran again")
+
+    monkeypatch.setattr(experiments, "pretrain", pretrain_again)
+    resumed = run_experiment(_compose("online_lgssm", [*job, "resume=true"]))
+    assert list(resumed) == ["pretrained", "ol_dpf", "oracle"]
+    for method, result in resumed.items():
+        assert result["pretrain_loaded_from"] == str(folder / experiments.PRETRAINED_FILE)
+        assert result["pretrain_wall_time"] < reference[method]["pretrain_wall_time"] / 2
+        assert torch.equal(result["errors"], reference[method]["errors"]), method
+        assert torch.equal(result["window_evidence"], reference[method]["window_evidence"]), method
+        assert _comparable(result) == _comparable(reference[method]), method
+
+
+def test_a_saved_pre_training_of_another_config_is_refused_by_name(tmp_path) -> None:
+    job = [*TINY, "experiment.d=2", "logger=none", f"checkpoint_dir={tmp_path}", "resume=true"]
+    experiments.saved_pretraining(_compose("online_lgssm", job))  # nothing saved yet: trains, saves
+    other = _compose("online_lgssm", [*job, "pretrain.epochs=2", "num_particles=30", "steps=80"])
+    with pytest.raises(SetupMismatchError) as info:
+        experiments.saved_pretraining(other)
+    lines = str(info.value).splitlines()
+    assert lines[0].startswith(f"pre-trained filter {tmp_path / 'pretraining.pt'} was saved with another")
+    differences = [line.strip() for line in lines[1:]]
+    assert differences == ["num_particles: saved 20, given 30", "pretrain.epochs: saved 1, given 2"]
