@@ -423,7 +423,7 @@ class OnlineLearner:
             of each member's gradient, so members stay independent.
         ensemble_size: independent members ``E`` (see :mod:`oldpf_td.modules.nets`).
         logger: a torchrl logger (``log_scalar(name, value, step)``) or ``None``.
-        checkpoint_path: file for checkpoints (``None``: none).
+        checkpoint_path: file for checkpoints (``None``: none; checksummed, :mod:`oldpf_td.checkpoints`).
         checkpoint_every: windows between checkpoints.
         metric_prefix: prefix of the logged metric names (default: the method).
         observation_norm: a causal per-stream re-normalisation of the observations
@@ -582,6 +582,14 @@ class OnlineLearner:
         Plain values: the method and its settings, the stream's shape (streams, observation
         dimension and dtype, ground truth or not), the filter's particles, state dimension and
         structure (each state-dict entry's shape and dtype).
+
+        >>> from oldpf_td.modules.nfdpf import nf_dpf
+        >>> from oldpf_td.modules.priors import GaussianPrior
+        >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+        >>> stream = TensorDict({"observation": torch.zeros(3, 20, 2)}, [3, 20])
+        >>> setup = OnlineLearner(pf, "pretrained").setup(stream)
+        >>> setup["window_length"], setup["streams"], setup["particles"], setup["obs_dim"]
+        (10, 3, 8, 2)
         """
         if self._observation_key not in stream.keys():
             raise KeyError(f"stream: missing key {self._observation_key!r}")
