@@ -152,8 +152,8 @@ class _StepOutputs:
     With a gradient, each step's outputs are kept and stacked at the end (they hold the
     graph anyway). Without one (``torch.no_grad``), they are copied into tensors allocated
     at the first step, so a long window keeps ``L`` rows of numbers rather than ``L`` small
-    tensors a key, whose allocator and object overhead came to about 6 KiB a step
-    (``docs/reliability.md``, memory over long streams).
+    tensors a key, whose allocator and object overhead came to 4-6 KiB a step
+    (``docs/reliability.md``, one filter call over a long stream).
     """
 
     def __init__(self, length: int, preallocate: bool) -> None:
