@@ -10,7 +10,7 @@ defaults:
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
 steps: 5000            # online stream length
-methods: [pretrained, ol_dpf, oracle]   # also: replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
+methods: [pretrained, ol_dpf, oracle]   # also: semi (ELBO plus sparse labels, see labels), replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
 device: cpu
 num_particles: 100
 window_length: 10
@@ -25,6 +25,11 @@ replay:                   # rehearsal of the labelled pre-training set during on
   batch_size: 1           # trajectories per seed per online step
   length: null            # steps of each replayed slice (null: whole trajectories, as in pre-training)
 online_obs_norm: false    # true: map each stream's observations onto the pre-training statistics, causally (lgssm only; all methods)
+labels:                   # method semi: which steps of the stream carry their true state (one rule)
+  every: null             # every k-th step
+  fraction: null          # each step with probability p (seeded by seed)
+  burst: null             # [length, period]: length steps at the end of every period
+  weight: 1.0             # a label scores as an observation of the state with std (one-step increment scale) / sqrt(weight)
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)
 progress: true

@@ -11,7 +11,7 @@ defaults:
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
 steps: 5000            # online stream length
-methods: [pretrained, ol_dpf, oracle]   # also: ol_dpf_starts (tracking, filter.dynamics=known), replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
+methods: [pretrained, ol_dpf, oracle]   # also: semi (ELBO plus sparse labels, see labels), ol_dpf_starts (tracking, filter.dynamics=known), replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
 device: cpu
 num_particles: 100
 window_length: 10
@@ -25,6 +25,11 @@ replay:                   # rehearsal of the labelled pre-training set during on
   weight: 0.0             # ol_dpf, oracle: add weight x its supervised loss on fresh pre-training trajectories to each online step (0: off); method replay: that loss alone
   batch_size: 1           # trajectories per seed per online step
   length: null            # steps of each replayed slice (null: whole trajectories, as in pre-training)
+labels:                   # method semi: which steps of the stream carry their true state (one rule)
+  every: null             # every k-th step
+  fraction: null          # each step with probability p (seeded by seed)
+  burst: null             # [length, period]: length steps at the end of every period
+  weight: 1.0             # a label scores as an observation of the state with std (one-step increment scale) / sqrt(weight)
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)
 turn_starts: [-7.5, -2.5, 2.5, 7.5]   # ol_dpf_starts (filter.dynamics=known): turn constants started beside the pre-trained one

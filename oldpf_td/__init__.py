@@ -45,7 +45,12 @@ _EXPORTS = {
     **dict.fromkeys(["LinearMap", "ResidualMLP"], f"{_MODULES}.maps"),
     **dict.fromkeys(["MixtureProposal", "RobustTransition", "defend"], f"{_MODULES}.defensive"),
     # objectives
-    **dict.fromkeys(["ComponentLikelihoodLoss", "OnlineELBOLoss", "SupervisedLoss"], "oldpf_td.objectives"),
+    **dict.fromkeys(
+        ["ComponentLikelihoodLoss", "OnlineELBOLoss", "SemiSupervisedLoss", "SupervisedLoss"],
+        "oldpf_td.objectives",
+    ),
+    **dict.fromkeys(["Method", "get_method", "method_names", "register_method"], "oldpf_td.methods"),
+    **dict.fromkeys(["label_mask", "with_labels"], "oldpf_td.data.labels"),
     # data
     **dict.fromkeys(["RollingWindows", "load_stream", "save_stream"], "oldpf_td.data.windows"),
     **dict.fromkeys(["LGSSMParams", "lgssm_params", "simulate_lgssm"], "oldpf_td.data.lgssm"),

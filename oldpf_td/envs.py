@@ -72,6 +72,7 @@ from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import TensorDictPrimer
 
+from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, ParticleFilter, split_missing
 
 __all__ = ["ParticleFilterPolicy", "StreamEnv"]
@@ -218,6 +219,8 @@ def _checked_stream(stream: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor 
     observation, state = entries["observation"], entries["state"]
     if state is not None and state.dtype != observation.dtype:
         raise ValueError(f"stream 'state': expected dtype {observation.dtype}, got {state.dtype}")
+    if state is not None:  # sparse labels: NaN rows on the unlabelled steps, never a partly NaN row
+        labelled_rows(state, key="stream 'state'")
     return observation, state
 
 

@@ -26,6 +26,7 @@ from oldpf_td.checkpoints import (
     setup_differences,
     write_checkpoint,
 )
+from oldpf_td.data.labels import LABEL_KEY, label_mask, with_labels
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
@@ -530,6 +531,37 @@ def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> P
     )
 
 
+def label_rule(cfg: Any) -> dict[str, Any]:
+    """The one label rule of ``cfg.labels`` (``every``, ``fraction`` or ``burst``) as keyword
+    arguments of :func:`~oldpf_td.data.labels.label_mask`.
+
+    >>> from omegaconf import OmegaConf
+    >>> label_rule(OmegaConf.create({"labels": {"every": None, "fraction": 0.01, "burst": None}}))
+    {'fraction': 0.01}
+    """
+    options = cfg.get("labels") or {}
+    rule = {key: options.get(key) for key in ("every", "fraction", "burst") if options.get(key) is not None}
+    if len(rule) != 1:
+        raise ValueError(
+            "method 'semi' needs exactly one of labels.every, labels.fraction, labels.burst; "
+            f"got {rule or 'none'}"
+        )
+    if "burst" in rule:
+        rule["burst"] = tuple(int(v) for v in rule["burst"])
+    return rule
+
+
+def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed: int):
+    """``semi``'s stream (the labels of :func:`label_rule` under ``label``, the full truth kept
+    for evaluation) and its loss options: the label scale is the pre-training states' one-step
+    increment scale, the weight ``cfg.labels.weight``."""
+    batch, steps = stream.batch_size
+    mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
+    scale = _increment_scale(data.pretrain.get("state")).to(stream.device)
+    options = {"label_scale": scale, "weight": float((cfg.get("labels") or {}).get("weight", 1.0))}
+    return with_labels(stream, mask, LABEL_KEY), {**options, "label_key": LABEL_KEY}
+
+
 def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
     """Pooled RMSE statistics (the paper's definition: mean and std over all per-step errors).
 
@@ -833,7 +865,9 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             optimizer.load_state_dict(copy.deepcopy(optimizer_state))
         _set_online(optimizer, cfg)
         torch.manual_seed(seeds[0] + 1)
-        plan = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method)
+        plan, loss_options = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method), None
+        if method == "semi":
+            plan.stream, loss_options = semi_supervised(cfg, data, stream, seeds[0])
         if method in STARTS_METHODS:
             plan = _plan_starts(cfg, data, particle_filter, stream, method.removesuffix("_starts"))
         checkpoint_dir = cfg.get("checkpoint_dir")
@@ -852,6 +886,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             anchor_rate=float(cfg.get("anchor_rate", 0.0)),
             elbo_options=elbo_options(cfg.filter),
             replay=pretrain_replay(cfg, data, method, seeds[0]),
+            loss_options=loss_options,
         )
         try:
             with frozen_components(plan.particle_filter, learned_components(cfg, plan.method)):

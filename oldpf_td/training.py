@@ -3,15 +3,10 @@
 The online loop is the paper's Algorithm 1 on windows: filter ``L`` steps
 with the current parameters (recording the estimates), take ``K`` optimiser
 steps on the window's loss, then carry the particles (detached) into the next
-window. The methods (:data:`METHODS`):
-
-- ``pretrained``: the frozen pre-trained filter (no update);
-- ``ol_dpf``: minimise :class:`~oldpf_td.objectives.OnlineELBOLoss` (no ground truth);
-- ``oracle``: minimise :class:`~oldpf_td.objectives.SupervisedLoss` on each window;
-- ``replay``: minimise the supervised loss on replayed pre-training trajectories only
-  (:class:`~oldpf_td.replay.PretrainReplay`; a control: pre-training that goes on).
-
-``ol_dpf`` and ``oracle`` can add that replayed loss to their own (``replay``).
+window. The methods are a registry (:mod:`oldpf_td.methods`: ``pretrained``, ``ol_dpf``,
+``oracle``, ``replay``, ``semi``), and any torchrl ``LossModule`` can be learned from
+(``OnlineLearner(..., loss_module=...)``). The learning methods can add a replayed supervised
+loss on pre-training trajectories to their own (:class:`~oldpf_td.replay.PretrainReplay`).
 
 Checkpoints (model, optimiser, particles, RNG state, metrics) are written at
 window boundaries, atomically and checksummed (:mod:`oldpf_td.checkpoints`), and a
@@ -24,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,8 +40,9 @@ from oldpf_td.checkpoints import (
 from oldpf_td.checks import check_integer
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
+from oldpf_td.methods import Method, get_method, total_loss
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.objectives import ComponentLikelihoodLoss, OnlineELBOLoss, SupervisedLoss
+from oldpf_td.objectives import ComponentLikelihoodLoss, SupervisedLoss
 from oldpf_td.pretrain_guard import (
     AdaptiveClip,
     ConvergedOptions,
@@ -72,8 +68,8 @@ __all__ = [
 PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
 #: Pre-training objectives: the filtering error (the paper's) or each component's likelihood.
 PRETRAIN_OBJECTIVES = ("filter", "likelihood")
-#: The learner's methods: the paper's and ``replay``.
-METHODS = (*PAPER_METHODS, "replay")
+#: The built-in methods of :mod:`oldpf_td.methods`.
+METHODS = (*PAPER_METHODS, "replay", "semi")
 
 
 class NonFiniteError(FloatingPointError):
@@ -413,8 +409,10 @@ class OnlineLearner:
 
     Args:
         particle_filter: the (pre-trained) filter.
-        method: one of :data:`METHODS`.
-        optimizer: required unless ``method == "pretrained"``.
+        method: a registered method's name (:func:`~oldpf_td.methods.method_names`) or a
+            :class:`~oldpf_td.methods.Method`; with ``loss_module``, only a name for the
+            metrics and checkpoints.
+        optimizer: required unless the method does not learn (``pretrained``).
         window_length: ``L``.
         steps_per_window: ``K`` optimiser steps per window (the paper: 1). The
             window's first pass gives the recorded estimates and the particles
@@ -434,17 +432,37 @@ class OnlineLearner:
             pre-trained one): ``p <- p + rate * (p0 - p)``. 0 (default): no anchor; 1:
             nothing learns.
         elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
-            for ``ol_dpf`` (``resampling_gradient``, ``score_baseline``, ``score_horizon``).
+            for the ELBO methods (``ol_dpf``, ``semi``: ``resampling_gradient``,
+            ``score_baseline``, ``score_horizon``).
         replay: labelled pre-training trajectories; each optimiser step adds
             ``replay.weight`` times the supervised loss of a fresh draw of them to the
-            method's loss (``ol_dpf``, ``oracle``), or takes that loss alone (``replay``,
-            which needs it). ``None``: no replay.
+            method's loss, or takes that loss alone (``replay``, which needs it). ``None``:
+            no replay.
+        loss_options: further options of the method's loss (``semi``: ``label_scale``,
+            ``weight``, ``label_key``).
+        loss_module: learn from this torchrl ``LossModule`` instead of the method's: it takes
+            ``(window, particles)`` and returns its scalar ``loss_*`` terms (summed), the
+            ``estimate``, ``log_evidence``, ``ess_mean``, ``resampling_rate`` and the carried
+            ``particles``, as the library's losses do.
+        hooks: callables ``hook(learner, window_index)`` run after every optimiser step (for
+            example a projection of the parameters, or a custom metric).
+
+    >>> from oldpf_td.modules.nfdpf import nf_dpf
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> from oldpf_td.objectives import OnlineELBOLoss
+    >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+    >>> steps = []
+    >>> learner = OnlineLearner(pf, "my_elbo", make_optimizer(pf.parameters()),
+    ...                         loss_module=OnlineELBOLoss(pf), hooks=[lambda lr, i: steps.append(i)])
+    >>> run = learner.run(TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30]))
+    >>> steps
+    [0, 1, 2]
     """
 
     def __init__(
         self,
         particle_filter: ParticleFilter,
-        method: str,
+        method: str | Method = "ol_dpf",
         optimizer: torch.optim.Optimizer | None = None,
         *,
         window_length: int = 10,
@@ -459,22 +477,24 @@ class OnlineLearner:
         anchor_rate: float = 0.0,
         elbo_options: Mapping[str, Any] | None = None,
         replay: PretrainReplay | None = None,
+        loss_options: Mapping[str, Any] | None = None,
+        loss_module: torch.nn.Module | None = None,
+        hooks: Sequence[Callable[[OnlineLearner, int], None]] = (),
     ) -> None:
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
-        if method != "pretrained" and optimizer is None:
-            raise ValueError(f"method {method!r} needs an optimizer")
-        if method == "replay" and replay is None:
-            raise ValueError("method 'replay' needs replay trajectories (replay.weight > 0)")
-        if method == "pretrained" and replay is not None:
-            raise ValueError("method 'pretrained' never learns: it takes no replay")
+        spec = _method_spec(method, loss_module)
+        if spec.learns and optimizer is None:
+            raise ValueError(f"method {spec.name!r} needs an optimizer")
+        if not spec.learns_from_window and spec.learns and replay is None:
+            raise ValueError(f"method {spec.name!r} needs replay trajectories (replay.weight > 0)")
+        if not spec.learns and replay is not None:
+            raise ValueError(f"method {spec.name!r} never learns: it takes no replay")
         check_integer("window_length", window_length, 1)
         if steps_per_window < 1:
             raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
         _check_grad_clip(grad_clip)
         check_integer("checkpoint_every", checkpoint_every, 1)
         self.particle_filter = particle_filter
-        self.method = method
+        self.spec, self.method = spec, spec.name
         self.optimizer = optimizer
         self.window_length = window_length
         self.steps_per_window = steps_per_window
@@ -483,20 +503,17 @@ class OnlineLearner:
         self.logger = logger
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_every = checkpoint_every
-        self.prefix = metric_prefix or method
+        self.prefix = metric_prefix or spec.name
         self.observation_norm = observation_norm
         if not 0.0 <= anchor_rate <= 1.0:
             raise ValueError(f"anchor_rate must be in [0, 1], got {anchor_rate!r}")
         self.anchor_rate = anchor_rate
-        self.elbo_options = dict(elbo_options or {}) if method == "ol_dpf" else {}
-        if method in ("ol_dpf", "pretrained", "replay"):
-            # The frozen filter runs the same pass without a step: its ELBO is a metric.
-            options = self.elbo_options
-            self.loss_module = OnlineELBOLoss(particle_filter, ensemble_size=ensemble_size, **options)
-            self.loss_key = "loss_elbo"
-        else:
-            self.loss_module = SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
-            self.loss_key = "loss_supervised"
+        # The options are the set-up's only where the method's loss uses them.
+        self.elbo_options = dict(elbo_options or {}) if spec.takes_options else {}
+        self.loss_options = dict(loss_options or {}) if spec.takes_options else {}
+        options = {**self.elbo_options, **self.loss_options}
+        self.loss_module = loss_module or spec.make_loss(particle_filter, ensemble_size, options)
+        self.hooks = list(hooks)
         self.parameters = (
             [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
         )
@@ -539,8 +556,9 @@ class OnlineLearner:
                 f"stream of {stream.batch_size[1]} steps is shorter than one window ({self.window_length})"
             )
         has_truth = "state" in stream.keys()
-        if self.method == "oracle" and not has_truth:
-            raise KeyError("method 'oracle' needs the ground-truth key 'state' in the stream")
+        for key in self.spec.needs:
+            if key not in stream.keys():
+                raise KeyError(f"method {self.method!r} needs the key {key!r} in the stream")
         setup = self.setup(stream)
         batch, total = stream.batch_size
         errors = torch.full((batch, total), math.nan) if has_truth else torch.empty(0)
@@ -614,6 +632,7 @@ class OnlineLearner:
             "observation_norm": self.observation_norm is not None,
             "replay": replay,
             "elbo_options": dict(sorted(self.elbo_options.items())),
+            "loss_options": {k: _plain(v) for k, v in sorted(self.loss_options.items())},
             "optimizer": None if self.optimizer is None else type(self.optimizer).__name__,
             "filter structure": module_structure(self.particle_filter),
         }
@@ -623,10 +642,10 @@ class OnlineLearner:
     ) -> tuple[TensorDictBase, dict[str, float]]:
         tic = time.perf_counter()
         grad_norm, replay_loss = torch.zeros(()), math.nan
-        if self.method in ("pretrained", "replay"):  # the window's pass does not learn
+        if not self.spec.learns_from_window:  # the window's pass only records
             with torch.no_grad():
                 out = self.loss_module(window, particles)
-        if self.method != "pretrained":
+        if self.spec.learns:
             learned, grad_norm, replay_loss = self._learn(window, particles, index)
             out = out if learned is None else learned
         _guard(out["estimate"], "state estimate", f"window {index} ({self.method})")
@@ -636,7 +655,7 @@ class OnlineLearner:
             "ess": out["ess_mean"].item(),
             "resampling_rate": out["resampling_rate"].item(),
             "log_evidence": window_evidence.mean().item(),
-            "loss": out[self.loss_key].item(),
+            "loss": total_loss(out).item(),
             "grad_norm": float(grad_norm),
         }
         if self.replay is not None:
@@ -661,9 +680,9 @@ class OnlineLearner:
         for _ in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
             out, loss = None, torch.zeros(())
-            if self.method != "replay":
+            if self.spec.learns_from_window:
                 out = self.loss_module(window, particles)
-                loss = out[self.loss_key]
+                loss = total_loss(out)
                 _guard(loss.detach(), "loss", where)
             replayed = self._replayed_loss(where)
             if replayed is not None:  # only with a replay
@@ -674,6 +693,8 @@ class OnlineLearner:
             self.optimizer.step()
             if self.anchors:
                 self._pull_to_anchors()
+            for hook in self.hooks:
+                hook(self, index)
             if first_grad_norm is None:
                 first, first_grad_norm = out, grad_norm
                 first_replay = math.nan if replayed is None else replayed.item()
@@ -794,6 +815,20 @@ class OnlineLearner:
         result.metrics.extend(state["metrics"])
         particles = state["particles"]
         return done, TensorDict(particles, batch_size=particles["x"].shape[:2])
+
+
+def _method_spec(method: str | Method, loss_module: torch.nn.Module | None) -> Method:
+    """The registered method, or, with a loss module of the user's, a learning method of that name."""
+    if loss_module is None:
+        return get_method(method)
+    if isinstance(method, Method):
+        raise ValueError("give a Method or a loss_module, not both")
+    return Method(str(method), make_loss=lambda *_: loss_module)
+
+
+def _plain(value: Any) -> Any:
+    """A set-up value as plain data (a tensor as its list of numbers)."""
+    return value.tolist() if isinstance(value, torch.Tensor) else value
 
 
 def _progress(windows: RollingWindows, enabled: bool, name: str):

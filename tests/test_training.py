@@ -141,7 +141,11 @@ def test_methods_run_end_to_end(method: str) -> None:
     replay = PretrainReplay(_short_stream(batch=3, seed=5), weight=1.0) if method == "replay" else None
     logger = _RecordingLogger()
     torch.manual_seed(1)
-    result = OnlineLearner(pf, method, optimizer, window_length=10, logger=logger, replay=replay).run(stream)
+    options = {"label_scale": 1.0} if method == "semi" else None  # semi: the stream's 'state' as labels
+    learner = OnlineLearner(
+        pf, method, optimizer, window_length=10, logger=logger, replay=replay, loss_options=options
+    )
+    result = learner.run(stream)
     assert result.errors.shape == (2, 25)
     assert torch.isfinite(result.errors).all() and (result.errors >= 0).all()
     assert len(result.metrics) == 3  # windows of 10, 10 and 5 steps

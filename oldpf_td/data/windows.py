@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from oldpf_td.checks import check_integer
+from oldpf_td.data.labels import labelled_rows
 
 __all__ = ["RollingWindows", "load_stream", "save_stream"]
 
@@ -151,7 +152,10 @@ def save_stream(stream: TensorDictBase, path: str | Path) -> None:
 
 
 def load_stream(
-    path: str | Path, obs_dim: int | None = None, dtype: torch.dtype = torch.float32
+    path: str | Path,
+    obs_dim: int | None = None,
+    dtype: torch.dtype = torch.float32,
+    state_dim: int | None = None,
 ) -> TensorDict:
     """Load a recorded stream as a TensorDict of batch ``[B, T]``.
 
@@ -164,12 +168,17 @@ def load_stream(
     - ``.csv``: one time step per row, one column per observation dimension
       (``#`` comments allowed). Empty cells or ``nan`` mark missing measurements.
 
+    With ``state_dim``, the last ``state_dim`` columns of a ``.npy`` or ``.csv`` are the
+    ``state``. A ``state`` may label only some steps: the others are NaN rows, as missing
+    observations are (:mod:`oldpf_td.data.labels`); a partly NaN row is refused, naming it.
     Every error names the file.
 
     Args:
         path: the file.
         obs_dim: the expected ``d_y`` (checked when given).
         dtype: floating dtype of the returned tensors.
+        state_dim: ``.npy`` and ``.csv``: the trailing columns that are the state; ``.pt``:
+            the expected ``d_x`` of its ``state`` (checked when given).
 
     >>> import tempfile, os
     >>> folder = tempfile.mkdtemp()
@@ -190,6 +199,8 @@ def load_stream(
     except OSError as err:  # permissions, a disk error
         raise OSError(f"{path}: cannot read it ({err.strerror or err})") from err
     entries = {k: _numbers(path, k, v, dtype) for k, v in content.items()}
+    if state_dim is not None:
+        entries = _split_state(path, entries, state_dim)
     observation = entries["observation"]
     if observation.dim() == 2:
         entries = {k: v.unsqueeze(0) for k, v in entries.items()}
@@ -208,4 +219,22 @@ def load_stream(
             raise ValueError(
                 f"{path}: {key!r} of shape {tuple(value.shape)} does not match batch {tuple(batch)}"
             )
+    if "state" in entries:
+        labelled_rows(entries["state"], key=f"{path}: 'state'")  # NaN rows or finite rows only
     return TensorDict(entries, batch_size=batch)
+
+
+def _split_state(path: Path, entries: dict[str, torch.Tensor], state_dim: int) -> dict[str, torch.Tensor]:
+    """The trailing ``state_dim`` columns of a table as ``state`` (a ``.pt``'s own is checked)."""
+    if "state" in entries:
+        if entries["state"].shape[-1] != state_dim:
+            raise ValueError(
+                f"{path}: expected a 'state' of dimension {state_dim}, got {tuple(entries['state'].shape)}"
+            )
+        return entries
+    table = entries["observation"]
+    if table.shape[-1] <= state_dim:
+        raise ValueError(
+            f"{path}: {table.shape[-1]} columns cannot hold observations and {state_dim} state columns"
+        )
+    return {"observation": table[..., :-state_dim], "state": table[..., -state_dim:]}

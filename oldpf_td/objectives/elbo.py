@@ -186,6 +186,7 @@ class OnlineELBOLoss(LossModule):
         return TensorDict(
             {
                 "loss_elbo": loss,
+                **self._extra_losses(tensordict, outputs, members),
                 "elbo": per_stream.detach().mean(),
                 **window_diagnostics(outputs),
                 "estimate": outputs.get("estimate").detach(),
@@ -194,6 +195,13 @@ class OnlineELBOLoss(LossModule):
             },
             batch_size=[],
         )
+
+    def _extra_losses(
+        self, tensordict: TensorDictBase, outputs: TensorDictBase, members: int
+    ) -> dict[str, torch.Tensor]:
+        """Further ``loss_*`` terms on the same filter pass (none here; see
+        :class:`~oldpf_td.objectives.SemiSupervisedLoss`)."""
+        return {}
 
     def _score_term(self, outputs: TensorDictBase, members: int) -> torch.Tensor:
         if ANCESTOR_LOG_PROB_KEY not in outputs.keys():

@@ -1,0 +1,98 @@
+"""Semi-supervised online learning: the ELBO plus the labels a stream carries now and then."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from oldpf_td.data.labels import labelled_rows
+from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.objectives.elbo import OnlineELBOLoss
+
+__all__ = ["SemiSupervisedLoss"]
+
+
+class SemiSupervisedLoss(OnlineELBOLoss):
+    """Minus the window's ELBO, plus a Gaussian score of the labelled steps' estimates.
+
+    ``loss_elbo`` is :class:`OnlineELBOLoss`'s. ``loss_labels`` scores each labelled step as
+    an observation of the state with standard deviation ``label_scale / sqrt(weight)`` per
+    coordinate: ``0.5 * weight * sum_k ((x_hat_k - x_k) / label_scale_k)^2``, summed over the
+    window's labelled steps and averaged over the streams as the ELBO is (so both are nats a
+    stream). ``label_scale`` carries the state's units, so ``weight`` does not depend on them:
+    the experiments use the pre-training states' one-step increment scale, so that a label
+    off by one typical step costs ``weight / 2`` nats a coordinate. A window without a label
+    is a pure ELBO step (``loss_labels = 0``).
+
+    Labels are read from ``label`` (the ``state`` of the stream by default): NaN rows are
+    unlabelled steps; a partly NaN row is refused, naming it
+    (:func:`~oldpf_td.data.labels.labelled_rows`).
+
+    Args:
+        particle_filter: the filter whose parameters are learned.
+        label_scale: ``(d_x,)`` or a float, in the state's units.
+        weight: the labels' weight (see above; positive).
+        ensemble_size, **elbo_options: as :class:`OnlineELBOLoss`.
+
+    >>> from tensordict import TensorDict
+    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> from oldpf_td.modules.filter import build_filter
+    >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
+    ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=10)
+    >>> state = torch.full((3, 5, 2), float("nan"))
+    >>> state[:, 4] = 0.0                                   # one labelled step a stream
+    >>> window = TensorDict({"observation": torch.randn(3, 5, 2), "state": state}, [3, 5])
+    >>> out = SemiSupervisedLoss(pf, label_scale=1.0)(window)
+    >>> bool(out["loss_labels"] > 0), out["labelled_steps"].item()
+    (True, 3)
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys: ``observation`` and the sparse labels ``label``."""
+
+        observation: str = "observation"
+        label: str = "state"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        particle_filter: ParticleFilter,
+        label_scale: float | torch.Tensor,
+        weight: float = 1.0,
+        ensemble_size: int | None = None,
+        **elbo_options,
+    ) -> None:
+        super().__init__(particle_filter, ensemble_size=ensemble_size, **elbo_options)
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight > 0:
+            raise ValueError(f"weight: expected a positive number, got {weight!r}")
+        scale = torch.as_tensor(label_scale, dtype=torch.get_default_dtype())
+        if scale.dim() > 1 or not bool((scale > 0).all()) or not bool(torch.isfinite(scale).all()):
+            raise ValueError(f"label_scale: expected a positive float or (d_x,) tensor, got {label_scale!r}")
+        if scale.dim() == 1 and scale.numel() != particle_filter.state_dim:
+            raise ValueError(
+                f"label_scale: expected {particle_filter.state_dim} values (d_x), got {scale.numel()}"
+            )
+        self.weight = float(weight)
+        self.register_buffer("label_scale", scale)
+
+    def _extra_losses(
+        self, tensordict: TensorDictBase, outputs: TensorDictBase, members: int
+    ) -> dict[str, torch.Tensor]:
+        estimate = outputs.get("estimate")
+        key = self.tensor_keys.label
+        if key not in tensordict.keys():
+            zero = estimate.new_zeros(())
+            return {"loss_labels": zero, "labelled_steps": torch.zeros((), dtype=torch.long)}
+        label = tensordict.get(key)
+        if label.shape != estimate.shape:
+            raise ValueError(f"{key!r}: expected shape {tuple(estimate.shape)}, got {tuple(label.shape)}")
+        labelled = labelled_rows(label, key=key)
+        residual = (estimate - torch.nan_to_num(label)) / self.label_scale.to(estimate)
+        squared = torch.where(labelled, residual.square().sum(-1), torch.zeros_like(residual[..., 0]))
+        loss = 0.5 * self.weight * squared.sum() / (estimate.shape[0] / members)
+        return {"loss_labels": loss, "labelled_steps": labelled.sum()}
