@@ -44,7 +44,7 @@ step = TensorDictSequential(
     Estimate(),
     Resampler("stratified", ess_threshold=0.5),
 )
-pf = ParticleFilter(step, GaussianPrior(torch.zeros(3), torch.eye(3)), 100, state_dim=3, obs_dim=3)
+pf = ParticleFilter(step, GaussianPrior(torch.zeros(3), torch.eye(3)), num_particles=100)
 loss_fn = OnlineELBOLoss(pf)
 optimizer = torch.optim.Adam(pf.parameters(), lr=0.01)
 particles = None

@@ -602,3 +602,24 @@ def test_a_long_window_without_gradient_keeps_no_tensor_per_step() -> None:
         assert flat[key].shape == stacked[key].shape and flat[key].dtype == stacked[key].dtype, key
         assert torch.equal(flat[key], stacked[key].detach()), key
     assert torch.equal(flat_last["x"], stacked_last["x"].detach())
+
+
+def test_the_filter_infers_its_dimensions_from_its_parts_and_names_a_missing_one() -> None:
+    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.priors import GaussianPrior
+
+    pf = build_filter(
+        dynamics=random_walk_dynamics(3),
+        measurement=identity_measurement(3),
+        prior=GaussianPrior(torch.zeros(3), torch.eye(3)),
+        num_particles=5,
+    )
+    assert (pf.state_dim, pf.obs_dim) == (3, 3)
+
+    class Prior(torch.nn.Module):  # states no state_dim
+        def sample(self, batch_size: int, num_particles: int) -> torch.Tensor:
+            return torch.zeros(batch_size, num_particles, 3)
+
+    with pytest.raises(ValueError, match="state_dim: not given, and the prior has no 'state_dim'"):
+        ParticleFilter(pf.step, Prior(), 5)
+    assert ParticleFilter(pf.step, Prior(), 5, state_dim=3).obs_dim == 3

@@ -72,8 +72,9 @@ def build_filter(
     """Compose a particle filter from its models.
 
     Args:
-        dynamics: ``sample(x_prev)`` and (unless bootstrap) ``log_prob(x, x_prev)``.
-        measurement: ``log_prob(y, x)``.
+        dynamics: ``sample(x_prev)`` and (unless bootstrap) ``log_prob(x, x_prev)``
+            (``docs/model-protocol.md``); ``d_x`` is its ``state_dim`` or the prior's.
+        measurement: ``log_prob(y, x)``, with ``obs_dim``.
         prior: ``sample(B, N)`` for the initial particles.
         num_particles: ``N >= 1``.
         proposal: ``sample(x_prev, y) -> (x, log_q)``; ``None`` is the bootstrap filter.
@@ -100,7 +101,8 @@ def build_filter(
     modules["estimate"] = Estimate()
     modules["resample"] = resampler
     step = FilterStep(modules)
-    return ParticleFilter(step, prior, num_particles, _state_dim(dynamics), _obs_dim(measurement))
+    state_dim = _given_or_stated(None, [dynamics, prior], "state_dim", "the dynamics or the prior")
+    return ParticleFilter(step, prior, num_particles, state_dim)
 
 
 class FilterStep(TensorDictSequential):
@@ -138,14 +140,6 @@ class FilterStep(TensorDictSequential):
         return tensordict
 
 
-def _state_dim(dynamics: nn.Module) -> int:
-    return int(dynamics.state_dim)
-
-
-def _obs_dim(measurement: nn.Module) -> int:
-    return int(measurement.obs_dim)
-
-
 class _StepOutputs:
     """The per-step outputs of one window, gathered into ``(B, L, ...)`` tensors.
 
@@ -178,6 +172,18 @@ class _StepOutputs:
         return TensorDict(stacked, batch_size=[batch, self.length], device=device)
 
 
+def _given_or_stated(value: int | None, parts: list, name: str, where: str) -> int:
+    """``value``, or the ``name`` attribute its parts state (the first that does)."""
+    if value is not None:
+        check_integer(name, value, 1)
+        return value
+    for part in parts:
+        stated = getattr(part, name, None)
+        if stated is not None:
+            return int(stated)
+    raise ValueError(f"{name}: not given, and {where} has no {name!r} attribute to infer it from")
+
+
 class ParticleFilter(nn.Module):
     """Run a filter step over windows of observations.
 
@@ -185,9 +191,25 @@ class ParticleFilter(nn.Module):
         step: the filter step, a ``TensorDictSequential`` (see :func:`build_filter`).
         prior: initial distribution with ``sample(B, N)``.
         num_particles: ``N >= 1``.
-        state_dim: ``d_x``.
-        obs_dim: ``d_y``.
+        state_dim: ``d_x`` (``None``: the prior's ``state_dim``).
+        obs_dim: ``d_y`` (``None``: the ``obs_dim`` of the step's measurement model, the model
+            inside its :class:`~oldpf_td.modules.components.Likelihood`).
         observation_key: the window's observation key.
+
+    Raises:
+        ValueError: a dimension that is not given and that its part does not state.
+
+    >>> from tensordict.nn import TensorDictSequential
+    >>> from oldpf_td.modules import components as c
+    >>> from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> from oldpf_td.modules.resampling import Resampler
+    >>> dynamics, measurement = random_walk_dynamics(2), identity_measurement(2)
+    >>> step = TensorDictSequential(c.Propose(None, dynamics), c.Likelihood(measurement),
+    ...                             c.Weigh(bootstrap=True), c.Estimate(), Resampler("systematic"))
+    >>> pf = ParticleFilter(step, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=50)
+    >>> pf.state_dim, pf.obs_dim
+    (2, 2)
     """
 
     def __init__(
@@ -195,8 +217,8 @@ class ParticleFilter(nn.Module):
         step: TensorDictSequential,
         prior: nn.Module,
         num_particles: int,
-        state_dim: int,
-        obs_dim: int,
+        state_dim: int | None = None,
+        obs_dim: int | None = None,
         observation_key: str = "observation",
     ) -> None:
         super().__init__()
@@ -204,7 +226,9 @@ class ParticleFilter(nn.Module):
         self.step = step
         self.prior = prior
         self.num_particles = num_particles
-        self.state_dim, self.obs_dim = state_dim, obs_dim
+        self.state_dim = _given_or_stated(state_dim, [prior], "state_dim", "the prior")
+        measurements = [m.measurement for m in step.modules() if hasattr(m, "measurement")]
+        self.obs_dim = _given_or_stated(obs_dim, measurements, "obs_dim", "the step's measurement model")
         self.observation_key = observation_key
 
     def _reference(self) -> torch.Tensor:
