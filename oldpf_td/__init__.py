@@ -57,7 +57,9 @@ _EXPORTS = {
     "kalman_filter": "oldpf_td.data.kalman",
     **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),
     # online learning and its surroundings
-    **dict.fromkeys(["OnlineLearner", "OnlineResult", "make_optimizer", "pretrain"], "oldpf_td.training"),
+    **dict.fromkeys(["OnlineLearner", "OnlineResult"], "oldpf_td.online"),
+    "make_optimizer": "oldpf_td.optim",
+    "pretrain": "oldpf_td.training",
     **dict.fromkeys(["ParticleFilterPolicy", "StreamEnv"], "oldpf_td.envs"),
     "make_logger": "oldpf_td.loggers",
 }

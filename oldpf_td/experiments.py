@@ -46,10 +46,12 @@ from oldpf_td.modules.tracking_models import (
     tracking_state_normaliser,
 )
 from oldpf_td.multistart import replicate_streams, widen_to_starts
+from oldpf_td.online import OnlineLearner
+from oldpf_td.optim import NonFiniteError, make_optimizer
 from oldpf_td.pretrain_guard import ConvergedOptions, PretrainReport
 from oldpf_td.replay import PretrainReplay
 from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
-from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
+from oldpf_td.training import METHODS, pretrain
 
 __all__ = [
     "EXPERIMENT_METHODS",

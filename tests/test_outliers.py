@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from oldpf_td import checkpoints, training
+from oldpf_td import checkpoints, optim
 from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
@@ -544,8 +544,8 @@ def test_gradient_norm_is_summed_in_float64() -> None:
     """Exact: gradients 3e19 and 4e19 have norm 5e19 (float32 squares would overflow)."""
     a, b = torch.nn.Parameter(torch.zeros(1)), torch.nn.Parameter(torch.zeros(1))
     a.grad, b.grad = torch.tensor([3e19]), torch.tensor([4e19])
-    assert training._clip([a, b], None).item() == pytest.approx(5e19, rel=1e-7)
-    norm = training._clip([a, b], max_norm=1.0)  # clipped to unit norm, the pre-clip norm reported
+    assert optim.clip_gradients([a, b], None).item() == pytest.approx(5e19, rel=1e-7)
+    norm = optim.clip_gradients([a, b], max_norm=1.0)  # clipped to unit norm, the pre-clip norm reported
     assert norm.item() == pytest.approx(5e19, rel=1e-7)
     assert a.grad.item() == pytest.approx(0.6, rel=1e-5) and b.grad.item() == pytest.approx(0.8, rel=1e-5)
 
@@ -555,14 +555,14 @@ def test_ensemble_gradients_are_clipped_member_by_member() -> None:
     (0.3, 0.4) is under the bound and kept; the reported norm is over both members."""
     a, b = torch.nn.Parameter(torch.zeros(2, 1)), torch.nn.Parameter(torch.zeros(2, 1))
     a.grad, b.grad = torch.tensor([[3.0], [0.3]]), torch.tensor([[4.0], [0.4]])
-    norm = training._clip([a, b], max_norm=1.0, ensemble_size=2)
+    norm = optim.clip_gradients([a, b], max_norm=1.0, ensemble_size=2)
     assert norm.item() == pytest.approx(math.sqrt(25.0 + 0.25), rel=1e-7)
     torch.testing.assert_close(a.grad, torch.tensor([[0.6], [0.3]]), rtol=1e-5, atol=0.0)
     torch.testing.assert_close(b.grad, torch.tensor([[0.8], [0.4]]), rtol=1e-5, atol=0.0)
     c = torch.nn.Parameter(torch.zeros(3))
     c.grad = torch.ones(3)
     with pytest.raises(ValueError, match=r"member axis first \(2 members\), got a gradient of shape \(3,\)"):
-        training._clip([a, c], max_norm=1.0, ensemble_size=2)
+        optim.clip_gradients([a, c], max_norm=1.0, ensemble_size=2)
 
 
 def test_nan_gradient_midway_is_named_and_the_run_resumes_from_its_checkpoint(tmp_path) -> None:

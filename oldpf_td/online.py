@@ -1,0 +1,512 @@
+"""Online learning over a stream, window by window (the paper's Algorithm 1).
+
+Filter ``L`` steps with the current parameters (recording the estimates), take ``K`` optimiser
+steps on the window's loss, then carry the particles (detached) into the next window. The
+methods are a registry (:mod:`oldpf_td.methods`: ``pretrained``, ``ol_dpf``, ``oracle``,
+``replay``, ``semi``), and any torchrl ``LossModule`` can be learned from
+(``OnlineLearner(..., loss_module=...)``). The learning methods can add a replayed supervised
+loss on pre-training trajectories to their own (:class:`~oldpf_td.replay.PretrainReplay`).
+
+Checkpoints (model, optimiser, particles, RNG state, metrics) are written at window
+boundaries, atomically and checksummed (:mod:`oldpf_td.checkpoints`), and a resumed run
+continues exactly as the uninterrupted run would: over the same stream, or over one that has
+grown since (a live recording). A checkpoint of another set-up, or of another stream, is
+refused with every differing value named.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from oldpf_td.checkpoints import (
+    SetupMismatchError,
+    StreamFingerprint,
+    module_structure,
+    read_checkpoint,
+    setup_differences,
+    write_checkpoint,
+)
+from oldpf_td.checks import check_integer
+from oldpf_td.data.normalisation import RunningObservationNorm
+from oldpf_td.data.windows import RollingWindows
+from oldpf_td.methods import Method, get_method, total_loss
+from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.objectives import SupervisedLoss
+from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
+from oldpf_td.replay import PretrainReplay
+
+__all__ = ["OnlineLearner", "OnlineResult", "step_errors"]
+
+
+def step_errors(estimate: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """Per-step error ``||x_hat_t - x_t||_2`` over all state dimensions, ``(B, L)``.
+
+    >>> step_errors(torch.zeros(1, 1, 2), torch.tensor([[[3.0, 4.0]]])).tolist()
+    [[5.0]]
+    """
+    return (estimate - state).norm(dim=-1)
+
+
+@dataclass
+class OnlineResult:
+    """What an online run produced.
+
+    Attributes:
+        errors: per-step errors ``(B, T)`` where ground truth exists (else empty).
+        evidence: each stream's ELBO per window ``(B, K)`` (the window's summed
+            ``log_evidence``; ``NaN`` for windows not run), e.g. for
+            :func:`~oldpf_td.selection.select_by_evidence`.
+        metrics: per-window scalar metrics, one dict per window.
+        particles: the final particle state.
+        wall_time: seconds spent in the run (this process only).
+    """
+
+    errors: torch.Tensor
+    evidence: torch.Tensor = field(default_factory=lambda: torch.empty(0))
+    metrics: list[dict[str, float]] = field(default_factory=list)
+    particles: TensorDictBase | None = None
+    wall_time: float = 0.0
+
+
+class OnlineLearner:
+    """Run one online method over a stream, window by window.
+
+    Args:
+        particle_filter: the (pre-trained) filter.
+        method: a registered method's name (:func:`~oldpf_td.methods.method_names`) or a
+            :class:`~oldpf_td.methods.Method`; with ``loss_module``, only a name for the
+            metrics and checkpoints.
+        optimizer: required unless the method does not learn (``pretrained``).
+        window_length: ``L``.
+        steps_per_window: ``K`` optimiser steps per window (the paper: 1). The
+            window's first pass gives the recorded estimates and the particles
+            carried on; the further passes only learn.
+        grad_clip: max gradient norm (``None``: no clipping); with ``ensemble_size``,
+            of each member's gradient, so members stay independent.
+        ensemble_size: independent members ``E`` (see :mod:`oldpf_td.modules.nets`).
+        logger: a torchrl logger (``log_scalar(name, value, step)``) or ``None``.
+        checkpoint_path: file for checkpoints (``None``: none; checksummed, :mod:`oldpf_td.checkpoints`).
+        checkpoint_every: windows between checkpoints.
+        metric_prefix: prefix of the logged metric names (default: the method).
+        observation_norm: a causal per-stream re-normalisation of the observations
+            (:class:`~oldpf_td.data.normalisation.RunningObservationNorm`): each window
+            is mapped with the statistics of the windows before it, then added to them.
+        anchor_rate: after each optimiser step, move every learned parameter this
+            fraction of the way back to its value when the learner was made (the
+            pre-trained one): ``p <- p + rate * (p0 - p)``. 0 (default): no anchor; 1:
+            nothing learns.
+        elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
+            for the ELBO methods (``ol_dpf``, ``semi``: ``resampling_gradient``,
+            ``score_baseline``, ``score_horizon``).
+        replay: labelled pre-training trajectories; each optimiser step adds
+            ``replay.weight`` times the supervised loss of a fresh draw of them to the
+            method's loss, or takes that loss alone (``replay``, which needs it). ``None``:
+            no replay.
+        loss_options: further options of the method's loss (``semi``: ``label_scale``,
+            ``weight``, ``label_key``).
+        loss_module: learn from this torchrl ``LossModule`` instead of the method's: it takes
+            ``(window, particles)`` and returns its scalar ``loss_*`` terms (summed), the
+            ``estimate``, ``log_evidence``, ``ess_mean``, ``resampling_rate`` and the carried
+            ``particles``, as the library's losses do.
+        hooks: callables ``hook(learner, window_index)`` run after every optimiser step (for
+            example a projection of the parameters, or a custom metric).
+
+    >>> from oldpf_td.modules.nfdpf import nf_dpf
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> from oldpf_td.objectives import OnlineELBOLoss
+    >>> from oldpf_td.optim import make_optimizer
+    >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+    >>> steps = []
+    >>> learner = OnlineLearner(pf, "my_elbo", make_optimizer(pf.parameters()),
+    ...                         loss_module=OnlineELBOLoss(pf), hooks=[lambda lr, i: steps.append(i)])
+    >>> run = learner.run(TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30]))
+    >>> steps
+    [0, 1, 2]
+    """
+
+    def __init__(
+        self,
+        particle_filter: ParticleFilter,
+        method: str | Method = "ol_dpf",
+        optimizer: torch.optim.Optimizer | None = None,
+        *,
+        window_length: int = 10,
+        steps_per_window: int = 1,
+        grad_clip: float | None = None,
+        ensemble_size: int | None = None,
+        logger=None,
+        checkpoint_path: str | Path | None = None,
+        checkpoint_every: int = 50,
+        metric_prefix: str | None = None,
+        observation_norm: RunningObservationNorm | None = None,
+        anchor_rate: float = 0.0,
+        elbo_options: Mapping[str, Any] | None = None,
+        replay: PretrainReplay | None = None,
+        loss_options: Mapping[str, Any] | None = None,
+        loss_module: torch.nn.Module | None = None,
+        hooks: Sequence[Callable[[OnlineLearner, int], None]] = (),
+    ) -> None:
+        spec = _method_spec(method, loss_module)
+        if spec.learns and optimizer is None:
+            raise ValueError(f"method {spec.name!r} needs an optimizer")
+        if not spec.learns_from_window and spec.learns and replay is None:
+            raise ValueError(f"method {spec.name!r} needs replay trajectories (replay.weight > 0)")
+        if not spec.learns and replay is not None:
+            raise ValueError(f"method {spec.name!r} never learns: it takes no replay")
+        check_integer("window_length", window_length, 1)
+        if steps_per_window < 1:
+            raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
+        check_grad_clip(grad_clip)
+        check_integer("checkpoint_every", checkpoint_every, 1)
+        self.particle_filter = particle_filter
+        self.spec, self.method = spec, spec.name
+        self.optimizer = optimizer
+        self.window_length = window_length
+        self.steps_per_window = steps_per_window
+        self.grad_clip = grad_clip
+        self.ensemble_size = ensemble_size
+        self.logger = logger
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.checkpoint_every = checkpoint_every
+        self.prefix = metric_prefix or spec.name
+        self.observation_norm = observation_norm
+        if not 0.0 <= anchor_rate <= 1.0:
+            raise ValueError(f"anchor_rate must be in [0, 1], got {anchor_rate!r}")
+        self.anchor_rate = anchor_rate
+        # The options are the set-up's only where the method's loss uses them.
+        self.elbo_options = dict(elbo_options or {}) if spec.takes_options else {}
+        self.loss_options = dict(loss_options or {}) if spec.takes_options else {}
+        options = {**self.elbo_options, **self.loss_options}
+        self.loss_module = loss_module or spec.make_loss(particle_filter, ensemble_size, options)
+        self.hooks = list(hooks)
+        self.parameters = (
+            [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
+        )
+        self.anchors = [p.detach().clone() for p in self.parameters] if anchor_rate > 0 else []
+        self.replay = replay
+        self.replay_loss = SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
+
+    def run(
+        self,
+        stream: TensorDictBase,
+        particles: TensorDictBase | None = None,
+        resume: bool = False,
+        progress: bool = False,
+        stop_after: int | None = None,
+    ) -> OnlineResult:
+        """Filter and learn over ``stream`` (batch ``[B, T]``).
+
+        Args:
+            stream: observations, and ``state`` for evaluation and the oracle.
+            particles: initial particle state (``None``: from the prior).
+            resume: continue from ``checkpoint_path`` if it exists. The checkpoint must be
+                of this set-up (:meth:`setup`) and of the start of ``stream``: the stream it
+                was saved over, or that stream grown since (same first steps, more of
+                them), which continues at the first window the checkpoint has not seen. A
+                checkpoint ending on a shorter last window continues only over the same
+                stream; follow a growing stream in whole windows.
+            progress: show a progress bar.
+            stop_after: stop after this many windows (simulates an interruption).
+
+        Raises:
+            oldpf_td.checkpoints.CheckpointError: the checkpoint is unreadable, corrupted
+                or of another format version.
+            oldpf_td.checkpoints.SetupMismatchError: it is of another set-up or stream;
+                the message lists each differing value, and nothing was loaded.
+        """
+        if stream.batch_dims != 2:
+            raise ValueError(f"stream: expected batch size [B, T], got {list(stream.batch_size)}")
+        if stream.batch_size[1] < self.window_length:
+            raise ValueError(
+                f"stream of {stream.batch_size[1]} steps is shorter than one window ({self.window_length})"
+            )
+        has_truth = "state" in stream.keys()
+        for key in self.spec.needs:
+            if key not in stream.keys():
+                raise KeyError(f"method {self.method!r} needs the key {key!r} in the stream")
+        setup = self.setup(stream)
+        batch, total = stream.batch_size
+        errors = torch.full((batch, total), math.nan) if has_truth else torch.empty(0)
+        evidence = torch.full((batch, len(RollingWindows(stream, self.window_length))), math.nan)
+        result = OnlineResult(errors=errors, evidence=evidence)
+        fingerprint, start_window = StreamFingerprint(), 0
+        if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
+            start_window, particles = self._resume(stream, setup, fingerprint, result)
+        windows = RollingWindows(stream, self.window_length, start_window)
+        iterator = _progress(windows, progress, self.method)
+        started = time.perf_counter()
+        for offset, window in enumerate(iterator):
+            index = start_window + offset
+            seen = window if self.observation_norm is None else self.observation_norm(window)
+            particles, metrics = self._process(seen, particles, result, index)
+            if self.observation_norm is not None:
+                self.observation_norm.update(window)
+            fingerprint.update(window.get(self._observation_key))
+            self._log(metrics, index)
+            result.metrics.append(metrics)
+            done = index + 1
+            last = done == len(windows) + start_window
+            if self.checkpoint_path is not None and (done % self.checkpoint_every == 0 or last):
+                steps = min(done * self.window_length, total)
+                self._save_checkpoint(done, steps, particles, result, setup, fingerprint)
+            if stop_after is not None and offset + 1 >= stop_after:
+                break
+        result.particles = particles
+        result.wall_time = time.perf_counter() - started
+        return result
+
+    @property
+    def _observation_key(self) -> str:
+        return self.particle_filter.observation_key
+
+    def setup(self, stream: TensorDictBase) -> dict[str, Any]:
+        """The set-up a run over ``stream`` checkpoints, and a resume must match.
+
+        Plain values: the method and its settings, the stream's shape (streams, observation
+        dimension and dtype, ground truth or not), the filter's particles, state dimension and
+        structure (each state-dict entry's shape and dtype).
+
+        >>> from oldpf_td.modules.nfdpf import nf_dpf
+        >>> from oldpf_td.modules.priors import GaussianPrior
+        >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+        >>> stream = TensorDict({"observation": torch.zeros(3, 20, 2)}, [3, 20])
+        >>> setup = OnlineLearner(pf, "pretrained").setup(stream)
+        >>> setup["window_length"], setup["streams"], setup["particles"], setup["obs_dim"]
+        (10, 3, 8, 2)
+        """
+        if self._observation_key not in stream.keys():
+            raise KeyError(f"stream: missing key {self._observation_key!r}")
+        observation = stream.get(self._observation_key)
+        replay = None
+        if self.replay is not None:
+            replay = {"weight": self.replay.weight, "batch_size": self.replay.batch_size}
+            replay["length"] = self.replay.length
+        return {
+            "method": self.method,
+            "window_length": self.window_length,
+            "steps_per_window": self.steps_per_window,
+            "streams": stream.batch_size[0],
+            "particles": self.particle_filter.num_particles,
+            "state_dim": self.particle_filter.state_dim,
+            "obs_dim": observation.shape[-1],
+            "observation dtype": str(observation.dtype),
+            "ground truth ('state')": "state" in stream.keys(),
+            "ensemble_size": self.ensemble_size,
+            "grad_clip": self.grad_clip,
+            "anchor_rate": self.anchor_rate,
+            "observation_norm": self.observation_norm is not None,
+            "replay": replay,
+            "elbo_options": dict(sorted(self.elbo_options.items())),
+            "loss_options": {k: _plain(v) for k, v in sorted(self.loss_options.items())},
+            "optimizer": None if self.optimizer is None else type(self.optimizer).__name__,
+            "filter structure": module_structure(self.particle_filter),
+        }
+
+    def _process(
+        self, window: TensorDictBase, particles: TensorDictBase | None, result: OnlineResult, index: int
+    ) -> tuple[TensorDictBase, dict[str, float]]:
+        tic = time.perf_counter()
+        grad_norm, replay_loss = torch.zeros(()), math.nan
+        if not self.spec.learns_from_window:  # the window's pass only records
+            with torch.no_grad():
+                out = self.loss_module(window, particles)
+        if self.spec.learns:
+            learned, grad_norm, replay_loss = self._learn(window, particles, index)
+            out = out if learned is None else learned
+        guard_finite(out["estimate"], "state estimate", f"window {index} ({self.method})")
+        window_evidence = out["log_evidence"].sum(-1)
+        result.evidence[:, index] = window_evidence.to(result.evidence.device)
+        metrics = {
+            "ess": out["ess_mean"].item(),
+            "resampling_rate": out["resampling_rate"].item(),
+            "log_evidence": window_evidence.mean().item(),
+            "loss": total_loss(out).item(),
+            "grad_norm": float(grad_norm),
+        }
+        if self.replay is not None:
+            metrics["replay_loss"] = replay_loss
+        if "state" in window.keys():
+            err = step_errors(out["estimate"], window.get("state"))
+            start = index * self.window_length
+            result.errors[:, start : start + err.shape[1]] = err
+            metrics["rmse"] = err.mean().item()
+        metrics["wall_time"] = time.perf_counter() - tic
+        return out["particles"], metrics
+
+    def _learn(
+        self, window: TensorDictBase, particles: TensorDictBase | None, index: int
+    ) -> tuple[TensorDict | None, torch.Tensor, float]:
+        """``steps_per_window`` optimiser steps; the first pass's output (``None`` for
+        ``replay``, whose window pass does not learn), gradient norm and replayed loss
+        (``NaN`` without replay)."""
+        assert self.optimizer is not None
+        first, first_grad_norm, first_replay = None, None, math.nan
+        where = f"window {index} ({self.method})"
+        for _ in range(self.steps_per_window):
+            self.optimizer.zero_grad(set_to_none=True)
+            out, loss = None, torch.zeros(())
+            if self.spec.learns_from_window:
+                out = self.loss_module(window, particles)
+                loss = total_loss(out)
+                guard_finite(loss.detach(), "loss", where)
+            replayed = self._replayed_loss(where)
+            if replayed is not None:  # only with a replay
+                loss = loss + self.replay.weight * replayed
+            loss.backward()
+            grad_norm = clip_gradients(self.parameters, self.grad_clip, self.ensemble_size)
+            guard_finite(grad_norm, "gradient norm", where)
+            self.optimizer.step()
+            if self.anchors:
+                self._pull_to_anchors()
+            for hook in self.hooks:
+                hook(self, index)
+            if first_grad_norm is None:
+                first, first_grad_norm = out, grad_norm
+                first_replay = math.nan if replayed is None else replayed.item()
+        assert first_grad_norm is not None
+        return first, first_grad_norm, first_replay
+
+    def _replayed_loss(self, where: str) -> torch.Tensor | None:
+        """The supervised loss (summed over members) of a fresh replay draw, or ``None``."""
+        if self.replay is None:
+            return None
+        loss = self.replay_loss(self.replay.sample())["loss_supervised"]
+        guard_finite(loss.detach(), "replayed loss", where)
+        return loss
+
+    @torch.no_grad()
+    def _pull_to_anchors(self) -> None:
+        for parameter, anchor in zip(self.parameters, self.anchors, strict=True):
+            parameter.lerp_(anchor, self.anchor_rate)
+
+    def _log(self, metrics: dict[str, float], index: int) -> None:
+        if self.logger is None:
+            return
+        for name, value in metrics.items():
+            if math.isfinite(value):
+                self.logger.log_scalar(f"{self.prefix}/{name}", value, step=index)
+
+    def _save_checkpoint(
+        self,
+        windows_done: int,
+        steps_done: int,
+        particles: TensorDictBase,
+        result: OnlineResult,
+        setup: dict[str, Any],
+        fingerprint: StreamFingerprint,
+    ) -> None:
+        assert self.checkpoint_path is not None
+        errors = result.errors[:, :steps_done].clone() if result.errors.dim() == 2 else result.errors
+        state = {
+            "windows_done": windows_done,
+            "steps_done": steps_done,
+            "setup": setup,
+            "stream_sha256": fingerprint.hexdigest(),
+            "model": self.particle_filter.state_dict(),
+            "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
+            "particles": particles.to_dict(),
+            "rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "errors": errors,  # the steps done only: a longer stream continues them
+            "evidence": result.evidence[:, :windows_done].clone(),
+            "metrics": result.metrics,
+            "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
+            "anchors": self.anchors,
+            "replay": None if self.replay is None else self.replay.state_dict(),
+        }
+        write_checkpoint(self.checkpoint_path, state)
+
+    def _resume(
+        self,
+        stream: TensorDictBase,
+        setup: dict[str, Any],
+        fingerprint: StreamFingerprint,
+        result: OnlineResult,
+    ) -> tuple[int, TensorDictBase]:
+        """Check the checkpoint against this set-up and stream, then load it."""
+        assert self.checkpoint_path is not None
+        state = read_checkpoint(self.checkpoint_path)
+        problems = setup_differences(state["setup"], setup)
+        if not any(p.startswith(("window_length:", "streams:")) for p in problems):
+            problems += self._stream_differences(stream, state, fingerprint)
+        if problems:
+            raise SetupMismatchError(
+                f"checkpoint {self.checkpoint_path} was saved with another set-up or stream; nothing "
+                "was loaded from it:\n  " + "\n  ".join(problems)
+            )
+        return self._restore(state, result)
+
+    def _stream_differences(
+        self, stream: TensorDictBase, state: dict[str, Any], fingerprint: StreamFingerprint
+    ) -> list[str]:
+        """Whether ``stream`` starts with the steps the checkpoint consumed (fed to ``fingerprint``)."""
+        total, length = stream.batch_size[1], self.window_length
+        done, steps = int(state["windows_done"]), int(state["steps_done"])
+        if total < steps:
+            return [f"stream steps: saved {steps} consumed, given {total} (fewer than the checkpoint saw)"]
+        if steps < done * length and total > steps:
+            return [
+                f"stream steps: saved {steps} consumed, ending on a shorter last window ({steps % length} of "
+                f"{length} steps), given {total}: a longer stream cannot continue that window as the "
+                "uninterrupted run would; follow a growing stream in whole windows"
+            ]
+        for window in RollingWindows(stream[:, :steps], length):
+            fingerprint.update(window.get(self._observation_key))
+        saved, given = state["stream_sha256"], fingerprint.hexdigest()
+        if saved == given:
+            return []
+        return [
+            f"stream (sha256 of the observations of the {done} windows done): saved {saved[:16]}..., "
+            f"given {given[:16]}... (another stream, or another start of it)"
+        ]
+
+    def _restore(self, state: dict[str, Any], result: OnlineResult) -> tuple[int, TensorDictBase]:
+        self.particle_filter.load_state_dict(state["model"])
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"])
+        if state.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        if self.observation_norm is not None:
+            self.observation_norm.load_state_dict(state["observation_norm"])
+        if self.replay is not None:
+            self.replay.load_state_dict(state["replay"])
+        for anchor, saved in zip(self.anchors, state["anchors"], strict=True):
+            anchor.copy_(saved)
+        done, steps = int(state["windows_done"]), int(state["steps_done"])
+        if result.errors.dim() == 2:
+            result.errors[:, :steps].copy_(state["errors"])
+        result.evidence[:, :done].copy_(state["evidence"])
+        result.metrics.extend(state["metrics"])
+        particles = state["particles"]
+        return done, TensorDict(particles, batch_size=particles["x"].shape[:2])
+
+
+def _method_spec(method: str | Method, loss_module: torch.nn.Module | None) -> Method:
+    """The registered method, or, with a loss module of the user's, a learning method of that name."""
+    if loss_module is None:
+        return get_method(method)
+    if isinstance(method, Method):
+        raise ValueError("give a Method or a loss_module, not both")
+    return Method(str(method), make_loss=lambda *_: loss_module)
+
+
+def _plain(value: Any) -> Any:
+    """A set-up value as plain data (a tensor as its list of numbers)."""
+    return value.tolist() if isinstance(value, torch.Tensor) else value
+
+
+def _progress(windows: RollingWindows, enabled: bool, name: str):
+    if not enabled:
+        return windows
+    from tqdm.auto import tqdm
+
+    return tqdm(windows, total=len(windows), desc=name, unit="window", leave=False)

@@ -1,0 +1,90 @@
+"""Optimisation helpers shared by pre-training and online learning: the optimiser, per-member
+gradient clipping and the guard that stops a run at the first non-finite loss or gradient."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = [
+    "NonFiniteError",
+    "check_grad_clip",
+    "clip_gradients",
+    "guard_finite",
+    "make_optimizer",
+    "member_norms",
+]
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss, gradient or estimate became NaN or infinite; the message says where."""
+
+
+def guard_finite(value: torch.Tensor, quantity: str, where: str) -> bool:
+    """``True`` when ``value`` is finite; else raise :class:`NonFiniteError` naming it."""
+    if bool(torch.isfinite(value).all()):
+        return True
+    raise NonFiniteError(f"non-finite {quantity} at {where}; the update was not applied")
+
+
+def make_optimizer(
+    params, name: str = "adamw", lr: float = 0.005, weight_decay: float = 0.01
+) -> torch.optim.Optimizer:
+    """An optimiser by name: ``adam`` or ``adamw`` (elementwise, so ensembles stay independent).
+
+    >>> make_optimizer([nn.Parameter(torch.zeros(2))], "adam", lr=0.1).defaults["lr"]
+    0.1
+    """
+    params = [p for p in params if p.requires_grad]
+    if name == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    if name == "adamw":
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    raise ValueError(f"unknown optimiser {name!r}; known: ['adam', 'adamw']")
+
+
+def check_grad_clip(grad_clip: float | None) -> None:
+    """A non-positive max norm would flip the gradients in ``clip_grad_norm_`` (ascent)."""
+    if grad_clip is not None and not grad_clip > 0:
+        raise ValueError(f"grad_clip must be positive or None, got {grad_clip!r}")
+
+
+def clip_gradients(
+    parameters: list[nn.Parameter], max_norm: float | None, ensemble_size: int | None = None
+) -> torch.Tensor:
+    """The gradients' total norm before clipping; with ``max_norm``, scale them down to it.
+
+    With ``max_norm`` and ``ensemble_size`` (every parameter has the member axis first), each
+    member's gradient is clipped by its own norm, so members stay independent; the total
+    norm over all members is returned.
+
+    The norm is summed in float64: float32 squares overflow once a gradient passes about
+    1e19, which pre-training meets while every gradient is still finite (an elementwise
+    optimiser such as Adam takes such a step in its stride). So the norm is infinite or NaN
+    only when a gradient is.
+    """
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return torch.zeros((), dtype=torch.float64)
+    if max_norm is None or ensemble_size is None:
+        norms = [torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads]
+        total = torch.linalg.vector_norm(torch.stack(norms))
+        if max_norm is not None:
+            torch.nn.utils.clip_grads_with_norm_(parameters, max_norm, total)
+        return total
+    per_member = torch.linalg.vector_norm(torch.stack(member_norms(grads, ensemble_size)), dim=0)
+    scale = (max_norm / (per_member + 1e-6)).clamp(max=1.0)  # clip_grad_norm_'s rule, per member
+    for g in grads:
+        g.mul_(scale.to(g.dtype).reshape(-1, *([1] * (g.dim() - 1))))
+    return torch.linalg.vector_norm(per_member)
+
+
+def member_norms(grads: list[torch.Tensor], members: int) -> list[torch.Tensor]:
+    """Each gradient's norm per member (float64, shape ``(E,)``); the member axis comes first."""
+    for g in grads:
+        if g.dim() == 0 or g.shape[0] != members:
+            raise ValueError(
+                f"per-member clipping needs the member axis first ({members} members), "
+                f"got a gradient of shape {tuple(g.shape)}"
+            )
+    return [torch.linalg.vector_norm(g.reshape(members, -1), dim=1, dtype=torch.float64) for g in grads]
