@@ -5,7 +5,8 @@ frozen filter, ``ol_dpf`` (which ``semi`` with no label is, to the bit) and the 
 other p runs ``semi`` with ``labels.fraction=p`` (p = 1: the oracle's labels with the ELBO
 added). Beside them, on the same streams: the optimal reference (the Kalman filter for the
 LGSSM, the true-model bootstrap filter with N = 10,000 for tracking) and the constants.
-Settings: ``tracking`` (the main job's default, one job a seed), ``tracking_generic`` (the
+Settings: ``tracking`` (the main job's default, one job a seed; the same streams as
+``tracking_generic``, whose true-model reference is not run twice), ``tracking_generic`` (the
 paper's NF-DPF, seeds vectorised), ``lgssm2`` and ``lgssm10`` (the ``paper`` variant, generic
 NF-DPF, seeds vectorised). Writes ``curve.csv`` (setting, row, p, median and mean over seeds),
 ``seeds.csv``, ``summary.md`` and ``curve.png`` into ``--out``.
@@ -34,7 +35,7 @@ from oldpf_td.runtime import configure_cpu
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 #: Per setting: config name, overrides, whether the seeds run as one vectorised job, references.
 SETTINGS = {
-    "tracking": ("online_tracking", [], False, [{"particles": 10000, "noise_inflation": 10.0}]),
+    "tracking": ("online_tracking", [], False, []),  # same streams as tracking_generic: its reference serves
     "tracking_generic": (
         "online_tracking",
         ["setup=generic"],
