@@ -340,3 +340,20 @@ def test_bootstrap_nf_dpf_refuses_a_proposal() -> None:
     proposal = nf_dpf(2, 2, prior).step.module["propose"].proposal
     with pytest.raises(ValueError, match="bootstrap=True proposes from the dynamics"):
         nf_dpf(2, 2, prior, proposal=proposal, bootstrap=True)
+
+
+def test_full_gaussian_noise_solves_its_inverse_factor_again_when_the_factor_changes() -> None:
+    """The cached ``L^{-1}`` follows ``load_state_dict`` and dtype moves: the log-density stays
+    that of ``torch.distributions.MultivariateNormal`` with the current covariance."""
+    from oldpf_td.modules.noise import FullGaussianNoise
+
+    residual = torch.randn(4, 3, dtype=torch.float64)
+    first = torch.tensor([[2.0, 0.3, 0.0], [0.3, 1.0, 0.2], [0.0, 0.2, 0.5]], dtype=torch.float64)
+    second = torch.diag(torch.tensor([0.5, 3.0, 1.5], dtype=torch.float64))
+    noise = FullGaussianNoise(first).double()
+    for cov in (first, second):
+        noise.load_state_dict(FullGaussianNoise(cov).double().state_dict())
+        reference = torch.distributions.MultivariateNormal(torch.zeros(3, dtype=torch.float64), cov)
+        torch.testing.assert_close(noise.log_prob(residual), reference.log_prob(residual))
+    as_float = noise.float()
+    torch.testing.assert_close(as_float.log_prob(residual.float()), reference.log_prob(residual).float())

@@ -183,10 +183,20 @@ class FullGaussianNoise(nn.Module):
 
     def whiten(self, residual: torch.Tensor) -> torch.Tensor:
         """``L^{-1} residual`` for each row, ``cov = L L^T``: one matrix product with the inverse
-        factor (a ``d x d`` triangular solve a call), not one solve per row."""
-        eye = torch.eye(self.dim, dtype=self.scale_tril.dtype, device=self.scale_tril.device)
-        whitener = torch.linalg.solve_triangular(self.scale_tril, eye, upper=False)
-        return residual @ whitener.T
+        factor, not one triangular solve per row."""
+        return residual @ self._whitener().T
+
+    def _whitener(self) -> torch.Tensor:
+        """``L^{-1}``, solved once and kept while the factor is the same tensor, unchanged (a
+        ``load_state_dict`` or a move to another device or dtype solves it again)."""
+        factor = self.scale_tril
+        key = (factor.data_ptr(), factor._version, factor.dtype, factor.device)
+        cached = getattr(self, "_whitener_cache", None)
+        if cached is None or cached[0] != key:
+            eye = torch.eye(self.dim, dtype=factor.dtype, device=factor.device)
+            cached = (key, torch.linalg.solve_triangular(factor, eye, upper=False))
+            self._whitener_cache = cached
+        return cached[1]
 
     def pairwise_log_prob(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """``log_prob(a_i - b_j)`` for every pair ``(..., N, M)``.

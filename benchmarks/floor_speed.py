@@ -1,0 +1,125 @@
+"""The library's bootstrap filter against a hand-written torch floor, timed in the same rounds.
+
+    python benchmarks/floor_speed.py [--threads 1] [--streams 1 64] [--steps 200] [--rounds 5]
+
+The linear Gaussian model of the paper at d = 5 (``lgssm_params(5)``), N = 100 particles,
+multinomial resampling at every step, float32. The floor is the same filter written directly
+in torch: propagate, weigh by the Gaussian likelihood (whitened by a precomputed inverse
+factor), estimate, resample, with no module, TensorDict or check in between. Both run the same
+steps; forward (no gradient) and forward+backward (the log-evidence differentiated with respect
+to ``A`` and ``C``). The implementations alternate within each round and the figure is the
+median over rounds, so a busy machine slows both alike; the ratio is the one to read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+
+from oldpf_td import build_filter, lgssm_params, linear_gaussian_model, simulate_lgssm
+
+N_PARTICLES = 100
+DIM = 5
+
+
+def _floor(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
+    """A plain torch bootstrap filter returning the summed log-evidence per stream ``(B,)``."""
+    a = params.transition.clone().requires_grad_(True)
+    c = params.emission.clone().requires_grad_(True)
+    q_factor = torch.linalg.cholesky(params.transition_cov)
+    r_factor = torch.linalg.cholesky(params.emission_cov)
+    r_whitener = torch.linalg.inv(r_factor)
+    r_log_norm = r_factor.diagonal().log().sum() + 0.5 * params.obs_dim * math.log(2 * math.pi)
+    p0_factor = torch.linalg.cholesky(params.initial_cov)
+
+    def run(y: torch.Tensor) -> torch.Tensor:
+        batch, steps, _ = y.shape
+        n = num_particles
+        x = params.initial_mean + torch.randn(batch, n, DIM) @ p0_factor.T
+        log_weight = torch.full((batch, n), -math.log(n))
+        evidence = []
+        for t in range(steps):
+            x = x @ a.T + torch.randn(batch, n, DIM) @ q_factor.T
+            z = (y[:, t].unsqueeze(1) - x @ c.T) @ r_whitener.T
+            log_weight = log_weight - 0.5 * z.square().sum(-1) - r_log_norm
+            total = torch.logsumexp(log_weight, -1)
+            evidence.append(total)
+            weights = torch.exp(log_weight - total.unsqueeze(-1))
+            _estimate = (weights.unsqueeze(-1) * x).sum(1)
+            index = torch.multinomial(weights.detach(), n, replacement=True)
+            x = x.gather(1, index.unsqueeze(-1).expand(-1, -1, DIM))
+            log_weight = torch.full((batch, n), -math.log(n))
+        return torch.stack(evidence, 1).sum(1)
+
+    return run, [a, c]
+
+
+def _library(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
+    dynamics, measurement, prior = linear_gaussian_model(params)
+    pf = build_filter(
+        dynamics=dynamics,
+        measurement=measurement,
+        prior=prior,
+        num_particles=num_particles,
+        resampler="multinomial",
+    )
+    weights = [dynamics.mean_map.layer.weight, measurement.mean_map.layer.weight]
+    for weight in weights:
+        weight.requires_grad_(True)
+
+    def run(y: torch.Tensor) -> torch.Tensor:
+        outputs, _ = pf(TensorDict({"observation": y}, batch_size=y.shape[:2]))
+        return outputs["log_evidence"].sum(1)
+
+    return run, weights
+
+
+def _timed(
+    run: Callable[[torch.Tensor], torch.Tensor], parameters: list[torch.Tensor], y, backward: bool
+) -> float:
+    start = time.perf_counter()
+    if backward:
+        evidence = run(y)
+        grads = torch.autograd.grad(evidence.sum(), parameters)
+        assert all(torch.isfinite(g).all() for g in grads)
+    else:
+        with torch.no_grad():
+            run(y)
+    return (time.perf_counter() - start) / y.shape[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--streams", type=int, nargs="+", default=[1, 64])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=5)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    params = lgssm_params(DIM)
+    print(f"threads {args.threads}; d = {DIM}, N = {N_PARTICLES}, T = {args.steps}, float32; ms per step")
+    print("| B | pass | floor | oldpf_td | ratio |")
+    print("| --- | --- | --- | --- | --- |")
+    implementations = {"floor": _floor(params, N_PARTICLES), "oldpf_td": _library(params, N_PARTICLES)}
+    for batch in args.streams:
+        y = simulate_lgssm(params, batch, args.steps, generator=torch.Generator().manual_seed(0))[
+            "observation"
+        ]
+        for backward in (False, True):
+            times: dict[str, list[float]] = {name: [] for name in implementations}
+            for _ in range(args.rounds + 1):  # the first round warms up
+                for name, (run, parameters) in implementations.items():
+                    times[name].append(_timed(run, parameters, y, backward))
+            floor, library = (statistics.median(times[name][1:]) * 1e3 for name in implementations)
+            kind = "fwd+bwd" if backward else "fwd"
+            print(f"| {batch} | {kind} | {floor:.3f} | {library:.3f} | {library / floor:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
