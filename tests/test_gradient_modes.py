@@ -21,6 +21,7 @@ from oldpf_td.modules import gradients
 from oldpf_td.modules.gradients import CLOUD_LOG_WEIGHT, CLOUD_X, resampling_gradient_mode
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.modules.resampling import resampler_names
 from oldpf_td.objectives import OnlineELBOLoss
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -255,3 +256,16 @@ def test_the_estimators_through_a_flow_dynamics_layer_against_a_finite_differenc
         assert _mean_error_in_standard_errors(runs[estimator], exact) < 4.0, estimator
         assert cosine(runs[estimator].mean(0, keepdim=True), exact).item() > 0.9, estimator
     assert _mean_error_in_standard_errors(runs["values"], exact) > 10.0
+
+
+@pytest.mark.parametrize("resampler", resampler_names())
+def test_both_estimators_are_consistent_with_every_registered_resampler(resampler):
+    """Over 10 steps, each estimator's mean (16 stop_gradient filters at N = 400, 8 marginal
+    filters at N = 150) lies within 4 of its own standard errors of the exact Kalman gradient
+    (measured: 1.0-1.8 standard errors for every scheme)."""
+    y = simulate_observations(10, seed=0)
+    exact = exact_gradient(y)
+    for estimator, particles, members in [("stop_gradient", 400, 16), ("marginal", 150, 8)]:
+        torch.manual_seed(1)
+        estimates = estimated_gradients(y, estimator, particles, members, resampler=resampler)
+        assert _mean_error_in_standard_errors(estimates, exact) < 4.0, (resampler, estimator)
