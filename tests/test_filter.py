@@ -623,3 +623,59 @@ def test_the_filter_infers_its_dimensions_from_its_parts_and_names_a_missing_one
     with pytest.raises(ValueError, match="state_dim: not given, and the prior has no 'state_dim'"):
         ParticleFilter(pf.step, Prior(), 5)
     assert ParticleFilter(pf.step, Prior(), 5, state_dim=3).obs_dim == 3
+
+
+# --------------------------------------------------------------------------- the generator
+
+
+@pytest.fixture
+def drawing_filter(lgssm, observations, window, true_filter, perturb) -> tuple[ParticleFilter, TensorDict]:
+    """A filter whose every part draws: the prior, a flow proposal, ESS-adaptive multinomial resampling."""
+    params = lgssm(2, 2)
+    proposal = _perturbed_flow_proposal(2, 2, perturb)
+    pf = true_filter(params, 64, resampler="multinomial", ess_threshold=0.7, proposal=proposal)
+    return pf, window(observations(params, 12), copies=3)
+
+
+def _assert_same_run(a: tuple[TensorDict, TensorDict], b: tuple[TensorDict, TensorDict]) -> None:
+    for first, second in zip(a, b, strict=True):
+        for key in first.keys(include_nested=True, leaves_only=True):
+            torch.testing.assert_close(first.get(key), second.get(key), rtol=0, atol=0)
+
+
+def test_a_generator_draws_what_the_default_generator_seeded_alike_draws(drawing_filter) -> None:
+    pf, window = drawing_filter
+    with torch.no_grad():
+        given = pf(window, generator=torch.Generator().manual_seed(7))
+        torch.manual_seed(7)
+        default = pf(window)
+    _assert_same_run(given, default)
+    assert bool(given[0]["resampled"].any())  # the resampler drew too
+
+
+def test_a_generator_leaves_the_default_generator_untouched(drawing_filter) -> None:
+    pf, window = drawing_filter
+    before = torch.get_rng_state()
+    with torch.no_grad():
+        pf(window, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_consecutive_windows_on_one_generator_draw_as_one_window(drawing_filter) -> None:
+    pf, window = drawing_filter
+    with torch.no_grad():
+        joined = pf(window, generator=torch.Generator().manual_seed(3))
+        generator = torch.Generator().manual_seed(3)
+        first, carried = pf(window[:, :5], generator=generator)
+        second, carried = pf(window[:, 5:], carried, generator=generator)
+    split = (torch.cat([first, second], dim=1), carried)
+    _assert_same_run(joined, split)
+
+
+def test_the_generator_is_advanced_so_a_second_call_draws_afresh(drawing_filter) -> None:
+    pf, window = drawing_filter
+    generator = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        first, _ = pf(window, generator=generator)
+        second, _ = pf(window, generator=generator)
+    assert not torch.equal(first["estimate"], second["estimate"])

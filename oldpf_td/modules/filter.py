@@ -11,6 +11,8 @@ caller decides whether to detach the particles it carries to the next window.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -23,7 +25,14 @@ from oldpf_td.modules.components import Estimate, Likelihood, Propose, Transitio
 from oldpf_td.modules.fastpath import set_computed
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
 
-__all__ = ["OPTIONAL_STEP_OUTPUT_KEYS", "STEP_OUTPUT_KEYS", "FilterStep", "ParticleFilter", "build_filter"]
+__all__ = [
+    "OPTIONAL_STEP_OUTPUT_KEYS",
+    "STEP_OUTPUT_KEYS",
+    "FilterStep",
+    "ParticleFilter",
+    "build_filter",
+    "drawing_from",
+]
 
 STEP_OUTPUT_KEYS = ("estimate", "ess", "log_evidence", "resampled", "degenerate")
 #: Per-step outputs collected when the step writes them (a resampler recording its
@@ -172,6 +181,41 @@ class _StepOutputs:
         return TensorDict(stacked, batch_size=[batch, self.length], device=device)
 
 
+@contextmanager
+def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
+    """Make the random draws inside the block come from ``generator``'s stream.
+
+    The library's modules draw with torch's default generator (``torch.randn``,
+    ``torch.rand``), so a model written to the protocol needs no generator argument of
+    its own. Inside this block the default generator of ``generator``'s device holds
+    ``generator``'s state; on exit ``generator`` takes the advanced state and the default
+    generator gets its own state back. ``None`` leaves the default generator in use.
+    The default generator is process-wide: threads that draw at the same time share it.
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> with drawing_from(g):
+    ...     a = torch.rand(2)
+    >>> torch.equal(a, torch.rand(2, generator=torch.Generator().manual_seed(0)))
+    True
+    """
+    if generator is None:
+        yield
+        return
+    device = generator.device
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"generator: expected a CPU or CUDA generator, got one on {device}")
+    cuda = device.type == "cuda"
+    with torch.random.fork_rng(devices=[device] if cuda else [], device_type="cuda"):
+        if cuda:
+            torch.cuda.set_rng_state(generator.get_state(), device)
+        else:
+            torch.set_rng_state(generator.get_state())
+        try:
+            yield
+        finally:
+            generator.set_state(torch.cuda.get_rng_state(device) if cuda else torch.get_rng_state())
+
+
 def _given_or_stated(value: int | None, parts: list, name: str, where: str) -> int:
     """``value``, or the ``name`` attribute its parts state (the first that does)."""
     if value is not None:
@@ -245,7 +289,11 @@ class ParticleFilter(nn.Module):
         return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
 
     def forward(
-        self, window: TensorDictBase, particles: TensorDictBase | None = None
+        self,
+        window: TensorDictBase,
+        particles: TensorDictBase | None = None,
+        *,
+        generator: torch.Generator | None = None,
     ) -> tuple[TensorDict, TensorDictBase]:
         """Filter one window.
 
@@ -254,6 +302,10 @@ class ParticleFilter(nn.Module):
                 row ``observation[b, t]`` is a missing measurement.
             particles: the carried particle state, batch ``[B, N]``; ``None``
                 draws fresh particles from the prior.
+            generator: where the filter's random draws (prior, proposal, resampling) come
+                from, advanced by the call (see :func:`drawing_from`); ``None``: torch's
+                default generator. Two calls over consecutive windows with one generator
+                draw exactly what one call over the joined window draws.
 
         Returns:
             ``(outputs, particles)``: outputs of batch ``[B, L]`` with ``estimate``
@@ -262,11 +314,17 @@ class ParticleFilter(nn.Module):
             it); and the particle state after the last step.
         """
         observation, observed = self._checked_observation(window)
+        if particles is not None:
+            self._check_particles(particles, observation.shape[0])
+        with drawing_from(generator):
+            return self._run(observation, observed, particles)
+
+    def _run(
+        self, observation: torch.Tensor, observed: torch.Tensor | None, particles: TensorDictBase | None
+    ) -> tuple[TensorDict, TensorDictBase]:
         batch, length = observation.shape[:2]
         if particles is None:
             particles = self.init_particles(batch)
-        else:
-            self._check_particles(particles, batch)
         root = TensorDict({"particles": particles}, batch_size=[batch], device=particles.device)
         outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled())
         # Rows of the checked window have batch ``[B]``: unless they must move to the
