@@ -77,7 +77,7 @@ def _models(ensemble_size: int | None):
     )
     noise = DiagonalGaussianNoise(2, p.emission_cov.diagonal().sqrt(), ensemble_size=ensemble_size)
     measurement = GaussianMeasurement(
-        2, 3, LinearMap(3, 2, weight=p.emission, ensemble_size=ensemble_size), noise
+        3, 2, LinearMap(3, 2, weight=p.emission, ensemble_size=ensemble_size), noise
     )
     return dynamics, measurement, GaussianPrior(p.initial_mean, p.initial_cov)
 
@@ -234,7 +234,7 @@ def flow_filter(num_particles: int, members: int | None = None) -> ParticleFilte
     the model's, fixed) and the model's measurement, known."""
     p = true_params()
     noise = DiagonalGaussianNoise(2, p.emission_cov.diagonal().sqrt(), learnable=False)
-    measurement = GaussianMeasurement(2, 3, LinearMap(3, 2, weight=p.emission, learnable=False), noise)
+    measurement = GaussianMeasurement(3, 2, LinearMap(3, 2, weight=p.emission, learnable=False), noise)
     pf = build_filter(
         dynamics=_flow_dynamics(members),
         measurement=measurement,

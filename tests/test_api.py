@@ -21,3 +21,30 @@ def test_the_public_names_are_listed_and_an_unknown_one_is_refused():
     assert sorted(oldpf_td.__all__) == sorted(_EXPORTS) == dir(oldpf_td)
     with pytest.raises(AttributeError, match="has no attribute 'Filter'"):
         oldpf_td.Filter  # noqa: B018
+
+
+def _callables_taking_both_dimensions():
+    """Every function and class (its ``__init__``) in ``oldpf_td`` with ``state_dim`` and ``obs_dim``."""
+    import inspect
+    import pkgutil
+
+    found = {}
+    for info in pkgutil.walk_packages(oldpf_td.__path__, "oldpf_td."):
+        module = importlib.import_module(info.name)
+        for name, obj in vars(module).items():
+            if getattr(obj, "__module__", None) != info.name or not callable(obj):
+                continue
+            try:
+                parameters = list(inspect.signature(obj).parameters)
+            except (TypeError, ValueError):
+                continue
+            if {"state_dim", "obs_dim"} <= set(parameters):
+                found[f"{info.name}.{name}"] = parameters
+    return found
+
+
+def test_state_dim_comes_before_obs_dim_everywhere():
+    found = _callables_taking_both_dimensions()
+    assert {"oldpf_td.modules.measurement.GaussianMeasurement", "oldpf_td.modules.nfdpf.nf_dpf"} <= set(found)
+    flipped = [name for name, p in found.items() if p.index("state_dim") > p.index("obs_dim")]
+    assert not flipped, f"obs_dim before state_dim in {flipped}"

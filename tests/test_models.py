@@ -230,7 +230,7 @@ def test_linear_gaussian_model_densities(lgssm) -> None:
 def test_flow_measurement_integrates_to_one(perturb) -> None:
     """``p(y | x)`` of the learned measurement model is a density in ``y`` (2-D trapezoid)."""
     normaliser = FixedAffine(torch.tensor([1.0, -1.0], dtype=F64), torch.tensor([2.0, 1.5], dtype=F64))
-    model = perturb(flow_measurement(2, 3, hidden=(8,), obs_normaliser=normaliser).double(), 0.3)
+    model = perturb(flow_measurement(3, 2, hidden=(8,), obs_normaliser=normaliser).double(), 0.3)
     x = torch.tensor([[[0.4, -0.3, 1.0]]], dtype=F64)
     points = 601
     # The model is y = normaliser^-1(mean + G(z; x)); the box covers +- 12 of the

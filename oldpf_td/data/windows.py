@@ -153,9 +153,10 @@ def save_stream(stream: TensorDictBase, path: str | Path) -> None:
 
 def load_stream(
     path: str | Path,
+    *,
+    state_dim: int | None = None,
     obs_dim: int | None = None,
     dtype: torch.dtype = torch.float32,
-    state_dim: int | None = None,
 ) -> TensorDict:
     """Load a recorded stream as a TensorDict of batch ``[B, T]``.
 
@@ -175,10 +176,10 @@ def load_stream(
 
     Args:
         path: the file.
-        obs_dim: the expected ``d_y`` (checked when given).
-        dtype: floating dtype of the returned tensors.
         state_dim: ``.npy`` and ``.csv``: the trailing columns that are the state; ``.pt``:
             the expected ``d_x`` of its ``state`` (checked when given).
+        obs_dim: the expected ``d_y`` (checked when given).
+        dtype: floating dtype of the returned tensors.
 
     >>> import tempfile, os
     >>> folder = tempfile.mkdtemp()

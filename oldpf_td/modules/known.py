@@ -41,7 +41,7 @@ def linear_gaussian_measurement(emission: torch.Tensor, emission_cov: torch.Tens
     """
     dy, dx = emission.shape
     return GaussianMeasurement(
-        dy, dx, LinearMap(dx, dy, emission, learnable=False), FullGaussianNoise(emission_cov)
+        dx, dy, LinearMap(dx, dy, emission, learnable=False), FullGaussianNoise(emission_cov)
     )
 
 

@@ -62,8 +62,8 @@ def linear_gaussian_models(
         DiagonalGaussianNoise(dx, q, learnable=learn_noise, ensemble_size=ensemble_size),
     )
     measurement = GaussianMeasurement(
-        dy,
         dx,
+        dy,
         LinearMap(dx, dy, params.emission, ensemble_size=ensemble_size),
         DiagonalGaussianNoise(dy, r, learnable=learn_noise, ensemble_size=ensemble_size),
     )

@@ -40,23 +40,23 @@ class FlowMeasurement(nn.Module):
     conditional flow (context: ``state_encoder(x)``) is inverted.
 
     Args:
-        obs_dim: ``d_y``.
         state_dim: ``d_x``.
+        obs_dim: ``d_y``.
         flow: the conditional flow over ``d_y`` with context the encoded state.
         mean_map: optional map from encoded state to normalised observation.
         state_encoder: map from state to flow context (default: identity).
         normaliser: fixed normalisation of ``y`` (default: none).
 
     >>> from oldpf_td.modules.flows import realnvp
-    >>> m = FlowMeasurement(2, 3, realnvp(2, context_dim=3))
+    >>> m = FlowMeasurement(3, 2, realnvp(2, context_dim=3))
     >>> m.log_prob(torch.zeros(4, 2), torch.zeros(4, 10, 3)).shape
     torch.Size([4, 10])
     """
 
     def __init__(
         self,
-        obs_dim: int,
         state_dim: int,
+        obs_dim: int,
         flow: Flow,
         mean_map: nn.Module | None = None,
         state_encoder: nn.Module | None = None,
@@ -94,19 +94,19 @@ class GaussianMeasurement(nn.Module):
     """``y = mean_map(x) + noise``.
 
     Args:
-        obs_dim: ``d_y``.
         state_dim: ``d_x``.
+        obs_dim: ``d_y``.
         mean_map: map ``(..., d_x) -> (..., d_y)`` (e.g. a fixed ``LinearMap``).
         noise: ``DiagonalGaussianNoise`` or ``FullGaussianNoise`` over ``d_y``.
 
     >>> from oldpf_td.modules.maps import LinearMap
     >>> from oldpf_td.modules.noise import FullGaussianNoise
-    >>> m = GaussianMeasurement(1, 2, LinearMap(2, 1, torch.ones(1, 2)), FullGaussianNoise(torch.eye(1)))
+    >>> m = GaussianMeasurement(2, 1, LinearMap(2, 1, torch.ones(1, 2)), FullGaussianNoise(torch.eye(1)))
     >>> m.log_prob(torch.zeros(3, 1), torch.zeros(3, 4, 2)).shape
     torch.Size([3, 4])
     """
 
-    def __init__(self, obs_dim: int, state_dim: int, mean_map: nn.Module, noise: nn.Module) -> None:
+    def __init__(self, state_dim: int, obs_dim: int, mean_map: nn.Module, noise: nn.Module) -> None:
         super().__init__()
         self.obs_dim, self.state_dim = obs_dim, state_dim
         self.mean_map = mean_map

@@ -117,8 +117,8 @@ def flow_proposal(
 
 
 def flow_measurement(
-    obs_dim: int,
     state_dim: int,
+    obs_dim: int,
     hidden: Sequence[int] = (32,),
     num_blocks: int = 2,
     state_normaliser: FixedAffine | None = None,
@@ -127,15 +127,15 @@ def flow_measurement(
 ) -> FlowMeasurement:
     """The learned conditional-flow measurement model ``y = G(z; x)``.
 
-    >>> flow_measurement(2, 3).log_prob(torch.zeros(2, 2), torch.zeros(2, 5, 3)).shape
+    >>> flow_measurement(3, 2).log_prob(torch.zeros(2, 2), torch.zeros(2, 5, 3)).shape
     torch.Size([2, 5])
     """
     affine = ConditionalElementwiseAffine(obs_dim, state_dim, hidden, ensemble_size=ensemble_size)
     couplings = realnvp(obs_dim, state_dim, num_blocks, hidden, ensemble_size=ensemble_size).blocks
     mean_map = LinearMap(state_dim, obs_dim, bias=True, ensemble_size=ensemble_size)
     return FlowMeasurement(
-        obs_dim,
         state_dim,
+        obs_dim,
         Flow([affine, *couplings]),
         mean_map=mean_map,
         state_encoder=state_normaliser,
@@ -244,7 +244,7 @@ def nf_dpf(
         dynamics, proposal = defend(dynamics, proposal, defensive, birth, defensive_fraction, jump)
     if measurement is None:
         measurement = flow_measurement(
-            obs_dim, state_dim, hidden, num_blocks, state_normaliser, obs_normaliser, ensemble_size
+            state_dim, obs_dim, hidden, num_blocks, state_normaliser, obs_normaliser, ensemble_size
         )
     return build_filter(
         dynamics=dynamics,
