@@ -23,9 +23,9 @@ from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.data.tracking import tracking_params
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import ExperimentData
 from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
 from oldpf_td.online import step_errors
+from oldpf_td.tasks import ExperimentData
 
 __all__ = ["STREAM_MEAN", "baseline_errors", "constant_errors", "optimal_reference_errors", "prior_mean"]
 

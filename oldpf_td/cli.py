@@ -8,7 +8,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from oldpf_td.baselines import baseline_errors
-from oldpf_td.experiments import experiment_data, run_experiment
+from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import close_logger, make_logger
 from oldpf_td.reporting import (
     baseline_summaries,
@@ -20,6 +20,7 @@ from oldpf_td.reporting import (
     write_results,
 )
 from oldpf_td.runtime import configure_cpu
+from oldpf_td.tasks import experiment_data
 
 __all__ = ["pretraining_time", "run_and_report"]
 

@@ -1,69 +1,78 @@
-"""The paper's two experiments end to end: data, filters, pre-training, the
-three online methods, and their summary. The examples and the benchmarks call
-:func:`run_experiment` with a hydra config (see ``configs/``).
+"""The paper's two experiments end to end: the online methods over a pre-trained filter, and
+their summary. The examples and the benchmarks call :func:`run_experiment` with a hydra config
+(see ``configs/``).
+
+The parts it composes live in their own modules: the tasks' data in :mod:`oldpf_td.tasks`,
+the filters built from a config in :mod:`oldpf_td.filters`, pre-training (saved once) in
+:mod:`oldpf_td.pretraining`. Their names stay importable from here.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import math
-import time
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
 
-from oldpf_td.checkpoints import (
-    SetupMismatchError,
-    module_structure,
-    read_checkpoint,
-    setup_differences,
-    write_checkpoint,
-)
 from oldpf_td.data.labels import LABEL_KEY, label_mask, with_labels
-from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
-from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
-from oldpf_td.modules.maps import FixedAffine
-from oldpf_td.modules.nfdpf import nf_dpf
-from oldpf_td.modules.priors import UniformBoxPrior
-from oldpf_td.modules.resampling import Resampler, independent_schemes
-from oldpf_td.modules.tracking_models import (
-    BearingEncoder,
-    SensorInversionProposal,
-    TrackingDynamics,
-    TrackingMeasurement,
-    tracking_birth,
-    tracking_prior,
-    tracking_state_normaliser,
+from oldpf_td.filters import (
+    COMPONENTS,
+    LINEAR_INITS,
+    PROPOSALS,
+    dynamics_linear_weight,
+    elbo_options,
+    frozen_components,
+    learned_components,
+    make_filter,
+    proposal_kind,
+    resampling_gradient,
 )
+from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.multistart import replicate_streams, widen_to_starts
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
-from oldpf_td.pretrain_guard import ConvergedOptions, PretrainReport
+from oldpf_td.pretraining import (
+    PRETRAIN_CONFIG_KEYS,
+    PRETRAIN_PROFILES,
+    PRETRAINED_FILE,
+    Pretrained,
+    converged_profile,
+    pretrain_config,
+    pretrained_filter,
+    saved_pretraining,
+)
 from oldpf_td.replay import PretrainReplay
 from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
-from oldpf_td.training import METHODS, pretrain
+from oldpf_td.tasks import (
+    PRETRAIN_STAGES,
+    ExperimentData,
+    _increment_scale,
+    _standardiser,
+    experiment_data,
+    make_data,
+)
+from oldpf_td.training import METHODS
 
 __all__ = [
+    "COMPONENTS",
     "EXPERIMENT_METHODS",
     "LINEAR_INITS",
     "PRETRAINED_FILE",
     "PRETRAIN_CONFIG_KEYS",
+    "PRETRAIN_PROFILES",
     "PRETRAIN_STAGES",
     "PROPOSALS",
     "STARTS_METHODS",
     "ExperimentData",
     "Pretrained",
     "check_obs_norm_supported",
+    "converged_profile",
     "dynamics_linear_weight",
     "elbo_options",
     "experiment_data",
@@ -83,365 +92,10 @@ __all__ = [
 ]
 
 
-@dataclass
-class ExperimentData:
-    """Pre-training trajectories and the online stream of one seed."""
-
-    name: str
-    variant: str
-    pretrain: TensorDictBase
-    stream: TensorDictBase
-    prior: nn.Module
-    num_seeds: int = 1
-
-    @property
-    def ensemble_size(self) -> int | None:
-        """``E`` for several seeds (one filter each, in one pass), ``None`` for one."""
-        return self.num_seeds if self.num_seeds > 1 else None
-
-
 #: ``ol_dpf`` and the oracle from several starts of the turn constant (see :func:`run_experiment`).
 STARTS_METHODS = ("ol_dpf_starts", "oracle_starts")
 #: The learner's methods and :data:`STARTS_METHODS`.
 EXPERIMENT_METHODS = (*METHODS, *STARTS_METHODS)
-
-
-#: Which model simulates the pre-training trajectories: ``pretrain`` (the protocol) or
-#: ``online`` (the online model itself: a control without distribution shift).
-PRETRAIN_STAGES = ("pretrain", "online")
-
-
-def _simulate(
-    experiment: Any, seed: int, steps: int, trajectories: int, length: int, pretrain_stage: str = "pretrain"
-):
-    generator = torch.Generator().manual_seed(seed)
-    if experiment.name == "tracking":
-        pre, online = (
-            tracking_params(pretrain_stage, experiment.variant),
-            tracking_params("online", experiment.variant),
-        )
-        return (
-            simulate_tracking(pre, trajectories, length, generator=generator),
-            simulate_tracking(online, 1, steps, generator=generator),
-        )
-    if experiment.name == "lgssm":
-        pre = lgssm_params(experiment.d, pretrain_stage, experiment.variant)
-        online = lgssm_params(experiment.d, "online", experiment.variant)
-        return (
-            simulate_lgssm(pre, trajectories, length, generator=generator),
-            simulate_lgssm(online, 1, steps, generator=generator),
-        )
-    raise ValueError(f"unknown experiment {experiment.name!r}; known: ['tracking', 'lgssm']")
-
-
-def make_data(
-    experiment: Any,
-    seeds: int | Sequence[int],
-    steps: int,
-    trajectories: int,
-    length: int,
-    pretrain_stage: str = "pretrain",
-) -> ExperimentData:
-    """Simulate each seed's pre-training set and online stream (``tracking`` or ``lgssm``).
-
-    ``pretrain_stage="online"`` simulates the pre-training trajectories from the online
-    model instead of the pre-training one (:data:`PRETRAIN_STAGES`): a control without
-    distribution shift. The online stream is the same either way (the simulators draw
-    the same random numbers whatever the parameters).
-
-    With several seeds the data are stacked member by member: pre-training
-    ``[E * M, T0]`` (member ``k`` owns rows ``k*M .. (k+1)*M - 1``) and streams
-    ``[E, T]``, ready for an ensemble of ``E`` filters in one pass. The initial
-    particle box is spanned by all the seeds' pre-training states.
-
-    >>> from types import SimpleNamespace
-    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
-    >>> data.pretrain.batch_size, data.stream.batch_size
-    (torch.Size([8, 5]), torch.Size([2, 30]))
-    """
-    if pretrain_stage not in PRETRAIN_STAGES:
-        raise ValueError(
-            f"pretrain_stage (pretrain.stage) must be one of {list(PRETRAIN_STAGES)}, got {pretrain_stage!r}"
-        )
-    seeds = [seeds] if isinstance(seeds, int) else list(seeds)
-    pairs = [_simulate(experiment, seed, steps, trajectories, length, pretrain_stage) for seed in seeds]
-    train = torch.cat([pair[0] for pair in pairs], 0)
-    stream = torch.cat([pair[1] for pair in pairs], 0)
-    states = train.get("state")
-    prior = tracking_prior(states) if experiment.name == "tracking" else UniformBoxPrior.from_states(states)
-    return ExperimentData(experiment.name, experiment.variant, train, stream, prior, len(seeds))
-
-
-def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
-    """:func:`make_data` for a run config: its experiment, steps and ``pretrain`` section
-    (``pretrain.stage``: which model simulates the pre-training set, default ``pretrain``)."""
-    pretrain = cfg.pretrain
-    stage = getattr(pretrain, "stage", None) or "pretrain"
-    return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, stage)
-
-
-def _increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
-    """Per-dimension std of one-step state increments: the initial base scales (floored)."""
-    increments = (states[:, 1:] - states[:, :-1]).reshape(-1, states.shape[-1])
-    return increments.std(0).clamp_min(floor)
-
-
-def _standardiser(values: torch.Tensor) -> FixedAffine:
-    flat = values.reshape(-1, values.shape[-1])
-    return FixedAffine(flat.mean(0), flat.std(0).clamp_min(1e-6))
-
-
-def resampling_gradient(filter_cfg: Any) -> str:
-    """The filter config's ``resampling_gradient`` (``values`` when absent); ``score``
-    needs a resampler with independent ancestor draws."""
-    gradient = getattr(filter_cfg, "resampling_gradient", None) or "values"
-    if gradient == "score" and filter_cfg.resampler not in independent_schemes():
-        raise ValueError(
-            f"filter.resampling_gradient=score needs filter.resampler in {independent_schemes()} "
-            f"(independent ancestor draws), got {filter_cfg.resampler!r}"
-        )
-    return gradient
-
-
-def elbo_options(filter_cfg: Any) -> dict[str, Any]:
-    """The :class:`~oldpf_td.objectives.OnlineELBOLoss` options of a filter config.
-
-    >>> from types import SimpleNamespace
-    >>> cfg = SimpleNamespace(resampler="multinomial", resampling_gradient="score", score_horizon=3)
-    >>> elbo_options(cfg)
-    {'resampling_gradient': 'score', 'score_baseline': 'none', 'score_horizon': 3}
-    """
-    return {
-        "resampling_gradient": resampling_gradient(filter_cfg),
-        "score_baseline": getattr(filter_cfg, "score_baseline", None) or "none",
-        "score_horizon": getattr(filter_cfg, "score_horizon", None),
-    }
-
-
-PROPOSALS = ("flow", "bootstrap")
-LINEAR_INITS = ("identity", "zero")
-
-
-def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | None:
-    """``filter.dynamics_linear_init``: the generic dynamics' mean network's starting linear part.
-
-    ``identity`` (the default, ``None`` here) or ``zero``. With ``zero`` the mean starts at the
-    state normaliser's shift; far outside the training states, where the MLP's tanh units
-    saturate, a linear part that stays small pulls a state back, where one left near the
-    identity barely does (``docs/online-learning-diagnosis.md``). Only the generic dynamics
-    have this part: with ``filter.dynamics=known`` anything but ``identity`` is an error.
-
-    >>> from types import SimpleNamespace
-    >>> dynamics_linear_weight(SimpleNamespace(), 2) is None
-    True
-    >>> dynamics_linear_weight(SimpleNamespace(dynamics_linear_init="zero"), 2).tolist()
-    [[0.0, 0.0], [0.0, 0.0]]
-    """
-    kind = getattr(filter_cfg, "dynamics_linear_init", None) or "identity"
-    if kind not in LINEAR_INITS:
-        raise ValueError(f"filter.dynamics_linear_init must be one of {list(LINEAR_INITS)}, got {kind!r}")
-    if kind == "identity":
-        return None
-    if getattr(filter_cfg, "dynamics", "flow") == "known":
-        raise ValueError(
-            "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
-        )
-    return torch.zeros(state_dim, state_dim)
-
-
-def proposal_kind(filter_cfg: Any) -> str:
-    """``filter.proposal``: ``flow`` (the learned conditional flow, the default) or ``bootstrap``.
-
-    >>> from types import SimpleNamespace
-    >>> proposal_kind(SimpleNamespace()), proposal_kind(SimpleNamespace(proposal="bootstrap"))
-    ('flow', 'bootstrap')
-    """
-    kind = getattr(filter_cfg, "proposal", None) or "flow"
-    if kind not in PROPOSALS:
-        raise ValueError(f"filter.proposal must be one of {list(PROPOSALS)}, got {kind!r}")
-    return kind
-
-
-def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> ParticleFilter:
-    """The NF-DPF of an experiment; ``filter_cfg.measurement == "known"`` injects the
-    true measurement form (sensor position and gain learned) on the tracking task, and with
-    ``filter_cfg.dynamics == "known"`` the true dynamic form too (tracking: the turn learned;
-    LGSSM: the linear Gaussian form, ``A`` and ``C`` learned). ``filter_cfg.proposal ==
-    "bootstrap"`` proposes from the dynamics instead of a learned proposal."""
-    states = data.pretrain.get("state")
-    observations = data.pretrain.get("observation")
-    dx, dy = states.shape[-1], observations.shape[-1]
-    scale = _increment_scale(states)
-    common = dict(
-        num_particles=num_particles,
-        hidden=tuple(filter_cfg.hidden),
-        num_blocks=filter_cfg.num_blocks,
-        dynamics_scale=scale,
-        proposal_scale=scale,
-        resampler=Resampler(
-            filter_cfg.resampler,
-            ess_threshold=filter_cfg.ess_threshold,
-            soft_alpha=getattr(filter_cfg, "soft_alpha", None),
-            record_ancestor_log_prob=resampling_gradient(filter_cfg) == "score",
-        ),
-        ensemble_size=data.ensemble_size,
-        bootstrap=proposal_kind(filter_cfg) == "bootstrap",
-        dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
-    )
-    dynamics = getattr(filter_cfg, "dynamics", "flow")
-    if data.name == "tracking" and dynamics == "known":
-        return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
-    if data.name == "lgssm" and "known" in (dynamics, filter_cfg.measurement):
-        return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
-    if data.name == "tracking":
-        return _tracking_filter(data, filter_cfg, common)
-    return nf_dpf(
-        dx,
-        dy,
-        data.prior,
-        state_normaliser=_standardiser(states),
-        obs_normaliser=_standardiser(observations),
-        **common,
-    )
-
-
-def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, Any]) -> ParticleFilter:
-    """The tracking NF-DPF: generic networks, the measurement's physical form with
-    ``filter.measurement=known``, and a defensive share with ``filter.defensive_fraction``
-    (:func:`~oldpf_td.modules.defensive.defend`)."""
-    states = data.pretrain.get("state")
-    dx, dy = states.shape[-1], data.pretrain.get("observation").shape[-1]
-    measurement = None
-    if filter_cfg.measurement == "known":
-        params = tracking_params("pretrain", data.variant)
-        measurement = TrackingMeasurement(params, True, True, ensemble_size=data.ensemble_size)
-    encoder = BearingEncoder()
-    state_normaliser = (
-        tracking_state_normaliser()
-        if getattr(filter_cfg, "state_scaling", "data") == "fixed"
-        else tracking_state_normaliser(states)
-    )
-    networks = dict(
-        state_normaliser=state_normaliser,
-        obs_normaliser=FixedAffine(torch.tensor([-60.0, 0.0]), torch.tensor([10.0, 1.0])),
-        obs_encoder=encoder,
-        obs_features=encoder.out_features,
-        measurement=measurement,
-    )
-    fraction = getattr(filter_cfg, "defensive_fraction", None)
-    if fraction:
-        params = tracking_params("pretrain", data.variant)
-        networks["defensive"] = (
-            tracking_birth(params) if measurement is None else SensorInversionProposal(measurement)
-        )
-        networks.update(
-            birth=tracking_birth(params), defensive_fraction=float(fraction), jump=float(filter_cfg.jump)
-        )
-    return nf_dpf(dx, dy, data.prior, **networks, **common)
-
-
-def _known_tracking_filter(
-    data: ExperimentData, filter_cfg: Any, num_particles: int, resampler: Resampler
-) -> ParticleFilter:
-    """``filter.dynamics=known``: a bootstrap filter with the true tracking models, only the turn
-    constant learned (from the pre-training value). The measurement's constants stay fixed: the
-    shift is in the dynamics, and learning them from a lost filter's gradient moves them off."""
-    if filter_cfg.measurement != "known":
-        raise ValueError(
-            "filter.dynamics=known needs filter.measurement=known (a bootstrap filter, no networks)"
-        )
-    params = tracking_params("pretrain", data.variant)
-    inflation = float(getattr(filter_cfg, "noise_inflation", 100.0))
-    return build_filter(
-        dynamics=TrackingDynamics(params, inflation, learn_turn=True, ensemble_size=data.ensemble_size),
-        measurement=TrackingMeasurement(params),
-        prior=data.prior,
-        num_particles=num_particles,
-        resampler=resampler,
-    )
-
-
-def _known_lgssm_filter(
-    data: ExperimentData, filter_cfg: Any, num_particles: int, resampler: Resampler
-) -> ParticleFilter:
-    """``filter.dynamics=known`` and ``filter.measurement=known`` on the LGSSM: the linear
-    Gaussian form with ``A`` and ``C`` learned from the pre-training model's values, the
-    noise scales fixed at theirs, and the locally optimal proposal (no networks; the dynamics
-    with ``filter.proposal=bootstrap``)."""
-    if getattr(filter_cfg, "dynamics", "flow") != "known" or filter_cfg.measurement != "known":
-        raise ValueError(
-            "lgssm: filter.dynamics=known and filter.measurement=known go together (the linear "
-            f"Gaussian form), got dynamics={getattr(filter_cfg, 'dynamics', 'flow')!r}, "
-            f"measurement={filter_cfg.measurement!r}"
-        )
-    d = data.stream.get("state").shape[-1]
-    dynamics, measurement = linear_gaussian_models(
-        lgssm_params(d, "pretrain", data.variant), ensemble_size=data.ensemble_size
-    )
-    bootstrap = proposal_kind(filter_cfg) == "bootstrap"
-    return build_filter(
-        dynamics=dynamics,
-        measurement=measurement,
-        proposal=None if bootstrap else LinearGaussianProposal(dynamics, measurement),
-        prior=data.prior,
-        num_particles=num_particles,
-        resampler=resampler,
-    )
-
-
-#: The learned components of a filter built by :func:`make_filter`, by name.
-COMPONENTS = {
-    "dynamics": ("propose", "dynamics"),
-    "proposal": ("propose", "proposal"),
-    "measurement": ("likelihood", "measurement"),
-}
-
-
-def learned_components(cfg: Any, method: str) -> list[str]:
-    """The components ``method`` updates online (see :data:`COMPONENTS`).
-
-    ``online_learn`` (default: all three) for every learning method; for the supervised
-    ``oracle``, ``oracle_learn`` instead when it is set. Labels pin the state's coordinates,
-    so the oracle can learn components that the ELBO alone would let drift.
-
-    >>> from omegaconf import OmegaConf
-    >>> cfg = OmegaConf.create({"online_learn": ["measurement"], "oracle_learn": None})
-    >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
-    (['measurement'], ['measurement'])
-    >>> cfg.oracle_learn = ["dynamics", "measurement"]
-    >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
-    (['measurement'], ['dynamics', 'measurement'])
-    """
-    learn = cfg.get("online_learn", None)
-    if method == "oracle" and cfg.get("oracle_learn", None) is not None:
-        learn = cfg.get("oracle_learn")
-    return list(COMPONENTS) if learn is None else list(learn)
-
-
-@contextlib.contextmanager
-def frozen_components(particle_filter: ParticleFilter, learn: Sequence[str]) -> Iterator[None]:
-    """Within the block only the named components (see :data:`COMPONENTS`) learn.
-
-    The other components' parameters get ``requires_grad=False`` (so no gradient:
-    Adam/AdamW then leave them untouched, weight decay included) and are
-    restored on exit.
-    """
-    unknown = set(learn) - set(COMPONENTS)
-    if unknown:
-        raise ValueError(f"unknown components {sorted(unknown)}; known: {sorted(COMPONENTS)}")
-    frozen: list[nn.Parameter] = []
-    for name, (module_name, attribute) in COMPONENTS.items():
-        component = getattr(particle_filter.step.module[module_name], attribute, None)
-        if name in learn or component is None:
-            continue
-        frozen += [p for p in component.parameters() if p.requires_grad]
-    for parameter in frozen:
-        parameter.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for parameter in frozen:
-            parameter.requires_grad_(True)
 
 
 def set_online_hyperparameters(
@@ -450,6 +104,7 @@ def set_online_hyperparameters(
     """Learn online at ``lr``, with Adam's second-moment decay ``beta2``; ``None`` keeps the
     pre-training value (the paper's behaviour). The optimiser's state carries on.
 
+    >>> from torch import nn
     >>> opt = make_optimizer([nn.Parameter(torch.zeros(2))], lr=0.002)
     >>> set_online_hyperparameters(opt, lr=0.05, beta2=0.9)
     >>> opt.param_groups[0]["lr"], opt.param_groups[0]["betas"]
@@ -576,205 +231,6 @@ def summarise(errors: torch.Tensor, tail: int = 1000) -> dict[str, float]:
         "rmse_std": finite.std().item() if finite.numel() > 1 else 0.0,
         "rmse_final": errors[:, -tail:].mean().item(),
     }
-
-
-@dataclass
-class Pretrained:
-    """What :func:`pretrained_filter` returns: the data and the pre-trained filter.
-
-    ``wall_time`` is the seconds this process spent getting the filter (training it, or
-    loading it), ``loaded_from`` the file it was loaded from (``None``: trained here).
-    """
-
-    data: ExperimentData
-    particle_filter: ParticleFilter
-    optimizer: torch.optim.Optimizer
-    losses: list[float]
-    member_losses: list[list[float]]
-    report: PretrainReport = dataclasses.field(default_factory=PretrainReport)
-    wall_time: float = 0.0
-    loaded_from: Path | None = None
-
-
-def _untrained(cfg: Any) -> tuple[list[int], ExperimentData, ParticleFilter, torch.optim.Optimizer]:
-    """The seeds, the data, and the filter and optimiser before pre-training."""
-    seeds = list(cfg.get("seeds") or [cfg.seed])
-    torch.manual_seed(seeds[0])
-    data = experiment_data(cfg, seeds)
-    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(torch.device(cfg.device))
-    return seeds, data, particle_filter, make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
-
-
-def pretrained_filter(cfg: Any) -> Pretrained:
-    """Simulate ``cfg``'s data and pre-train its filter (the start of :func:`run_experiment`).
-
-    The optimiser is returned with its state, as the online methods carry it on.
-    ``cfg.pretrain.learn`` names the components pre-training updates (``None``: all of
-    :data:`COMPONENTS`); ``cfg.pretrain.keep_best`` ends each seed at its lowest loss.
-    """
-    started = time.perf_counter()
-    seeds, data, particle_filter, optimizer = _untrained(cfg)
-    device = torch.device(cfg.device)
-    ensemble = data.ensemble_size
-    member_losses: list[list[float]] = []
-    learn = cfg.pretrain.get("learn")
-    converged, train, validation = converged_profile(cfg.pretrain, data)
-    report = PretrainReport()
-    with frozen_components(particle_filter, list(COMPONENTS) if learn is None else list(learn)):
-        losses = pretrain(
-            particle_filter,
-            train.to(device),
-            optimizer,
-            epochs=cfg.pretrain.epochs,
-            batch_size=cfg.pretrain.batch_size,
-            grad_clip=cfg.grad_clip,
-            ensemble_size=ensemble,
-            generator=torch.Generator().manual_seed(seeds[0]),
-            chunk_size=cfg.pretrain.get("chunk_size"),
-            member_losses=member_losses,
-            keep_best=bool(cfg.pretrain.get("keep_best", False)),
-            converged=converged,
-            validation=None if validation is None else validation.to(device),
-            report=report,
-            objective=cfg.pretrain.get("objective", "filter") or "filter",
-        )
-    wall_time = time.perf_counter() - started
-    return Pretrained(data, particle_filter, optimizer, losses, member_losses, report, wall_time)
-
-
-#: The file in ``checkpoint_dir`` holding the pre-trained filter the methods start from.
-PRETRAINED_FILE = "pretraining.pt"  # not a method name: the methods' checkpoints are <method>.pt
-#: The config entries pre-training depends on: a saved pre-trained filter is reused while they stay.
-PRETRAIN_CONFIG_KEYS = (
-    "experiment",
-    "filter",
-    "optimizer",
-    "pretrain",
-    "num_particles",
-    "seed",
-    "seeds",
-    "grad_clip",
-    "device",
-)
-
-
-def pretrain_config(cfg: Any) -> dict[str, Any]:
-    """The entries of ``cfg`` that pre-training depends on, flattened to dotted names.
-
-    >>> from omegaconf import OmegaConf
-    >>> pretrain_config(OmegaConf.create({"seed": 0, "pretrain": {"epochs": 1}, "steps": 9}))
-    {'pretrain.epochs': 1, 'seed': 0}
-    """
-    from omegaconf import OmegaConf
-
-    flat: dict[str, Any] = {}
-
-    def walk(name: str, value: Any) -> None:
-        if not isinstance(value, dict):
-            flat[name] = value
-            return
-        for key, inner in value.items():
-            walk(f"{name}.{key}", inner)
-
-    container = OmegaConf.to_container(cfg, resolve=True)
-    for key in PRETRAIN_CONFIG_KEYS:
-        if key in container:
-            walk(key, container[key])
-    return dict(sorted(flat.items()))
-
-
-def saved_pretraining(cfg: Any) -> Pretrained:
-    """:func:`pretrained_filter`, saved once: with ``cfg.checkpoint_dir`` the pre-trained filter
-    and optimiser are written to :data:`PRETRAINED_FILE` there, and a resume
-    (``cfg.resume``) loads them instead of training again.
-
-    Raises:
-        oldpf_td.checkpoints.SetupMismatchError: the saved filter was pre-trained with
-            another config (:func:`pretrain_config`) or has another structure; the message
-            lists each differing entry.
-    """
-    folder = cfg.get("checkpoint_dir")
-    if folder is None:
-        return pretrained_filter(cfg)
-    path = Path(folder) / PRETRAINED_FILE
-    if cfg.get("resume", False) and path.exists():
-        return _load_pretrained(cfg, path)
-    pre = pretrained_filter(cfg)
-    state = {
-        "setup": _pretrain_setup(cfg, pre.particle_filter),
-        "model": pre.particle_filter.state_dict(),
-        "optimizer": pre.optimizer.state_dict(),
-        "losses": pre.losses,
-        "member_losses": pre.member_losses,
-        "report": dataclasses.asdict(pre.report),
-    }
-    write_checkpoint(path, state)
-    return pre
-
-
-def _pretrain_setup(cfg: Any, particle_filter: ParticleFilter) -> dict[str, Any]:
-    return {**pretrain_config(cfg), "filter structure": module_structure(particle_filter)}
-
-
-def _load_pretrained(cfg: Any, path: Path) -> Pretrained:
-    started = time.perf_counter()
-    state = read_checkpoint(path)
-    _, data, particle_filter, optimizer = _untrained(cfg)
-    problems = setup_differences(state["setup"], _pretrain_setup(cfg, particle_filter))
-    if problems:
-        raise SetupMismatchError(
-            f"pre-trained filter {path} was saved with another pre-training config; not loaded "
-            "(resume=false pre-trains afresh):\n  " + "\n  ".join(problems)
-        )
-    particle_filter.load_state_dict(state["model"])
-    optimizer.load_state_dict(state["optimizer"])
-    report = PretrainReport(**state["report"])
-    wall_time = time.perf_counter() - started
-    return Pretrained(
-        data, particle_filter, optimizer, state["losses"], state["member_losses"], report, wall_time, path
-    )
-
-
-#: ``pretrain.profile``: ``paper`` (the published 50-step protocol) or ``converged``.
-PRETRAIN_PROFILES = ("paper", "converged")
-
-
-def converged_profile(
-    pretrain_cfg: Any, data: ExperimentData
-) -> tuple[ConvergedOptions | None, TensorDictBase, TensorDictBase | None]:
-    """``(options, training set, validation set)`` of a ``pretrain`` config section.
-
-    ``profile=paper`` trains on every trajectory, with no options or validation set;
-    ``profile=converged`` holds out the last ``validation_fraction`` of each seed's
-    trajectories (the member-contiguous layout of :func:`make_data` is kept in both sets).
-
-    >>> from types import SimpleNamespace
-    >>> from omegaconf import OmegaConf
-    >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 10, 5)
-    >>> cfg = OmegaConf.create({"profile": "converged", "validation_fraction": 0.2})
-    >>> options, train, validation = converged_profile(cfg, data)
-    >>> train.batch_size, validation.batch_size
-    (torch.Size([16, 5]), torch.Size([4, 5]))
-    """
-    profile = pretrain_cfg.get("profile", "paper") or "paper"
-    if profile not in PRETRAIN_PROFILES:
-        raise ValueError(f"pretrain.profile must be one of {list(PRETRAIN_PROFILES)}, got {profile!r}")
-    if profile == "paper":
-        return None, data.pretrain, None
-    fields = {f.name for f in dataclasses.fields(ConvergedOptions)}
-    options = ConvergedOptions(**{k: v for k, v in pretrain_cfg.items() if k in fields})
-    members = data.num_seeds
-    per_member = data.pretrain.batch_size[0] // members
-    held = max(1, round(options.validation_fraction * per_member))
-    if held >= per_member:
-        raise ValueError(
-            f"pretrain.validation_fraction={options.validation_fraction} leaves no training trajectory "
-            f"of {per_member} per seed"
-        )
-    rows = torch.arange(data.pretrain.batch_size[0]).reshape(members, per_member)
-    train = data.pretrain[rows[:, : per_member - held].reshape(-1)]
-    validation = data.pretrain[rows[:, per_member - held :].reshape(-1)]
-    return options, train, validation
 
 
 @dataclass

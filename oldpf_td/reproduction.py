@@ -23,8 +23,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from oldpf_td.baselines import constant_errors, optimal_reference_errors
-from oldpf_td.experiments import check_obs_norm_supported, experiment_data, run_experiment
+from oldpf_td.experiments import check_obs_norm_supported, run_experiment
 from oldpf_td.reporting import member_last_over_lowest
+from oldpf_td.tasks import experiment_data
 
 __all__ = [
     "SETTINGS",

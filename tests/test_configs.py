@@ -22,7 +22,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from oldpf_td import experiments
+from oldpf_td import experiments, pretraining
 from oldpf_td.checkpoints import SetupMismatchError
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
@@ -235,7 +235,8 @@ def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
         seen.append(list(learn))
         return original(particle_filter, learn)
 
-    monkeypatch.setattr(experiments, "frozen_components", recording)
+    monkeypatch.setattr(experiments, "frozen_components", recording)  # the online methods
+    monkeypatch.setattr(pretraining, "frozen_components", recording)  # pre-training
     run_experiment(_compose("online_lgssm", [*overrides, "online_learn=[measurement]"]))
     run_experiment(
         _compose(
@@ -578,7 +579,7 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
     def pretrain_again(*args, **kwargs):
         raise AssertionError("pre-training ran again")
 
-    monkeypatch.setattr(experiments, "pretrain", pretrain_again)
+    monkeypatch.setattr(pretraining, "pretrain", pretrain_again)
     resumed = run_experiment(_compose("online_lgssm", [*job, "resume=true"]))
     assert list(resumed) == ["pretrained", "ol_dpf", "oracle"]
     for method, result in resumed.items():

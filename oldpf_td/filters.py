@@ -1,0 +1,280 @@
+"""The experiments' filters, built from a ``filter`` config, and which of their components learn."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from oldpf_td.data.lgssm import lgssm_params
+from oldpf_td.data.tracking import tracking_params
+from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
+from oldpf_td.modules.maps import FixedAffine
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.resampling import Resampler, independent_schemes
+from oldpf_td.modules.tracking_models import (
+    BearingEncoder,
+    SensorInversionProposal,
+    TrackingDynamics,
+    TrackingMeasurement,
+    tracking_birth,
+    tracking_state_normaliser,
+)
+from oldpf_td.tasks import ExperimentData, _increment_scale, _standardiser
+
+
+def resampling_gradient(filter_cfg: Any) -> str:
+    """The filter config's ``resampling_gradient`` (``values`` when absent); ``score``
+    needs a resampler with independent ancestor draws."""
+    gradient = getattr(filter_cfg, "resampling_gradient", None) or "values"
+    if gradient == "score" and filter_cfg.resampler not in independent_schemes():
+        raise ValueError(
+            f"filter.resampling_gradient=score needs filter.resampler in {independent_schemes()} "
+            f"(independent ancestor draws), got {filter_cfg.resampler!r}"
+        )
+    return gradient
+
+
+def elbo_options(filter_cfg: Any) -> dict[str, Any]:
+    """The :class:`~oldpf_td.objectives.OnlineELBOLoss` options of a filter config.
+
+    >>> from types import SimpleNamespace
+    >>> cfg = SimpleNamespace(resampler="multinomial", resampling_gradient="score", score_horizon=3)
+    >>> elbo_options(cfg)
+    {'resampling_gradient': 'score', 'score_baseline': 'none', 'score_horizon': 3}
+    """
+    return {
+        "resampling_gradient": resampling_gradient(filter_cfg),
+        "score_baseline": getattr(filter_cfg, "score_baseline", None) or "none",
+        "score_horizon": getattr(filter_cfg, "score_horizon", None),
+    }
+
+
+PROPOSALS = ("flow", "bootstrap")
+LINEAR_INITS = ("identity", "zero")
+
+
+def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | None:
+    """``filter.dynamics_linear_init``: the generic dynamics' mean network's starting linear part.
+
+    ``identity`` (the default, ``None`` here) or ``zero``. With ``zero`` the mean starts at the
+    state normaliser's shift; far outside the training states, where the MLP's tanh units
+    saturate, a linear part that stays small pulls a state back, where one left near the
+    identity barely does (``docs/online-learning-diagnosis.md``). Only the generic dynamics
+    have this part: with ``filter.dynamics=known`` anything but ``identity`` is an error.
+
+    >>> from types import SimpleNamespace
+    >>> dynamics_linear_weight(SimpleNamespace(), 2) is None
+    True
+    >>> dynamics_linear_weight(SimpleNamespace(dynamics_linear_init="zero"), 2).tolist()
+    [[0.0, 0.0], [0.0, 0.0]]
+    """
+    kind = getattr(filter_cfg, "dynamics_linear_init", None) or "identity"
+    if kind not in LINEAR_INITS:
+        raise ValueError(f"filter.dynamics_linear_init must be one of {list(LINEAR_INITS)}, got {kind!r}")
+    if kind == "identity":
+        return None
+    if getattr(filter_cfg, "dynamics", "flow") == "known":
+        raise ValueError(
+            "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
+        )
+    return torch.zeros(state_dim, state_dim)
+
+
+def proposal_kind(filter_cfg: Any) -> str:
+    """``filter.proposal``: ``flow`` (the learned conditional flow, the default) or ``bootstrap``.
+
+    >>> from types import SimpleNamespace
+    >>> proposal_kind(SimpleNamespace()), proposal_kind(SimpleNamespace(proposal="bootstrap"))
+    ('flow', 'bootstrap')
+    """
+    kind = getattr(filter_cfg, "proposal", None) or "flow"
+    if kind not in PROPOSALS:
+        raise ValueError(f"filter.proposal must be one of {list(PROPOSALS)}, got {kind!r}")
+    return kind
+
+
+def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> ParticleFilter:
+    """The NF-DPF of an experiment; ``filter_cfg.measurement == "known"`` injects the
+    true measurement form (sensor position and gain learned) on the tracking task, and with
+    ``filter_cfg.dynamics == "known"`` the true dynamic form too (tracking: the turn learned;
+    LGSSM: the linear Gaussian form, ``A`` and ``C`` learned). ``filter_cfg.proposal ==
+    "bootstrap"`` proposes from the dynamics instead of a learned proposal."""
+    states = data.pretrain.get("state")
+    observations = data.pretrain.get("observation")
+    dx, dy = states.shape[-1], observations.shape[-1]
+    scale = _increment_scale(states)
+    common = dict(
+        num_particles=num_particles,
+        hidden=tuple(filter_cfg.hidden),
+        num_blocks=filter_cfg.num_blocks,
+        dynamics_scale=scale,
+        proposal_scale=scale,
+        resampler=Resampler(
+            filter_cfg.resampler,
+            ess_threshold=filter_cfg.ess_threshold,
+            soft_alpha=getattr(filter_cfg, "soft_alpha", None),
+            record_ancestor_log_prob=resampling_gradient(filter_cfg) == "score",
+        ),
+        ensemble_size=data.ensemble_size,
+        bootstrap=proposal_kind(filter_cfg) == "bootstrap",
+        dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
+    )
+    dynamics = getattr(filter_cfg, "dynamics", "flow")
+    if data.name == "tracking" and dynamics == "known":
+        return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
+    if data.name == "lgssm" and "known" in (dynamics, filter_cfg.measurement):
+        return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
+    if data.name == "tracking":
+        return _tracking_filter(data, filter_cfg, common)
+    return nf_dpf(
+        dx,
+        dy,
+        data.prior,
+        state_normaliser=_standardiser(states),
+        obs_normaliser=_standardiser(observations),
+        **common,
+    )
+
+
+def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, Any]) -> ParticleFilter:
+    """The tracking NF-DPF: generic networks, the measurement's physical form with
+    ``filter.measurement=known``, and a defensive share with ``filter.defensive_fraction``
+    (:func:`~oldpf_td.modules.defensive.defend`)."""
+    states = data.pretrain.get("state")
+    dx, dy = states.shape[-1], data.pretrain.get("observation").shape[-1]
+    measurement = None
+    if filter_cfg.measurement == "known":
+        params = tracking_params("pretrain", data.variant)
+        measurement = TrackingMeasurement(params, True, True, ensemble_size=data.ensemble_size)
+    encoder = BearingEncoder()
+    state_normaliser = (
+        tracking_state_normaliser()
+        if getattr(filter_cfg, "state_scaling", "data") == "fixed"
+        else tracking_state_normaliser(states)
+    )
+    networks = dict(
+        state_normaliser=state_normaliser,
+        obs_normaliser=FixedAffine(torch.tensor([-60.0, 0.0]), torch.tensor([10.0, 1.0])),
+        obs_encoder=encoder,
+        obs_features=encoder.out_features,
+        measurement=measurement,
+    )
+    fraction = getattr(filter_cfg, "defensive_fraction", None)
+    if fraction:
+        params = tracking_params("pretrain", data.variant)
+        networks["defensive"] = (
+            tracking_birth(params) if measurement is None else SensorInversionProposal(measurement)
+        )
+        networks.update(
+            birth=tracking_birth(params), defensive_fraction=float(fraction), jump=float(filter_cfg.jump)
+        )
+    return nf_dpf(dx, dy, data.prior, **networks, **common)
+
+
+def _known_tracking_filter(
+    data: ExperimentData, filter_cfg: Any, num_particles: int, resampler: Resampler
+) -> ParticleFilter:
+    """``filter.dynamics=known``: a bootstrap filter with the true tracking models, only the turn
+    constant learned (from the pre-training value). The measurement's constants stay fixed: the
+    shift is in the dynamics, and learning them from a lost filter's gradient moves them off."""
+    if filter_cfg.measurement != "known":
+        raise ValueError(
+            "filter.dynamics=known needs filter.measurement=known (a bootstrap filter, no networks)"
+        )
+    params = tracking_params("pretrain", data.variant)
+    inflation = float(getattr(filter_cfg, "noise_inflation", 100.0))
+    return build_filter(
+        dynamics=TrackingDynamics(params, inflation, learn_turn=True, ensemble_size=data.ensemble_size),
+        measurement=TrackingMeasurement(params),
+        prior=data.prior,
+        num_particles=num_particles,
+        resampler=resampler,
+    )
+
+
+def _known_lgssm_filter(
+    data: ExperimentData, filter_cfg: Any, num_particles: int, resampler: Resampler
+) -> ParticleFilter:
+    """``filter.dynamics=known`` and ``filter.measurement=known`` on the LGSSM: the linear
+    Gaussian form with ``A`` and ``C`` learned from the pre-training model's values, the
+    noise scales fixed at theirs, and the locally optimal proposal (no networks; the dynamics
+    with ``filter.proposal=bootstrap``)."""
+    if getattr(filter_cfg, "dynamics", "flow") != "known" or filter_cfg.measurement != "known":
+        raise ValueError(
+            "lgssm: filter.dynamics=known and filter.measurement=known go together (the linear "
+            f"Gaussian form), got dynamics={getattr(filter_cfg, 'dynamics', 'flow')!r}, "
+            f"measurement={filter_cfg.measurement!r}"
+        )
+    d = data.stream.get("state").shape[-1]
+    dynamics, measurement = linear_gaussian_models(
+        lgssm_params(d, "pretrain", data.variant), ensemble_size=data.ensemble_size
+    )
+    bootstrap = proposal_kind(filter_cfg) == "bootstrap"
+    return build_filter(
+        dynamics=dynamics,
+        measurement=measurement,
+        proposal=None if bootstrap else LinearGaussianProposal(dynamics, measurement),
+        prior=data.prior,
+        num_particles=num_particles,
+        resampler=resampler,
+    )
+
+
+#: The learned components of a filter built by :func:`make_filter`, by name.
+COMPONENTS = {
+    "dynamics": ("propose", "dynamics"),
+    "proposal": ("propose", "proposal"),
+    "measurement": ("likelihood", "measurement"),
+}
+
+
+def learned_components(cfg: Any, method: str) -> list[str]:
+    """The components ``method`` updates online (see :data:`COMPONENTS`).
+
+    ``online_learn`` (default: all three) for every learning method; for the supervised
+    ``oracle``, ``oracle_learn`` instead when it is set. Labels pin the state's coordinates,
+    so the oracle can learn components that the ELBO alone would let drift.
+
+    >>> from omegaconf import OmegaConf
+    >>> cfg = OmegaConf.create({"online_learn": ["measurement"], "oracle_learn": None})
+    >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
+    (['measurement'], ['measurement'])
+    >>> cfg.oracle_learn = ["dynamics", "measurement"]
+    >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
+    (['measurement'], ['dynamics', 'measurement'])
+    """
+    learn = cfg.get("online_learn", None)
+    if method == "oracle" and cfg.get("oracle_learn", None) is not None:
+        learn = cfg.get("oracle_learn")
+    return list(COMPONENTS) if learn is None else list(learn)
+
+
+@contextlib.contextmanager
+def frozen_components(particle_filter: ParticleFilter, learn: Sequence[str]) -> Iterator[None]:
+    """Within the block only the named components (see :data:`COMPONENTS`) learn.
+
+    The other components' parameters get ``requires_grad=False`` (so no gradient:
+    Adam/AdamW then leave them untouched, weight decay included) and are
+    restored on exit.
+    """
+    unknown = set(learn) - set(COMPONENTS)
+    if unknown:
+        raise ValueError(f"unknown components {sorted(unknown)}; known: {sorted(COMPONENTS)}")
+    frozen: list[nn.Parameter] = []
+    for name, (module_name, attribute) in COMPONENTS.items():
+        component = getattr(particle_filter.step.module[module_name], attribute, None)
+        if name in learn or component is None:
+            continue
+        frozen += [p for p in component.parameters() if p.requires_grad]
+    for parameter in frozen:
+        parameter.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for parameter in frozen:
+            parameter.requires_grad_(True)
