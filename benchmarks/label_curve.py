@@ -171,7 +171,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default="docs/results/label_curve")
+    parser.add_argument("--out", default="docs/results/data/label_curve")
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
     if 0.0 not in args.fractions:

@@ -88,7 +88,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default="docs/results/tracking_targets")
+    parser.add_argument("--out", default="docs/results/data/tracking_targets")
     parser.add_argument(
         "--default-only", action="store_true", help="the default configuration only (no control, no generic)"
     )
