@@ -303,7 +303,7 @@ def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() 
     torch.testing.assert_close(norm.reference_mean.float(), normaliser.shift)
     torch.testing.assert_close(norm.reference_std.float(), normaliser.scale)
     assert observation_norm(data, False) is None
-    tracking = _compose("online_tracking", [*TINY, "logger=none", "+online_obs_norm=true"])
+    tracking = _compose("online_tracking", [*TINY, "logger=none", "online_obs_norm=true"])
     with pytest.raises(ValueError, match="online_obs_norm supports the lgssm experiment only"):
         run_experiment(tracking)
 

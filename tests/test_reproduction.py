@@ -4,9 +4,11 @@ and the vectorised multi-seed filter against stand-alone filters."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
@@ -27,11 +29,9 @@ from oldpf_td.reproduction import (
 
 
 def _small_config(settings: list[str]):
-    cfg = OmegaConf.load("configs/reproduce.yaml")
-    cfg.pop("defaults")
-    cfg.pop("hydra")
-    cfg.filter = OmegaConf.load("configs/filter/nf.yaml")
-    cfg.pretrain = OmegaConf.merge(OmegaConf.load("configs/pretrain/paper.yaml"), cfg.pretrain)
+    with initialize_config_dir(config_dir=str(Path("configs").resolve()), version_base="1.3"):
+        cfg = compose("reproduce")
+    OmegaConf.set_struct(cfg, False)
     cfg.optimizer = {"name": "adamw", "lr": 0.002, "weight_decay": 0.01}
     cfg.logger = {"kind": "none", "project": "test"}
     cfg.update({"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50})

@@ -1,0 +1,15 @@
+# @package _global_
+# How the online methods learn, window by window (every method; research switches: study/).
+window_length: 10
+steps_per_window: 1    # optimiser steps per window (the paper: 1)
+grad_clip: null
+online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
+online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
+reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
+online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
+oracle_learn: null      # components the oracle updates online instead (null: online_learn)
+labels:                   # method semi: which steps of the stream carry their true state (one rule)
+  every: null             # every k-th step
+  fraction: null          # each step with probability p (seeded by seed)
+  burst: null             # [length, period]: length steps at the end of every period
+  weight: 1.0             # a label scores as an observation of the state with std (one-step increment scale) / sqrt(weight)

@@ -1,0 +1,10 @@
+# @package _global_
+# Where and how a run executes: device, threads, progress, checkpoints.
+device: cpu
+threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
+flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)
+progress: true
+record_nonfinite: false  # true: a method stopped by a NaN/inf is recorded and the other methods still run
+checkpoint_dir: null    # a folder: checkpoint each method every checkpoint_every windows, and save the pre-trained filter (pretraining.pt)
+checkpoint_every: 50
+resume: false           # continue each method from its checkpoint in checkpoint_dir, from the pre-trained filter saved there (not trained again)
