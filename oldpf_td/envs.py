@@ -260,8 +260,8 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         action_key: where the dummy action is written.
 
     Raises:
-        KeyError (at call time): if ``"is_init"`` or the particle state is missing
-        (add ``InitTracker()`` and :meth:`make_tensordict_primer` to the env).
+        KeyError: at call time, if ``"is_init"`` or the particle state is missing
+            (add ``InitTracker()`` and :meth:`make_tensordict_primer` to the env).
 
     >>> from torchrl.envs import Compose, InitTracker, TransformedEnv
     >>> from oldpf_td.modules.filter import build_filter

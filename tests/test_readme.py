@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import re
-from pathlib import Path
-
 import pytest
 import torch
+from docblocks import README, python_blocks
 
 from oldpf_td.data.kalman import kalman_filter
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-
 
 def _quickstart() -> str:
-    text = README.read_text()
-    section = text.split("## Quickstart", 1)[1]
-    match = re.search(r"```python\n(.*?)```", section, re.DOTALL)
-    assert match, "README: no python block under '## Quickstart'"
-    return match.group(1).replace("print(", "_ = (")
+    blocks = python_blocks(README, under="## Quickstart")
+    assert blocks, "README: no python block under '## Quickstart'"
+    return "\n" * (blocks[0].line - 1) + blocks[0].code.replace("print(", "_ = (")
 
 
 @pytest.mark.usefixtures("single_thread")

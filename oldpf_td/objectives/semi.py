@@ -34,7 +34,8 @@ class SemiSupervisedLoss(OnlineELBOLoss):
         particle_filter: the filter whose parameters are learned.
         label_scale: ``(d_x,)`` or a float, in the state's units.
         weight: the labels' weight (see above; positive).
-        ensemble_size, **elbo_options: as :class:`OnlineELBOLoss`.
+        ensemble_size: as :class:`OnlineELBOLoss`.
+        **elbo_options: as :class:`OnlineELBOLoss`.
 
     >>> from tensordict import TensorDict
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
