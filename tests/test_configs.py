@@ -412,6 +412,10 @@ def test_tensorboard_logger_needs_tensorboard(tmp_path) -> None:
 # --- the example script, as a single run and as a multirun -----------------------------------
 
 
+#: The sweep runs its two jobs in parallel processes through hydra's joblib launcher.
+JOBLIB = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
+
+
 @pytest.fixture(scope="module")
 def example_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
     """Launch the single run and the two-seed multirun together and wait for both."""
@@ -421,7 +425,7 @@ def example_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProces
     commands = {
         "single": ([*TINY, "logger=csv", f"hydra.run.dir={base / 'single'}"], base / "single"),
         "multirun": (
-            ["-m", "seed=0,1", *TINY, "logger=none", f"hydra.sweep.dir={base / 'sweep'}"],
+            ["-m", "seed=0,1", *TINY, "logger=none", f"hydra.sweep.dir={base / 'sweep'}", *JOBLIB],
             base / "sweep",
         ),
     }
@@ -503,6 +507,8 @@ def test_example_script_multirun(example_runs) -> None:
     assert [p.name for p in runs] == ["0", "1"]
     first, second = (_check_run_folder(p) for p in runs)
     assert OmegaConf.load(runs[1] / ".hydra" / "config.yaml").seed == 1
+    launcher = OmegaConf.load(runs[0] / ".hydra" / "hydra.yaml").hydra.launcher
+    assert launcher._target_.endswith("JoblibLauncher") and launcher.n_jobs == 2
     assert first["pretrained"]["rmse"] != second["pretrained"]["rmse"]  # different seeds, different data
 
 
