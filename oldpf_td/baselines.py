@@ -57,12 +57,25 @@ def optimal_reference_errors(
     process noise inflated by ``noise_inflation``, started from the same box as
     the learned filters.
     """
+    if data.name not in REFERENCES:
+        raise ValueError(f"no optimal reference for the task {data.name!r}; known: {sorted(REFERENCES)}")
+    return REFERENCES[data.name](data, variant, particles, noise_inflation, window)
+
+
+def _kalman_reference(
+    data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
+) -> torch.Tensor:
     stream = data.stream
-    if data.name == "lgssm":
-        d = stream.get("state").shape[-1]
-        params = lgssm_params(d, "online", variant, dtype=torch.float64)
-        result = kalman_filter(params, stream.get("observation").double())
-        return step_errors(result.means, stream.get("state").double()).float()
+    d = stream.get("state").shape[-1]
+    params = lgssm_params(d, "online", variant, dtype=torch.float64)
+    result = kalman_filter(params, stream.get("observation").double())
+    return step_errors(result.means, stream.get("state").double()).float()
+
+
+def _true_tracking_reference(
+    data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
+) -> torch.Tensor:
+    stream = data.stream
     pf = bootstrap_tracking_filter(tracking_params("online", variant), particles, data.prior, noise_inflation)
     errors, state = [], None
     with torch.no_grad():
@@ -70,6 +83,12 @@ def optimal_reference_errors(
             outputs, state = pf(chunk, state)
             errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
     return torch.cat(errors, 1)
+
+
+#: Per task, ``reference(data, variant, particles, noise_inflation, window) -> errors (E, T)``;
+#: the tasks in :data:`EXACT_REFERENCES` have one exact reference, whatever the particles.
+REFERENCES = {"lgssm": _kalman_reference, "tracking": _true_tracking_reference}
+EXACT_REFERENCES = {"lgssm": "reference_kalman"}
 
 
 def constant_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
@@ -99,8 +118,9 @@ def baseline_errors(
     """
     out: dict[str, torch.Tensor] = {}
     references = list(references)
-    if data.name == "lgssm" and references:
-        out["reference_kalman"] = optimal_reference_errors(data, variant, 0, 1.0)
+    exact = EXACT_REFERENCES.get(data.name)
+    if exact is not None and references:
+        out[exact] = optimal_reference_errors(data, variant, 0, 1.0)
     elif references:
         for reference in references:
             particles = int(reference["particles"])

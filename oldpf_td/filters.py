@@ -105,8 +105,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     LGSSM: the linear Gaussian form, ``A`` and ``C`` learned). ``filter_cfg.proposal ==
     "bootstrap"`` proposes from the dynamics instead of a learned proposal."""
     states = data.pretrain.get("state")
-    observations = data.pretrain.get("observation")
-    dx, dy = states.shape[-1], observations.shape[-1]
+    dx = states.shape[-1]
     scale = _increment_scale(states)
     common = dict(
         num_particles=num_particles,
@@ -124,16 +123,28 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         bootstrap=proposal_kind(filter_cfg) == "bootstrap",
         dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
     )
-    dynamics = getattr(filter_cfg, "dynamics", "flow")
-    if data.name == "tracking" and dynamics == "known":
+    if data.name not in FILTER_BUILDERS:
+        raise ValueError(f"no filter for the task {data.name!r}; known: {sorted(FILTER_BUILDERS)}")
+    return FILTER_BUILDERS[data.name](data, filter_cfg, num_particles, common)
+
+
+def _tracking_filters(
+    data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
+) -> ParticleFilter:
+    if getattr(filter_cfg, "dynamics", "flow") == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
-    if data.name == "lgssm" and "known" in (dynamics, filter_cfg.measurement):
+    return _tracking_filter(data, filter_cfg, common)
+
+
+def _lgssm_filters(
+    data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
+) -> ParticleFilter:
+    if "known" in (getattr(filter_cfg, "dynamics", "flow"), filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
-    if data.name == "tracking":
-        return _tracking_filter(data, filter_cfg, common)
+    states, observations = data.pretrain.get("state"), data.pretrain.get("observation")
     return nf_dpf(
-        dx,
-        dy,
+        states.shape[-1],
+        observations.shape[-1],
         data.prior,
         state_normaliser=_standardiser(states),
         obs_normaliser=_standardiser(observations),
@@ -226,6 +237,11 @@ def _known_lgssm_filter(
 
 
 #: The learned components of a filter built by :func:`make_filter`, by name.
+#: Per task (:data:`oldpf_td.tasks.TASKS`), ``builder(data, filter_cfg, num_particles, common)``
+#: with ``common`` the NF-DPF settings :func:`make_filter` reads from ``filter_cfg``.
+FILTER_BUILDERS = {"tracking": _tracking_filters, "lgssm": _lgssm_filters}
+
+
 COMPONENTS = {
     "dynamics": ("propose", "dynamics"),
     "proposal": ("propose", "proposal"),
