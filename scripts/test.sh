@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
-.venv/bin/ruff check oldpf_td tests examples benchmarks docs/griffe_markdown.py
+.venv/bin/ruff check oldpf_td tests examples benchmarks studies docs/griffe_markdown.py
 site=$(mktemp -d)
 trap 'rm -rf "$site"' EXIT
 NO_MKDOCS_2_WARNING=1 .venv/bin/mkdocs build --strict --site-dir "$site"

@@ -1,4 +1,4 @@
-"""``benchmarks/compare_seeds.py``: the seed-by-seed counts the results pages quote.
+"""``studies/compare_seeds.py``: the seed-by-seed counts the results pages quote.
 
 The per-seed file is written by hand here, so every count below is checked against a figure
 worked out from the rows themselves.
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_seeds.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "studies" / "compare_seeds.py"
 
 # setting, method, seed, pooled, final-1000
 ROWS = [

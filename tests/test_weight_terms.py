@@ -1,4 +1,4 @@
-"""The weight-term summary of ``benchmarks/weight_terms.py`` against hand-computed values."""
+"""The weight-term summary of ``studies/weight_terms.py`` against hand-computed values."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "weight_terms.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "studies" / "weight_terms.py"
 
 
 def _module():

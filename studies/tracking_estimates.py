@@ -1,7 +1,7 @@
 """Where a pre-trained tracking filter's estimates go: estimate, truth and the estimate in the
 networks' normalised units, at a few steps of one seed's online stream.
 
-    python benchmarks/tracking_estimates.py --seed 10 --steps 300
+    python studies/tracking_estimates.py --seed 10 --steps 300
 
 The learned means are soft-bounded to ``nfdpf.MEAN_BOUND`` normalised units; an estimate near
 that bound has run away from every observation.

@@ -1,7 +1,7 @@
 """Seed-by-seed comparisons from the per-seed files that ``benchmarks/reproduce.py`` writes.
 
-    python benchmarks/compare_seeds.py docs/results/data/seeds_paper_bootstrap_linear_zero.csv
-    python benchmarks/compare_seeds.py docs/results/data/seeds_paper_bootstrap_linear_zero.csv \\
+    python studies/compare_seeds.py docs/results/data/seeds_paper_bootstrap_linear_zero.csv
+    python studies/compare_seeds.py docs/results/data/seeds_paper_bootstrap_linear_zero.csv \\
         --against docs/results/data/seeds_paper_bootstrap_measurement.csv
 
 For each setting of ``seeds_<variant>.csv`` and each pair of methods ``A``, ``B`` in the
@@ -20,7 +20,7 @@ file's, seed by seed. ``--join OTHER LABEL`` (repeatable) adds the other file's 
 ``<method> (LABEL)`` (its reference rows left out), as if they had run beside this file's: a run
 of other options on the same seeds and CPU can be set against this one method by method:
 
-    python benchmarks/compare_seeds.py docs/results/data/seeds_paper_noshift_replay_base.csv \
+    python studies/compare_seeds.py docs/results/data/seeds_paper_noshift_replay_base.csv \
         --join docs/results/data/seeds_paper_noshift_replay.csv "replay.weight=1"
 """
 

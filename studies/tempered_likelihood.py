@@ -1,7 +1,7 @@
 """Why an ELBO of bootstrap particles prefers a wider observation noise (linear Gaussian model).
 
-    python benchmarks/tempered_likelihood.py
-    python benchmarks/tempered_likelihood.py --d 2 5 --particles 100 1000 10000 --factors 1 2 4 8 16 32
+    python studies/tempered_likelihood.py
+    python studies/tempered_likelihood.py --d 2 5 --particles 100 1000 10000 --factors 1 2 4 8 16 32
 
 The online model of the ``paper`` variant (``y = 10 x + N(0, 0.1 I)``, unit process noise) is
 filtered with its true dynamics and its observation noise's standard deviation multiplied by a

@@ -1,8 +1,8 @@
 """How close the online ELBO gets to the true model's exact evidence (linear Gaussian model).
 
-    python benchmarks/evidence_gap.py steps=2000 "methods=[pretrained,ol_dpf]"
-    python benchmarks/evidence_gap.py experiment.variant=paper "seeds=[0,1,2]"
-    python benchmarks/evidence_gap.py experiment.variant=paper "seeds=[0,1,2]" pretrain.stage=online
+    python studies/evidence_gap.py steps=2000 "methods=[pretrained,ol_dpf]"
+    python studies/evidence_gap.py experiment.variant=paper "seeds=[0,1,2]"
+    python studies/evidence_gap.py experiment.variant=paper "seeds=[0,1,2]" pretrain.stage=online
 
 Arguments are hydra overrides of ``configs/online_lgssm.yaml``. For each method it prints the
 pooled RMSE and the ELBO per window (the mean over windows of the window's log-evidence

@@ -1,6 +1,6 @@
 """Does the online ELBO's gradient point uphill? A directional check at the pre-trained filter.
 
-    python benchmarks/elbo_gradient_check.py --component proposal -- \
+    python studies/elbo_gradient_check.py --component proposal -- \
         experiment.variant=paper online_obs_norm=true
 
 Everything after ``--`` is a hydra override of ``configs/online_lgssm.yaml``; with

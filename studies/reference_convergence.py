@@ -1,6 +1,6 @@
 """How the tracking reference (a bootstrap filter with the true online model) converges in N.
 
-    python benchmarks/reference_convergence.py --seeds 5 --steps 5000
+    python studies/reference_convergence.py --seeds 5 --steps 5000
 
 Prints the pooled RMSE for each number of particles and process-noise inflation, on the
 same streams and initial box as the learned filters of ``benchmarks/reproduce.py``.

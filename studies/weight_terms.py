@@ -1,6 +1,6 @@
 """Which term of the importance weight sets each method's online ELBO.
 
-    python benchmarks/weight_terms.py "seeds=[0]" pretrain.stage=online "methods=[pretrained,oracle]"
+    python studies/weight_terms.py "seeds=[0]" pretrain.stage=online "methods=[pretrained,oracle]"
 
 Arguments are hydra overrides of ``configs/online_tracking.yaml`` (``--config online_lgssm``
 first for the linear Gaussian model). It pre-trains once, then runs each method online as

@@ -1,6 +1,6 @@
 """What online learning does to a linear Gaussian filter that knows the model's form.
 
-    python benchmarks/lgssm_known.py --d 2 --variant paper --seeds 0 1 2 [--learn measurement]
+    python studies/lgssm_known.py --d 2 --variant paper --seeds 0 1 2 [--learn measurement]
         [--lr 0.05] [--weight-decay 0.01] [--segment 500] [--resampling-gradient marginal]
 
 Builds the ``lgssm<d>_known`` filter of the reproduction (``filter.dynamics=known``,

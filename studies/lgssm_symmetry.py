@@ -1,6 +1,6 @@
 """Why no observation-only objective can pin the `paper` LGSSM's latent coordinates.
 
-    python benchmarks/lgssm_symmetry.py [--seeds 10] [--steps 5000]
+    python studies/lgssm_symmetry.py [--seeds 10] [--steps 5000]
 
 In the online `paper` model (``Q = I``, ``x_0 ~ N(0, I)``) every orthogonal ``U`` maps the
 model ``(A, C)`` to ``(U A U^T, C U^T)`` with exactly the same distribution of the observations.

@@ -8,9 +8,9 @@ only) and, in one vectorised pass over the seeds, the paper's generic configurat
 each stream's mean. It writes each seed's pooled RMSE to ``seeds.csv`` and a summary table
 to ``summary.md`` in ``--out``, and prints the summary.
 
-    python benchmarks/tracking_targets.py                      # seeds 0-9, 2 workers, 1 thread each
-    python benchmarks/tracking_targets.py --seeds 0 1 --steps 1000 --out /tmp/targets
-    python benchmarks/tracking_targets.py --default-only --workers 1 --out /tmp/t2 threads=2
+    python studies/tracking_targets.py                      # seeds 0-9, 2 workers, 1 thread each
+    python studies/tracking_targets.py --seeds 0 1 --steps 1000 --out /tmp/targets
+    python studies/tracking_targets.py --default-only --workers 1 --out /tmp/t2 threads=2
                                                                # extra overrides go to every run
 """
 

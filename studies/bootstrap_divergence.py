@@ -1,8 +1,8 @@
 """Where the bootstrap NF-DPF's online ELBO learning runs away from the state (``paper`` LGSSM).
 
-    python benchmarks/bootstrap_divergence.py            # d = 2, 50 seeds: about 12 minutes on one core
-    python benchmarks/bootstrap_divergence.py --d 10 --chunk 500
-    python benchmarks/bootstrap_divergence.py --drift-steps 200 filter.dynamics_linear_init=zero
+    python studies/bootstrap_divergence.py            # d = 2, 50 seeds: about 12 minutes on one core
+    python studies/bootstrap_divergence.py --d 10 --chunk 500
+    python studies/bootstrap_divergence.py --drift-steps 200 filter.dynamics_linear_init=zero
 
 Runs the ``lgssm<d>`` setting of the reproduction's bootstrap table (``variant=paper
 filter.proposal=bootstrap "online_learn=[measurement]" online_beta2=0.9``) for ``--num-seeds``

@@ -1,6 +1,6 @@
 """Which component drives a diverging pre-training, and what keeping the best step gives; seeds alone.
 
-    python benchmarks/pretrain_divergence.py --seeds 0 11 1 -- steps=1000
+    python studies/pretrain_divergence.py --seeds 0 11 1 -- steps=1000
 
 For each seed, pre-training runs five ways: every component learned (the protocol); each of
 dynamics, proposal and measurement left at its initialisation in turn (``pretrain.learn``);

@@ -1,6 +1,6 @@
 """Tracking seeds run one at a time against the same seeds as members of one ensemble.
 
-    python benchmarks/tracking_seeds.py --seeds 0 1 2 3 4 5 6 7 8 9 10 11 -- methods=[pretrained] steps=1000
+    python studies/tracking_seeds.py --seeds 0 1 2 3 4 5 6 7 8 9 10 11 -- methods=[pretrained] steps=1000
 
 Everything after ``--`` is a hydra override of ``configs/online_tracking.yaml``. For each method
 it prints each seed's pooled RMSE stand-alone and as an ensemble member, and how many seeds of

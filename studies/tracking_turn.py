@@ -1,6 +1,6 @@
 """Tracking with the known kinematic form: can the online ELBO learn the turn constant ``a``?
 
-    python benchmarks/tracking_turn.py --seeds 0 1 2 3 4 --steps 5000
+    python studies/tracking_turn.py --seeds 0 1 2 3 4 --steps 5000
 
 The filter is a bootstrap particle filter with the true form of both models
 (:class:`~oldpf_td.modules.tracking_models.TrackingDynamics`, process noise inflated
