@@ -60,7 +60,10 @@ def _floor(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.T
     return run, [a, c]
 
 
-def _library(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
+def _library(
+    params, num_particles: int, outputs: tuple[str, ...] | None = None
+) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
+    """The library's bootstrap filter; ``outputs``: the per-step outputs it records (all by default)."""
     dynamics, measurement, prior = linear_gaussian_model(params)
     pf = build_filter(
         dynamics=dynamics,
@@ -68,6 +71,7 @@ def _library(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch
         prior=prior,
         num_particles=num_particles,
         resampler="multinomial",
+        outputs=outputs,
     )
     weights = [dynamics.mean_map.layer.weight, measurement.mean_map.layer.weight]
     for weight in weights:
@@ -104,9 +108,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM)
     print(f"threads {args.threads}; d = {DIM}, N = {N_PARTICLES}, T = {args.steps}, float32; ms per step")
-    print("| B | pass | floor | oldpf_td | ratio |")
-    print("| --- | --- | --- | --- | --- |")
-    implementations = {"floor": _floor(params, N_PARTICLES), "oldpf_td": _library(params, N_PARTICLES)}
+    print("| B | pass | floor | oldpf_td | ratio | oldpf_td, log-evidence only | ratio |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    implementations = {
+        "floor": _floor(params, N_PARTICLES),
+        "oldpf_td": _library(params, N_PARTICLES),
+        "evidence only": _library(params, N_PARTICLES, outputs=("log_evidence",)),
+    }
     for batch in args.streams:
         y = simulate_lgssm(params, batch, args.steps, generator=torch.Generator().manual_seed(0))[
             "observation"
@@ -116,9 +124,10 @@ def main() -> None:
             for _ in range(args.rounds + 1):  # the first round warms up
                 for name, (run, parameters) in implementations.items():
                     times[name].append(_timed(run, parameters, y, backward))
-            floor, library = (statistics.median(times[name][1:]) * 1e3 for name in implementations)
+            floor, library, lean = (statistics.median(times[name][1:]) * 1e3 for name in implementations)
             kind = "fwd+bwd" if backward else "fwd"
-            print(f"| {batch} | {kind} | {floor:.3f} | {library:.3f} | {library / floor:.2f} |", flush=True)
+            cells = f"{floor:.3f} | {library:.3f} | {library / floor:.2f} | {lean:.3f} | {lean / floor:.2f}"
+            print(f"| {batch} | {kind} | {cells} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -679,3 +679,33 @@ def test_the_generator_is_advanced_so_a_second_call_draws_afresh(drawing_filter)
         first, _ = pf(window, generator=generator)
         second, _ = pf(window, generator=generator)
     assert not torch.equal(first["estimate"], second["estimate"])
+
+
+# --------------------------------------------------------------------------- outputs on request
+
+
+def test_outputs_on_request_record_those_alone_and_draw_the_same(lgssm, observations, window) -> None:
+    params = lgssm(2, 2)
+    dynamics, measurement, prior = linear_gaussian_model(params)
+    parts = {"dynamics": dynamics, "measurement": measurement, "prior": prior, "num_particles": 64}
+    full = build_filter(**parts, resampler="multinomial").double()
+    lean = build_filter(**parts, resampler="multinomial", outputs=["log_evidence", "ess"]).double()
+    assert "estimate" not in lean.step.module.keys()  # not computed either
+    data = window(observations(params, 12), copies=3)
+    with torch.no_grad():
+        torch.manual_seed(5)
+        everything, carried = full(data)
+        torch.manual_seed(5)
+        some, lean_carried = lean(data)
+    assert sorted(some.keys()) == ["ess", "log_evidence"]
+    for key in some.keys():
+        torch.testing.assert_close(some[key], everything[key], rtol=0, atol=0)
+    torch.testing.assert_close(lean_carried["x"], carried["x"], rtol=0, atol=0)
+
+
+def test_an_unknown_output_is_refused_by_name(lgssm) -> None:
+    dynamics, measurement, prior = linear_gaussian_model(lgssm(2, 2))
+    with pytest.raises(ValueError, match=r"outputs: unknown \['estimates'\]"):
+        build_filter(
+            dynamics=dynamics, measurement=measurement, prior=prior, num_particles=4, outputs=["estimates"]
+        )

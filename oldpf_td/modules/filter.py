@@ -11,7 +11,7 @@ caller decides whether to detach the particles it carries to the next window.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -77,6 +77,7 @@ def build_filter(
     proposal: nn.Module | None = None,
     resampler: Resampler | str = "systematic",
     ess_threshold: float = 1.0,
+    outputs: Sequence[str] | None = None,
 ) -> ParticleFilter:
     """Compose a particle filter from its models.
 
@@ -89,6 +90,8 @@ def build_filter(
         proposal: ``sample(x_prev, y) -> (x, log_q)``; ``None`` is the bootstrap filter.
         resampler: a :class:`Resampler` or a scheme name.
         ess_threshold: used when ``resampler`` is a name (see :class:`Resampler`).
+        outputs: the per-step outputs to record (see :class:`ParticleFilter`); without
+            ``estimate`` the step does not compute it. The losses need the default (all).
 
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -107,11 +110,12 @@ def build_filter(
         modules["transition"] = TransitionDensity(dynamics)
     modules["likelihood"] = Likelihood(measurement)
     modules["weigh"] = Weigh(bootstrap)
-    modules["estimate"] = Estimate()
+    if outputs is None or "estimate" in outputs:
+        modules["estimate"] = Estimate()
     modules["resample"] = resampler
     step = FilterStep(modules)
     state_dim = _given_or_stated(None, [dynamics, prior], "state_dim", "the dynamics or the prior")
-    return ParticleFilter(step, prior, num_particles, state_dim)
+    return ParticleFilter(step, prior, num_particles, state_dim, outputs=outputs)
 
 
 class FilterStep(TensorDictSequential):
@@ -159,13 +163,15 @@ class _StepOutputs:
     (``docs/reliability.md``, one filter call over a long stream).
     """
 
-    def __init__(self, length: int, preallocate: bool) -> None:
-        self.length, self.preallocate = length, preallocate
+    def __init__(self, length: int, preallocate: bool, keys: Sequence[str] | None = None) -> None:
+        self.length, self.preallocate, self.keys = length, preallocate, keys
         self.values: dict[str, Any] = {}  # a (B, L, ...) tensor, or a list of (B, ...) ones
 
     def record(self, t: int, root: TensorDictBase) -> None:
         if t == 0:
-            keys = [*STEP_OUTPUT_KEYS, *(k for k in OPTIONAL_STEP_OUTPUT_KEYS if k in root.keys())]
+            keys = self.keys
+            if keys is None:
+                keys = [*STEP_OUTPUT_KEYS, *(k for k in OPTIONAL_STEP_OUTPUT_KEYS if k in root.keys())]
             for key in keys:
                 value = root.get(key)
                 shape = (value.shape[0], self.length, *value.shape[1:])
@@ -239,9 +245,13 @@ class ParticleFilter(nn.Module):
         obs_dim: ``d_y`` (``None``: the ``obs_dim`` of the step's measurement model, the model
             inside its :class:`~oldpf_td.modules.components.Likelihood`).
         observation_key: the window's observation key.
+        outputs: the per-step outputs to record, a subset of :data:`STEP_OUTPUT_KEYS` and
+            :data:`OPTIONAL_STEP_OUTPUT_KEYS` (``None``: all that the step writes). Fewer
+            outputs cost less a step (``benchmarks/floor_speed.py``).
 
     Raises:
-        ValueError: a dimension that is not given and that its part does not state.
+        ValueError: a dimension that is not given and that its part does not state, or an
+            unknown output.
 
     >>> from tensordict.nn import TensorDictSequential
     >>> from oldpf_td.modules import components as c
@@ -264,9 +274,15 @@ class ParticleFilter(nn.Module):
         state_dim: int | None = None,
         obs_dim: int | None = None,
         observation_key: str = "observation",
+        outputs: Sequence[str] | None = None,
     ) -> None:
         super().__init__()
         check_integer("num_particles", num_particles, 1)
+        known = (*STEP_OUTPUT_KEYS, *OPTIONAL_STEP_OUTPUT_KEYS)
+        unknown = [] if outputs is None else [k for k in outputs if k not in known]
+        if unknown:
+            raise ValueError(f"outputs: unknown {unknown}; known: {list(known)}")
+        self.outputs = None if outputs is None else tuple(outputs)
         self.step = step
         self.prior = prior
         self.num_particles = num_particles
@@ -311,7 +327,8 @@ class ParticleFilter(nn.Module):
             ``(outputs, particles)``: outputs of batch ``[B, L]`` with ``estimate``
             ``(B, L, d_x)``, ``ess``, ``log_evidence``, ``resampled`` and
             ``degenerate`` (and ``ancestor_log_prob`` when the resampler records
-            it); and the particle state after the last step.
+            it), or only the ``outputs`` the filter was made with; and the particle state
+            after the last step.
         """
         observation, observed = self._checked_observation(window)
         if particles is not None:
@@ -326,7 +343,7 @@ class ParticleFilter(nn.Module):
         if particles is None:
             particles = self.init_particles(batch)
         root = TensorDict({"particles": particles}, batch_size=[batch], device=particles.device)
-        outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled())
+        outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled(), keys=self.outputs)
         # Rows of the checked window have batch ``[B]``: unless they must move to the
         # particles' device, they are set without re-validation.
         set_row = set_computed if root.device in (None, observation.device) else TensorDict.set
