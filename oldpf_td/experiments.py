@@ -215,7 +215,12 @@ def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed
     batch, steps = stream.batch_size
     mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
     scale = _increment_scale(data.pretrain.get("state")).to(stream.device)
-    options = {"label_scale": scale, "weight": float((cfg.get("labels") or {}).get("weight", 1.0))}
+    labels = cfg.get("labels") or {}
+    options = {
+        "label_scale": scale,
+        "weight": float(labels.get("weight", 1.0)),
+        "score": labels.get("score", "gaussian") or "gaussian",
+    }
     return with_labels(stream, mask, LABEL_KEY), {**options, "label_key": LABEL_KEY}
 
 

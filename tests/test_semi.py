@@ -59,6 +59,38 @@ def test_the_semi_loss_is_the_elbo_plus_the_gaussian_score_of_the_labelled_steps
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pf.parameters())
 
 
+def test_the_robust_score_is_the_pseudo_huber_sum_and_its_gradient_is_bounded():
+    """Against a brute-force sum; far from the labels the gradient per coordinate tends to
+    ``weight / label_scale`` (over the streams), where the Gaussian score's grows with the error."""
+    pf = _filter()
+    window, state = _window([1, 4])
+    scale, weight = torch.tensor([0.5, 2.0]), 3.0
+    torch.manual_seed(7)
+    robust = SemiSupervisedLoss(pf, label_scale=scale, weight=weight, score="robust")(window)
+    expected = 0.0
+    for b in range(3):
+        for t in (1, 4):
+            residual = (robust["estimate"][b, t] - state[b, t]) / scale
+            expected += weight * (torch.sqrt(1 + residual.square()) - 1).sum().item()
+    assert robust["loss_labels"].item() == pytest.approx(expected / 3, rel=1e-5)
+    far = window.clone()
+    far["state"] = far["state"] + 1e4  # every label 10,000 units away
+    estimate = torch.zeros(3, 6, 2, requires_grad=True)
+    for score, bound in (("robust", True), ("gaussian", False)):
+        loss = SemiSupervisedLoss(pf, label_scale=scale, weight=weight, score=score)
+        (grad,) = torch.autograd.grad(
+            loss._extra_losses(far, {"estimate": estimate}, 1)["loss_labels"], estimate
+        )
+        labelled_grad = grad[:, [1, 4]].abs()
+        limit = weight / scale / 3
+        if bound:
+            torch.testing.assert_close(labelled_grad, limit.expand_as(labelled_grad), rtol=1e-4, atol=0)
+        else:
+            assert bool((labelled_grad > 1e3 * limit).all())
+    with pytest.raises(ValueError, match=r"score: expected one of \['gaussian', 'robust'\]"):
+        SemiSupervisedLoss(pf, label_scale=1.0, score="huber")
+
+
 def test_a_window_without_labels_is_a_pure_elbo_step_and_bad_labels_are_refused():
     pf = _filter()
     window, _ = _window([])

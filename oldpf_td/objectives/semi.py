@@ -11,7 +11,19 @@ from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives.elbo import OnlineELBOLoss
 
-__all__ = ["SemiSupervisedLoss"]
+__all__ = ["LABEL_SCORES", "SemiSupervisedLoss"]
+
+
+def _gaussian_score(residual: torch.Tensor) -> torch.Tensor:
+    return 0.5 * residual.square()
+
+
+def _robust_score(residual: torch.Tensor) -> torch.Tensor:
+    return torch.sqrt(1.0 + residual.square()) - 1.0
+
+
+#: A label's score of each standardised residual coordinate ``r``, by name.
+LABEL_SCORES = {"gaussian": _gaussian_score, "robust": _robust_score}
 
 
 class SemiSupervisedLoss(OnlineELBOLoss):
@@ -26,6 +38,12 @@ class SemiSupervisedLoss(OnlineELBOLoss):
     off by one typical step costs ``weight / 2`` nats a coordinate. A window without a label
     is a pure ELBO step (``loss_labels = 0``).
 
+    ``score="robust"`` replaces the Gaussian score ``0.5 r^2`` of each standardised coordinate
+    ``r = (x_hat_k - x_k) / label_scale_k`` by the pseudo-Huber ``sqrt(1 + r^2) - 1``: the same
+    near ``r = 0``, linear far from it, so its gradient is at most ``weight / label_scale_k``
+    a coordinate. A filter far from a label (hundreds of scales) then gets a bounded step
+    rather than one that grows with its error (``docs/results/report.md``, the label curve).
+
     Labels are read from ``label`` (the ``state`` of the stream by default): NaN rows are
     unlabelled steps; a partly NaN row is refused, naming it
     (:func:`~oldpf_td.data.labels.labelled_rows`).
@@ -34,6 +52,7 @@ class SemiSupervisedLoss(OnlineELBOLoss):
         particle_filter: the filter whose parameters are learned.
         label_scale: ``(d_x,)`` or a float, in the state's units.
         weight: the labels' weight (see above; positive).
+        score: ``"gaussian"`` (default) or ``"robust"`` (see above).
         ensemble_size: as :class:`OnlineELBOLoss`.
         **elbo_options: as :class:`OnlineELBOLoss`.
 
@@ -66,11 +85,15 @@ class SemiSupervisedLoss(OnlineELBOLoss):
         label_scale: float | torch.Tensor,
         weight: float = 1.0,
         ensemble_size: int | None = None,
+        score: str = "gaussian",
         **elbo_options,
     ) -> None:
         super().__init__(particle_filter, ensemble_size=ensemble_size, **elbo_options)
         if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight > 0:
             raise ValueError(f"weight: expected a positive number, got {weight!r}")
+        if score not in LABEL_SCORES:
+            raise ValueError(f"score: expected one of {list(LABEL_SCORES)}, got {score!r}")
+        self.score = score
         scale = torch.as_tensor(label_scale, dtype=torch.get_default_dtype())
         if scale.dim() > 1 or not bool((scale > 0).all()) or not bool(torch.isfinite(scale).all()):
             raise ValueError(f"label_scale: expected a positive float or (d_x,) tensor, got {label_scale!r}")
@@ -94,6 +117,7 @@ class SemiSupervisedLoss(OnlineELBOLoss):
             raise ValueError(f"{key!r}: expected shape {tuple(estimate.shape)}, got {tuple(label.shape)}")
         labelled = labelled_rows(label, key=key)
         residual = (estimate - torch.nan_to_num(label)) / self.label_scale.to(estimate)
-        squared = torch.where(labelled, residual.square().sum(-1), torch.zeros_like(residual[..., 0]))
-        loss = 0.5 * self.weight * squared.sum() / (estimate.shape[0] / members)
+        per_step = LABEL_SCORES[self.score](residual).sum(-1)
+        scored = torch.where(labelled, per_step, torch.zeros_like(per_step))
+        loss = self.weight * scored.sum() / (estimate.shape[0] / members)
         return {"loss_labels": loss, "labelled_steps": labelled.sum()}
