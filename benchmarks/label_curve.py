@@ -149,6 +149,10 @@ def _plot(curve: list[dict], fractions: list[float], path: Path) -> None:
         for row, style in [("pretrained", "--"), ("oracle", ":")]:
             if (row, 0.0) in cells:
                 ax.axhline(cells[row, 0.0], linestyle=style, color="grey", label=row)
+        constants = [v for (row, _), v in cells.items() if row.startswith("constant")]
+        if constants:
+            best = min(constants)
+            ax.axhline(best, linestyle="-.", color="tab:red", label="best constant (* unattainable)")
         optimal = [v for (row, _), v in cells.items() if row.startswith(("reference", "optimal", "kalman"))]
         if optimal:
             ax.axhline(min(optimal), color="black", linewidth=0.8, label="optimal reference")

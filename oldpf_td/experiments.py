@@ -62,6 +62,7 @@ from oldpf_td.training import METHODS
 __all__ = [
     "COMPONENTS",
     "EXPERIMENT_METHODS",
+    "LABEL_SCALES",
     "LINEAR_INITS",
     "PRETRAINED_FILE",
     "PRETRAIN_CONFIG_KEYS",
@@ -76,6 +77,7 @@ __all__ = [
     "dynamics_linear_weight",
     "elbo_options",
     "experiment_data",
+    "label_scale",
     "learned_components",
     "make_data",
     "make_filter",
@@ -208,14 +210,41 @@ def label_rule(cfg: Any) -> dict[str, Any]:
     return rule
 
 
+#: ``labels.scale``: how the label score standardises the state (see :func:`label_scale`).
+LABEL_SCALES = ("shared", "per_coordinate")
+
+
+def label_scale(states: torch.Tensor, kind: str = "shared") -> torch.Tensor:
+    """The label score's scale from pre-training states ``(..., T, d_x)``, in the state's units.
+
+    ``per_coordinate``: each coordinate's one-step increment std (floored at ``1e-3``): a
+    coordinate that barely moves (the tracking task's turn constant) then dominates the score.
+    ``shared``: one scale, the root mean square of those stds, so the score is the Euclidean
+    error, the geometry of the RMSE and of the oracle's loss, in units of a typical step.
+
+    >>> moving = torch.tensor([0.0, 1.0, 3.0, 4.0, 6.0])  # increments 1, 2, 1, 2: std 0.5774
+    >>> states = torch.stack([moving, torch.zeros(5)], -1)[None]  # (1, 5, 2); the second stays
+    >>> [round(v, 4) for v in label_scale(states, "per_coordinate").tolist()]
+    [0.5774, 0.001]
+    >>> round(label_scale(states).item(), 4)
+    0.4082
+    """
+    if kind not in LABEL_SCALES:
+        raise ValueError(f"labels.scale must be one of {list(LABEL_SCALES)}, got {kind!r}")
+    per_coordinate = _increment_scale(states)
+    return per_coordinate if kind == "per_coordinate" else per_coordinate.square().mean().sqrt()
+
+
 def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed: int):
     """``semi``'s stream (the labels of :func:`label_rule` under ``label``, the full truth kept
-    for evaluation) and its loss options: the label scale is the pre-training states' one-step
-    increment scale, the weight ``cfg.labels.weight``."""
+    for evaluation) and its loss options: the label scale from the pre-training states'
+    one-step increments (:func:`label_scale`, ``cfg.labels.scale``), the weight
+    ``cfg.labels.weight`` and the score ``cfg.labels.score``."""
     batch, steps = stream.batch_size
     mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
-    scale = _increment_scale(data.pretrain.get("state")).to(stream.device)
     labels = cfg.get("labels") or {}
+    kind = labels.get("scale", "shared") or "shared"
+    scale = label_scale(data.pretrain.get("state"), kind).to(stream.device)
     options = {
         "label_scale": scale,
         "weight": float(labels.get("weight", 1.0)),
