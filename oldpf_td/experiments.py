@@ -214,19 +214,21 @@ def label_rule(cfg: Any) -> dict[str, Any]:
 LABEL_SCALES = ("shared", "per_coordinate")
 
 
-def label_scale(states: torch.Tensor, kind: str = "shared") -> torch.Tensor:
+def label_scale(states: torch.Tensor, kind: str = "per_coordinate") -> torch.Tensor:
     """The label score's scale from pre-training states ``(..., T, d_x)``, in the state's units.
 
-    ``per_coordinate``: each coordinate's one-step increment std (floored at ``1e-3``): a
-    coordinate that barely moves (the tracking task's turn constant) then dominates the score.
-    ``shared``: one scale, the root mean square of those stds, so the score is the Euclidean
-    error, the geometry of the RMSE and of the oracle's loss, in units of a typical step.
+    ``per_coordinate`` (the default): each coordinate's one-step increment std (floored at
+    ``1e-3``), so each coordinate is scored in its own units; a coordinate that barely moves
+    in pre-training (the tracking task's turn constant) then weighs most (``labels.score=robust``
+    bounds its gradient). ``shared``: one scale, the root mean square of those stds, so the score
+    is the Euclidean error, the geometry of the RMSE and of the oracle's loss (it mixes the
+    coordinates' units, as the RMSE does).
 
     >>> moving = torch.tensor([0.0, 1.0, 3.0, 4.0, 6.0])  # increments 1, 2, 1, 2: std 0.5774
     >>> states = torch.stack([moving, torch.zeros(5)], -1)[None]  # (1, 5, 2); the second stays
     >>> [round(v, 4) for v in label_scale(states, "per_coordinate").tolist()]
     [0.5774, 0.001]
-    >>> round(label_scale(states).item(), 4)
+    >>> round(label_scale(states, "shared").item(), 4)
     0.4082
     """
     if kind not in LABEL_SCALES:
@@ -243,7 +245,7 @@ def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed
     batch, steps = stream.batch_size
     mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
     labels = cfg.get("labels") or {}
-    kind = labels.get("scale", "shared") or "shared"
+    kind = labels.get("scale", "per_coordinate") or "per_coordinate"
     scale = label_scale(data.pretrain.get("state"), kind).to(stream.device)
     options = {
         "label_scale": scale,

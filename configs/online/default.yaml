@@ -13,5 +13,5 @@ labels:                   # method semi: which steps of the stream carry their t
   fraction: null          # each step with probability p (seeded by seed)
   burst: null             # [length, period]: length steps at the end of every period
   weight: 1.0             # a label scores as an observation of the state with std (one-step increment scale) / sqrt(weight)
-  scale: shared          # shared: one scale (the RMS one-step increment), the Euclidean error; per_coordinate: each coordinate's increment std
-  score: gaussian         # gaussian | robust: the pseudo-Huber score, linear far from the label (bounded gradient)
+  scale: per_coordinate  # per_coordinate: each coordinate's one-step increment std (units-free); shared: their RMS, the Euclidean error
+  score: gaussian         # gaussian; robust: pseudo-Huber, Gaussian near the label and linear far (bounded gradient: no blow-up from a far-off filter, weaker labels)
