@@ -1,6 +1,6 @@
 """The library's bootstrap filter against a hand-written torch floor, timed in the same rounds.
 
-    python benchmarks/floor_speed.py [--threads 1] [--streams 1 64] [--steps 200] [--rounds 5]
+    python benchmarks/floor_speed.py [--threads 1] [--streams 1 64] [--steps 200] [--rounds 5] [--compile]
 
 The linear Gaussian model of the paper at d = 5 (``lgssm_params(5)``), N = 100 particles,
 multinomial resampling at every step, float32. The floor is the same filter written directly
@@ -61,9 +61,10 @@ def _floor(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.T
 
 
 def _library(
-    params, num_particles: int, outputs: tuple[str, ...] | None = None
+    params, num_particles: int, outputs: tuple[str, ...] | None = None, compiled: bool = False
 ) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
-    """The library's bootstrap filter; ``outputs``: the per-step outputs it records (all by default)."""
+    """The library's bootstrap filter; ``outputs``: the per-step outputs it records (all by
+    default); ``compiled``: its step through ``torch.compile`` (compiled in the warm-up round)."""
     dynamics, measurement, prior = linear_gaussian_model(params)
     pf = build_filter(
         dynamics=dynamics,
@@ -73,6 +74,8 @@ def _library(
         resampler="multinomial",
         outputs=outputs,
     )
+    if compiled:
+        pf.step = torch.compile(pf.step)
     weights = [dynamics.mean_map.layer.weight, measurement.mean_map.layer.weight]
     for weight in weights:
         weight.requires_grad_(True)
@@ -104,17 +107,21 @@ def main() -> None:
     parser.add_argument("--streams", type=int, nargs="+", default=[1, 64])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--compile", action="store_true", help="also time the step through torch.compile")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM)
     print(f"threads {args.threads}; d = {DIM}, N = {N_PARTICLES}, T = {args.steps}, float32; ms per step")
-    print("| B | pass | floor | oldpf_td | ratio | oldpf_td, log-evidence only | ratio |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
     implementations = {
         "floor": _floor(params, N_PARTICLES),
         "oldpf_td": _library(params, N_PARTICLES),
-        "evidence only": _library(params, N_PARTICLES, outputs=("log_evidence",)),
+        "log-evidence only": _library(params, N_PARTICLES, outputs=("log_evidence",)),
     }
+    if args.compile:
+        implementations["compiled step"] = _library(params, N_PARTICLES, compiled=True)
+    library = [name for name in implementations if name != "floor"]
+    print("| B | pass | floor | " + " | ".join(f"{name} | ratio" for name in library) + " |")
+    print("| --- | --- | --- |" + " --- | --- |" * len(library))
     for batch in args.streams:
         y = simulate_lgssm(params, batch, args.steps, generator=torch.Generator().manual_seed(0))[
             "observation"
@@ -124,10 +131,11 @@ def main() -> None:
             for _ in range(args.rounds + 1):  # the first round warms up
                 for name, (run, parameters) in implementations.items():
                     times[name].append(_timed(run, parameters, y, backward))
-            floor, library, lean = (statistics.median(times[name][1:]) * 1e3 for name in implementations)
+            medians = {name: statistics.median(times[name][1:]) * 1e3 for name in implementations}
+            floor = medians["floor"]
+            cells = " | ".join(f"{medians[name]:.3f} | {medians[name] / floor:.2f}" for name in library)
             kind = "fwd+bwd" if backward else "fwd"
-            cells = f"{floor:.3f} | {library:.3f} | {library / floor:.2f} | {lean:.3f} | {lean / floor:.2f}"
-            print(f"| {batch} | {kind} | {cells} |", flush=True)
+            print(f"| {batch} | {kind} | {floor:.3f} | {cells} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -52,10 +52,10 @@ from oldpf_td.selection import followed_windows, select_by_evidence, window_scor
 from oldpf_td.tasks import (
     PRETRAIN_STAGES,
     ExperimentData,
-    _increment_scale,
-    _standardiser,
     experiment_data,
+    increment_scale,
     make_data,
+    standardiser,
 )
 from oldpf_td.training import METHODS
 
@@ -154,7 +154,7 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     if not enabled:
         return None
     check_obs_norm_supported(data.name)
-    reference = _standardiser(data.pretrain.get("observation"))  # the filter's own normaliser
+    reference = standardiser(data.pretrain.get("observation"))  # the filter's own normaliser
     return RunningObservationNorm(reference.shift, reference.scale)
 
 
@@ -233,7 +233,7 @@ def label_scale(states: torch.Tensor, kind: str = "per_coordinate") -> torch.Ten
     """
     if kind not in LABEL_SCALES:
         raise ValueError(f"labels.scale must be one of {list(LABEL_SCALES)}, got {kind!r}")
-    per_coordinate = _increment_scale(states)
+    per_coordinate = increment_scale(states)
     return per_coordinate if kind == "per_coordinate" else per_coordinate.square().mean().sqrt()
 
 

@@ -24,7 +24,7 @@ from oldpf_td.modules.tracking_models import (
     tracking_birth,
     tracking_state_normaliser,
 )
-from oldpf_td.tasks import ExperimentData, _increment_scale, _standardiser
+from oldpf_td.tasks import ExperimentData, increment_scale, standardiser
 
 
 def resampling_gradient(filter_cfg: Any) -> str:
@@ -106,7 +106,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     "bootstrap"`` proposes from the dynamics instead of a learned proposal."""
     states = data.pretrain.get("state")
     dx = states.shape[-1]
-    scale = _increment_scale(states)
+    scale = increment_scale(states)
     common = dict(
         num_particles=num_particles,
         hidden=tuple(filter_cfg.hidden),
@@ -128,7 +128,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     return FILTER_BUILDERS[data.name](data, filter_cfg, num_particles, common)
 
 
-def _tracking_filters(
+def _tracking_task_filter(
     data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
 ) -> ParticleFilter:
     if getattr(filter_cfg, "dynamics", "flow") == "known":
@@ -136,7 +136,7 @@ def _tracking_filters(
     return _tracking_filter(data, filter_cfg, common)
 
 
-def _lgssm_filters(
+def _lgssm_task_filter(
     data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
 ) -> ParticleFilter:
     if "known" in (getattr(filter_cfg, "dynamics", "flow"), filter_cfg.measurement):
@@ -146,8 +146,8 @@ def _lgssm_filters(
         states.shape[-1],
         observations.shape[-1],
         data.prior,
-        state_normaliser=_standardiser(states),
-        obs_normaliser=_standardiser(observations),
+        state_normaliser=standardiser(states),
+        obs_normaliser=standardiser(observations),
         **common,
     )
 
@@ -239,7 +239,7 @@ def _known_lgssm_filter(
 #: The learned components of a filter built by :func:`make_filter`, by name.
 #: Per task (:data:`oldpf_td.tasks.TASKS`), ``builder(data, filter_cfg, num_particles, common)``
 #: with ``common`` the NF-DPF settings :func:`make_filter` reads from ``filter_cfg``.
-FILTER_BUILDERS = {"tracking": _tracking_filters, "lgssm": _lgssm_filters}
+FILTER_BUILDERS = {"tracking": _tracking_task_filter, "lgssm": _lgssm_task_filter}
 
 
 COMPONENTS = {

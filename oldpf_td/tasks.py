@@ -160,12 +160,13 @@ def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
     return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, stage)
 
 
-def _increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
+def increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
     """Per-dimension std of one-step state increments: the initial base scales (floored)."""
     increments = (states[:, 1:] - states[:, :-1]).reshape(-1, states.shape[-1])
     return increments.std(0).clamp_min(floor)
 
 
-def _standardiser(values: torch.Tensor) -> FixedAffine:
+def standardiser(values: torch.Tensor) -> FixedAffine:
+    """The fixed affine map that standardises ``values`` ``(..., d)`` per dimension."""
     flat = values.reshape(-1, values.shape[-1])
     return FixedAffine(flat.mean(0), flat.std(0).clamp_min(1e-6))
