@@ -1,5 +1,6 @@
 # benchmarks/reproduce.py: the paper's tables and figures for many seeds.
 defaults:
+  - reproduce_schema        # the schema (oldpf_td/config_schema.py): every key typed, checked at composition
   - filter: nf
   - optimizer: adamw
   - pretrain: paper

@@ -7,6 +7,7 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for hydra.main)
 from oldpf_td.baselines import baseline_errors
 from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import close_logger, make_logger

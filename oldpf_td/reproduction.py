@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for benchmarks/reproduce.py)
 from oldpf_td.baselines import constant_errors, optimal_reference_errors
 from oldpf_td.experiments import check_obs_norm_supported, run_experiment
 from oldpf_td.reporting import member_last_over_lowest

@@ -40,6 +40,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDictBase
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.experiments import (

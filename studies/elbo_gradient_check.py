@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.experiments import COMPONENTS, elbo_options, observation_norm, pretrained_filter
 from oldpf_td.objectives.elbo import OnlineELBOLoss

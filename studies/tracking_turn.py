@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.experiments import make_data, make_filter
 from oldpf_td.multistart import replicate_streams
 from oldpf_td.selection import select_by_evidence

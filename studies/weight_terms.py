@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.experiments import (
     frozen_components,
     learned_components,

@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for the tests' compose)
 from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.known import linear_gaussian_model

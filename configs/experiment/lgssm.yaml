@@ -1,4 +1,7 @@
 # Multivariate linear Gaussian state-space model.
+defaults:
+  - lgssm_schema   # the schema (oldpf_td/config_schema.py): keys and types checked at composition
+  - _self_
 name: lgssm
 d: 2
 variant: code   # code: only theta1 shifts; paper: theta2 0.5 I -> 10 I as well

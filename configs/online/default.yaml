@@ -15,3 +15,4 @@ labels:                   # method semi: which steps of the stream carry their t
   weight: 1.0             # a label scores as an observation of the state with std (one-step increment scale) / sqrt(weight)
   scale: per_coordinate  # per_coordinate: each coordinate's one-step increment std (units-free); shared: their RMS, the Euclidean error
   score: gaussian         # gaussian; robust: pseudo-Huber, Gaussian near the label and linear far (bounded gradient: no blow-up from a far-off filter, weaker labels)
+  assimilate: false       # true: a labelled step also conditions the particle cloud on its label (the cloud is reset there)

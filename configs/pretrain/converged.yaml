@@ -2,6 +2,7 @@
 # schedule, adaptive gradient clipping and a guard against blow-ups (oldpf_td.pretrain_guard).
 defaults:
   - paper
+  - converged_schema   # its schema (oldpf_td/config_schema.py), after paper's
   - _self_
 profile: converged
 objective: likelihood      # each component fitted by teacher-forced maximum likelihood (fast, converges)

@@ -1,0 +1,297 @@
+"""The schema of the hydra configs in ``configs/``: one dataclass per node, stored in hydra's ConfigStore.
+
+The YAML files name these schemas first in their defaults lists (``online_schema``,
+``reproduce_schema``; in a group, e.g. ``optimizer/adamw_schema``), so a composed config is
+typed: a misspelt key or a value of the wrong type fails at composition, with an omegaconf
+error naming the key, and the code reads ``cfg.key`` with no fallback. Each default here is
+the value the YAML gives (``tests/test_config_schema.py`` checks that they agree); a key the
+YAML may leave out is ``Optional[...] = None``.
+
+Importing this module registers the schemas (:func:`register_configs`, idempotent); the places
+that compose configs import it: :mod:`oldpf_td.cli`, :mod:`oldpf_td.reproduction`, the tests'
+``conftest.py`` and the benchmarks and studies that call ``hydra.compose``.
+
+>>> from omegaconf import OmegaConf
+>>> cfg = OmegaConf.structured(FilterConfig)
+>>> cfg.resampler, cfg.ess_threshold
+('systematic', 1.0)
+>>> cfg.num_blocks = "two"  # doctest: +ELLIPSIS
+Traceback (most recent call last):
+    ...
+omegaconf.errors.ValidationError: Value 'two' of type 'str' could not be converted to Integer
+    full_key: num_blocks
+    ...
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+__all__ = [
+    "AdamConfig",
+    "AdamWConfig",
+    "BaselinesConfig",
+    "ConvergedPretrainConfig",
+    "FilterConfig",
+    "LabelsConfig",
+    "LgssmExperimentConfig",
+    "LoggerConfig",
+    "OnlineJobConfig",
+    "PaperPretrainConfig",
+    "ReferenceConfig",
+    "ReplayConfig",
+    "ReproduceConfig",
+    "ReproduceReferenceConfig",
+    "TrackingExperimentConfig",
+    "register_configs",
+]
+
+
+# --- groups with one schema for every option ---------------------------------------------------
+
+
+@dataclass
+class FilterConfig:
+    """``filter/``: the NF-DPF's parts (the comments of ``configs/filter/nf.yaml`` say what each does)."""
+
+    hidden: list[int] = field(default_factory=lambda: [32])
+    num_blocks: int = 2
+    dynamics_linear_init: str = "identity"
+    proposal: str = "flow"
+    resampler: str = "systematic"
+    ess_threshold: float = 1.0
+    soft_alpha: float | None = None
+    resampling_gradient: str = "values"
+    score_baseline: str = "none"
+    score_horizon: int | None = None
+    measurement: str = "flow"
+    dynamics: str = "flow"
+    noise_inflation: float = 100.0
+    defensive_fraction: float | None = None
+    jump: float = 0.01
+    state_scaling: str = "data"
+
+
+@dataclass
+class LoggerConfig:
+    """``logger/``: where the run's metrics go (``kind``: each option's own, no shared default)."""
+
+    kind: str = MISSING
+    project: str = "oldpf_td"
+
+
+@dataclass
+class ReferenceConfig:
+    """One reference row of ``baselines.references``: a bootstrap filter with the true model."""
+
+    particles: int = MISSING
+    noise_inflation: float = MISSING
+
+
+@dataclass
+class BaselinesConfig:
+    """``baselines/``: the rows printed beside the methods."""
+
+    references: list[ReferenceConfig] = field(
+        default_factory=lambda: [ReferenceConfig(100, 100.0), ReferenceConfig(10000, 10.0)]
+    )
+
+
+# --- groups with a schema per option ---------------------------------------------------------
+
+
+@dataclass
+class LgssmExperimentConfig:
+    """``experiment/lgssm``: the multivariate linear Gaussian state-space model."""
+
+    name: str = "lgssm"
+    d: int = 2
+    variant: str = "code"
+    lr: float = 0.002
+
+
+@dataclass
+class TrackingExperimentConfig:
+    """``experiment/tracking``: maneuvering-target tracking (no dimension: the state is fixed)."""
+
+    name: str = "tracking"
+    variant: str = "code"
+    lr: float = 0.005
+
+
+@dataclass
+class AdamConfig:
+    """``optimizer/adam``; ``lr`` is ``${experiment.lr}`` in the YAML."""
+
+    name: str = "adam"
+    lr: float = MISSING
+
+
+@dataclass
+class AdamWConfig(AdamConfig):
+    """``optimizer/adamw``: Adam with decoupled weight decay."""
+
+    name: str = "adamw"
+    weight_decay: float = 0.01
+
+
+@dataclass
+class PaperPretrainConfig:
+    """``pretrain/paper``: the published pre-training protocol."""
+
+    profile: str = "paper"
+    trajectories: int = 500
+    length: int = 50
+    epochs: int = 1
+    batch_size: int = 10
+    keep_best: bool = False
+    stage: str = "pretrain"
+    learn: list[str] | None = None
+    chunk_size: int | None = None
+    objective: str = "filter"
+
+
+@dataclass
+class ConvergedPretrainConfig(PaperPretrainConfig):
+    """``pretrain/converged``: validation, a cosine schedule, clipping and a guard
+    (:class:`~oldpf_td.pretrain_guard.ConvergedOptions` reads these keys)."""
+
+    profile: str = "converged"
+    objective: str = "likelihood"
+    epochs: int = 20
+    validation_fraction: float = 0.1
+    validate_every: int = 20
+    min_lr_ratio: float = 0.05
+    clip_factor: float | None = 3.0
+    guard_factor: float | None = 4.0
+
+
+# --- the keys of the `@package _global_` groups online/, study/ and runtime/ --------------------
+
+
+@dataclass
+class LabelsConfig:
+    """``labels``: which steps of the stream carry their true state (method ``semi``), and how
+    a label scores."""
+
+    every: int | None = None
+    fraction: float | None = None
+    burst: list[int] | None = None
+    weight: float = 1.0
+    scale: str = "per_coordinate"
+    score: str = "gaussian"
+    assimilate: bool = False
+
+
+@dataclass
+class ReplayConfig:
+    """``replay``: rehearsal of the labelled pre-training set online (:mod:`oldpf_td.replay`)."""
+
+    weight: float = 0.0
+    batch_size: int = 1
+    length: int | None = None
+
+
+@dataclass
+class _RunKeys:
+    """The keys every run config has: ``online/default``, ``study/none``, ``runtime/default``
+    (merged at the top level) and the seeds, stream and filter size."""
+
+    # online/default.yaml
+    window_length: int = 10
+    steps_per_window: int = 1
+    grad_clip: float | None = None
+    online_lr: float | None = None
+    online_beta2: float | None = None
+    reset_optimizer: bool = False
+    online_learn: list[str] = field(default_factory=lambda: ["dynamics", "proposal", "measurement"])
+    oracle_learn: list[str] | None = None
+    labels: LabelsConfig = field(default_factory=LabelsConfig)
+    # study/none.yaml
+    anchor_rate: float = 0.0
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    online_obs_norm: bool = False
+    turn_starts: list[float] = field(default_factory=lambda: [-7.5, -2.5, 2.5, 7.5])
+    start_forget: float = 0.9
+    # runtime/default.yaml
+    device: str = "cpu"
+    threads: int = 1
+    flush_denormal: bool = True
+    progress: bool = True
+    record_nonfinite: bool = False
+    checkpoint_dir: str | None = None
+    checkpoint_every: int = 50
+    resume: bool = False
+    # the primary config
+    seed: int = 0
+    seeds: list[int] | None = None
+    steps: int = 5000
+    methods: list[str] = field(default_factory=lambda: ["pretrained", "ol_dpf", "oracle"])
+    num_particles: int = 100
+    # the groups
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    optimizer: Any = MISSING  # AdamConfig | AdamWConfig, typed by the option's own schema
+    pretrain: Any = MISSING  # PaperPretrainConfig | ConvergedPretrainConfig, likewise
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+# --- the primary configs -----------------------------------------------------------------------
+
+
+@dataclass
+class OnlineJobConfig(_RunKeys):
+    """``online_tracking`` and ``online_lgssm``: pre-train, then run the methods online."""
+
+    experiment: Any = MISSING  # LgssmExperimentConfig | TrackingExperimentConfig, typed by the option
+    baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
+
+
+@dataclass
+class ReproduceReferenceConfig:
+    """``reference`` of ``reproduce``: the tracking reference filter."""
+
+    particles: int = 10000
+    # one factor, or one per variant ({code: 10.0, paper: 1.0}); omegaconf has no union type
+    noise_inflation: Any = field(default_factory=lambda: {"code": 10.0, "paper": 1.0})
+
+
+@dataclass
+class ReproduceConfig(_RunKeys):
+    """``reproduce`` (``benchmarks/reproduce.py``): the paper's tables for many seeds; the
+    experiment of each setting is filled in by :func:`~oldpf_td.reproduction.setting_config`."""
+
+    variant: str = "code"
+    settings: list[str] = field(default_factory=lambda: ["lgssm2", "lgssm5", "lgssm10", "tracking"])
+    num_seeds: int = 50
+    first_seed: int = 0
+    workers: int = 2
+    reference: ReproduceReferenceConfig = field(default_factory=ReproduceReferenceConfig)
+    experiment: dict[str, Any] = field(default_factory=dict)
+
+
+#: (group, name, node) of every schema in the ConfigStore; the YAML files name them in their defaults.
+SCHEMAS: tuple[tuple[str | None, str, type], ...] = (
+    (None, "online_schema", OnlineJobConfig),
+    (None, "reproduce_schema", ReproduceConfig),
+    ("experiment", "lgssm_schema", LgssmExperimentConfig),
+    ("experiment", "tracking_schema", TrackingExperimentConfig),
+    ("optimizer", "adam_schema", AdamConfig),
+    ("optimizer", "adamw_schema", AdamWConfig),
+    ("pretrain", "paper_schema", PaperPretrainConfig),
+    ("pretrain", "converged_schema", ConvergedPretrainConfig),
+)
+
+
+def register_configs() -> None:
+    """Store every schema of :data:`SCHEMAS` in hydra's ConfigStore (again: the same entries)."""
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    for group, name, node in SCHEMAS:
+        store.store(group=group, name=name, node=node)
+
+
+register_configs()
