@@ -28,7 +28,7 @@ from oldpf_td.runtime import configure_cpu
 
 
 def _run(cfg: DictConfig, setting: str) -> dict:
-    configure_cpu(cfg.threads, cfg.get("flush_denormal", True))
+    configure_cpu(cfg.threads, cfg.flush_denormal)
     started = time.perf_counter()
     result = run_setting(cfg, setting)
     result["seconds"] = time.perf_counter() - started

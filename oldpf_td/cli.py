@@ -28,7 +28,7 @@ __all__ = ["pretraining_time", "run_and_report"]
 
 def run_and_report(cfg: DictConfig) -> dict:
     """Run ``cfg`` and write ``results.json`` and ``rmse.png`` into the hydra run folder."""
-    configure_cpu(cfg.threads, cfg.get("flush_denormal", True))
+    configure_cpu(cfg.threads, cfg.flush_denormal)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     config = OmegaConf.to_container(cfg, resolve=True)
     name = f"{cfg.experiment.name}-{cfg.experiment.variant}-seed{cfg.seed}"
@@ -40,11 +40,11 @@ def run_and_report(cfg: DictConfig) -> dict:
     first = next(iter(results.values()), {})
     print(first.get("pretrain_summary") or pretraining_summary(first.get("pretrain_losses", [])))
     print(pretraining_time(first))
-    if cfg.get("seeds"):
+    if cfg.seeds:
         print(member_pretraining_summary(first.get("pretrain_member_losses", []), list(cfg.seeds)))
-    if cfg.pretrain.get("keep_best", False):
+    if cfg.pretrain.keep_best:
         print("keep_best: each seed's filter is the one of its lowest pre-training loss")
-    seeds = list(cfg.get("seeds") or [cfg.seed])
+    seeds = list(cfg.seeds or [cfg.seed])
     baselines = run_baselines(cfg, seeds)
     print(format_table(results))
     print(format_baselines(baselines))
@@ -70,6 +70,6 @@ def pretraining_time(result: dict) -> str:
 
 def run_baselines(cfg: DictConfig, seeds: list[int]) -> dict:
     """The summaries of :func:`~oldpf_td.baselines.baseline_errors` on the run's streams."""
-    references = list((cfg.get("baselines") or {}).get("references") or [])
+    references = list(cfg.baselines.references)
     data = experiment_data(cfg, seeds)
     return baseline_summaries(baseline_errors(data, cfg.experiment.variant, references))

@@ -124,7 +124,7 @@ def set_online_hyperparameters(
 
 
 def _set_online(optimizer: torch.optim.Optimizer, cfg: Any) -> None:
-    set_online_hyperparameters(optimizer, cfg.get("online_lr"), cfg.get("online_beta2"))
+    set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
 
 
 def check_obs_norm_supported(experiment: str) -> None:
@@ -167,25 +167,25 @@ def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> P
 
     >>> from omegaconf import OmegaConf
     >>> from types import SimpleNamespace
-    >>> cfg = OmegaConf.create({"replay": {"weight": 0.5, "batch_size": 1, "length": None}})
+    >>> cfg = OmegaConf.create({"replay": {"weight": 0.5, "batch_size": 1, "length": None}, "device": "cpu"})
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> pretrain_replay(cfg, data, "ol_dpf", 0).sample().batch_size
     torch.Size([2, 5])
     >>> pretrain_replay(cfg, data, "pretrained", 0) is None
     True
     """
-    options = cfg.get("replay") or {}
-    weight = float(options.get("weight", 0.0) or 0.0)
+    options = cfg.replay
+    weight = float(options.weight)
     if weight == 0.0 or method == "pretrained":
         return None
     if method in STARTS_METHODS:
         raise ValueError(f"replay (replay.weight={weight}) is not supported with method {method!r}")
     return PretrainReplay(
-        data.pretrain.to(torch.device(cfg.get("device", "cpu"))),
+        data.pretrain.to(torch.device(cfg.device)),
         weight,
         data.ensemble_size,
-        batch_size=int(options.get("batch_size", 1)),
-        length=options.get("length"),
+        batch_size=int(options.batch_size),
+        length=options.length,
         generator=torch.Generator().manual_seed(seed + 2),
     )
 
@@ -198,8 +198,8 @@ def label_rule(cfg: Any) -> dict[str, Any]:
     >>> label_rule(OmegaConf.create({"labels": {"every": None, "fraction": 0.01, "burst": None}}))
     {'fraction': 0.01}
     """
-    options = cfg.get("labels") or {}
-    rule = {key: options.get(key) for key in ("every", "fraction", "burst") if options.get(key) is not None}
+    options = cfg.labels
+    rule = {key: options[key] for key in ("every", "fraction", "burst") if options[key] is not None}
     if len(rule) != 1:
         raise ValueError(
             "method 'semi' needs exactly one of labels.every, labels.fraction, labels.burst; "
@@ -244,13 +244,13 @@ def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed
     ``cfg.labels.weight`` and the score ``cfg.labels.score``."""
     batch, steps = stream.batch_size
     mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
-    labels = cfg.get("labels") or {}
-    kind = labels.get("scale", "per_coordinate") or "per_coordinate"
+    labels = cfg.labels
+    kind = labels.scale
     scale = label_scale(data.pretrain.get("state"), kind).to(stream.device)
     options = {
         "label_scale": scale,
-        "weight": float(labels.get("weight", 1.0)),
-        "score": labels.get("score", "gaussian") or "gaussian",
+        "weight": float(labels.weight),
+        "score": labels.score,
     }
     return with_labels(stream, mask, LABEL_KEY), {**options, "label_key": LABEL_KEY}
 
@@ -287,7 +287,7 @@ def _plan_starts(
     """``ol_dpf_starts`` / ``oracle_starts``: ``C = 1 + len(cfg.turn_starts)`` candidates per
     seed, each learning by ``method`` (a fresh optimiser) on its own copy of the stream; see
     :mod:`oldpf_td.multistart`."""
-    starts = list(cfg.get("turn_starts") or [])
+    starts = list(cfg.turn_starts)
     if not starts:
         raise ValueError(f"method '{method}_starts' needs turn_starts, a non-empty list of turn constants")
     candidates, members = 1 + len(starts), data.num_seeds
@@ -331,7 +331,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     for method in cfg.methods:
         if method not in EXPERIMENT_METHODS:
             raise ValueError(f"unknown method {method!r}; known: {list(EXPERIMENT_METHODS)}")
-    seeds = list(cfg.get("seeds") or [cfg.seed])
+    seeds = list(cfg.seeds or [cfg.seed])
     pre = saved_pretraining(cfg)
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
     ensemble = data.ensemble_size
@@ -351,7 +351,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     results: dict[str, dict[str, Any]] = {}
     for method in cfg.methods:
         particle_filter.load_state_dict(model_state)
-        if cfg.get("reset_optimizer", False):
+        if cfg.reset_optimizer:
             optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
         else:
             # A copy: ``load_state_dict`` keeps the given moment tensors, which the method's
@@ -364,7 +364,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             plan.stream, loss_options = semi_supervised(cfg, data, stream, seeds[0])
         if method in STARTS_METHODS:
             plan = _plan_starts(cfg, data, particle_filter, stream, method.removesuffix("_starts"))
-        checkpoint_dir = cfg.get("checkpoint_dir")
+        checkpoint_dir = cfg.checkpoint_dir
         learner = OnlineLearner(
             plan.particle_filter,
             plan.method,
@@ -375,18 +375,18 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             ensemble_size=plan.ensemble,
             logger=logger,
             checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
-            checkpoint_every=cfg.get("checkpoint_every", 50),
-            observation_norm=observation_norm(data, bool(cfg.get("online_obs_norm", False))),
-            anchor_rate=float(cfg.get("anchor_rate", 0.0)),
+            checkpoint_every=cfg.checkpoint_every,
+            observation_norm=observation_norm(data, cfg.online_obs_norm),
+            anchor_rate=float(cfg.anchor_rate),
             elbo_options=elbo_options(cfg.filter),
             replay=pretrain_replay(cfg, data, method, seeds[0]),
             loss_options=loss_options,
         )
         try:
             with frozen_components(plan.particle_filter, learned_components(cfg, plan.method)):
-                run = learner.run(plan.stream, progress=progress, resume=bool(cfg.get("resume", False)))
+                run = learner.run(plan.stream, progress=progress, resume=cfg.resume)
         except NonFiniteError as error:
-            if not cfg.get("record_nonfinite", False):
+            if not cfg.record_nonfinite:
                 raise
             results[method] = {"stopped": str(error), **pretraining}
             continue
@@ -398,7 +398,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             if plan.method == "oracle":  # the oracle knows the truth: it follows the lowest past error
                 scores = window_scores_from_errors(errors, cfg.window_length)
             selection = select_by_evidence(
-                scores, errors, cfg.window_length, plan.candidates, float(cfg.get("start_forget", 0.9))
+                scores, errors, cfg.window_length, plan.candidates, float(cfg.start_forget)
             )
             extra = {"choices": selection.choices, "candidate_window_evidence": window_evidence}
             errors, window_evidence = selection.errors, followed_windows(window_evidence, selection.choices)

@@ -28,9 +28,9 @@ from oldpf_td.tasks import ExperimentData, increment_scale, standardiser
 
 
 def resampling_gradient(filter_cfg: Any) -> str:
-    """The filter config's ``resampling_gradient`` (``values`` when absent); ``score``
+    """The filter config's ``resampling_gradient``; ``score``
     needs a resampler with independent ancestor draws."""
-    gradient = getattr(filter_cfg, "resampling_gradient", None) or "values"
+    gradient = filter_cfg.resampling_gradient
     if gradient == "score" and filter_cfg.resampler not in independent_schemes():
         raise ValueError(
             f"filter.resampling_gradient=score needs filter.resampler in {independent_schemes()} "
@@ -42,15 +42,15 @@ def resampling_gradient(filter_cfg: Any) -> str:
 def elbo_options(filter_cfg: Any) -> dict[str, Any]:
     """The :class:`~oldpf_td.objectives.OnlineELBOLoss` options of a filter config.
 
-    >>> from types import SimpleNamespace
-    >>> cfg = SimpleNamespace(resampler="multinomial", resampling_gradient="score", score_horizon=3)
+    >>> from oldpf_td.config_schema import FilterConfig
+    >>> cfg = FilterConfig(resampler="multinomial", resampling_gradient="score", score_horizon=3)
     >>> elbo_options(cfg)
     {'resampling_gradient': 'score', 'score_baseline': 'none', 'score_horizon': 3}
     """
     return {
         "resampling_gradient": resampling_gradient(filter_cfg),
-        "score_baseline": getattr(filter_cfg, "score_baseline", None) or "none",
-        "score_horizon": getattr(filter_cfg, "score_horizon", None),
+        "score_baseline": filter_cfg.score_baseline,
+        "score_horizon": filter_cfg.score_horizon,
     }
 
 
@@ -67,18 +67,18 @@ def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | No
     identity barely does (``docs/online-learning-diagnosis.md``). Only the generic dynamics
     have this part: with ``filter.dynamics=known`` anything but ``identity`` is an error.
 
-    >>> from types import SimpleNamespace
-    >>> dynamics_linear_weight(SimpleNamespace(), 2) is None
+    >>> from oldpf_td.config_schema import FilterConfig
+    >>> dynamics_linear_weight(FilterConfig(), 2) is None
     True
-    >>> dynamics_linear_weight(SimpleNamespace(dynamics_linear_init="zero"), 2).tolist()
+    >>> dynamics_linear_weight(FilterConfig(dynamics_linear_init="zero"), 2).tolist()
     [[0.0, 0.0], [0.0, 0.0]]
     """
-    kind = getattr(filter_cfg, "dynamics_linear_init", None) or "identity"
+    kind = filter_cfg.dynamics_linear_init
     if kind not in LINEAR_INITS:
         raise ValueError(f"filter.dynamics_linear_init must be one of {list(LINEAR_INITS)}, got {kind!r}")
     if kind == "identity":
         return None
-    if getattr(filter_cfg, "dynamics", "flow") == "known":
+    if filter_cfg.dynamics == "known":
         raise ValueError(
             "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
         )
@@ -88,11 +88,11 @@ def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | No
 def proposal_kind(filter_cfg: Any) -> str:
     """``filter.proposal``: ``flow`` (the learned conditional flow, the default) or ``bootstrap``.
 
-    >>> from types import SimpleNamespace
-    >>> proposal_kind(SimpleNamespace()), proposal_kind(SimpleNamespace(proposal="bootstrap"))
+    >>> from oldpf_td.config_schema import FilterConfig
+    >>> proposal_kind(FilterConfig()), proposal_kind(FilterConfig(proposal="bootstrap"))
     ('flow', 'bootstrap')
     """
-    kind = getattr(filter_cfg, "proposal", None) or "flow"
+    kind = filter_cfg.proposal
     if kind not in PROPOSALS:
         raise ValueError(f"filter.proposal must be one of {list(PROPOSALS)}, got {kind!r}")
     return kind
@@ -116,7 +116,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         resampler=Resampler(
             filter_cfg.resampler,
             ess_threshold=filter_cfg.ess_threshold,
-            soft_alpha=getattr(filter_cfg, "soft_alpha", None),
+            soft_alpha=filter_cfg.soft_alpha,
             record_ancestor_log_prob=resampling_gradient(filter_cfg) == "score",
         ),
         ensemble_size=data.ensemble_size,
@@ -131,7 +131,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
 def _tracking_task_filter(
     data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
 ) -> ParticleFilter:
-    if getattr(filter_cfg, "dynamics", "flow") == "known":
+    if filter_cfg.dynamics == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
     return _tracking_filter(data, filter_cfg, common)
 
@@ -139,7 +139,7 @@ def _tracking_task_filter(
 def _lgssm_task_filter(
     data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
 ) -> ParticleFilter:
-    if "known" in (getattr(filter_cfg, "dynamics", "flow"), filter_cfg.measurement):
+    if "known" in (filter_cfg.dynamics, filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
     states, observations = data.pretrain.get("state"), data.pretrain.get("observation")
     return nf_dpf(
@@ -165,7 +165,7 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     encoder = BearingEncoder()
     state_normaliser = (
         tracking_state_normaliser()
-        if getattr(filter_cfg, "state_scaling", "data") == "fixed"
+        if filter_cfg.state_scaling == "fixed"
         else tracking_state_normaliser(states)
     )
     networks = dict(
@@ -175,7 +175,7 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
         obs_features=encoder.out_features,
         measurement=measurement,
     )
-    fraction = getattr(filter_cfg, "defensive_fraction", None)
+    fraction = filter_cfg.defensive_fraction
     if fraction:
         params = tracking_params("pretrain", data.variant)
         networks["defensive"] = (
@@ -198,7 +198,7 @@ def _known_tracking_filter(
             "filter.dynamics=known needs filter.measurement=known (a bootstrap filter, no networks)"
         )
     params = tracking_params("pretrain", data.variant)
-    inflation = float(getattr(filter_cfg, "noise_inflation", 100.0))
+    inflation = float(filter_cfg.noise_inflation)
     return build_filter(
         dynamics=TrackingDynamics(params, inflation, learn_turn=True, ensemble_size=data.ensemble_size),
         measurement=TrackingMeasurement(params),
@@ -215,10 +215,10 @@ def _known_lgssm_filter(
     Gaussian form with ``A`` and ``C`` learned from the pre-training model's values, the
     noise scales fixed at theirs, and the locally optimal proposal (no networks; the dynamics
     with ``filter.proposal=bootstrap``)."""
-    if getattr(filter_cfg, "dynamics", "flow") != "known" or filter_cfg.measurement != "known":
+    if filter_cfg.dynamics != "known" or filter_cfg.measurement != "known":
         raise ValueError(
             "lgssm: filter.dynamics=known and filter.measurement=known go together (the linear "
-            f"Gaussian form), got dynamics={getattr(filter_cfg, 'dynamics', 'flow')!r}, "
+            f"Gaussian form), got dynamics={filter_cfg.dynamics!r}, "
             f"measurement={filter_cfg.measurement!r}"
         )
     d = data.stream.get("state").shape[-1]
@@ -252,8 +252,8 @@ COMPONENTS = {
 def learned_components(cfg: Any, method: str) -> list[str]:
     """The components ``method`` updates online (see :data:`COMPONENTS`).
 
-    ``online_learn`` (default: all three) for every learning method; for the supervised
-    ``oracle``, ``oracle_learn`` instead when it is set. Labels pin the state's coordinates,
+    ``online_learn`` (``configs/online/default.yaml``: all three) for every learning method; for
+    the supervised ``oracle``, ``oracle_learn`` instead when it is set. Labels pin the state's coordinates,
     so the oracle can learn components that the ELBO alone would let drift.
 
     >>> from omegaconf import OmegaConf
@@ -264,9 +264,9 @@ def learned_components(cfg: Any, method: str) -> list[str]:
     >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
     (['measurement'], ['dynamics', 'measurement'])
     """
-    learn = cfg.get("online_learn", None)
-    if method == "oracle" and cfg.get("oracle_learn", None) is not None:
-        learn = cfg.get("oracle_learn")
+    learn = cfg.online_learn
+    if method == "oracle" and cfg.oracle_learn is not None:
+        learn = cfg.oracle_learn
     return list(COMPONENTS) if learn is None else list(learn)
 
 

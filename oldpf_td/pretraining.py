@@ -46,7 +46,7 @@ class Pretrained:
 
 def _untrained(cfg: Any) -> tuple[list[int], ExperimentData, ParticleFilter, torch.optim.Optimizer]:
     """The seeds, the data, and the filter and optimiser before pre-training."""
-    seeds = list(cfg.get("seeds") or [cfg.seed])
+    seeds = list(cfg.seeds or [cfg.seed])
     torch.manual_seed(seeds[0])
     data = experiment_data(cfg, seeds)
     particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(torch.device(cfg.device))
@@ -65,7 +65,7 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     device = torch.device(cfg.device)
     ensemble = data.ensemble_size
     member_losses: list[list[float]] = []
-    learn = cfg.pretrain.get("learn")
+    learn = cfg.pretrain.learn
     converged, train, validation = converged_profile(cfg.pretrain, data)
     report = PretrainReport()
     with frozen_components(particle_filter, list(COMPONENTS) if learn is None else list(learn)):
@@ -78,13 +78,13 @@ def pretrained_filter(cfg: Any) -> Pretrained:
             grad_clip=cfg.grad_clip,
             ensemble_size=ensemble,
             generator=torch.Generator().manual_seed(seeds[0]),
-            chunk_size=cfg.pretrain.get("chunk_size"),
+            chunk_size=cfg.pretrain.chunk_size,
             member_losses=member_losses,
-            keep_best=bool(cfg.pretrain.get("keep_best", False)),
+            keep_best=cfg.pretrain.keep_best,
             converged=converged,
             validation=None if validation is None else validation.to(device),
             report=report,
-            objective=cfg.pretrain.get("objective", "filter") or "filter",
+            objective=cfg.pretrain.objective,
         )
     wall_time = time.perf_counter() - started
     return Pretrained(data, particle_filter, optimizer, losses, member_losses, report, wall_time)
@@ -141,11 +141,11 @@ def saved_pretraining(cfg: Any) -> Pretrained:
             another config (:func:`pretrain_config`) or has another structure; the message
             lists each differing entry.
     """
-    folder = cfg.get("checkpoint_dir")
+    folder = cfg.checkpoint_dir
     if folder is None:
         return pretrained_filter(cfg)
     path = Path(folder) / PRETRAINED_FILE
-    if cfg.get("resume", False) and path.exists():
+    if cfg.resume and path.exists():
         return _load_pretrained(cfg, path)
     pre = pretrained_filter(cfg)
     state = {
@@ -205,7 +205,7 @@ def converged_profile(
     >>> train.batch_size, validation.batch_size
     (torch.Size([16, 5]), torch.Size([4, 5]))
     """
-    profile = pretrain_cfg.get("profile", "paper") or "paper"
+    profile = pretrain_cfg.profile
     if profile not in PRETRAIN_PROFILES:
         raise ValueError(f"pretrain.profile must be one of {list(PRETRAIN_PROFILES)}, got {profile!r}")
     if profile == "paper":

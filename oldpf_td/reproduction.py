@@ -139,7 +139,7 @@ def check_settings(base: DictConfig) -> None:
     unknown = [s for s in base.settings if s not in SETTINGS]
     if unknown:
         raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
-    if base.get("online_obs_norm", False):
+    if base.online_obs_norm:
         for setting in base.settings:
             try:
                 check_obs_norm_supported(SETTINGS[setting][0])

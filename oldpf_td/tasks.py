@@ -154,10 +154,9 @@ def make_data(
 
 def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
     """:func:`make_data` for a run config: its experiment, steps and ``pretrain`` section
-    (``pretrain.stage``: which model simulates the pre-training set, default ``pretrain``)."""
+    (``pretrain.stage``: which model simulates the pre-training set)."""
     pretrain = cfg.pretrain
-    stage = getattr(pretrain, "stage", None) or "pretrain"
-    return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, stage)
+    return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, pretrain.stage)
 
 
 def increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:

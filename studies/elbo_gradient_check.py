@@ -98,11 +98,11 @@ def main() -> None:
     args = parser.parse_args(own)
     torch.set_num_threads(args.threads)
     cfg = _config([*overrides, "steps=" + str(10 * (100 + 2 * args.windows + 1))])
-    if cfg.get("seeds"):
+    if cfg.seeds:
         raise ValueError("run the check on one seed (seed=...), not an ensemble")
     pre = pretrained_filter(cfg)
     loss_module = OnlineELBOLoss(pre.particle_filter, **elbo_options(cfg.filter))
-    norm_enabled = bool(cfg.get("online_obs_norm", False))
+    norm_enabled = cfg.online_obs_norm
     cases = collect_windows(
         OnlineELBOLoss(pre.particle_filter), pre.data, cfg.window_length, norm_enabled, args.windows
     )
@@ -121,7 +121,7 @@ def main() -> None:
     start = [p.detach().clone() for p in params]
     print(
         f"LGSSM d={cfg.experiment.d}, variant {cfg.experiment.variant}, online_obs_norm "
-        f"{cfg.get('online_obs_norm', False)}, seed {cfg.seed}, N = {cfg.num_particles}; component "
+        f"{cfg.online_obs_norm}, seed {cfg.seed}, N = {cfg.num_particles}; component "
         f"{args.component} ({sum(p.numel() for p in params)} parameters); {args.windows} windows x "
         f"{args.draws} draws; resampler {cfg.filter.resampler}, gradient {elbo_options(cfg.filter)}; "
         f"torch threads {args.threads}"

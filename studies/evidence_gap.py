@@ -48,10 +48,10 @@ def kalman_evidence_per_window(cfg, observations: torch.Tensor, stage: str) -> t
 
 def main() -> None:
     cfg = _config(sys.argv[1:])
-    if cfg.get("online_obs_norm", False):
+    if cfg.online_obs_norm:
         raise ValueError("the exact evidence is of the raw observations: run with online_obs_norm=false")
     torch.set_num_threads(cfg.threads)
-    seeds = list(cfg.get("seeds") or [cfg.seed])
+    seeds = list(cfg.seeds or [cfg.seed])
     data = experiment_data(cfg, seeds)
     observations, states = data.stream.get("observation"), data.stream.get("state")
     exact, kalman = kalman_evidence_per_window(cfg, observations, "online")

@@ -79,11 +79,11 @@ def main(argv: list[str]) -> None:
         copy.deepcopy(particle_filter.state_dict()),
         copy.deepcopy(optimizer.state_dict()),
     )
-    seeds = list(cfg.get("seeds") or [cfg.seed])
+    seeds = list(cfg.seeds or [cfg.seed])
     for method in cfg.methods:
         particle_filter.load_state_dict(model_state)
         optimizer.load_state_dict(copy.deepcopy(optimizer_state))
-        set_online_hyperparameters(optimizer, cfg.get("online_lr"), cfg.get("online_beta2"))
+        set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
         torch.manual_seed(seeds[0] + 1)
         learner = OnlineLearner(
             particle_filter,

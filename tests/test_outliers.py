@@ -36,6 +36,7 @@ from torch import nn
 
 from oldpf_td import checkpoints, optim
 from oldpf_td.checkpoints import read_checkpoint
+from oldpf_td.config_schema import FilterConfig
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import initial_state, measurement_function, simulate_tracking, tracking_params
@@ -336,8 +337,9 @@ def tracking_data():
 
 @pytest.mark.parametrize("measurement", ["flow", "known"])
 def test_tracking_faults_nf_dpf_stay_finite_and_learning_continues(tracking_data, measurement: str) -> None:
-    cfg = SimpleNamespace(hidden=[32], num_blocks=2, resampler="systematic", ess_threshold=1.0)
-    cfg.measurement = measurement
+    cfg = FilterConfig(
+        hidden=[32], num_blocks=2, resampler="systematic", ess_threshold=1.0, measurement=measurement
+    )
     torch.manual_seed(0)
     pf = make_filter(tracking_data, cfg, 100)
     optimizer = make_optimizer(pf.parameters(), lr=0.005)
