@@ -12,6 +12,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from oldpf_td.config_schema import LoggerConfig
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.experiments import experiment_data
 from oldpf_td.modules.nets import load_into_ensemble
@@ -33,7 +34,7 @@ def _small_config(settings: list[str]):
         cfg = compose("reproduce")
     OmegaConf.set_struct(cfg, False)
     cfg.optimizer = {"name": "adamw", "lr": 0.002, "weight_decay": 0.01}
-    cfg.logger = {"kind": "none", "project": "test"}
+    cfg.logger = LoggerConfig(kind="none", project="test")  # a typed node takes its dataclass
     cfg.update({"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50})
     cfg.pretrain.trajectories = 40
     cfg.pretrain.length = 20
