@@ -29,7 +29,7 @@ from torch import nn
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density
 
-__all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"]
+__all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh", "weigh", "weighted_mean"]
 
 
 class Propose(TensorDictModuleBase):
@@ -77,41 +77,65 @@ class Propose(TensorDictModuleBase):
         return self.proposal is None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x_prev = tensordict.get(self.x_prev_key)
         mode = current_mode()
+        bootstrap = self.proposal is None
+        x, log_q, log_p = self.draw(
+            tensordict.get(self.x_prev_key),
+            None if bootstrap else tensordict.get(self.observation_key),
+            None if bootstrap else tensordict.get(self.observed_key, None),
+            mode,
+            tensordict.get(self.x_prev_key[0]) if mode == "marginal" else None,
+        )
+        if log_p is not None:
+            tensordict.set(self.log_transition_key, log_p)
+        if log_q is not None:
+            tensordict.set(self.log_proposal_key, log_q)
+        tensordict.set(self.candidates_key, new_particles({"x": x}, x, tensordict.device))
+        return tensordict
+
+    def draw(
+        self,
+        x_prev: torch.Tensor,
+        y: torch.Tensor | None,
+        observed: torch.Tensor | None,
+        mode: str,
+        particles: TensorDictBase | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The step's draw on plain tensors: ``(x, log_proposal, log_transition)``.
+
+        Args:
+            x_prev: the previous particles ``(B, N, d_x)``.
+            y: the observation ``(B, d_y)`` (read by a non-bootstrap proposal only).
+            observed: the ``(B,)`` mask of observed rows, or ``None`` (all observed).
+            mode: the resampling gradient mode (:func:`~oldpf_td.modules.gradients.current_mode`).
+            particles: the previous particle state, read in the ``marginal`` mode only.
+
+        Returns:
+            The candidates ``x``; ``log_proposal`` (``None`` for the bootstrap proposal in the
+            ``values`` mode); ``log_transition`` where the draw computes it (the bootstrap
+            proposal in a gradient mode: see :mod:`~oldpf_td.modules.gradients`), else ``None``.
+        """
         if self.proposal is None:
             x = self.dynamics.sample(x_prev)
-            if mode != "values":
-                self._bootstrap_densities(tensordict, x.detach(), mode)
-                x = x.detach()
-            return self._set_candidates(tensordict, x)
-        y = tensordict.get(self.observation_key)
+            if mode == "values":
+                return x, None, None
+            # The transition density (with its gradient) and the same density as a constant
+            # proposal density; the candidates are constants.
+            drawn = x.detach()
+            if mode == "marginal":
+                log_p = _marginal_transition(self.dynamics, drawn, particles)
+            else:
+                log_p = self.dynamics.log_prob(drawn, x_prev)
+            return x.detach(), log_p.detach(), log_p
         x, log_q = self.proposal.sample(x_prev, y)
-        observed = tensordict.get(self.observed_key, None)
         if observed is not None:
             x = torch.where(observed[:, None, None], x, self.dynamics.sample(x_prev))
         if mode != "values":  # particle values are constants; the proposal density a constant too
             x = x.detach()
             if mode == "marginal":
-                particles = tensordict.get(self.x_prev_key[0])
                 log_q = marginal_log_density(lambda a, b: self.proposal.log_prob(a, b, y), x, particles)
             log_q = log_q.detach()
-        tensordict.set(self.log_proposal_key, log_q)
-        return self._set_candidates(tensordict, x)
-
-    def _bootstrap_densities(self, tensordict: TensorDictBase, x: torch.Tensor, mode: str) -> None:
-        """Bootstrap proposal, gradient modes: the transition density (with its gradient) and
-        the same density as a constant proposal density (see :mod:`~oldpf_td.modules.gradients`)."""
-        if mode == "marginal":
-            log_p = _marginal_transition(self.dynamics, x, tensordict.get(self.x_prev_key[0]))
-        else:
-            log_p = self.dynamics.log_prob(x, tensordict.get(self.x_prev_key))
-        tensordict.set(self.log_transition_key, log_p)
-        tensordict.set(self.log_proposal_key, log_p.detach())
-
-    def _set_candidates(self, tensordict: TensorDictBase, x: torch.Tensor) -> TensorDictBase:
-        tensordict.set(self.candidates_key, new_particles({"x": x}, x, tensordict.device))
-        return tensordict
+        return x, log_q, None
 
 
 def _marginal_transition(dynamics: nn.Module, x: torch.Tensor, particles: TensorDictBase) -> torch.Tensor:
@@ -138,13 +162,20 @@ class TransitionDensity(TensorDictModuleBase):
         self.out_keys = [log_transition_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x = tensordict.get(self.x_key)
-        if current_mode() == "marginal":
-            log_p = _marginal_transition(self.dynamics, x, tensordict.get(self.x_prev_key[0]))
-        else:
-            log_p = self.dynamics.log_prob(x, tensordict.get(self.x_prev_key))
+        mode = current_mode()
+        particles = tensordict.get(self.x_prev_key[0]) if mode == "marginal" else None
+        log_p = self.density(tensordict.get(self.x_key), tensordict.get(self.x_prev_key), mode, particles)
         tensordict.set(self.log_transition_key, log_p)
         return tensordict
+
+    def density(
+        self, x: torch.Tensor, x_prev: torch.Tensor, mode: str, particles: TensorDictBase | None = None
+    ) -> torch.Tensor:
+        """``log p(x | x_prev)`` ``(B, N)`` on plain tensors (``particles``: the previous particle
+        state, read in the ``marginal`` mode only, where the density is the mixture over it)."""
+        if mode == "marginal":
+            return _marginal_transition(self.dynamics, x, particles)
+        return self.dynamics.log_prob(x, x_prev)
 
 
 class Likelihood(TensorDictModuleBase):
@@ -212,40 +243,72 @@ class Weigh(TensorDictModuleBase):
         self.out_keys = [self.log_weight_key, log_evidence_key, degenerate_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        prev = tensordict.get(self.prev_log_weight_key)
-        increment = tensordict.get(self.log_likelihood_key)
-        # Where nothing is observed the increment is zero in value; in the gradient modes it
-        # keeps the transition density's gradient (log p - stop_grad(log p)).
-        unobserved = None
-        if current_mode() != "values":
-            log_p = tensordict.get(self.log_transition_key)
-            increment = increment + log_p - tensordict.get(self.log_proposal_key).detach()
-            unobserved = log_p - log_p.detach()
-        elif not self.bootstrap:
-            increment = (
-                increment + tensordict.get(self.log_transition_key) - tensordict.get(self.log_proposal_key)
-            )
-        observed = tensordict.get(self.observed_key, None)
-        if observed is not None:
-            fallback = torch.zeros_like(increment) if unobserved is None else unobserved
-            increment = torch.where(observed.unsqueeze(-1), increment, fallback)
-        unnormalised = prev + increment
-        # Both normalisers in one call: at a few hundred particles logsumexp's fixed
-        # cost is several times its arithmetic (the rows are reduced independently,
-        # so the values are those of two separate calls).
-        total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
-        degenerate = torch.isneginf(total)
-        log_weight = torch.where(
-            degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
+        mode = current_mode()
+        densities = mode != "values" or not self.bootstrap
+        log_weight, log_evidence, degenerate = weigh(
+            tensordict.get(self.prev_log_weight_key),
+            tensordict.get(self.log_likelihood_key),
+            tensordict.get(self.log_transition_key) if densities else None,
+            tensordict.get(self.log_proposal_key) if densities else None,
+            tensordict.get(self.observed_key, None),
+            mode,
         )
-        if unobserved is not None:
-            # Gradient modes: the previous weights' normaliser is a constant, so the summed
-            # increments' gradient is exactly the weighted sum over the ancestral paths.
-            prev_total = prev_total.detach()
         set_computed(tensordict, self.log_weight_key, log_weight)
-        set_computed(tensordict, self.log_evidence_key, (total - prev_total).squeeze(-1))
-        set_computed(tensordict, self.degenerate_key, degenerate.squeeze(-1))
+        set_computed(tensordict, self.log_evidence_key, log_evidence)
+        set_computed(tensordict, self.degenerate_key, degenerate)
         return tensordict
+
+
+def weigh(
+    prev: torch.Tensor,
+    log_likelihood: torch.Tensor,
+    log_transition: torch.Tensor | None,
+    log_proposal: torch.Tensor | None,
+    observed: torch.Tensor | None,
+    mode: str,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:class:`Weigh` on plain tensors: ``(log_weight, log_evidence, degenerate)``.
+
+    Args:
+        prev: the previous normalised log-weights ``(B, N)``.
+        log_likelihood: ``log p(y | x)`` ``(B, N)``.
+        log_transition: ``log p(x | x_prev)`` ``(B, N)``, or ``None`` (a bootstrap filter in
+            the ``values`` mode, where it cancels with the proposal density).
+        log_proposal: ``log q(x)`` ``(B, N)``, given with ``log_transition``.
+        observed: the ``(B,)`` mask of observed rows, or ``None`` (all observed).
+        mode: the resampling gradient mode.
+
+    >>> lw, ev, degenerate = weigh(torch.zeros(1, 2), torch.tensor([[0.0, -math.inf]]),
+    ...                            None, None, None, "values")
+    >>> lw.exp().tolist(), ev.tolist(), degenerate.tolist()
+    ([[1.0, 0.0]], [-0.6931471824645996], [False])
+    """
+    increment = log_likelihood
+    # Where nothing is observed the increment is zero in value; in the gradient modes it
+    # keeps the transition density's gradient (log p - stop_grad(log p)).
+    unobserved = None
+    if mode != "values":
+        increment = increment + log_transition - log_proposal.detach()
+        unobserved = log_transition - log_transition.detach()
+    elif log_transition is not None:
+        increment = increment + log_transition - log_proposal
+    if observed is not None:
+        fallback = torch.zeros_like(increment) if unobserved is None else unobserved
+        increment = torch.where(observed.unsqueeze(-1), increment, fallback)
+    unnormalised = prev + increment
+    # Both normalisers in one call: at a few hundred particles logsumexp's fixed
+    # cost is several times its arithmetic (the rows are reduced independently,
+    # so the values are those of two separate calls).
+    total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
+    degenerate = torch.isneginf(total)
+    log_weight = torch.where(
+        degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
+    )
+    if unobserved is not None:
+        # Gradient modes: the previous weights' normaliser is a constant, so the summed
+        # increments' gradient is exactly the weighted sum over the ancestral paths.
+        prev_total = prev_total.detach()
+    return log_weight, (total - prev_total).squeeze(-1), degenerate.squeeze(-1)
 
 
 class Estimate(TensorDictModuleBase):
@@ -259,7 +322,15 @@ class Estimate(TensorDictModuleBase):
         self.out_keys = [estimate_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        weight = tensordict.get(self.log_weight_key).exp().unsqueeze(-2)
-        estimate = (weight @ tensordict.get(self.x_key)).squeeze(-2)
+        estimate = weighted_mean(tensordict.get(self.log_weight_key), tensordict.get(self.x_key))
         set_computed(tensordict, self.estimate_key, estimate)
         return tensordict
+
+
+def weighted_mean(log_weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``sum_i w^i x^i`` ``(B, d_x)`` from normalised log-weights ``(B, N)`` and particles ``(B, N, d_x)``.
+
+    >>> weighted_mean(torch.log(torch.tensor([[0.25, 0.75]])), torch.tensor([[[0.0], [4.0]]])).tolist()
+    [[3.0]]
+    """
+    return (log_weight.exp().unsqueeze(-2) @ x).squeeze(-2)

@@ -35,6 +35,7 @@ __all__ = [
     "ANCESTOR_LOG_PROB_KEY",
     "Resampler",
     "effective_sample_size",
+    "gather_leaf",
     "get_resampler",
     "independent_schemes",
     "register_resampler",
@@ -234,15 +235,46 @@ class Resampler(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         particles = tensordict.get(self.in_key)
         log_weight = particles.get("log_weight")
-        n = log_weight.shape[-1]
-        ess = effective_sample_size(log_weight)
+        mode = current_mode()
+        ess, index, new_log_weight, resampled, ancestor_log_prob = self.draw(log_weight, mode)
         set_computed(tensordict, self.ess_key, ess)
-        if self.ess_threshold <= 0.0:
+        if index is None:
             tensordict.set(self.out_key, particles)
-            set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
-            if self.record_ancestor_log_prob:
-                set_computed(tensordict, ANCESTOR_LOG_PROB_KEY, torch.zeros_like(ess))
-            return tensordict
+        else:
+            resampled_particles = _gather_particles(particles, index, new_log_weight)
+            if mode == "marginal":
+                _keep_cloud(resampled_particles, particles, resampled, self.soft_alpha)
+            tensordict.set(self.out_key, resampled_particles)
+        set_computed(tensordict, self.resampled_key, resampled)
+        if ancestor_log_prob is not None:
+            set_computed(tensordict, ANCESTOR_LOG_PROB_KEY, ancestor_log_prob)
+        return tensordict
+
+    def draw(
+        self, log_weight: torch.Tensor, mode: str, ess: bool = True
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The resampling step on plain tensors, up to the gather of the particles.
+
+        Args:
+            log_weight: the candidates' normalised log-weights ``(B, N)``.
+            mode: the resampling gradient mode (:func:`~oldpf_td.modules.gradients.current_mode`).
+            ess: compute the ESS even where the resampling does not need it (``ess_threshold
+                >= 1``); without it the first value is then ``None``.
+
+        Returns:
+            ``(ess, index, log_weight, resampled, ancestor_log_prob)``: the ESS ``(B,)``; the
+            ancestor indices ``(B, N)``, or ``None`` where nothing is resampled (``ess_threshold
+            <= 0``: the candidates are the new particles as they are); the new log-weights; the
+            ``(B,)`` flag; the ancestors' log-probability ``(B,)`` with
+            ``record_ancestor_log_prob``, else ``None``.
+        """
+        n = log_weight.shape[-1]
+        threshold = self.ess_threshold
+        ess_value = effective_sample_size(log_weight) if ess or threshold < 1.0 else None
+        record = self.record_ancestor_log_prob
+        if threshold <= 0.0:
+            resampled = torch.zeros_like(ess_value, dtype=torch.bool)
+            return ess_value, None, log_weight, resampled, torch.zeros_like(ess_value) if record else None
         sampling_log_weight = self._sampling_log_weight(log_weight)
         index = self.scheme(sampling_log_weight)
         if self.soft_alpha is None:
@@ -250,28 +282,23 @@ class Resampler(TensorDictModuleBase):
         else:
             ratio = log_weight.gather(-1, index) - sampling_log_weight.gather(-1, index)
             new_log_weight = ratio - torch.logsumexp(ratio, -1, keepdim=True)
-        if self.ess_threshold >= 1.0:
-            resampled = torch.ones_like(ess, dtype=torch.bool)
+        if threshold >= 1.0:
+            resampled = torch.ones(log_weight.shape[:-1], dtype=torch.bool, device=log_weight.device)
         else:
-            resampled = ess < self.ess_threshold * n
+            resampled = ess_value < threshold * n
             keep = torch.arange(n, device=index.device).expand_as(index)
             index = torch.where(resampled.unsqueeze(-1), index, keep)
             new_log_weight = torch.where(resampled.unsqueeze(-1), new_log_weight, log_weight)
-        if self.record_ancestor_log_prob:
+        ancestor_log_prob = None
+        if record:
             drawn = sampling_log_weight.gather(-1, index).sum(-1)
-            set_computed(tensordict, ANCESTOR_LOG_PROB_KEY, torch.where(resampled, drawn, 0.0))
-        mode = current_mode()
+            ancestor_log_prob = torch.where(resampled, drawn, 0.0)
         if mode == "stop_gradient":
             # Each resampled particle carries its ancestor's factor w_a / stop_grad(w_a).
             ancestor = log_weight.gather(-1, index)
             carried = new_log_weight.detach() + ancestor - ancestor.detach()
             new_log_weight = torch.where(resampled.unsqueeze(-1), carried, log_weight)
-        resampled_particles = _gather_particles(particles, index, new_log_weight)
-        if mode == "marginal":
-            _keep_cloud(resampled_particles, particles, resampled, self.soft_alpha)
-        tensordict.set(self.out_key, resampled_particles)
-        set_computed(tensordict, self.resampled_key, resampled)
-        return tensordict
+        return ess_value, index, new_log_weight, resampled, ancestor_log_prob
 
 
 def _keep_cloud(
@@ -285,6 +312,18 @@ def _keep_cloud(
     resampled.set(CLOUD_X, x)
     resampled.set(CLOUD_LOG_WEIGHT, cloud.get("log_weight"))
     resampled.set(CLOUD_DIAGONAL, (~rows).unsqueeze(-1).expand(x.shape[:2]))
+
+
+def gather_leaf(value: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``value`` ``(B, N, ...)`` at the ancestor indices ``(B, M)`` along its particle dimension.
+
+    >>> gather_leaf(torch.tensor([[[1.0], [2.0]]]), torch.tensor([[1, 1, 0]])).tolist()
+    [[[2.0], [2.0], [1.0]]]
+    """
+    expanded = index
+    while expanded.dim() < value.dim():
+        expanded = expanded.unsqueeze(-1)
+    return torch.gather(value, 1, expanded.expand(*index.shape[:2], *value.shape[2:]))
 
 
 def _gather_particles(
@@ -305,10 +344,7 @@ def _gather_particles(
             if key == "log_weight":
                 source[key] = log_weight
                 continue
-            expanded = index
-            while expanded.dim() < value.dim():
-                expanded = expanded.unsqueeze(-1)
-            source[key] = torch.gather(value, 1, expanded.expand(*index.shape[:2], *value.shape[2:]))
+            source[key] = gather_leaf(value, index)
         else:
             return new_particles(source, index, particles.device)
     out = particles.gather(1, index)
