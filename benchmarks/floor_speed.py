@@ -7,8 +7,11 @@ multinomial resampling at every step, float32. The floor is the same filter writ
 in torch: propagate, weigh by the Gaussian likelihood (whitened by a precomputed inverse
 factor), estimate, resample, with no module, TensorDict or check in between. Both run the same
 steps; forward (no gradient) and forward+backward (the log-evidence differentiated with respect
-to ``A`` and ``C``). The implementations alternate within each round and the figure is the
-median over rounds, so a busy machine slows both alike; the ratio is the one to read.
+to ``A`` and ``C``). The library runs its fused step (``ParticleFilter``'s ``fused``, the default
+where the step allows it) and, in the same rounds, the generic step (``fused=False``), each
+recording all the per-step outputs and the log-evidence alone. The implementations alternate
+within each round and the figure is the median over rounds, so a busy machine slows all alike;
+the ratio is the one to read.
 """
 
 from __future__ import annotations
@@ -61,10 +64,16 @@ def _floor(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.T
 
 
 def _library(
-    params, num_particles: int, outputs: tuple[str, ...] | None = None, compiled: bool = False
+    params,
+    num_particles: int,
+    outputs: tuple[str, ...] | None = None,
+    compiled: bool = False,
+    fused: bool = True,
 ) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
     """The library's bootstrap filter; ``outputs``: the per-step outputs it records (all by
-    default); ``compiled``: its step through ``torch.compile`` (compiled in the warm-up round)."""
+    default); ``compiled``: its step through ``torch.compile`` (compiled in the warm-up round;
+    the generic step); ``fused``: the fused step (``ParticleFilter``'s ``fused``), else the
+    generic one (a ``TensorDictSequential`` over TensorDicts)."""
     dynamics, measurement, prior = linear_gaussian_model(params)
     pf = build_filter(
         dynamics=dynamics,
@@ -73,6 +82,7 @@ def _library(
         num_particles=num_particles,
         resampler="multinomial",
         outputs=outputs,
+        fused=fused and not compiled,
     )
     if compiled:
         pf.step = torch.compile(pf.step)
@@ -112,10 +122,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM)
     print(f"threads {args.threads}; d = {DIM}, N = {N_PARTICLES}, T = {args.steps}, float32; ms per step")
+    evidence = ("log_evidence",)
     implementations = {
         "floor": _floor(params, N_PARTICLES),
-        "oldpf_td": _library(params, N_PARTICLES),
-        "log-evidence only": _library(params, N_PARTICLES, outputs=("log_evidence",)),
+        "generic step": _library(params, N_PARTICLES, fused=False),
+        "fused step": _library(params, N_PARTICLES),
+        "generic, log-evidence only": _library(params, N_PARTICLES, outputs=evidence, fused=False),
+        "fused, log-evidence only": _library(params, N_PARTICLES, outputs=evidence),
     }
     if args.compile:
         implementations["compiled step"] = _library(params, N_PARTICLES, compiled=True)

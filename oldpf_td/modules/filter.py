@@ -11,7 +11,7 @@ caller decides whether to detach the particles it carries to the next window.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -22,7 +22,8 @@ from torch import nn
 
 from oldpf_td.checks import check_integer
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
-from oldpf_td.modules.fastpath import set_computed
+from oldpf_td.modules.fastpath import new_particles, set_computed
+from oldpf_td.modules.fused import FusedStep, fuse
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
 
 __all__ = [
@@ -78,6 +79,7 @@ def build_filter(
     resampler: Resampler | str = "systematic",
     ess_threshold: float = 1.0,
     outputs: Sequence[str] | None = None,
+    fused: bool | None = None,
 ) -> ParticleFilter:
     """Compose a particle filter from its models.
 
@@ -92,6 +94,7 @@ def build_filter(
         ess_threshold: used when ``resampler`` is a name (see :class:`Resampler`).
         outputs: the per-step outputs to record (see :class:`ParticleFilter`); without
             ``estimate`` the step does not compute it. The losses need the default (all).
+        fused: run the step fused (see :class:`ParticleFilter`).
 
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -115,7 +118,7 @@ def build_filter(
     modules["resample"] = resampler
     step = FilterStep(modules)
     state_dim = _given_or_stated(None, [dynamics, prior], "state_dim", "the dynamics or the prior")
-    return ParticleFilter(step, prior, num_particles, state_dim, outputs=outputs)
+    return ParticleFilter(step, prior, num_particles, state_dim, outputs=outputs, fused=fused)
 
 
 class FilterStep(TensorDictSequential):
@@ -167,7 +170,8 @@ class _StepOutputs:
         self.length, self.preallocate, self.keys = length, preallocate, keys
         self.values: dict[str, Any] = {}  # a (B, L, ...) tensor, or a list of (B, ...) ones
 
-    def record(self, t: int, root: TensorDictBase) -> None:
+    def record(self, t: int, root: TensorDictBase | Mapping[str, torch.Tensor]) -> None:
+        """Keep step ``t``'s outputs, read from the root TensorDict (or a mapping of them)."""
         if t == 0:
             keys = self.keys
             if keys is None:
@@ -248,6 +252,13 @@ class ParticleFilter(nn.Module):
         outputs: the per-step outputs to record, a subset of :data:`STEP_OUTPUT_KEYS` and
             :data:`OPTIONAL_STEP_OUTPUT_KEYS` (``None``: all that the step writes). Fewer
             outputs cost less a step (``benchmarks/floor_speed.py``).
+        fused: whether a window runs the step fused, its modules' functions called on plain
+            tensors with no TensorDict inside the loop (:mod:`~oldpf_td.modules.fused`: the
+            same draws, outputs and gradients, less overhead a step): ``None`` wherever the
+            step allows it (:func:`build_filter`'s composition of the library's own modules,
+            no hooks, not the ``marginal`` gradient; otherwise the generic step), ``True``
+            always (a ``ValueError`` saying why where the step does not allow it), ``False``
+            never. An attribute, which may be changed.
 
     Raises:
         ValueError: a dimension that is not given and that its part does not state, or an
@@ -275,6 +286,7 @@ class ParticleFilter(nn.Module):
         obs_dim: int | None = None,
         observation_key: str = "observation",
         outputs: Sequence[str] | None = None,
+        fused: bool | None = None,
     ) -> None:
         super().__init__()
         check_integer("num_particles", num_particles, 1)
@@ -290,6 +302,7 @@ class ParticleFilter(nn.Module):
         measurements = [m.measurement for m in step.modules() if hasattr(m, "measurement")]
         self.obs_dim = _given_or_stated(obs_dim, measurements, "obs_dim", "the step's measurement model")
         self.observation_key = observation_key
+        self.fused = fused
 
     def _reference(self) -> torch.Tensor:
         for tensor in (*self.parameters(), *self.buffers()):
@@ -339,6 +352,9 @@ class ParticleFilter(nn.Module):
     def _run(
         self, observation: torch.Tensor, observed: torch.Tensor | None, particles: TensorDictBase | None
     ) -> tuple[TensorDict, TensorDictBase]:
+        fused = self._fused_step(particles)
+        if fused is not None:
+            return self._run_fused(fused, observation, observed, particles)
         batch, length = observation.shape[:2]
         if particles is None:
             particles = self.init_particles(batch)
@@ -354,6 +370,39 @@ class ParticleFilter(nn.Module):
             root = self.step(root)
             outputs.record(t, root)
         return outputs.tensordict(batch, particles.device), root.get("particles")
+
+    def _fused_step(self, particles: TensorDictBase | None) -> FusedStep | None:
+        """The fused step for this window, or ``None`` for the generic one (see ``fused``)."""
+        if self.fused is False:
+            return None
+        fused = fuse(self.step, self.observation_key, self.outputs, STEP_OUTPUT_KEYS, particles)
+        if isinstance(fused, str):
+            if self.fused:
+                raise ValueError(f"fused=True: the step cannot run fused: {fused}")
+            return None
+        return fused
+
+    def _run_fused(
+        self,
+        fused: FusedStep,
+        observation: torch.Tensor,
+        observed: torch.Tensor | None,
+        particles: TensorDictBase | None,
+    ) -> tuple[TensorDict, TensorDict]:
+        """``_run`` through the fused step: the same draws, outputs and particle state."""
+        batch, length = observation.shape[:2]
+        if particles is None:
+            particles = self.init_particles(batch)
+        device = particles.device
+        if device is not None and observation.device != device:  # as the generic step's rows move
+            observation = observation.to(device)
+            observed = None if observed is None else observed.to(device)
+        outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled(), keys=self.outputs)
+        x, log_weight = fused.run(
+            particles.get("x"), particles.get("log_weight"), observation, observed, outputs.record
+        )
+        state = new_particles({"x": x, "log_weight": log_weight}, x, device)
+        return outputs.tensordict(batch, device), state
 
     def _checked_observation(self, window: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         if not isinstance(window, TensorDictBase) or window.batch_dims != 2:

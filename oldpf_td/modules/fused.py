@@ -1,0 +1,224 @@
+"""The fused filter step: the standard step's modules run on plain tensors, over a whole window.
+
+:func:`~oldpf_td.modules.filter.build_filter` composes its step from the library's own modules
+(:class:`~oldpf_td.modules.components.Propose`, ``TransitionDensity``, ``Likelihood``, ``Weigh``,
+``Estimate``, :class:`~oldpf_td.modules.resampling.Resampler`). At a few streams the step's
+cost is then mostly per-operation overhead around the arithmetic: TensorDict reads and writes,
+module dispatch, checks. :func:`fuse` recognises that composition and returns a
+:class:`FusedStep`, a loop over the window's steps that calls the very functions the modules
+call (the models' ``sample`` and ``log_prob``, :func:`~oldpf_td.modules.components.weigh`,
+:func:`~oldpf_td.modules.components.weighted_mean`,
+:meth:`~oldpf_td.modules.resampling.Resampler.draw` and its scheme), in the same order, on the same
+tensors, with no TensorDict inside the loop: the same random draws, outputs equal to the bit and
+the same gradients as the generic step (``tests/test_fused_step.py``).
+
+Anything else runs the generic step: a step that is not a :class:`~oldpf_td.modules.filter.FilterStep`
+of exactly those module types with their default keys, hooks on the step or its modules (or
+global module hooks), tensordict's ``skip_existing``, the ``marginal`` resampling gradient (its
+cloud leaves live in the particle TensorDict), carried particles with leaves besides ``x`` and
+``log_weight``, and outputs that the step does not write. :func:`fuse` returns the reason then.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import skip_existing
+from torch import nn
+from torch.nn.modules import module as torch_module
+
+from oldpf_td.modules.components import (
+    Estimate,
+    Likelihood,
+    Propose,
+    TransitionDensity,
+    Weigh,
+    weigh,
+    weighted_mean,
+)
+from oldpf_td.modules.gradients import current_mode
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, gather_leaf
+
+__all__ = ["FusedStep", "fuse"]
+
+_HOOKS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
+_GLOBAL_HOOKS = (
+    "_global_forward_hooks",
+    "_global_forward_pre_hooks",
+    "_global_backward_hooks",
+    "_global_backward_pre_hooks",
+)
+_DEFAULT_KEYS: dict[type, dict[str, object]] = {}
+
+
+def _keys(module: nn.Module) -> dict[str, object]:
+    """The module's key attributes (``*_key``) and their values."""
+    return {name: value for name, value in vars(module).items() if name.endswith("_key")}
+
+
+def _default_keys(kind: type) -> dict[str, object]:
+    """The key attributes of a default-constructed module of type ``kind`` (made once)."""
+    if kind not in _DEFAULT_KEYS:
+        stand_in = nn.Identity()
+        made = {
+            Propose: lambda: Propose(None, stand_in),
+            TransitionDensity: lambda: TransitionDensity(stand_in),
+            Likelihood: lambda: Likelihood(stand_in),
+            Weigh: lambda: Weigh(True),
+            Estimate: Estimate,
+            Resampler: Resampler,
+        }[kind]()
+        _DEFAULT_KEYS[kind] = _keys(made)
+    return _DEFAULT_KEYS[kind]
+
+
+class FusedStep:
+    """The standard filter step's modules, run on plain tensors over a window (see :func:`fuse`).
+
+    Args:
+        propose: the step's proposal module.
+        transition: its transition density module (``None``: a bootstrap filter).
+        likelihood: its likelihood module.
+        resampler: its resampler.
+        mode: the resampling gradient mode in force.
+        estimate: compute the weighted-mean estimate (the step has the module and it is recorded).
+        ess: compute the ESS where the resampling does not need it (it is recorded).
+    """
+
+    def __init__(
+        self,
+        propose: Propose,
+        transition: TransitionDensity | None,
+        likelihood: Likelihood,
+        resampler: Resampler,
+        mode: str,
+        estimate: bool,
+        ess: bool,
+    ) -> None:
+        self.propose, self.transition, self.likelihood, self.resampler = (
+            propose,
+            transition,
+            likelihood,
+            resampler,
+        )
+        self.mode, self.estimate, self.ess = mode, estimate, ess
+
+    def run(
+        self,
+        x: torch.Tensor,
+        log_weight: torch.Tensor,
+        observation: torch.Tensor,
+        observed: torch.Tensor | None,
+        record: Callable[[int, dict[str, torch.Tensor]], None],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Filter the window from the particles ``(x, log_weight)``; return the last ones.
+
+        Args:
+            x: the particles ``(B, N, d_x)``.
+            log_weight: their normalised log-weights ``(B, N)``.
+            observation: ``(B, L, d_y)``, missing rows zero-filled.
+            observed: the ``(B, L)`` mask of observed rows, or ``None`` (all observed).
+            record: called after each step ``t`` with the step's outputs by key.
+        """
+        propose, transition, resampler, mode = self.propose, self.transition, self.resampler, self.mode
+        measurement = self.likelihood.measurement
+        for t in range(observation.shape[1]):
+            y = observation[:, t]
+            row_observed = None if observed is None else observed[:, t]
+            candidates, log_q, log_p = propose.draw(x, y, row_observed, mode)
+            if transition is not None:
+                log_p = transition.density(candidates, x, mode)
+            log_l = measurement.log_prob(y, candidates)
+            candidate_log_weight, log_evidence, degenerate = weigh(
+                log_weight, log_l, log_p, log_q, row_observed, mode
+            )
+            outputs = {"log_evidence": log_evidence, "degenerate": degenerate}
+            if self.estimate:
+                outputs["estimate"] = weighted_mean(candidate_log_weight, candidates)
+            ess, index, new_log_weight, resampled, ancestor_log_prob = resampler.draw(
+                candidate_log_weight, mode, self.ess
+            )
+            outputs["resampled"] = resampled
+            if ess is not None:
+                outputs["ess"] = ess
+            if ancestor_log_prob is not None:
+                outputs[ANCESTOR_LOG_PROB_KEY] = ancestor_log_prob
+            if index is None:
+                x, log_weight = candidates, candidate_log_weight
+            else:
+                x, log_weight = gather_leaf(candidates, index), new_log_weight
+            record(t, outputs)
+        return x, log_weight
+
+
+def fuse(
+    step: nn.Module,
+    observation_key: str,
+    outputs: Sequence[str] | None,
+    all_outputs: Sequence[str],
+    particles: TensorDictBase | None,
+) -> FusedStep | str:
+    """A :class:`FusedStep` equal to ``step``, or why there is none (a sentence).
+
+    Args:
+        step: the filter's step.
+        observation_key: the key under which the filter feeds the observations to the step.
+        outputs: the outputs the filter records (``None``: ``all_outputs``, and the optional
+            ones the step writes).
+        all_outputs: the outputs a step always writes.
+        particles: the carried particle state (``None``: fresh particles from the prior).
+    """
+    from oldpf_td.modules.filter import FilterStep  # the filter module imports this one
+
+    if type(step) is not FilterStep:
+        return f"the step is a {type(step).__name__}, not a FilterStep"
+    if step.inplace is not None or step.partial_tolerant or step._select_before_return or skip_existing():
+        return "the step is not called in its default configuration"
+    container = step.module
+    modules = list(container.values() if isinstance(container, nn.ModuleDict) else container)
+    kinds = [type(module) for module in modules]
+    bootstrap = kinds[:1] == [Propose] and modules[0].proposal is None
+    expected = [Propose, *([] if bootstrap else [TransitionDensity]), Likelihood, Weigh]
+    has_estimate = Estimate in kinds
+    expected += [Estimate] * has_estimate + [Resampler]
+    if kinds != expected:
+        return "the step's modules are not build_filter's composition of the library's own modules"
+    if any(_keys(module) != _default_keys(type(module)) for module in modules):
+        return "a module of the step reads or writes other keys than the default ones"
+    if modules[0].observation_key != observation_key:
+        return f"the step reads the observation under another key than {observation_key!r}"
+    weigh_module, resampler = modules[-2 - has_estimate], modules[-1]
+    if weigh_module.bootstrap != bootstrap:
+        return "the step weighs as a bootstrap filter and proposes otherwise (or the reverse)"
+    if any(getattr(torch_module, name) for name in _GLOBAL_HOOKS) or any(
+        getattr(module, name) for module in (step, *modules) for name in _HOOKS
+    ):
+        return "the step or one of its modules has hooks (or global module hooks are set)"
+    mode = current_mode()
+    if mode == "marginal":
+        return "the marginal resampling gradient keeps its cloud in the particle TensorDict"
+    if particles is not None and (
+        type(particles) is not TensorDict
+        or set(particles.keys()) != {"x", "log_weight"}
+        or any(type(particles.get(key)) is not torch.Tensor for key in ("x", "log_weight"))
+    ):
+        return "the carried particles are not a TensorDict of exactly the tensors 'x' and 'log_weight'"
+    written = set(all_outputs)
+    if not has_estimate:
+        written.discard("estimate")
+    if resampler.record_ancestor_log_prob:
+        written.add(ANCESTOR_LOG_PROB_KEY)
+    wanted = set(all_outputs if outputs is None else outputs)
+    if not wanted <= written:
+        return f"the step does not write the outputs {sorted(wanted - written)}"
+    return FusedStep(
+        modules[0],
+        None if bootstrap else modules[1],
+        modules[1 + (not bootstrap)],
+        resampler,
+        mode,
+        estimate=has_estimate and "estimate" in wanted,
+        ess="ess" in wanted,
+    )
