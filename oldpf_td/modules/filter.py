@@ -277,6 +277,9 @@ class ParticleFilter(nn.Module):
     (2, 2)
     """
 
+    #: See ``fused`` above (a class default too, for filters pickled before the attribute).
+    fused: bool | None = None
+
     def __init__(
         self,
         step: TensorDictSequential,
