@@ -13,6 +13,9 @@ NF-DPF, seeds vectorised). Writes ``curve.csv`` (setting, row, p, median and mea
 
     python benchmarks/label_curve.py                                  # 10 seeds, about an hour
     python benchmarks/label_curve.py --settings lgssm2 --seeds 0 1 --steps 500 --out /tmp/curve
+
+Without p = 0 in ``--fractions`` only ``semi`` runs (the frozen filter, ``ol_dpf``, the oracle and
+the references come from a run with p = 0 on the same seeds, e.g. the committed curve).
 """
 
 from __future__ import annotations
@@ -110,7 +113,7 @@ def _summary(curve: list[dict], fractions: list[float]) -> str:
     lines = []
     for setting in dict.fromkeys(c["setting"] for c in curve):
         cells = {(c["row"], c["p"]): c for c in curve if c["setting"] == setting}
-        semi = [cells.get(("ol_dpf", 0.0)), *(cells.get(("semi", p)) for p in fractions if p > 0)]
+        semi = [cells.get(("ol_dpf" if p == 0 else "semi", p)) for p in fractions]
         lines += [f"### {setting}", "", "| p | " + " | ".join(f"{p:g}" for p in fractions) + " |"]
         lines.append("| --- |" + " --- |" * len(fractions))
         lines.append("| semi (p = 0: ol_dpf), median seed | " + " | ".join(_cell(c) for c in semi) + " |")
@@ -138,13 +141,11 @@ def _plot(curve: list[dict], fractions: list[float], path: Path) -> None:
 
     settings = list(dict.fromkeys(c["setting"] for c in curve))
     fig, axes = plt.subplots(1, len(settings), figsize=(4.2 * len(settings), 3.6), squeeze=False)
-    positions = [max(p, fractions[1] / 3) for p in fractions]  # p = 0 drawn left of the smallest p
+    smallest = min(p for p in fractions if p > 0)
+    positions = [max(p, smallest / 3) for p in fractions]  # p = 0 drawn left of the smallest p
     for ax, setting in zip(axes[0], settings, strict=True):
         cells = {(c["row"], c["p"]): c["median"] for c in curve if c["setting"] == setting}
-        ys = [
-            cells.get(("ol_dpf", 0.0), math.nan),
-            *(cells.get(("semi", p), math.nan) for p in fractions[1:]),
-        ]
+        ys = [cells.get(("ol_dpf" if p == 0 else "semi", p), math.nan) for p in fractions]
         ax.plot(positions, ys, "o-", label="semi (p = 0: ol_dpf)")
         for row, style in [("pretrained", "--"), ("oracle", ":")]:
             if (row, 0.0) in cells:
@@ -178,8 +179,8 @@ def main() -> None:
     parser.add_argument("--out", default="docs/results/data/label_curve")
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
-    if 0.0 not in args.fractions:
-        raise SystemExit("--fractions must include 0 (the frozen filter, ol_dpf and the oracle)")
+    if not any(p > 0 for p in args.fractions):
+        raise SystemExit("--fractions: expected at least one p > 0")
     args.fractions = sorted(args.fractions)
     rows: list[tuple[str, str, float, int, float]] = []
     with get_context("spawn").Pool(args.workers) as pool:

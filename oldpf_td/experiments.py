@@ -241,7 +241,8 @@ def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed
     """``semi``'s stream (the labels of :func:`label_rule` under ``label``, the full truth kept
     for evaluation) and its loss options: the label scale from the pre-training states'
     one-step increments (:func:`label_scale`, ``cfg.labels.scale``), the weight
-    ``cfg.labels.weight`` and the score ``cfg.labels.score``."""
+    ``cfg.labels.weight``, the score ``cfg.labels.score`` and whether the cloud is conditioned
+    on the labels, ``cfg.labels.assimilate``."""
     batch, steps = stream.batch_size
     mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
     labels = cfg.labels
@@ -251,6 +252,7 @@ def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed
         "label_scale": scale,
         "weight": float(labels.weight),
         "score": labels.score,
+        "assimilate": bool(labels.assimilate),
     }
     return with_labels(stream, mask, LABEL_KEY), {**options, "label_key": LABEL_KEY}
 

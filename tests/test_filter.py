@@ -8,6 +8,7 @@ in float64.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 
@@ -709,3 +710,53 @@ def test_an_unknown_output_is_refused_by_name(lgssm) -> None:
         build_filter(
             dynamics=dynamics, measurement=measurement, prior=prior, num_particles=4, outputs=["estimates"]
         )
+
+
+# --------------------------------------------------------------------------- label conditioning
+
+
+def test_an_exact_label_restarts_the_filter_at_the_true_state_as_the_kalman_filter_does(
+    lgssm, observations, window, true_filter
+) -> None:
+    """After an exact label at step ``s`` the exact posterior is the Kalman filter started from
+    the label with zero covariance: the filter's means after ``s`` must match it (the same
+    t statistic as the Kalman comparisons above), and its outputs up to ``s`` are the
+    unlabelled filter's own (the same draws, to the bit)."""
+    params = lgssm(2, 2)
+    y = observations(params, T)
+    s = 6
+    truth = torch.tensor([3.0, -2.0], dtype=F64)  # far from the unlabelled filter's mean
+    restarted = dataclasses.replace(params, initial_mean=truth, initial_cov=torch.zeros(2, 2, dtype=F64))
+    kf = kalman_filter(restarted, y[:, s + 1 :])
+    n, b = 1000, 32
+    labels = torch.full((b, T, 2), math.nan, dtype=F64)
+    labels[:, s] = truth
+    pf = true_filter(params, n)
+    with torch.no_grad():
+        plain, _ = pf(window(y, b), generator=torch.Generator().manual_seed(3))
+        outputs, _ = pf(window(y, b), labels=labels, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(outputs["estimate"][:, : s + 1], plain["estimate"][:, : s + 1], rtol=0, atol=0)
+    _assert_means_match(outputs["estimate"][:, s + 1 :], kf)
+    assert not torch.allclose(plain["estimate"][:, s + 1], outputs["estimate"][:, s + 1], atol=0.1)
+
+
+def test_a_label_on_the_last_step_is_the_carried_cloud_and_bad_labels_are_refused(
+    lgssm, observations, window, true_filter
+) -> None:
+    params = lgssm(2, 2)
+    y = observations(params, 4)
+    pf = true_filter(params, 50)
+    labels = torch.full((2, 4, 2), math.nan, dtype=F64)
+    labels[1, 3] = torch.tensor([1.5, -0.5], dtype=F64)  # stream 1 only, on its last step
+    _, particles = pf(window(y, 2), labels=labels)
+    assert torch.equal(particles["x"][1], labels[1, 3].expand(50, 2))
+    torch.testing.assert_close(particles["log_weight"][1], torch.full((50,), -math.log(50), dtype=F64))
+    assert not torch.equal(particles["x"][0], labels[1, 3].expand(50, 2))  # stream 0 unlabelled
+    partly = labels.clone()
+    partly[0, 2, 0] = 1.0
+    with pytest.raises(ValueError, match=r"'labels': row \(b, t\) = \(0, 2\) is partly NaN"):
+        pf(window(y, 2), labels=partly)
+    with pytest.raises(ValueError, match=r"labels: expected shape \(2, 4, 2\), got \(2, 3, 2\)"):
+        pf(window(y, 2), labels=labels[:, :3])
+    with pytest.raises(ValueError, match=r"labels: expected dtype torch\.float64"):
+        pf(window(y, 2), labels=labels.float())

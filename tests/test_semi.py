@@ -164,3 +164,27 @@ def test_semi_with_no_labels_is_ol_dpf_and_with_labels_it_differs():
     assert not torch.equal(some["semi"]["errors"], none["ol_dpf"]["errors"])
     with pytest.raises(ValueError, match=r"needs exactly one of labels\.every"):
         _run(["methods=[semi]"])
+
+
+def test_assimilate_conditions_the_cloud_on_the_labels_and_keeps_the_window_s_own_estimates():
+    """With ``assimilate`` a label on the window's last step is the carried cloud; the outputs
+    up to the first label are those of the plain loss (the same draws), after it they differ."""
+    pf = _filter()
+    window, state = _window([2, 5])
+    scale = torch.tensor([0.5, 2.0])
+    torch.manual_seed(7)
+    plain = SemiSupervisedLoss(pf, label_scale=scale)(window)
+    torch.manual_seed(7)
+    conditioned = SemiSupervisedLoss(pf, label_scale=scale, assimilate=True)(window)
+    assert torch.equal(conditioned["particles"]["x"], state[:, 5, None, :].expand(3, 16, 2))
+    assert torch.equal(conditioned["estimate"][:, :3], plain["estimate"][:, :3])
+    assert not torch.allclose(conditioned["estimate"][:, 3], plain["estimate"][:, 3])
+    assert torch.equal(conditioned["log_evidence"][:, :3], plain["log_evidence"][:, :3])
+    with pytest.raises(ValueError, match="assimilate: expected True or False, got 1"):
+        SemiSupervisedLoss(pf, label_scale=scale, assimilate=1)
+
+
+def test_labels_assimilate_in_the_config_changes_the_semi_run():
+    plain = _run(["methods=[semi]", "labels.every=5"])
+    conditioned = _run(["methods=[semi]", "labels.every=5", "labels.assimilate=true"])
+    assert not torch.equal(conditioned["semi"]["errors"], plain["semi"]["errors"])

@@ -21,6 +21,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential, skip_exist
 from torch import nn
 
 from oldpf_td.checks import check_integer
+from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.fused import FusedStep, fuse
@@ -226,6 +227,21 @@ def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
             generator.set_state(torch.cuda.get_rng_state(device) if cuda else torch.get_rng_state())
 
 
+def _condition_on_label(root: TensorDictBase, label: torch.Tensor, labelled: torch.Tensor) -> None:
+    """Set the cloud of each labelled stream to its label ``(B, d_x)``, with uniform weights."""
+    if not bool(labelled.any()):
+        return
+    particles = root.get("particles")
+    x, log_weight = particles.get("x"), particles.get("log_weight")
+    x = torch.where(labelled[:, None, None], label[:, None, :].expand_as(x), x)
+    uniform = torch.full_like(log_weight, -math.log(log_weight.shape[-1]))
+    log_weight = torch.where(labelled[:, None], uniform, log_weight)
+    particles = particles.clone(recurse=False)
+    particles.set("x", x)
+    particles.set("log_weight", log_weight)
+    root.set("particles", particles)
+
+
 def _given_or_stated(value: int | None, parts: list, name: str, where: str) -> int:
     """``value``, or the ``name`` attribute its parts state (the first that does)."""
     if value is not None:
@@ -326,6 +342,7 @@ class ParticleFilter(nn.Module):
         particles: TensorDictBase | None = None,
         *,
         generator: torch.Generator | None = None,
+        labels: torch.Tensor | None = None,
     ) -> tuple[TensorDict, TensorDictBase]:
         """Filter one window.
 
@@ -338,6 +355,13 @@ class ParticleFilter(nn.Module):
                 from, advanced by the call (see :func:`drawing_from`); ``None``: torch's
                 default generator. Two calls over consecutive windows with one generator
                 draw exactly what one call over the joined window draws.
+            labels: ``(B, L, d_x)`` exact states on some steps, NaN rows on the others
+                (:func:`~oldpf_td.data.labels.labelled_rows`). After a labelled step has
+                written its outputs, the cloud is conditioned on its label: every particle
+                is set to it, with uniform weights (the posterior of an exact label), so
+                the next step starts from the true state. The outputs of a labelled step
+                stay the filter's own (its estimate before the label), so an error measured
+                there is not zero by construction. ``None``: no labels.
 
         Returns:
             ``(outputs, particles)``: outputs of batch ``[B, L]`` with ``estimate``
@@ -349,13 +373,18 @@ class ParticleFilter(nn.Module):
         observation, observed = self._checked_observation(window)
         if particles is not None:
             self._check_particles(particles, observation.shape[0])
+        labelled = None if labels is None else self._checked_labels(labels, observation)
         with drawing_from(generator):
-            return self._run(observation, observed, particles)
+            return self._run(observation, observed, particles, labelled)
 
     def _run(
-        self, observation: torch.Tensor, observed: torch.Tensor | None, particles: TensorDictBase | None
+        self,
+        observation: torch.Tensor,
+        observed: torch.Tensor | None,
+        particles: TensorDictBase | None,
+        labelled: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[TensorDict, TensorDictBase]:
-        fused = self._fused_step(particles)
+        fused = None if labelled is not None else self._fused_step(particles)
         if fused is not None:
             return self._run_fused(fused, observation, observed, particles)
         batch, length = observation.shape[:2]
@@ -372,7 +401,23 @@ class ParticleFilter(nn.Module):
                 set_row(root, "observed", observed[:, t])
             root = self.step(root)
             outputs.record(t, root)
+            if labelled is not None:
+                _condition_on_label(root, labelled[0][:, t], labelled[1][:, t])
         return outputs.tensordict(batch, particles.device), root.get("particles")
+
+    def _checked_labels(
+        self, labels: torch.Tensor, observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The labels (NaN rows zero-filled) and their ``(B, L)`` labelled mask."""
+        expected = (*observation.shape[:2], self.state_dim)
+        if tuple(labels.shape) != expected:
+            raise ValueError(f"labels: expected shape {expected}, got {tuple(labels.shape)}")
+        if labels.dtype != observation.dtype or labels.device != observation.device:
+            raise ValueError(
+                f"labels: expected dtype {observation.dtype} on {observation.device}, "
+                f"got {labels.dtype} on {labels.device}"
+            )
+        return torch.nan_to_num(labels), labelled_rows(labels, key="labels")
 
     def _fused_step(self, particles: TensorDictBase | None) -> FusedStep | None:
         """The fused step for this window, or ``None`` for the generic one (see ``fused``)."""

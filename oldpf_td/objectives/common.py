@@ -16,8 +16,10 @@ def run_window(
     tensordict: TensorDictBase,
     observation_key,
     particles: TensorDictBase | None,
+    labels: torch.Tensor | None = None,
 ) -> tuple[TensorDict, TensorDictBase]:
-    """Run ``particle_filter`` on the observations of ``tensordict`` (batch ``[B, L]``)."""
+    """Run ``particle_filter`` on the observations of ``tensordict`` (batch ``[B, L]``),
+    conditioning its cloud on ``labels`` where given (see :class:`ParticleFilter`)."""
     if tensordict.batch_dims != 2:
         raise ValueError(
             f"window: expected a TensorDict of batch size [B, L], got {list(tensordict.batch_size)}"
@@ -29,7 +31,7 @@ def run_window(
         batch_size=tensordict.batch_size,
         device=tensordict.device,
     )
-    return particle_filter(window, particles)
+    return particle_filter(window, particles, labels=labels)
 
 
 def window_diagnostics(outputs: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -174,7 +174,11 @@ class OnlineELBOLoss(LossModule):
         mode = self.resampling_gradient if self.resampling_gradient in FILTER_MODES else "values"
         with resampling_gradient_mode(mode):
             outputs, final = run_window(
-                self.particle_filter, tensordict, self.tensor_keys.observation, particles
+                self.particle_filter,
+                tensordict,
+                self.tensor_keys.observation,
+                particles,
+                self._conditioning_labels(tensordict),
             )
         log_evidence = outputs.get("log_evidence")
         per_stream = log_evidence.sum(-1)
@@ -195,6 +199,11 @@ class OnlineELBOLoss(LossModule):
             },
             batch_size=[],
         )
+
+    def _conditioning_labels(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """Labels the filter's cloud is conditioned on (none here; see
+        :class:`~oldpf_td.objectives.SemiSupervisedLoss`'s ``assimilate``)."""
+        return None
 
     def _extra_losses(
         self, tensordict: TensorDictBase, outputs: TensorDictBase, members: int

@@ -44,6 +44,12 @@ class SemiSupervisedLoss(OnlineELBOLoss):
     a coordinate. A filter far from a label (hundreds of scales) then gets a bounded step
     rather than one that grows with its error (``docs/results/report.md``, the label curve).
 
+    ``assimilate=True`` also conditions the filter on each label: after a labelled step the
+    cloud is set to the label (an exact label's posterior), so the filter goes on from the
+    true state, as a deployed filter would after a GPS fix
+    (:class:`~oldpf_td.modules.filter.ParticleFilter`'s ``labels``). The step's own outputs
+    (its estimate before the label) are kept, so its error is not zero by construction.
+
     Labels are read from ``label`` (the ``state`` of the stream by default): NaN rows are
     unlabelled steps; a partly NaN row is refused, naming it
     (:func:`~oldpf_td.data.labels.labelled_rows`).
@@ -53,6 +59,7 @@ class SemiSupervisedLoss(OnlineELBOLoss):
         label_scale: ``(d_x,)`` or a float, in the state's units.
         weight: the labels' weight (see above; positive).
         score: ``"gaussian"`` (default) or ``"robust"`` (see above).
+        assimilate: condition the cloud on each label (see above; default ``False``).
         ensemble_size: as :class:`OnlineELBOLoss`.
         **elbo_options: as :class:`OnlineELBOLoss`.
 
@@ -86,6 +93,7 @@ class SemiSupervisedLoss(OnlineELBOLoss):
         weight: float = 1.0,
         ensemble_size: int | None = None,
         score: str = "gaussian",
+        assimilate: bool = False,
         **elbo_options,
     ) -> None:
         super().__init__(particle_filter, ensemble_size=ensemble_size, **elbo_options)
@@ -101,8 +109,16 @@ class SemiSupervisedLoss(OnlineELBOLoss):
             raise ValueError(
                 f"label_scale: expected {particle_filter.state_dim} values (d_x), got {scale.numel()}"
             )
-        self.weight = float(weight)
+        if not isinstance(assimilate, bool):
+            raise ValueError(f"assimilate: expected True or False, got {assimilate!r}")
+        self.weight, self.assimilate = float(weight), assimilate
         self.register_buffer("label_scale", scale)
+
+    def _conditioning_labels(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        key = self.tensor_keys.label
+        if not self.assimilate or key not in tensordict.keys():
+            return None
+        return tensordict.get(key)
 
     def _extra_losses(
         self, tensordict: TensorDictBase, outputs: TensorDictBase, members: int
