@@ -188,7 +188,7 @@ class LabelsConfig:
 
 @dataclass
 class ReplayConfig:
-    """``replay``: rehearsal of the labelled pre-training set online (:mod:`oldpf_td.replay`)."""
+    """``replay``: rehearsal of the labelled pre-training set online (:mod:`oldpf_td.addons.replay`)."""
 
     weight: float = 0.0
     batch_size: int = 1

@@ -19,6 +19,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from oldpf_td.addons.multistart import replicate_streams, widen_to_starts
+from oldpf_td.addons.replay import PretrainReplay
+from oldpf_td.addons.selection import followed_windows, select_by_evidence, window_scores_from_errors
 from oldpf_td.data.labels import LABEL_KEY, label_mask, with_labels
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.filters import (
@@ -34,7 +37,6 @@ from oldpf_td.filters import (
     resampling_gradient,
 )
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.multistart import replicate_streams, widen_to_starts
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
 from oldpf_td.pretraining import (
@@ -47,8 +49,6 @@ from oldpf_td.pretraining import (
     pretrained_filter,
     saved_pretraining,
 )
-from oldpf_td.replay import PretrainReplay
-from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
 from oldpf_td.tasks import (
     PRETRAIN_STAGES,
     ExperimentData,
@@ -286,7 +286,7 @@ def _plan_starts(
 ) -> _OnlinePlan:
     """``ol_dpf_starts`` / ``oracle_starts``: ``C = 1 + len(cfg.turn_starts)`` candidates per
     seed, each learning by ``method`` (a fresh optimiser) on its own copy of the stream; see
-    :mod:`oldpf_td.multistart`."""
+    :mod:`oldpf_td.addons.multistart`."""
     starts = list(cfg.turn_starts)
     if not starts:
         raise ValueError(f"method '{method}_starts' needs turn_starts, a non-empty list of turn constants")
@@ -309,7 +309,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     Besides the learner's methods, ``ol_dpf_starts`` runs ``ol_dpf`` from the pre-trained
     turn constant and from each of ``cfg.turn_starts`` (tracking with
     ``filter.dynamics=known``) and follows the candidate with the best discounted ELBO
-    (``cfg.start_forget`` per window; :func:`~oldpf_td.selection.select_by_evidence`);
+    (``cfg.start_forget`` per window; :func:`~oldpf_td.addons.selection.select_by_evidence`);
     ``oracle_starts`` does the same with the oracle, following the lowest discounted error.
 
     A :class:`~oldpf_td.training.NonFiniteError` in one method stops the run,

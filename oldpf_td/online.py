@@ -5,7 +5,7 @@ steps on the window's loss, then carry the particles (detached) into the next wi
 methods are a registry (:mod:`oldpf_td.methods`: ``pretrained``, ``ol_dpf``, ``oracle``,
 ``replay``, ``semi``), and any torchrl ``LossModule`` can be learned from
 (``OnlineLearner(..., loss_module=...)``). The learning methods can add a replayed supervised
-loss on pre-training trajectories to their own (:class:`~oldpf_td.replay.PretrainReplay`).
+loss on pre-training trajectories to their own (:class:`~oldpf_td.addons.replay.PretrainReplay`).
 
 Checkpoints (model, optimiser, particles, RNG state, metrics) are written at window
 boundaries, atomically and checksummed (:mod:`oldpf_td.checkpoints`), and a resumed run
@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from oldpf_td.addons.replay import PretrainReplay
 from oldpf_td.checkpoints import (
     SetupMismatchError,
     StreamFingerprint,
@@ -41,7 +42,6 @@ from oldpf_td.methods import Method, get_method, total_loss
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import SupervisedLoss
 from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
-from oldpf_td.replay import PretrainReplay
 
 __all__ = ["OnlineLearner", "OnlineResult", "step_errors"]
 
@@ -63,7 +63,7 @@ class OnlineResult:
         errors: per-step errors ``(B, T)`` where ground truth exists (else empty).
         evidence: each stream's ELBO per window ``(B, K)`` (the window's summed
             ``log_evidence``; ``NaN`` for windows not run), e.g. for
-            :func:`~oldpf_td.selection.select_by_evidence`.
+            :func:`~oldpf_td.addons.selection.select_by_evidence`.
         metrics: per-window scalar metrics, one dict per window.
         particles: the final particle state.
         wall_time: seconds spent in the run (this process only).

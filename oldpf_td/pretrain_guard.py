@@ -8,7 +8,7 @@ loss falls for a few steps, then climbs to hundreds of times its lowest
 - a cosine learning-rate schedule (:func:`cosine_factor`);
 - gradient clipping at a multiple of the recent median gradient norm (:class:`AdaptiveClip`),
   which needs no threshold in the loss's units;
-- a guard (:class:`MemberStepScale` with :class:`~oldpf_td.best_members.BestMembers`): a
+- a guard (:class:`MemberStepScale` with :class:`~oldpf_td.addons.best_members.BestMembers`): a
   member whose loss climbs above its lowest by more than ``guard_factor - 1`` times the fall
   from its first loss to its lowest (a blow-up, whatever the loss's sign or units) is put
   back to the parameters

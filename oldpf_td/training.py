@@ -14,7 +14,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from oldpf_td.best_members import BestMembers
+from oldpf_td.addons.best_members import BestMembers
+from oldpf_td.addons.replay import member_orders
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import ComponentLikelihoodLoss, SupervisedLoss
 from oldpf_td.online import OnlineLearner, OnlineResult, step_errors
@@ -33,7 +34,6 @@ from oldpf_td.pretrain_guard import (
     PretrainReport,
     cosine_factor,
 )
-from oldpf_td.replay import member_orders
 
 __all__ = [
     "METHODS",
@@ -103,7 +103,7 @@ def pretrain(
     pre-training diverges among ones that do not.
 
     ``keep_best`` ends each member with the parameters (and optimiser moments) it
-    had at its lowest loss (:class:`~oldpf_td.best_members.BestMembers`), instead
+    had at its lowest loss (:class:`~oldpf_td.addons.best_members.BestMembers`), instead
     of those after the last step, for a pre-training that diverges. Off by default:
     the published protocol keeps the last, and on the tracking task keeping the best
     did not lower the lost seeds (``docs/results/README.md``).

@@ -14,7 +14,7 @@ state's coordinates are pinned and the shift is the paper's real one. For each s
 2. online learning of ``a`` from each of ``--starts`` (default: the pre-training value ``+5``;
    one Adam step per window at each of ``--lrs``), by the ELBO (``ol_dpf``) and supervised
    (``oracle``);
-3. ELBO selection (:func:`~oldpf_td.selection.select_by_evidence`): each window's estimate is
+3. ELBO selection (:func:`~oldpf_td.addons.selection.select_by_evidence`): each window's estimate is
    taken from the filter whose ELBO, discounted by ``--forget`` per window, was best over the
    windows before it (causal; no ground truth): among the grid's frozen filters, and, with
    several ``--starts``, among the ``ol_dpf`` runs of each learning rate (multi-start learning).
@@ -34,9 +34,9 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
+from oldpf_td.addons.multistart import replicate_streams
+from oldpf_td.addons.selection import select_by_evidence
 from oldpf_td.experiments import make_data, make_filter
-from oldpf_td.multistart import replicate_streams
-from oldpf_td.selection import select_by_evidence
 from oldpf_td.training import OnlineLearner, OnlineResult
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

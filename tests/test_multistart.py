@@ -1,4 +1,4 @@
-"""Tests of OL-DPF from several starts of the turn constant (oldpf_td.multistart and the
+"""Tests of OL-DPF from several starts of the turn constant (oldpf_td.addons.multistart and the
 ``ol_dpf_starts`` method of run_experiment)."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from oldpf_td.addons.multistart import widen_to_starts
 from oldpf_td.experiments import experiment_data, make_filter, run_experiment
 from oldpf_td.modules.tracking_models import TrackingDynamics
-from oldpf_td.multistart import widen_to_starts
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SMALL = [

@@ -1,11 +1,11 @@
-"""Tests of the causal evidence selection (oldpf_td.selection) and the per-stream evidence it reads."""
+"""Tests of the causal evidence selection (oldpf_td.addons.selection) and the per-stream evidence it reads."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from oldpf_td.selection import followed_windows, select_by_evidence, window_scores_from_errors
+from oldpf_td.addons.selection import followed_windows, select_by_evidence, window_scores_from_errors
 
 
 def _brute_force(evidence, errors, window_length, candidates, forget):

@@ -18,7 +18,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from oldpf_td.best_members import BestMembers
+from oldpf_td.addons.best_members import BestMembers
+from oldpf_td.addons.replay import PretrainReplay
 from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
@@ -31,7 +32,6 @@ from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
-from oldpf_td.replay import PretrainReplay
 from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 D = 2

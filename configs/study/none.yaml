@@ -1,7 +1,7 @@
 # @package _global_
 # Research switches, all off: the studies in docs/results/report.md turn them on.
 anchor_rate: 0.0          # ol_dpf, oracle: after each optimiser step, pull every learned parameter this fraction back to its pre-trained value
-replay:                   # rehearsal of the labelled pre-training set during online learning (oldpf_td.replay)
+replay:                   # rehearsal of the labelled pre-training set during online learning (oldpf_td.addons.replay)
   weight: 0.0             # ol_dpf, oracle: add weight x its supervised loss on fresh pre-training trajectories to each online step (0: off); method replay: that loss alone
   batch_size: 1           # trajectories per seed per online step
   length: null            # steps of each replayed slice (null: whole trajectories, as in pre-training)

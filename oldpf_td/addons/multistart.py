@@ -6,7 +6,7 @@ pre-trained value stay in its basin. :func:`widen_to_starts` turns a pre-trained
 ``E`` members into one of ``E * C`` members, where member ``e * C + c`` is a copy of member
 ``e`` with its turn constant set to candidate ``c`` (candidate 0 keeps the pre-trained
 value). Each candidate then learns online by the ELBO on its own copy of the stream, and
-:func:`~oldpf_td.selection.select_by_evidence` follows, window by window, the candidate
+:func:`~oldpf_td.addons.selection.select_by_evidence` follows, window by window, the candidate
 whose discounted ELBO has been best so far: still no ground truth, and causal.
 """
 
