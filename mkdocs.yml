@@ -77,6 +77,7 @@ nav:
       - A custom DPF: custom-dpf.md
       - Your own stream, checkpoints and resume: live-streams.md
       - Many streams: many-streams.md
+      - Research add-ons as plug-ins: plugins.md
       - Logging to wandb: wandb.md
       - Sweeps: sweeps.md
   - Reliability: reliability.md

@@ -186,10 +186,14 @@ def module_structure(module: nn.Module) -> dict[str, str]:
 def setup_differences(saved: Mapping[str, Any], given: Mapping[str, Any]) -> list[str]:
     """One line per set-up value that differs, ``"name: saved X, given Y"``.
 
-    A value that is itself a mapping (a structure) is compared entry by entry.
+    A value that is itself a mapping (a structure) is compared entry by entry; a name on one
+    side only (a plug-in's entry, :class:`~oldpf_td.online.OnlineLearner`) differs too, and its
+    missing side reads ``<absent>``.
 
     >>> setup_differences({"window_length": 10, "streams": 2}, {"window_length": 20, "streams": 2})
     ['window_length: saved 10, given 20']
+    >>> setup_differences({"streams": 2}, {"streams": 2, "anchor_rate": 0.1})
+    ['anchor_rate: saved <absent>, given 0.1']
     """
     lines = []
     for name in dict.fromkeys([*saved, *given]):
@@ -205,7 +209,7 @@ def setup_differences(saved: Mapping[str, Any], given: Mapping[str, Any]) -> lis
 
 class _Absent:
     def __repr__(self) -> str:
-        return "nothing"
+        return "<absent>"
 
     __str__ = __repr__
 

@@ -19,8 +19,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from oldpf_td.addons.anchor import ParameterAnchor
 from oldpf_td.addons.multistart import replicate_streams, widen_to_starts
-from oldpf_td.addons.replay import PretrainReplay
+from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.addons.selection import followed_windows, select_by_evidence, window_scores_from_errors
 from oldpf_td.data.labels import LABEL_KEY, label_mask, with_labels
 from oldpf_td.data.normalisation import RunningObservationNorm
@@ -365,6 +366,9 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         if method in STARTS_METHODS:
             plan = _plan_starts(cfg, data, particle_filter, stream, method.removesuffix("_starts"))
         checkpoint_dir = cfg.checkpoint_dir
+        anchor_rate, replay = float(cfg.anchor_rate), pretrain_replay(cfg, data, method, seeds[0])
+        plugins = [] if anchor_rate == 0.0 else [ParameterAnchor(anchor_rate)]
+        plugins += [] if replay is None else [SupervisedReplay(replay)]
         learner = OnlineLearner(
             plan.particle_filter,
             plan.method,
@@ -377,10 +381,9 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
             checkpoint_every=cfg.checkpoint_every,
             observation_norm=observation_norm(data, cfg.online_obs_norm),
-            anchor_rate=float(cfg.anchor_rate),
             elbo_options=elbo_options(cfg.filter),
-            replay=pretrain_replay(cfg, data, method, seeds[0]),
             loss_options=loss_options,
+            plugins=plugins,
         )
         try:
             with frozen_components(plan.particle_filter, learned_components(cfg, plan.method)):

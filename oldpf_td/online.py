@@ -4,8 +4,10 @@ Filter ``L`` steps with the current parameters (recording the estimates), take `
 steps on the window's loss, then carry the particles (detached) into the next window. The
 methods are a registry (:mod:`oldpf_td.methods`: ``pretrained``, ``ol_dpf``, ``oracle``,
 ``replay``, ``semi``), and any torchrl ``LossModule`` can be learned from
-(``OnlineLearner(..., loss_module=...)``). The learning methods can add a replayed supervised
-loss on pre-training trajectories to their own (:class:`~oldpf_td.addons.replay.PretrainReplay`).
+(``OnlineLearner(..., loss_module=...)``). Research add-ons plug in (``plugins=``, see
+:class:`OnlineLearner`): a loss term added to each optimiser step, an action after it, their
+settings in the checkpoint set-up and their state in the checkpoints; the add-ons themselves
+live in :mod:`oldpf_td.addons`, of which this module imports nothing.
 
 Checkpoints (model, optimiser, particles, RNG state, metrics) are written at window
 boundaries, atomically and checksummed (:mod:`oldpf_td.checkpoints`), and a resumed run
@@ -26,7 +28,6 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from oldpf_td.addons.replay import PretrainReplay
 from oldpf_td.checkpoints import (
     SetupMismatchError,
     StreamFingerprint,
@@ -40,7 +41,6 @@ from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.methods import Method, get_method, total_loss
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.objectives import SupervisedLoss
 from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
 
 __all__ = ["OnlineLearner", "OnlineResult", "step_errors"]
@@ -99,17 +99,9 @@ class OnlineLearner:
         observation_norm: a causal per-stream re-normalisation of the observations
             (:class:`~oldpf_td.data.normalisation.RunningObservationNorm`): each window
             is mapped with the statistics of the windows before it, then added to them.
-        anchor_rate: after each optimiser step, move every learned parameter this
-            fraction of the way back to its value when the learner was made (the
-            pre-trained one): ``p <- p + rate * (p0 - p)``. 0 (default): no anchor; 1:
-            nothing learns.
         elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
             for the ELBO methods (``ol_dpf``, ``semi``: ``resampling_gradient``,
             ``score_baseline``, ``score_horizon``).
-        replay: labelled pre-training trajectories; each optimiser step adds
-            ``replay.weight`` times the supervised loss of a fresh draw of them to the
-            method's loss, or takes that loss alone (``replay``, which needs it). ``None``:
-            no replay.
         loss_options: further options of the method's loss (``semi``: ``label_scale``,
             ``weight``, ``label_key``).
         loss_module: learn from this torchrl ``LossModule`` instead of the method's: it takes
@@ -118,6 +110,30 @@ class OnlineLearner:
             ``particles``, as the library's losses do.
         hooks: callables ``hook(learner, window_index)`` run after every optimiser step (for
             example a projection of the parameters, or a custom metric).
+        plugins: add-ons to the loop, called in this order (a plug-in object serves one
+            learner). A plug-in is any object with any of these methods:
+
+            - ``attach(learner)``: called once, when the learner is made (its
+              ``parameters``, the optimiser's, are then those before any online step);
+            - ``extra_loss(learner, where) -> Tensor | None``: a scalar added to each
+              optimiser step's loss (``None``: nothing this step); ``where`` names the
+              window and method for error messages. A method that does not learn from the
+              window (``Method.learns_from_window`` false: ``replay``) learns from these
+              terms alone and needs a plug-in with ``extra_loss``; one that never learns
+              (``pretrained``) refuses such a plug-in;
+            - ``after_step(learner, window_index)``: after each optimiser step, before the
+              ``hooks``;
+            - ``metrics(learner, window_index) -> dict[str, float]``: entries joined to each
+              window's metrics (logged, and in :attr:`OnlineResult.metrics`);
+            - ``setup() -> dict``: entries joined to the checkpoint set-up (:meth:`setup`),
+              so a resume with other settings, or without the plug-in, is refused naming
+              them; a name the set-up already has is refused;
+            - ``state_dict()`` / ``load_state_dict(state)``: saved in and restored from
+              the checkpoints.
+
+            :mod:`oldpf_td.addons` has the library's: ``ParameterAnchor(rate)`` (pull the
+            parameters toward their pre-trained values) and ``SupervisedReplay(draws)``
+            (rehearse the labelled pre-training set).
 
     >>> from oldpf_td.modules.nfdpf import nf_dpf
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -130,6 +146,26 @@ class OnlineLearner:
     >>> run = learner.run(TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30]))
     >>> steps
     [0, 1, 2]
+
+    A plug-in that adds a penalty on the parameters' size to every step, reports it per
+    window and names its weight in the checkpoint set-up:
+
+    >>> class L2:
+    ...     def __init__(self, weight):
+    ...         self.weight, self.last = weight, math.nan
+    ...     def extra_loss(self, learner, where):
+    ...         penalty = sum(p.square().sum() for p in learner.parameters)
+    ...         self.last = penalty.item()
+    ...         return self.weight * penalty
+    ...     def metrics(self, learner, window_index):
+    ...         return {"l2": self.last}
+    ...     def setup(self):
+    ...         return {"l2_weight": self.weight}
+    >>> learner = OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), plugins=[L2(1e-3)])
+    >>> stream = TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30])
+    >>> run = learner.run(stream)
+    >>> [m["l2"] > 0 for m in run.metrics], learner.setup(stream)["l2_weight"]
+    ([True, True, True], 0.001)
     """
 
     def __init__(
@@ -147,20 +183,25 @@ class OnlineLearner:
         checkpoint_every: int = 50,
         metric_prefix: str | None = None,
         observation_norm: RunningObservationNorm | None = None,
-        anchor_rate: float = 0.0,
         elbo_options: Mapping[str, Any] | None = None,
-        replay: PretrainReplay | None = None,
         loss_options: Mapping[str, Any] | None = None,
         loss_module: torch.nn.Module | None = None,
         hooks: Sequence[Callable[[OnlineLearner, int], None]] = (),
+        plugins: Sequence[Any] = (),
     ) -> None:
         spec = _method_spec(method, loss_module)
         if spec.learns and optimizer is None:
             raise ValueError(f"method {spec.name!r} needs an optimizer")
-        if not spec.learns_from_window and spec.learns and replay is None:
-            raise ValueError(f"method {spec.name!r} needs replay trajectories (replay.weight > 0)")
-        if not spec.learns and replay is not None:
-            raise ValueError(f"method {spec.name!r} never learns: it takes no replay")
+        plugins = list(plugins)
+        adding = [type(p).__name__ for p in plugins if callable(getattr(p, "extra_loss", None))]
+        if not spec.learns_from_window and spec.learns and not adding:
+            raise ValueError(
+                f"method {spec.name!r} needs replay trajectories (replay.weight > 0): it learns from "
+                "the plug-ins' extra losses alone, and none has one"
+            )
+        if not spec.learns and adding:
+            names = ", ".join(adding)
+            raise ValueError(f"method {spec.name!r} never learns: it takes no plug-in's extra loss ({names})")
         check_integer("window_length", window_length, 1)
         if steps_per_window < 1:
             raise ValueError(f"steps_per_window must be >= 1, got {steps_per_window}")
@@ -178,9 +219,6 @@ class OnlineLearner:
         self.checkpoint_every = checkpoint_every
         self.prefix = metric_prefix or spec.name
         self.observation_norm = observation_norm
-        if not 0.0 <= anchor_rate <= 1.0:
-            raise ValueError(f"anchor_rate must be in [0, 1], got {anchor_rate!r}")
-        self.anchor_rate = anchor_rate
         # The options are the set-up's only where the method's loss uses them.
         self.elbo_options = dict(elbo_options or {}) if spec.takes_options else {}
         self.loss_options = dict(loss_options or {}) if spec.takes_options else {}
@@ -190,9 +228,13 @@ class OnlineLearner:
         self.parameters = (
             [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
         )
-        self.anchors = [p.detach().clone() for p in self.parameters] if anchor_rate > 0 else []
-        self.replay = replay
-        self.replay_loss = SupervisedLoss(particle_filter, ensemble_size=ensemble_size)
+        self.plugins = plugins
+        for plugin in self._plugins_with("attach"):
+            plugin.attach(self)
+
+    def _plugins_with(self, name: str) -> list[Any]:
+        """The plug-ins that have the method ``name``, in order."""
+        return [plugin for plugin in self.plugins if callable(getattr(plugin, name, None))]
 
     def run(
         self,
@@ -272,7 +314,11 @@ class OnlineLearner:
 
         Plain values: the method and its settings, the stream's shape (streams, observation
         dimension and dtype, ground truth or not), the filter's particles, state dimension and
-        structure (each state-dict entry's shape and dtype).
+        structure (each state-dict entry's shape and dtype), the plug-ins' types and the
+        entries of their ``setup()``.
+
+        Raises:
+            ValueError: a plug-in's set-up names an entry the set-up already has.
 
         >>> from oldpf_td.modules.nfdpf import nf_dpf
         >>> from oldpf_td.modules.priors import GaussianPrior
@@ -285,11 +331,7 @@ class OnlineLearner:
         if self._observation_key not in stream.keys():
             raise KeyError(f"stream: missing key {self._observation_key!r}")
         observation = stream.get(self._observation_key)
-        replay = None
-        if self.replay is not None:
-            replay = {"weight": self.replay.weight, "batch_size": self.replay.batch_size}
-            replay["length"] = self.replay.length
-        return {
+        setup = {
             "method": self.method,
             "window_length": self.window_length,
             "steps_per_window": self.steps_per_window,
@@ -301,25 +343,33 @@ class OnlineLearner:
             "ground truth ('state')": "state" in stream.keys(),
             "ensemble_size": self.ensemble_size,
             "grad_clip": self.grad_clip,
-            "anchor_rate": self.anchor_rate,
             "observation_norm": self.observation_norm is not None,
-            "replay": replay,
             "elbo_options": dict(sorted(self.elbo_options.items())),
             "loss_options": {k: _plain(v) for k, v in sorted(self.loss_options.items())},
             "optimizer": None if self.optimizer is None else type(self.optimizer).__name__,
             "filter structure": module_structure(self.particle_filter),
+            "plugins": [type(plugin).__name__ for plugin in self.plugins],
         }
+        for plugin in self._plugins_with("setup"):
+            for key, value in plugin.setup().items():
+                if key in setup:
+                    raise ValueError(
+                        f"plug-in {type(plugin).__name__}: its set-up entry {key!r} is already in the "
+                        "learner's set-up (the learner's own, or another plug-in's)"
+                    )
+                setup[key] = value
+        return setup
 
     def _process(
         self, window: TensorDictBase, particles: TensorDictBase | None, result: OnlineResult, index: int
     ) -> tuple[TensorDictBase, dict[str, float]]:
         tic = time.perf_counter()
-        grad_norm, replay_loss = torch.zeros(()), math.nan
+        grad_norm = torch.zeros(())
         if not self.spec.learns_from_window:  # the window's pass only records
             with torch.no_grad():
                 out = self.loss_module(window, particles)
         if self.spec.learns:
-            learned, grad_norm, replay_loss = self._learn(window, particles, index)
+            learned, grad_norm = self._learn(window, particles, index)
             out = out if learned is None else learned
         guard_finite(out["estimate"], "state estimate", f"window {index} ({self.method})")
         window_evidence = out["log_evidence"].sum(-1)
@@ -331,8 +381,8 @@ class OnlineLearner:
             "loss": total_loss(out).item(),
             "grad_norm": float(grad_norm),
         }
-        if self.replay is not None:
-            metrics["replay_loss"] = replay_loss
+        for plugin in self._plugins_with("metrics"):
+            metrics.update(plugin.metrics(self, index))
         if "state" in window.keys():
             err = step_errors(out["estimate"], window.get("state"))
             start = index * self.window_length
@@ -343,13 +393,13 @@ class OnlineLearner:
 
     def _learn(
         self, window: TensorDictBase, particles: TensorDictBase | None, index: int
-    ) -> tuple[TensorDict | None, torch.Tensor, float]:
+    ) -> tuple[TensorDict | None, torch.Tensor]:
         """``steps_per_window`` optimiser steps; the first pass's output (``None`` for
-        ``replay``, whose window pass does not learn), gradient norm and replayed loss
-        (``NaN`` without replay)."""
+        ``replay``, whose window pass does not learn) and gradient norm."""
         assert self.optimizer is not None
-        first, first_grad_norm, first_replay = None, None, math.nan
+        first, first_grad_norm = None, None
         where = f"window {index} ({self.method})"
+        adding, acting = self._plugins_with("extra_loss"), self._plugins_with("after_step")
         for _ in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
             out, loss = None, torch.zeros(())
@@ -357,35 +407,22 @@ class OnlineLearner:
                 out = self.loss_module(window, particles)
                 loss = total_loss(out)
                 guard_finite(loss.detach(), "loss", where)
-            replayed = self._replayed_loss(where)
-            if replayed is not None:  # only with a replay
-                loss = loss + self.replay.weight * replayed
+            for plugin in adding:
+                extra = plugin.extra_loss(self, where)
+                if extra is not None:
+                    loss = loss + extra
             loss.backward()
             grad_norm = clip_gradients(self.parameters, self.grad_clip, self.ensemble_size)
             guard_finite(grad_norm, "gradient norm", where)
             self.optimizer.step()
-            if self.anchors:
-                self._pull_to_anchors()
+            for plugin in acting:
+                plugin.after_step(self, index)
             for hook in self.hooks:
                 hook(self, index)
             if first_grad_norm is None:
                 first, first_grad_norm = out, grad_norm
-                first_replay = math.nan if replayed is None else replayed.item()
         assert first_grad_norm is not None
-        return first, first_grad_norm, first_replay
-
-    def _replayed_loss(self, where: str) -> torch.Tensor | None:
-        """The supervised loss (summed over members) of a fresh replay draw, or ``None``."""
-        if self.replay is None:
-            return None
-        loss = self.replay_loss(self.replay.sample())["loss_supervised"]
-        guard_finite(loss.detach(), "replayed loss", where)
-        return loss
-
-    @torch.no_grad()
-    def _pull_to_anchors(self) -> None:
-        for parameter, anchor in zip(self.parameters, self.anchors, strict=True):
-            parameter.lerp_(anchor, self.anchor_rate)
+        return first, first_grad_norm
 
     def _log(self, metrics: dict[str, float], index: int) -> None:
         if self.logger is None:
@@ -419,8 +456,10 @@ class OnlineLearner:
             "evidence": result.evidence[:, :windows_done].clone(),
             "metrics": result.metrics,
             "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
-            "anchors": self.anchors,
-            "replay": None if self.replay is None else self.replay.state_dict(),
+            "plugins": [
+                plugin.state_dict() if callable(getattr(plugin, "state_dict", None)) else None
+                for plugin in self.plugins
+            ],
         }
         write_checkpoint(self.checkpoint_path, state)
 
@@ -477,10 +516,9 @@ class OnlineLearner:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
         if self.observation_norm is not None:
             self.observation_norm.load_state_dict(state["observation_norm"])
-        if self.replay is not None:
-            self.replay.load_state_dict(state["replay"])
-        for anchor, saved in zip(self.anchors, state["anchors"], strict=True):
-            anchor.copy_(saved)
+        for plugin, saved in zip(self.plugins, state["plugins"], strict=True):  # the set-up names them
+            if saved is not None:
+                plugin.load_state_dict(saved)
         done, steps = int(state["windows_done"]), int(state["steps_done"])
         if result.errors.dim() == 2:
             result.errors[:, :steps].copy_(state["errors"])

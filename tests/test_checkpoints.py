@@ -171,7 +171,7 @@ def test_every_difference_is_listed_in_one_message(tmp_path) -> None:
     path = tmp_path / "run.pt"
     _interrupted(path)
     learner = _learner(path, _filter(num_particles=8))
-    learner.anchor_rate, learner.grad_clip = 0.0, 5.0
+    learner.grad_clip = 5.0
     message = _refusal(path, learner, _stream(steps=15))
     assert _differences(message) == [
         "particles: saved 16, given 8",

@@ -18,8 +18,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from oldpf_td.addons.anchor import ParameterAnchor
 from oldpf_td.addons.best_members import BestMembers
-from oldpf_td.addons.replay import PretrainReplay
+from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
@@ -138,12 +139,13 @@ def test_methods_run_end_to_end(method: str) -> None:
     pf = _nf_filter()
     before = _state(pf)
     optimizer = None if method == "pretrained" else _adam(pf, 0.01)
-    replay = PretrainReplay(_short_stream(batch=3, seed=5), weight=1.0) if method == "replay" else None
+    draws = [PretrainReplay(_short_stream(batch=3, seed=5), weight=1.0)] if method == "replay" else []
+    plugins = [SupervisedReplay(d) for d in draws]
     logger = _RecordingLogger()
     torch.manual_seed(1)
     options = {"label_scale": 1.0} if method == "semi" else None  # semi: the stream's 'state' as labels
     learner = OnlineLearner(
-        pf, method, optimizer, window_length=10, logger=logger, replay=replay, loss_options=options
+        pf, method, optimizer, window_length=10, logger=logger, plugins=plugins, loss_options=options
     )
     result = learner.run(stream)
     assert result.errors.shape == (2, 25)
@@ -302,7 +304,10 @@ def _learner(
 ) -> tuple[OnlineLearner, ParticleFilter]:
     pf = _nf_filter(seed=0)
     observation_norm = RunningObservationNorm(torch.zeros(D), torch.ones(D)) if norm else None
-    draws = PretrainReplay(_short_stream(batch=4, seed=5), 0.5, batch_size=2, length=7) if replay else None
+    plugins = [ParameterAnchor(anchor_rate)] if anchor_rate else []
+    if replay:
+        draws = PretrainReplay(_short_stream(batch=4, seed=5), 0.5, batch_size=2, length=7)
+        plugins.append(SupervisedReplay(draws))
     return OnlineLearner(
         pf,
         method,
@@ -311,8 +316,7 @@ def _learner(
         checkpoint_path=path,
         checkpoint_every=every,
         observation_norm=observation_norm,
-        anchor_rate=anchor_rate,
-        replay=draws,
+        plugins=plugins,
     ), pf
 
 
@@ -409,7 +413,8 @@ def test_anchor_rate_one_keeps_the_pre_trained_parameters_and_zero_changes_nothi
         pf = _nf_filter(seed=0)
         before = _state(pf)
         torch.manual_seed(1)
-        result = OnlineLearner(pf, "ol_dpf", _adam(pf, 0.01), window_length=5, anchor_rate=rate).run(stream)
+        anchor = ParameterAnchor(rate)
+        result = OnlineLearner(pf, "ol_dpf", _adam(pf, 0.01), window_length=5, plugins=[anchor]).run(stream)
         runs[rate] = (before, _state(pf), result)
     before, after, _ = runs[1.0]
     assert all(torch.equal(before[k], after[k]) for k in before)  # pulled all the way back each step
@@ -424,7 +429,7 @@ def test_anchor_rate_one_keeps_the_pre_trained_parameters_and_zero_changes_nothi
     for k in moved:
         assert (half[k] - before[k]).norm() < (free[k] - before[k]).norm(), k
     with pytest.raises(ValueError, match=r"anchor_rate must be in \[0, 1\]"):
-        OnlineLearner(plain_pf, "ol_dpf", _adam(plain_pf, 0.01), anchor_rate=1.5)
+        ParameterAnchor(1.5)
 
 
 def test_resume_with_another_anchor_rate_is_refused(tmp_path) -> None:
@@ -433,10 +438,78 @@ def test_resume_with_another_anchor_rate_is_refused(tmp_path) -> None:
     learner.run(_short_stream(steps=10), stop_after=1)
     pf = _nf_filter(seed=0)
     anchored = OnlineLearner(
-        pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path, anchor_rate=0.1
+        pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path, plugins=[ParameterAnchor(0.1)]
     )
-    with pytest.raises(ValueError, match=r"anchor_rate: saved 0\.0, given 0\.1"):
+    with pytest.raises(ValueError, match=r"anchor_rate: saved <absent>, given 0\.1"):
         anchored.run(_short_stream(steps=10), resume=True)
+
+
+class _CountingPlugin:
+    """A plug-in with every part of the protocol: counts its steps (state), adds a zero loss,
+    reports the count per window and puts its name in the set-up."""
+
+    def __init__(self, name: str = "counter") -> None:
+        self.name, self.count, self.attached_to = name, torch.zeros(()), None
+
+    def attach(self, learner: OnlineLearner) -> None:
+        self.attached_to = learner
+
+    def extra_loss(self, learner: OnlineLearner, where: str) -> torch.Tensor:
+        return 0.0 * sum(p.sum() for p in learner.parameters)
+
+    def after_step(self, learner: OnlineLearner, window_index: int) -> None:
+        self.count += 1
+
+    def metrics(self, learner: OnlineLearner, window_index: int) -> dict[str, float]:
+        return {"count": self.count.item()}
+
+    def setup(self) -> dict[str, str]:
+        return {self.name: "on"}
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"count": self.count.clone()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.count = state["count"].clone()
+
+
+def test_a_plugins_parts_run_and_its_state_and_set_up_go_with_the_checkpoints(tmp_path) -> None:
+    """Each part of the protocol is called; a resume restores the plug-in's state (the count
+    goes on as in the uninterrupted run); a resume without it, or with another set-up value,
+    is refused naming its entry."""
+    stream, path = _short_stream(steps=30), tmp_path / "ckpt.pt"
+
+    def learner(plugins, path=path):
+        pf = _nf_filter(seed=0)
+        return OnlineLearner(pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path,
+                             checkpoint_every=1, steps_per_window=2, plugins=plugins)
+
+    plugin = _CountingPlugin()
+    full = learner([plugin], tmp_path / "full.pt")
+    assert plugin.attached_to is full
+    torch.manual_seed(1)
+    counts = [m["count"] for m in full.run(stream).metrics]
+    assert counts == [2.0, 4.0, 6.0, 8.0, 10.0, 12.0]  # two steps a window
+    torch.manual_seed(1)
+    learner([_CountingPlugin()]).run(stream, stop_after=2)
+    with pytest.raises(ValueError, match=r"counter: saved 'on', given <absent>"):
+        learner([]).run(stream, resume=True)
+    with pytest.raises(ValueError, match=r"other: saved <absent>, given 'on'"):
+        learner([_CountingPlugin("other")]).run(stream, resume=True)
+    resumed = learner([_CountingPlugin()]).run(stream, resume=True)
+    assert [m["count"] for m in resumed.metrics] == counts
+
+
+def test_a_plugin_may_not_reuse_a_set_up_name() -> None:
+    pf = _nf_filter()
+    own = OnlineLearner(pf, "ol_dpf", _adam(pf), plugins=[_CountingPlugin("window_length")])
+    with pytest.raises(ValueError, match="its set-up entry 'window_length' is already in"):
+        own.setup(_short_stream())
+    twice = OnlineLearner(pf, "ol_dpf", _adam(pf), plugins=[_CountingPlugin(), _CountingPlugin()])
+    with pytest.raises(ValueError, match="its set-up entry 'counter' is already in"):
+        twice.run(_short_stream())
+    with pytest.raises(ValueError, match="'pretrained' never learns: it takes no plug-in's extra loss"):
+        OnlineLearner(pf, "pretrained", plugins=[_CountingPlugin()])
 
 
 def test_resume_without_a_checkpoint_starts_afresh(tmp_path) -> None:
@@ -719,9 +792,8 @@ def test_replay_adds_the_weighted_supervised_gradient_of_its_draw(method: str) -
         )
 
     pf = _nf_filter(seed=0)
-    learner = OnlineLearner(
-        pf, method, torch.optim.SGD(pf.parameters(), lr=1.0), window_length=5, replay=replay()
-    )
+    sgd = torch.optim.SGD(pf.parameters(), lr=1.0)
+    learner = OnlineLearner(pf, method, sgd, window_length=5, plugins=[SupervisedReplay(replay())])
     torch.manual_seed(1)
     by_learner = _sgd_step_change(pf, lambda: learner.run(window))
 
@@ -755,9 +827,11 @@ def test_replay_draws_each_member_from_its_own_trajectories() -> None:
 
     def learn(data):
         pf = _nf_filter(seed=0, ensemble_size=2, num_particles=8)
-        draws = PretrainReplay(data, 1.0, ensemble_size=2, batch_size=2)
+        draws = SupervisedReplay(PretrainReplay(data, 1.0, ensemble_size=2, batch_size=2))
         torch.manual_seed(4)
-        learner = OnlineLearner(pf, "replay", _adam(pf, 0.01), window_length=5, ensemble_size=2, replay=draws)
+        learner = OnlineLearner(
+            pf, "replay", _adam(pf, 0.01), window_length=5, ensemble_size=2, plugins=[draws]
+        )
         result = learner.run(_short_stream(batch=2, steps=15))
         assert all(math.isfinite(m["replay_loss"]) for m in result.metrics)
         return dict(pf.named_parameters())
@@ -798,9 +872,9 @@ def test_replay_argument_checks(tmp_path) -> None:
     with pytest.raises(ValueError, match="method 'replay' needs replay trajectories"):
         OnlineLearner(pf, "replay", _adam(pf))
     with pytest.raises(ValueError, match="'pretrained' never learns"):
-        OnlineLearner(pf, "pretrained", replay=PretrainReplay(data, 1.0))
+        OnlineLearner(pf, "pretrained", plugins=[SupervisedReplay(PretrainReplay(data, 1.0))])
     learner, _ = _learner("ol_dpf", tmp_path / "ckpt.pt")
     learner.run(_short_stream(steps=10), stop_after=1)
     with_replay, _ = _learner("ol_dpf", tmp_path / "ckpt.pt", replay=True)
-    with pytest.raises(ValueError, match=r"replay: saved None, given \{'weight': 0.5, "):
+    with pytest.raises(ValueError, match=r"replay: saved <absent>, given \{'weight': 0.5, "):
         with_replay.run(_short_stream(steps=10), resume=True)

@@ -5,17 +5,26 @@ any re-mapping of them that explains the observations as well (``docs/results/RE
 "Without the shift"). The pre-training set has labels: a supervised loss on a few of its
 trajectories, added to each online step, ties the state's meaning to them while the ELBO
 fits the online stream (rehearsal, as in continual learning). :class:`PretrainReplay`
-draws those trajectories; :class:`~oldpf_td.training.OnlineLearner` adds the loss.
+draws those trajectories; :class:`SupervisedReplay`, a plug-in of
+:class:`~oldpf_td.online.OnlineLearner` (``plugins=``), adds the loss to each online step.
 """
 
 from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDictBase
 
 from oldpf_td.checks import check_integer
+from oldpf_td.objectives import SupervisedLoss
+from oldpf_td.optim import guard_finite
 
-__all__ = ["PretrainReplay", "member_orders"]
+if TYPE_CHECKING:
+    from oldpf_td.online import OnlineLearner
+
+__all__ = ["PretrainReplay", "SupervisedReplay", "member_orders"]
 
 
 def member_orders(members: int, per_member: int, generator: torch.Generator) -> torch.Tensor:
@@ -113,3 +122,70 @@ class PretrainReplay:
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Restore :meth:`state_dict`."""
         self.generator.set_state(state["generator"])
+
+
+class SupervisedReplay:
+    """A learner plug-in: each optimiser step adds ``draws.weight`` times the supervised loss
+    (summed over the members) of a fresh draw of labelled pre-training trajectories.
+
+    With the ``replay`` method, which does not learn from the window, that loss is the whole
+    step's. The window's metrics get ``replay_loss`` (the first step's unweighted loss); the
+    checkpoint set-up gets ``replay`` (weight, batch size and length), and the checkpoints the
+    draws' generator.
+
+    Args:
+        draws: the trajectories and how they are drawn.
+
+    >>> from tensordict import TensorDict
+    >>> from oldpf_td import GaussianPrior, OnlineLearner, make_optimizer, nf_dpf
+    >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+    >>> labelled = TensorDict({"observation": torch.randn(4, 8, 2), "state": torch.randn(4, 8, 2)}, [4, 8])
+    >>> replay = SupervisedReplay(PretrainReplay(labelled, weight=0.5, batch_size=2))
+    >>> learner = OnlineLearner(pf, "replay", make_optimizer(pf.parameters()), plugins=[replay])
+    >>> stream = TensorDict({"observation": torch.randn(2, 20, 2)}, [2, 20])
+    >>> [m["replay_loss"] > 0 for m in learner.run(stream).metrics]
+    [True, True]
+    >>> learner.setup(stream)["replay"]
+    {'weight': 0.5, 'batch_size': 2, 'length': 8}
+    """
+
+    def __init__(self, draws: PretrainReplay) -> None:
+        self.draws = draws
+        self.loss: SupervisedLoss | None = None
+        self._first: float | None = None  # the window's first replayed loss
+
+    def attach(self, learner: OnlineLearner) -> None:
+        """Build the supervised loss on the learner's filter and ensemble."""
+        self.loss = SupervisedLoss(learner.particle_filter, ensemble_size=learner.ensemble_size)
+
+    def extra_loss(self, learner: OnlineLearner, where: str) -> torch.Tensor:
+        """``weight`` times the supervised loss of a fresh draw.
+
+        Raises:
+            oldpf_td.optim.NonFiniteError: the replayed loss is not finite (``where`` names
+                the window).
+        """
+        assert self.loss is not None, "attach the plug-in to a learner first"
+        loss = self.loss(self.draws.sample())["loss_supervised"]
+        guard_finite(loss.detach(), "replayed loss", where)
+        if self._first is None:
+            self._first = loss.item()
+        return self.draws.weight * loss
+
+    def metrics(self, learner: OnlineLearner, window_index: int) -> dict[str, float]:
+        """``replay_loss``: the window's first replayed loss (unweighted; ``NaN`` if none)."""
+        first, self._first = self._first, None
+        return {"replay_loss": math.nan if first is None else first}
+
+    def setup(self) -> dict[str, Any]:
+        """``replay``: a resume must draw the same way."""
+        draws = self.draws
+        return {"replay": {"weight": draws.weight, "batch_size": draws.batch_size, "length": draws.length}}
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The draws' generator state, for checkpoints."""
+        return self.draws.state_dict()
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.draws.load_state_dict(state)
