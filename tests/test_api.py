@@ -1,8 +1,13 @@
-"""The package's public face: every exported name resolves to the object of its defining module."""
+"""The package's public face: every exported name resolves to the object of its defining module,
+and the online loop stands without the research add-ons."""
 
 from __future__ import annotations
 
 import importlib
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -48,3 +53,14 @@ def test_state_dim_comes_before_obs_dim_everywhere():
     assert {"oldpf_td.modules.measurement.GaussianMeasurement", "oldpf_td.modules.nfdpf.nf_dpf"} <= set(found)
     flipped = [name for name, p in found.items() if p.index("state_dim") > p.index("obs_dim")]
     assert not flipped, f"obs_dim before state_dim in {flipped}"
+
+
+
+def test_the_online_loop_imports_nothing_from_the_add_ons():
+    """``oldpf_td.online`` and what it imports load no module of ``oldpf_td.addons`` (a fresh
+    interpreter, so no other test's imports count); the add-ons plug in instead."""
+    root = str(Path(oldpf_td.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    code = "import sys, oldpf_td.online; print([m for m in sys.modules if m.startswith('oldpf_td.addons')])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

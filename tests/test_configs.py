@@ -197,6 +197,18 @@ def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
         run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=1.0"]))
 
 
+def test_anchor_rate_reaches_the_learning_methods() -> None:
+    """``anchor_rate`` (a ParameterAnchor plug-in of the learner): at 1 ``ol_dpf`` filters as
+    the frozen filter does, at 0 it does not; a rate outside [0, 1] is refused."""
+    overrides = [*TINY, "experiment.d=2", "logger=none", "steps=20", "methods=[pretrained,ol_dpf]"]
+    free = run_experiment(_compose("online_lgssm", overrides))
+    held = run_experiment(_compose("online_lgssm", [*overrides, "anchor_rate=1.0"]))
+    assert torch.equal(held["ol_dpf"]["errors"], held["pretrained"]["errors"])
+    assert not torch.equal(free["ol_dpf"]["errors"], free["pretrained"]["errors"])
+    with pytest.raises(ValueError, match=r"anchor_rate must be in \[0, 1\]"):
+        run_experiment(_compose("online_lgssm", [*overrides, "anchor_rate=1.5"]))
+
+
 def test_replay_weight_reaches_the_learning_methods_only() -> None:
     overrides = [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]", "steps=20"]
     base = run_experiment(_compose("online_lgssm", [*overrides, "methods=[pretrained,ol_dpf]"]))
