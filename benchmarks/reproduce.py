@@ -1,37 +1,45 @@
 """Reproduce the paper's Tables I-II and Figures 1-2 for many seeds, with optimal references.
 
-    python benchmarks/reproduce.py                      # variant=code, 50 seeds, all settings
-    python benchmarks/reproduce.py variant=paper
+    python benchmarks/reproduce.py -m                   # variant=code, 50 seeds, all settings, 2 at once
+    python benchmarks/reproduce.py -m variant=paper workers=4
+    python benchmarks/reproduce.py -m hydra/launcher=submitit_slurm   # one Slurm job per setting
     python benchmarks/reproduce.py num_seeds=2 steps=300 settings=[lgssm2,tracking]   # a quick look
 
-Writes ``table_<variant>.md``, ``table_<variant>.csv``, ``seeds_<variant>.csv`` (each seed's
-pooled RMSE), ``errors_<variant>.pt`` (every per-step error) and one ``fig_<setting>_<variant>.png``
-per setting into the hydra run folder. Each setting's seeds run as one vectorised ensemble;
-``workers`` settings run in parallel processes with ``threads`` torch threads each.
+With ``-m`` each setting of ``settings`` is one hydra job (``setting=<name>``), the long ones
+first: hydra's joblib launcher runs ``workers`` of them at once on this machine
+(``configs/hydra/launcher/local.yaml``), or ``hydra/launcher=submitit_slurm`` submits them to a
+Slurm cluster (the ``cluster`` extra, docs/sweeps.md). Each job saves ``result_<setting>.pt`` in
+its job folder, and at the end the callback :class:`oldpf_td.reproduction.CollectResults`
+gathers them into the sweep folder. Without ``-m`` the settings run one after another in this
+process, into the run folder; ``setting=<name>`` alone runs one setting and saves its result.
+
+Either way the folder gets ``table_<variant>.md``, ``table_<variant>.csv``, ``seeds_<variant>.csv``
+(each seed's pooled RMSE), ``errors_<variant>.pt`` (every per-step error) and one
+``fig_<setting>_<variant>.png`` per setting, in the order of ``settings``. Each setting's seeds
+run as one vectorised ensemble with ``threads`` torch threads; a setting's figures do not depend
+on which other settings ran before it in the same process, so on one machine the ``-m`` tables
+are the single run's, number for number (``tests/test_reproduction.py``).
 """
 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from oldpf_td.reporting import member_pretraining_summary
-from oldpf_td.reproduction import check_settings, expected_cost, plot_setting, run_setting, write_tables
+from oldpf_td.reproduction import check_settings, run_setting, save_result, setting_summary, write_outputs
 from oldpf_td.runtime import configure_cpu
 
 
-def _run(cfg: DictConfig, setting: str) -> dict:
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+def _run(cfg: DictConfig, setting: str) -> dict[str, Any]:
     started = time.perf_counter()
     result = run_setting(cfg, setting)
     result["seconds"] = time.perf_counter() - started
+    print(setting_summary(result, cfg.pretrain.epochs))
     return result
 
 
@@ -40,39 +48,13 @@ def main(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     started = time.perf_counter()
     check_settings(cfg)
-    settings = list(cfg.settings)
-    if cfg.workers > 1 and len(settings) > 1:
-        # Longest first, so that the last setting to start is a short one (results keep the
-        # order of `settings`).
-        order = sorted(settings, key=expected_cost, reverse=True)
-        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
-            by_setting = dict(zip(order, pool.map(_run, [cfg] * len(order), order)))
-        results = [by_setting[setting] for setting in settings]
-    else:
-        results = [_run(cfg, setting) for setting in settings]
-    for result in results:
-        name = result["setting"]
-        plot_setting(result, out_dir / f"fig_{name}_{cfg.variant}.png", title=f"{name} ({cfg.variant})")
-        losses = torch.tensor(result["pretrain_losses"])
-        epochs = losses.reshape(cfg.pretrain.epochs, -1).mean(1) if len(losses) else losses
-        print(f"{name}: {result['seconds']:.0f} s; pre-training loss per epoch (sum over members)", end=" ")
-        print(", ".join(f"{v:.4g}" for v in epochs.tolist()))
-        print(f"{name}: {member_pretraining_summary(result['pretrain_member_losses'], result['seeds'])}")
-    print(write_tables(results, out_dir, cfg.variant))
-    torch.save(
-        {
-            r["setting"]: {
-                "seeds": r["seeds"],
-                "reference": r["reference"],
-                "pretrain_losses": r["pretrain_losses"],
-                "pretrain_member_losses": r["pretrain_member_losses"],
-                **{m: v.get("errors") for m, v in r["methods"].items()},
-            }
-            for r in results
-        },
-        out_dir / f"errors_{cfg.variant}.pt",
-    )
-    print(f"total {time.perf_counter() - started:.0f} s with {cfg.workers} workers; written to {out_dir}")
+    configure_cpu(cfg.threads, cfg.flush_denormal)
+    if cfg.setting is not None:  # one job of a sweep: the callback gathers the results
+        print(f"saved {save_result(_run(cfg, cfg.setting), out_dir)}")
+        return
+    results = [_run(cfg, setting) for setting in cfg.settings]
+    print(write_outputs(results, out_dir, cfg))
+    print(f"total {time.perf_counter() - started:.0f} s; written to {out_dir}")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ defaults:
   - study: none
   - runtime: default
   - logger: none
+  - override hydra/launcher: local   # -m: hydra's joblib launcher, `workers` jobs at once (configs/hydra/launcher/local.yaml)
   - _self_
 
 variant: code                 # code | paper
@@ -18,7 +19,8 @@ first_seed: 0
 steps: 5000
 num_particles: 100
 record_nonfinite: true        # a method stopped by a NaN/inf gets a table row saying where; the others go on
-workers: 2                    # settings run in parallel processes, one thread each
+setting: null                 # one setting of `settings` alone, its result saved (result_<setting>.pt): a job of the -m sweep
+workers: 2                    # -m on this machine: settings run at once (joblib's n_jobs), `threads` threads each
 progress: false
 seed: 0                       # unused when seeds are set; kept for the shared experiment code
 seeds: null
@@ -38,3 +40,12 @@ hydra:
     chdir: false
   run:
     dir: outputs/reproduce/${variant}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:                      # -m: the tables and figures go here, each job's result into its subdir
+    dir: outputs/reproduce/${variant}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${setting}
+  sweeper:
+    params:
+      setting: ${longest_first:${settings}}   # one job per setting, the long ones first (oldpf_td.reproduction)
+  callbacks:
+    collect:                  # at the end of -m: gather the jobs' results into the sweep folder
+      _target_: oldpf_td.reproduction.CollectResults

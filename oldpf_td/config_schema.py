@@ -267,7 +267,8 @@ class ReproduceConfig(_RunKeys):
     settings: list[str] = field(default_factory=lambda: ["lgssm2", "lgssm5", "lgssm10", "tracking"])
     num_seeds: int = 50
     first_seed: int = 0
-    workers: int = 2
+    setting: str | None = None  # one setting alone: a job of the -m sweep over `settings`
+    workers: int = 2  # -m on one machine: jobs at once (the joblib launcher's n_jobs)
     reference: ReproduceReferenceConfig = field(default_factory=ReproduceReferenceConfig)
     experiment: dict[str, Any] = field(default_factory=dict)
 

@@ -10,6 +10,10 @@ and many particles.
 Statistics follow the paper: the *pooled* mean ± std over all seeds and steps
 (what its tables report), plus the mean ± std across seeds of each seed's
 pooled RMSE, and per-step means over seeds with a 95% t-interval for figures.
+
+``benchmarks/reproduce.py -m`` runs each setting as its own hydra job (the ``setting`` key),
+which saves its result (:func:`save_result`); :class:`CollectResults`, a hydra callback, then
+gathers them into the sweep folder (:func:`collect`) as a single run writes its own.
 """
 
 from __future__ import annotations
@@ -20,12 +24,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for benchmarks/reproduce.py)
 from oldpf_td.baselines import constant_errors, optimal_reference_errors
 from oldpf_td.experiments import check_obs_norm_supported, run_experiment
-from oldpf_td.reporting import member_last_over_lowest
+from oldpf_td.reporting import member_last_over_lowest, member_pretraining_summary
 from oldpf_td.tasks import experiment_data
 
 __all__ = [
@@ -33,14 +38,22 @@ __all__ = [
     "SETTING_FILTERS",
     "SETTING_METHODS",
     "SETTING_OVERRIDES",
+    "CollectResults",
     "check_settings",
+    "collect",
     "expected_cost",
+    "load_results",
+    "longest_first",
     "optimal_reference_errors",
     "plot_setting",
     "reference_inflation",
     "run_setting",
+    "save_errors",
+    "save_result",
     "seed_statistics",
+    "setting_summary",
     "t_quantile_975",
+    "write_outputs",
     "write_tables",
 ]
 
@@ -127,6 +140,33 @@ def expected_cost(setting: str) -> tuple[int, int]:
     return (1 if name == "tracking" else 0, d or 0)
 
 
+def longest_first(settings: list[str]) -> str:
+    """The settings as one hydra sweep value (comma-separated), longest first by :func:`expected_cost`.
+
+    ``configs/reproduce.yaml`` sweeps ``setting`` over ``${longest_first:${settings}}``, so that a
+    launcher with fewer workers than settings starts the long one first.
+
+    >>> longest_first(["lgssm2", "tracking", "lgssm10"])
+    'tracking,lgssm10,lgssm2'
+    >>> longest_first(["lgssm3"])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    ValueError: unknown settings ['lgssm3']; known: ['lgssm2', ...]
+    """
+    _check_known(list(settings))
+    return ",".join(sorted(settings, key=expected_cost, reverse=True))
+
+
+if not OmegaConf.has_resolver("longest_first"):
+    OmegaConf.register_new_resolver("longest_first", longest_first)
+
+
+def _check_known(settings: list[str]) -> None:
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
+
+
 def check_settings(base: DictConfig) -> None:
     """Refuse, before anything runs, settings the run could not finish.
 
@@ -136,9 +176,7 @@ def check_settings(base: DictConfig) -> None:
         ...
     ValueError: setting 'tracking': online_obs_norm supports the lgssm experiment only, ...
     """
-    unknown = [s for s in base.settings if s not in SETTINGS]
-    if unknown:
-        raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
+    _check_known(list(base.settings))
     if base.online_obs_norm:
         for setting in base.settings:
             try:
@@ -377,3 +415,112 @@ def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def setting_summary(result: dict[str, Any], epochs: int) -> str:
+    """Two lines on one setting's run: its time and pre-training loss per epoch, and each seed's
+    pre-training (:func:`~oldpf_td.reporting.member_pretraining_summary`).
+
+    >>> result = {"setting": "lgssm2", "seconds": 12.3, "pretrain_losses": [4.0, 2.0, 3.0, 1.0],
+    ...           "pretrain_member_losses": [[2.0, 1.0], [1.0, 0.5], [2.0, 0.5], [0.5, 0.5]], "seeds": [0, 1]}
+    >>> print(setting_summary(result, epochs=2))
+    lgssm2: 12 s; pre-training loss per epoch (sum over members) 3, 2
+    lgssm2: pre-training last / lowest loss per seed: median 1.00; above 2 on 0 of 2 seeds
+    """
+    name = result["setting"]
+    losses = torch.tensor(result["pretrain_losses"])
+    per_epoch = losses.reshape(epochs, -1).mean(1) if len(losses) else losses
+    return (
+        f"{name}: {result['seconds']:.0f} s; pre-training loss per epoch (sum over members) "
+        + ", ".join(f"{v:.4g}" for v in per_epoch.tolist())
+        + f"\n{name}: {member_pretraining_summary(result['pretrain_member_losses'], result['seeds'])}"
+    )
+
+
+def save_errors(results: list[dict[str, Any]], path: Path) -> None:
+    """Every setting's seeds, reference errors, pre-training losses and each method's per-step
+    errors (``None`` for a stopped method), keyed by setting, in one ``torch.save`` file."""
+    torch.save(
+        {
+            r["setting"]: {
+                "seeds": r["seeds"],
+                "reference": r["reference"],
+                "pretrain_losses": r["pretrain_losses"],
+                "pretrain_member_losses": r["pretrain_member_losses"],
+                **{m: v.get("errors") for m, v in r["methods"].items()},
+            }
+            for r in results
+        },
+        path,
+    )
+
+
+def write_outputs(results: list[dict[str, Any]], out_dir: Path, cfg: DictConfig) -> str:
+    """What a reproduction writes for its settings' results, into ``out_dir``: one
+    ``fig_<setting>_<variant>.png`` per setting, the tables of :func:`write_tables` and
+    ``errors_<variant>.pt`` (:func:`save_errors`); returns the markdown table."""
+    for result in results:
+        name = result["setting"]
+        plot_setting(result, out_dir / f"fig_{name}_{cfg.variant}.png", title=f"{name} ({cfg.variant})")
+    markdown = write_tables(results, out_dir, cfg.variant)
+    save_errors(results, out_dir / f"errors_{cfg.variant}.pt")
+    return markdown
+
+
+def save_result(result: dict[str, Any], job_dir: Path) -> Path:
+    """Save one setting's result (:func:`run_setting`, plus its ``seconds``) as
+    ``result_<setting>.pt`` in a job's folder, for :func:`collect`; returns the file."""
+    path = job_dir / f"result_{result['setting']}.pt"
+    torch.save(result, path)
+    return path
+
+
+def load_results(sweep_dir: Path, settings: list[str]) -> list[dict[str, Any]]:
+    """The results the jobs of a sweep saved (``<job folder>/result_<setting>.pt``), in the
+    order of ``settings``.
+
+    Raises:
+        FileNotFoundError: a setting has no result in the sweep folder (its job failed, or the
+            sweep did not run it).
+        ValueError: a setting has results in several job folders (a sweep over more than the
+            settings), or a job ran a setting that is not in ``settings``.
+    """
+    found: dict[str, list[Path]] = {}
+    for path in sorted(Path(sweep_dir).glob("*/result_*.pt")):
+        found.setdefault(path.stem.removeprefix("result_"), []).append(path)
+    missing = [s for s in settings if s not in found]
+    if missing:
+        raise FileNotFoundError(f"no result for settings {missing} in {sweep_dir} (found {sorted(found)})")
+    extra = sorted(set(found) - set(settings))
+    if extra:
+        raise ValueError(f"{sweep_dir} has results for settings {extra}, which are not in {list(settings)}")
+    several = {s: [p.parent.name for p in paths] for s, paths in found.items() if len(paths) > 1}
+    if several:
+        raise ValueError(f"several results for one setting in {sweep_dir}: {several} (one sweep, one run)")
+    return [torch.load(found[s][0], weights_only=True) for s in settings]
+
+
+def collect(sweep_dir: Path, cfg: DictConfig) -> str:
+    """Gather a sweep's results into its folder: the figures, tables and errors file a single
+    run writes (:func:`write_outputs`), the settings in the order of ``cfg.settings``; prints
+    each setting's :func:`setting_summary` and returns the markdown table.
+
+    Args:
+        sweep_dir: the sweep folder, whose job folders hold the ``result_<setting>.pt`` files.
+        cfg: the reproduction config (``settings``, ``variant``, ``pretrain.epochs``).
+    """
+    results = load_results(Path(sweep_dir), list(cfg.settings))
+    for result in results:
+        print(setting_summary(result, cfg.pretrain.epochs))
+    return write_outputs(results, Path(sweep_dir), cfg)
+
+
+class CollectResults(Callback):
+    """Hydra callback (``hydra.callbacks`` of ``configs/reproduce.yaml``): at the end of a
+    multirun, :func:`collect` the jobs' results into the sweep folder."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        """Gather the sweep of ``config`` (``config.hydra.sweep.dir``) and print its table."""
+        sweep_dir = Path(config.hydra.sweep.dir)
+        print(collect(sweep_dir, config))
+        print(f"gathered {len(config.settings)} settings into {sweep_dir}")

@@ -14,13 +14,13 @@ import json
 import math
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from run_scripts import run_together
 
 from oldpf_td import experiments, pretraining
 from oldpf_td.checkpoints import SetupMismatchError
@@ -441,29 +441,8 @@ def example_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProces
             base / "sweep",
         ),
     }
-    running = {
-        name: subprocess.Popen(
-            [sys.executable, script, *args],
-            cwd=base,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for name, (args, _) in commands.items()
-    }
-    done = {}
-    for name, process in running.items():
-        try:
-            stdout, stderr = process.communicate(timeout=180)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            stdout, stderr = process.communicate()
-        done[name] = (
-            subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr),
-            commands[name][1],
-        )
-    return done
+    done = run_together({name: [script, *args] for name, (args, _) in commands.items()}, base, env, 180)
+    return {name: (completed, commands[name][1]) for name, completed in done.items()}
 
 
 def _check_run_folder(folder: Path) -> dict:

@@ -4,12 +4,14 @@ and the vectorised multi-seed filter against stand-alone filters."""
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from run_scripts import run_together
 from tensordict import TensorDict
 
 from oldpf_td.config_schema import LoggerConfig
@@ -20,13 +22,18 @@ from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.reproduction import (
     check_settings,
+    collect,
+    load_results,
     plot_setting,
     run_setting,
+    save_result,
     seed_statistics,
     setting_config,
     t_quantile_975,
     write_tables,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _small_config(settings: list[str]):
@@ -35,7 +42,7 @@ def _small_config(settings: list[str]):
     OmegaConf.set_struct(cfg, False)
     cfg.optimizer = {"name": "adamw", "lr": 0.002, "weight_decay": 0.01}
     cfg.logger = LoggerConfig(kind="none", project="test")  # a typed node takes its dataclass
-    cfg.update({"settings": settings, "num_seeds": 2, "steps": 200, "workers": 1, "num_particles": 50})
+    cfg.update({"settings": settings, "num_seeds": 2, "steps": 200, "num_particles": 50})
     cfg.pretrain.trajectories = 40
     cfg.pretrain.length = 20
     cfg.reference.particles = 2000
@@ -220,3 +227,74 @@ def test_known_lgssm_form_learns_the_paper_shift_online() -> None:
     assert bool((per_seed["pretrained"] > 8.0).all())
     assert bool((per_seed["ol_dpf"] < 0.7 * per_seed["pretrained"]).all()), per_seed
     assert bool((result["reference"].mean(1) < 0.1).all())
+
+
+def _without_wall_times(markdown: str) -> list[str]:
+    """The table's rows less their last cell, the wall time (the only figure a rerun changes)."""
+    return [row.rsplit("|", 2)[0] for row in markdown.splitlines() if row.startswith("| ")]
+
+
+def test_collect_gathers_the_jobs_results_in_the_order_of_the_settings(small_runs, tmp_path) -> None:
+    cfg, results = small_runs
+    sweep = tmp_path / "sweep"
+    for number, result in enumerate(reversed(results)):  # the jobs ran longest first: tracking first
+        job = sweep / f"{number}_{result['setting']}"
+        job.mkdir(parents=True)
+        save_result({**result, "seconds": 1.0}, job)
+    markdown = collect(sweep, cfg)
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    assert markdown == write_tables(results, alone, cfg.variant)
+    for name in ("table_code.md", "table_code.csv", "seeds_code.csv"):
+        assert (sweep / name).read_text() == (alone / name).read_text(), name
+    errors = torch.load(sweep / "errors_code.pt", weights_only=True)
+    assert list(errors) == ["lgssm2", "tracking"]
+    assert torch.equal(errors["tracking"]["oracle"], results[1]["methods"]["oracle"]["errors"])
+    for setting in ("lgssm2", "tracking"):
+        assert (sweep / f"fig_{setting}_code.png").stat().st_size > 1000
+    with pytest.raises(FileNotFoundError, match=r"no result for settings \['lgssm5'\]"):
+        load_results(sweep, ["lgssm2", "lgssm5"])
+    with pytest.raises(ValueError, match=r"settings \['tracking'\], which are not in"):
+        load_results(sweep, ["lgssm2"])
+    again = sweep / "2_lgssm2"
+    again.mkdir()
+    save_result({**results[0], "seconds": 1.0}, again)
+    with pytest.raises(ValueError, match="several results for one setting"):
+        load_results(sweep, ["lgssm2", "tracking"])
+
+
+#: The tiny protocol of `_small_config`, as command-line overrides of benchmarks/reproduce.py.
+TINY = [
+    "settings=[lgssm2,tracking]",
+    "num_seeds=2",
+    "steps=200",
+    "num_particles=50",
+    "pretrain.trajectories=40",
+    "pretrain.length=20",
+    "reference.particles=2000",
+    "reference.noise_inflation=30.0",
+]
+
+
+def test_the_multirun_through_joblib_gathers_the_table_of_the_sequential_run(tmp_path) -> None:
+    """``-m`` runs one job per setting through hydra's joblib launcher (two at once, tracking
+    first) and the callback gathers the same table as the single run that runs both settings in
+    one process, number for number."""
+    script = str(ROOT / "benchmarks" / "reproduce.py")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    commands = {
+        "single": [*TINY, f"hydra.run.dir={tmp_path / 'single'}"],
+        "multirun": ["-m", *TINY, f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+    }
+    done = run_together({name: [script, *args] for name, args in commands.items()}, tmp_path, env, 900)
+    for name, completed in done.items():
+        assert completed.returncode == 0, (name, completed.stderr[-3000:])
+    single, sweep = tmp_path / "single", tmp_path / "sweep"
+    jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert jobs == ["0_tracking", "1_lgssm2"], "one job per setting, the long one first"
+    assert (sweep / "0_tracking" / "result_tracking.pt").exists()
+    gathered, sequential = (folder / "table_code.md" for folder in (sweep, single))
+    assert _without_wall_times(gathered.read_text()) == _without_wall_times(sequential.read_text())
+    assert (sweep / "seeds_code.csv").read_text() == (single / "seeds_code.csv").read_text()
+    assert (sweep / "fig_tracking_code.png").exists() and (sweep / "errors_code.pt").exists()
+    assert "gathered 2 settings into" in done["multirun"].stdout
