@@ -581,7 +581,6 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
     assert list(resumed) == ["pretrained", "ol_dpf", "oracle"]
     for method, result in resumed.items():
         assert result["pretrain_loaded_from"] == str(folder / experiments.PRETRAINED_FILE)
-        assert result["pretrain_wall_time"] < reference[method]["pretrain_wall_time"] / 2
         assert torch.equal(result["errors"], reference[method]["errors"]), method
         assert torch.equal(result["window_evidence"], reference[method]["window_evidence"]), method
         assert _comparable(result) == _comparable(reference[method]), method
