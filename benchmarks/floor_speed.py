@@ -111,6 +111,33 @@ def _timed(
     return (time.perf_counter() - start) / y.shape[1]
 
 
+def print_table(
+    implementations: dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]],
+    params,
+    streams: list[int],
+    steps: int,
+    rounds: int,
+) -> None:
+    """Time ``implementations`` (name: ``(run, parameters)``, one named ``floor``) alternately in
+    each round on LGSSM observations from ``params``, forward and forward+backward, at each number
+    of streams; print the Markdown table of the medians over rounds (ms per step) and the ratios."""
+    library = [name for name in implementations if name != "floor"]
+    print("| B | pass | floor | " + " | ".join(f"{name} | ratio" for name in library) + " |")
+    print("| --- | --- | --- |" + " --- | --- |" * len(library))
+    for batch in streams:
+        y = simulate_lgssm(params, batch, steps, generator=torch.Generator().manual_seed(0))["observation"]
+        for backward in (False, True):
+            times: dict[str, list[float]] = {name: [] for name in implementations}
+            for _ in range(rounds + 1):  # the first round warms up
+                for name, (run, parameters) in implementations.items():
+                    times[name].append(_timed(run, parameters, y, backward))
+            medians = {name: statistics.median(times[name][1:]) * 1e3 for name in implementations}
+            floor = medians["floor"]
+            cells = " | ".join(f"{medians[name]:.3f} | {medians[name] / floor:.2f}" for name in library)
+            kind = "fwd+bwd" if backward else "fwd"
+            print(f"| {batch} | {kind} | {floor:.3f} | {cells} |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -132,23 +159,7 @@ def main() -> None:
     }
     if args.compile:
         implementations["compiled step"] = _library(params, N_PARTICLES, compiled=True)
-    library = [name for name in implementations if name != "floor"]
-    print("| B | pass | floor | " + " | ".join(f"{name} | ratio" for name in library) + " |")
-    print("| --- | --- | --- |" + " --- | --- |" * len(library))
-    for batch in args.streams:
-        y = simulate_lgssm(params, batch, args.steps, generator=torch.Generator().manual_seed(0))[
-            "observation"
-        ]
-        for backward in (False, True):
-            times: dict[str, list[float]] = {name: [] for name in implementations}
-            for _ in range(args.rounds + 1):  # the first round warms up
-                for name, (run, parameters) in implementations.items():
-                    times[name].append(_timed(run, parameters, y, backward))
-            medians = {name: statistics.median(times[name][1:]) * 1e3 for name in implementations}
-            floor = medians["floor"]
-            cells = " | ".join(f"{medians[name]:.3f} | {medians[name] / floor:.2f}" for name in library)
-            kind = "fwd+bwd" if backward else "fwd"
-            print(f"| {batch} | {kind} | {floor:.3f} | {cells} |", flush=True)
+    print_table(implementations, params, args.streams, args.steps, args.rounds)
 
 
 if __name__ == "__main__":
