@@ -243,6 +243,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM, **STAGE)
+    torch.manual_seed(0)  # the networks' initial weights
     pf = _library()
     check_y = simulate_lgssm(params, 4, 30, generator=torch.Generator().manual_seed(1))["observation"]
     differences = check_equivalence(pf, check_y)
