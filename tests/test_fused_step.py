@@ -91,13 +91,22 @@ FILTERS: dict[str, Callable[[], ParticleFilter]] = {
 
 
 def _run(
-    pf: ParticleFilter, fused: bool, y: torch.Tensor, particles: TensorDictBase | None, seed: int, grad: bool
+    pf: ParticleFilter,
+    fused: bool,
+    y: torch.Tensor,
+    particles: TensorDictBase | None,
+    seed: int,
+    grad: bool,
+    labels: torch.Tensor | None = None,
 ) -> tuple[TensorDict, TensorDictBase, list[torch.Tensor | None]]:
     pf.fused = fused
     parameters = [p for p in pf.parameters() if p.requires_grad]
     with torch.set_grad_enabled(grad):
         outputs, state = pf(
-            TensorDict({"observation": y}, [B, L]), particles, generator=torch.Generator().manual_seed(seed)
+            TensorDict({"observation": y}, [B, L]),
+            particles,
+            generator=torch.Generator().manual_seed(seed),
+            labels=labels,
         )
     grads: list[torch.Tensor | None] = []
     if grad:
@@ -116,12 +125,15 @@ def _assert_same(one: TensorDictBase, other: TensorDictBase) -> None:
         assert torch.equal(a, b), key
 
 
-def _assert_equivalent(pf: ParticleFilter, y: torch.Tensor, grad: bool, windows: int = 2) -> None:
+def _assert_equivalent(
+    pf: ParticleFilter, y: torch.Tensor, grad: bool, windows: int = 2, labels: torch.Tensor | None = None
+) -> None:
     """Two consecutive windows (the second from the first's detached particles), fused and generic."""
     carried: dict[bool, TensorDictBase | None] = {True: None, False: None}
     for window in range(windows):
         results = {
-            fused: _run(pf, fused, y, carried[fused], seed=10 + window, grad=grad) for fused in (True, False)
+            fused: _run(pf, fused, y, carried[fused], seed=10 + window, grad=grad, labels=labels)
+            for fused in (True, False)
         }
         (fused_out, fused_state, fused_grads), (generic_out, generic_state, generic_grads) = (
             results[True],
@@ -152,6 +164,16 @@ def test_fused_equals_generic_with_missing_observations(name: str) -> None:
 def test_fused_equals_generic_stop_gradient(name: str) -> None:
     with resampling_gradient_mode("stop_gradient"):
         _assert_equivalent(FILTERS[name](), _observations(missing=True), grad=True)
+
+
+@pytest.mark.parametrize("name", ["multinomial", "defensive", "nf_dpf_proposal"])
+def test_fused_equals_generic_with_labels(name: str) -> None:
+    """The cloud conditioned on exact labels at a few steps (some streams only), both paths."""
+    pf, y = FILTERS[name](), _observations()
+    labels = torch.full((B, L, pf.state_dim), float("nan"))
+    labels[0, 1] = 0.5
+    labels[:, L - 1] = -0.25
+    _assert_equivalent(pf, y, grad=True, labels=labels)
 
 
 def test_default_generator_draws_the_same() -> None:

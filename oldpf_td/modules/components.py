@@ -29,7 +29,16 @@ from torch import nn
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density
 
-__all__ = ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh", "weigh", "weighted_mean"]
+__all__ = [
+    "Estimate",
+    "Likelihood",
+    "Propose",
+    "TransitionDensity",
+    "Weigh",
+    "condition_on_label",
+    "weigh",
+    "weighted_mean",
+]
 
 
 class Propose(TensorDictModuleBase):
@@ -334,3 +343,21 @@ def weighted_mean(log_weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     [[3.0]]
     """
     return (log_weight.exp().unsqueeze(-2) @ x).squeeze(-2)
+
+
+def condition_on_label(
+    x: torch.Tensor, log_weight: torch.Tensor, label: torch.Tensor, labelled: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cloud ``(x, log_weight)`` ``(B, N, d_x)``, ``(B, N)`` conditioned on exact labels.
+
+    Each stream with ``labelled[b]`` has every particle set to ``label[b]`` (``(B, d_x)``) and
+    uniform weights, the posterior of an exact label; the others are returned as they are.
+
+    >>> x, log_weight = torch.zeros(2, 3, 1), torch.log(torch.tensor([[0.5, 0.3, 0.2]] * 2))
+    >>> x, log_weight = condition_on_label(x, log_weight, torch.ones(2, 1), torch.tensor([True, False]))
+    >>> x[..., 0].tolist(), [round(w, 4) for w in log_weight.exp()[0].tolist()]
+    ([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]], [0.3333, 0.3333, 0.3333])
+    """
+    x = torch.where(labelled[:, None, None], label[:, None, :].expand_as(x), x)
+    uniform = torch.full_like(log_weight, -math.log(log_weight.shape[-1]))
+    return x, torch.where(labelled[:, None], uniform, log_weight)

@@ -24,7 +24,7 @@ from oldpf_td.checks import check_integer
 from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
-from oldpf_td.modules.fused import FusedStep, fuse
+from oldpf_td.modules.fused import FusedStep, Labels, fuse
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
 
 __all__ = [
@@ -227,16 +227,12 @@ def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
             generator.set_state(torch.cuda.get_rng_state(device) if cuda else torch.get_rng_state())
 
 
-def _condition_on_label(root: TensorDictBase, label: torch.Tensor, labelled: torch.Tensor) -> None:
-    """Set the cloud of each labelled stream to its label ``(B, d_x)``, with uniform weights."""
-    if not bool(labelled.any()):
+def _condition_on_labels(root: TensorDictBase, labels: Labels, t: int) -> None:
+    """Condition the root's cloud on step ``t``'s labels (:meth:`Labels.condition`)."""
+    if not labels.any_at[t]:
         return
-    particles = root.get("particles")
-    x, log_weight = particles.get("x"), particles.get("log_weight")
-    x = torch.where(labelled[:, None, None], label[:, None, :].expand_as(x), x)
-    uniform = torch.full_like(log_weight, -math.log(log_weight.shape[-1]))
-    log_weight = torch.where(labelled[:, None], uniform, log_weight)
-    particles = particles.clone(recurse=False)
+    particles = root.get("particles").clone(recurse=False)
+    x, log_weight = labels.condition(particles.get("x"), particles.get("log_weight"), t)
     particles.set("x", x)
     particles.set("log_weight", log_weight)
     root.set("particles", particles)
@@ -373,20 +369,20 @@ class ParticleFilter(nn.Module):
         observation, observed = self._checked_observation(window)
         if particles is not None:
             self._check_particles(particles, observation.shape[0])
-        labelled = None if labels is None else self._checked_labels(labels, observation)
+        checked = None if labels is None else self._checked_labels(labels, observation)
         with drawing_from(generator):
-            return self._run(observation, observed, particles, labelled)
+            return self._run(observation, observed, particles, checked)
 
     def _run(
         self,
         observation: torch.Tensor,
         observed: torch.Tensor | None,
         particles: TensorDictBase | None,
-        labelled: tuple[torch.Tensor, torch.Tensor] | None = None,
+        labels: Labels | None = None,
     ) -> tuple[TensorDict, TensorDictBase]:
-        fused = None if labelled is not None else self._fused_step(particles)
+        fused = self._fused_step(particles)
         if fused is not None:
-            return self._run_fused(fused, observation, observed, particles)
+            return self._run_fused(fused, observation, observed, particles, labels)
         batch, length = observation.shape[:2]
         if particles is None:
             particles = self.init_particles(batch)
@@ -401,14 +397,12 @@ class ParticleFilter(nn.Module):
                 set_row(root, "observed", observed[:, t])
             root = self.step(root)
             outputs.record(t, root)
-            if labelled is not None:
-                _condition_on_label(root, labelled[0][:, t], labelled[1][:, t])
+            if labels is not None:
+                _condition_on_labels(root, labels, t)
         return outputs.tensordict(batch, particles.device), root.get("particles")
 
-    def _checked_labels(
-        self, labels: torch.Tensor, observation: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The labels (NaN rows zero-filled) and their ``(B, L)`` labelled mask."""
+    def _checked_labels(self, labels: torch.Tensor, observation: torch.Tensor) -> Labels:
+        """The checked labels (NaN rows zero-filled, their labelled mask)."""
         expected = (*observation.shape[:2], self.state_dim)
         if tuple(labels.shape) != expected:
             raise ValueError(f"labels: expected shape {expected}, got {tuple(labels.shape)}")
@@ -417,7 +411,8 @@ class ParticleFilter(nn.Module):
                 f"labels: expected dtype {observation.dtype} on {observation.device}, "
                 f"got {labels.dtype} on {labels.device}"
             )
-        return torch.nan_to_num(labels), labelled_rows(labels, key="labels")
+        mask = labelled_rows(labels, key="labels")
+        return Labels(torch.nan_to_num(labels), mask, mask.any(0).tolist())
 
     def _fused_step(self, particles: TensorDictBase | None) -> FusedStep | None:
         """The fused step for this window, or ``None`` for the generic one (see ``fused``)."""
@@ -436,6 +431,7 @@ class ParticleFilter(nn.Module):
         observation: torch.Tensor,
         observed: torch.Tensor | None,
         particles: TensorDictBase | None,
+        labels: Labels | None,
     ) -> tuple[TensorDict, TensorDict]:
         """``_run`` through the fused step: the same draws, outputs and particle state."""
         batch, length = observation.shape[:2]
@@ -447,7 +443,7 @@ class ParticleFilter(nn.Module):
             observed = None if observed is None else observed.to(device)
         outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled(), keys=self.outputs)
         x, log_weight = fused.run(
-            particles.get("x"), particles.get("log_weight"), observation, observed, outputs.record
+            particles.get("x"), particles.get("log_weight"), observation, observed, outputs.record, labels
         )
         state = new_particles({"x": x, "log_weight": log_weight}, x, device)
         return outputs.tensordict(batch, device), state

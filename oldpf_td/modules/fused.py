@@ -22,6 +22,7 @@ cloud leaves live in the particle TensorDict), carried particles with leaves bes
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -35,13 +36,14 @@ from oldpf_td.modules.components import (
     Propose,
     TransitionDensity,
     Weigh,
+    condition_on_label,
     weigh,
     weighted_mean,
 )
 from oldpf_td.modules.gradients import current_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, gather_leaf
 
-__all__ = ["FusedStep", "fuse"]
+__all__ = ["FusedStep", "Labels", "fuse"]
 
 _HOOKS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
 _GLOBAL_HOOKS = (
@@ -72,6 +74,25 @@ def _default_keys(kind: type) -> dict[str, object]:
         }[kind]()
         _DEFAULT_KEYS[kind] = _keys(made)
     return _DEFAULT_KEYS[kind]
+
+
+@dataclass(frozen=True)
+class Labels:
+    """A window's exact labels, checked: ``values`` ``(B, L, d_x)`` (NaN rows zero-filled), the
+    ``(B, L)`` ``mask`` of labelled rows, and ``any_at[t]``, whether step ``t`` has any (read
+    once a window, so the step loop does not ask the device)."""
+
+    values: torch.Tensor
+    mask: torch.Tensor
+    any_at: list[bool]
+
+    def condition(
+        self, x: torch.Tensor, log_weight: torch.Tensor, t: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The cloud after step ``t`` conditioned on its labels (:func:`condition_on_label`)."""
+        if not self.any_at[t]:
+            return x, log_weight
+        return condition_on_label(x, log_weight, self.values[:, t], self.mask[:, t])
 
 
 class FusedStep:
@@ -112,6 +133,7 @@ class FusedStep:
         observation: torch.Tensor,
         observed: torch.Tensor | None,
         record: Callable[[int, dict[str, torch.Tensor]], None],
+        labels: Labels | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Filter the window from the particles ``(x, log_weight)``; return the last ones.
 
@@ -121,6 +143,8 @@ class FusedStep:
             observation: ``(B, L, d_y)``, missing rows zero-filled.
             observed: the ``(B, L)`` mask of observed rows, or ``None`` (all observed).
             record: called after each step ``t`` with the step's outputs by key.
+            labels: exact labels the cloud is conditioned on after each step's outputs
+                (:class:`Labels`), or ``None``.
         """
         propose, transition, resampler, mode = self.propose, self.transition, self.resampler, self.mode
         measurement = self.likelihood.measurement
@@ -150,6 +174,8 @@ class FusedStep:
             else:
                 x, log_weight = gather_leaf(candidates, index), new_log_weight
             record(t, outputs)
+            if labels is not None:
+                x, log_weight = labels.condition(x, log_weight, t)
         return x, log_weight
 
 
