@@ -68,7 +68,7 @@ def _task(job: tuple[str, list[int], float, list[str]]) -> list[tuple[str, str, 
     else:
         methods = ["methods=[semi]", f"labels.fraction={fraction}"]
     cfg = _config(setting, [*_seed_overrides(setting, seeds), *methods, *overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
     torch.manual_seed(seeds[0])
     rows = []
     for method, result in run_experiment(cfg).items():

@@ -1,43 +1,58 @@
 """Time (and optionally profile) supervised pre-training steps of many seeds at once.
 
-    python benchmarks/pretrain_speed.py --members 50 --dim 5 --chunk-sizes 1 2 5 [--profile]
-    python benchmarks/pretrain_speed.py --experiment tracking --members 50 --chunk-sizes 2
+    python benchmarks/pretrain_speed.py --members 50 --dim 5 --rounds 3
+    python benchmarks/pretrain_speed.py --experiment tracking --members 50
+    python benchmarks/pretrain_speed.py --members 50 --chunk-sizes 1 2 5 --kernels fast
 
-Builds the reproduction's LGSSM (or tracking) filter for ``--members`` seeds in one ensemble and times
-``--steps`` pre-training steps (batch 10 trajectories of 50 steps per member, N = 100) for
-each gradient-accumulation ``chunk_size``, with the process's peak resident memory so far.
-``--profile`` prints the ``torch.profiler`` operator table of one more step.
+Builds the reproduction's LGSSM (or tracking) NF-DPF for ``--members`` seeds in one ensemble
+and times pre-training steps (a mini-batch of 10 trajectories of 50 steps per member,
+N = 100) for each gradient-accumulation ``chunk_size`` and each choice of network kernels
+(:mod:`oldpf_td.modules.mlp_kernels`: ``fast``, the hand-written MLP passes, and
+``reference``, the layer-by-layer arithmetic the library had before them), alternating
+the choices in each of ``--rounds`` rounds on the same machine. Each run starts from the
+same seed and takes ``--steps`` steps; its first step (memory warm-up) is not timed. It
+prints the median seconds per step, the trajectories per second (members x 10 / seconds)
+and the ratio to the first kernel choice's, with the process's peak resident memory so far.
+``--profile`` prints the ``torch.profiler`` operator table of one more step of the first
+choice.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import resource
+import statistics
 import time
 
 import torch
 from omegaconf import OmegaConf
 
 from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.modules.mlp_kernels import KERNELS, network_kernels
+from oldpf_td.runtime import configure_cpu
 from oldpf_td.training import make_optimizer, pretrain
 
 BATCH = 10
 
 
-def _pretrain(data, chunk_size: int) -> float:
-    """Seconds per pre-training step over ``data`` (one epoch) with ``chunk_size``."""
+def _step_seconds(data, chunk_size: int, kernels: str) -> list[float]:
+    """Seconds of each pre-training step over ``data`` (one epoch) but the first."""
+    torch.manual_seed(0)
     pf = make_filter(data, OmegaConf.load("configs/filter/nf.yaml"), 100)
     optimizer = make_optimizer(pf.parameters(), lr=0.002)
-    started = time.perf_counter()
-    losses = pretrain(
-        pf,
-        data.pretrain,
-        optimizer,
-        batch_size=BATCH,
-        ensemble_size=data.ensemble_size,
-        chunk_size=chunk_size,
-    )
-    return (time.perf_counter() - started) / len(losses)
+    stamps = [time.perf_counter()]
+    with network_kernels(kernels):
+        pretrain(
+            pf,
+            data.pretrain,
+            optimizer,
+            batch_size=BATCH,
+            ensemble_size=data.ensemble_size,
+            chunk_size=chunk_size,
+            callback=lambda step, loss: stamps.append(time.perf_counter()),
+        )
+    return [b - a for a, b in itertools.pairwise(stamps[1:])]
 
 
 def main() -> None:
@@ -45,29 +60,45 @@ def main() -> None:
     parser.add_argument("--members", type=int, default=50)
     parser.add_argument("--experiment", choices=["lgssm", "tracking"], default="lgssm")
     parser.add_argument("--dim", type=int, default=5, help="state dimension of the LGSSM")
-    parser.add_argument("--steps", type=int, default=5, help="timed pre-training steps per chunk size")
-    parser.add_argument("--chunk-sizes", type=int, nargs="+", default=[1, 2, 5])
+    parser.add_argument("--steps", type=int, default=3, help="steps per run (the first is not timed)")
+    parser.add_argument("--rounds", type=int, default=3, help="runs of every choice, alternating")
+    parser.add_argument("--chunk-sizes", type=int, nargs="+", default=[2])
+    parser.add_argument("--kernels", nargs="+", choices=KERNELS, default=list(KERNELS))
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    if args.steps < 2:
+        parser.error("--steps must be at least 2 (the first step of a run is not timed)")
+    configure_cpu(args.threads)
     experiment = OmegaConf.create({"name": args.experiment, "d": args.dim, "variant": "code"})
     data = make_data(experiment, list(range(args.members)), 10, args.steps * BATCH, 50)
     shape = f"d={args.dim}" if args.experiment == "lgssm" else "tracking"
-    print(f"threads={args.threads} members={args.members} {shape} N=100, {args.steps} steps each")
+    print(
+        f"torch {torch.__version__}, threads={args.threads}, members={args.members}, {shape}, N=100, "
+        f"batch {BATCH} x 50 steps per member; {args.rounds} rounds of {args.steps - 1} timed steps"
+    )
+    print("| chunk | kernels | s / step (median) | trajectories / s | ratio | peak RSS GiB |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for chunk_size in args.chunk_sizes:
-        seconds = _pretrain(data, chunk_size)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-        print(
-            f"chunk_size={chunk_size}: {seconds:.2f} s per step, peak RSS so far {peak:.2f} GiB", flush=True
-        )
+        seconds: dict[str, list[float]] = {kernels: [] for kernels in args.kernels}
+        for _ in range(args.rounds):
+            for kernels in args.kernels:
+                seconds[kernels] += _step_seconds(data, chunk_size, kernels)
+        first = statistics.median(seconds[args.kernels[0]])
+        for kernels, times in seconds.items():
+            median = statistics.median(times)
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+            rate = args.members * BATCH / median
+            ratio = first / median
+            cells = [chunk_size, kernels, f"{median:.2f}", f"{rate:.1f}", f"{ratio:.2f}", f"{peak:.2f}"]
+            print("| " + " | ".join(map(str, cells)) + " |", flush=True)
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        one = make_data(experiment, list(range(args.members)), 10, BATCH, 50)
+        one = make_data(experiment, list(range(args.members)), 10, 2 * BATCH, 50)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
-            _pretrain(one, args.chunk_sizes[0])
-        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+            _step_seconds(one, args.chunk_sizes[0], args.kernels[0])
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
 
 
 if __name__ == "__main__":

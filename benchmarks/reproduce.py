@@ -48,7 +48,7 @@ def main(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     started = time.perf_counter()
     check_settings(cfg)
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
     if cfg.setting is not None:  # one job of a sweep: the callback gathers the results
         print(f"saved {save_result(_run(cfg, cfg.setting), out_dir)}")
         return

@@ -28,7 +28,7 @@ __all__ = ["pretraining_time", "run_and_report"]
 
 def run_and_report(cfg: DictConfig) -> dict:
     """Run ``cfg`` and write ``results.json`` and ``rmse.png`` into the hydra run folder."""
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     config = OmegaConf.to_container(cfg, resolve=True)
     name = f"{cfg.experiment.name}-{cfg.experiment.variant}-seed{cfg.seed}"

@@ -220,6 +220,7 @@ class _RunKeys:
     device: str = "cpu"
     threads: int = 1
     flush_denormal: bool = True
+    network_kernels: str = "reference"
     progress: bool = True
     record_nonfinite: bool = False
     checkpoint_dir: str | None = None

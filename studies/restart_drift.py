@@ -53,7 +53,7 @@ def restart_errors(cfg) -> tuple[torch.Tensor, torch.Tensor]:
 def main(overrides: list[str]) -> None:
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose("online_tracking", overrides=["logger=none", "progress=false", *overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
     errors, constant = restart_errors(cfg)
     setting = " ".join(overrides) or "defaults"
     print(f"{errors.shape[0]} restarts at the true state, seed {cfg.seed}, {setting}")

@@ -49,7 +49,7 @@ def _task(job: tuple[str, list[int], list[str]]) -> dict[str, dict[int, float]]:
         cfg = _config([f"seed={seeds[0]}", "pretrain.stage=online", "methods=[pretrained]", *overrides])
     else:
         cfg = _config([f"seed={seeds[0]}", *overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal)
+    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
     torch.manual_seed(seeds[0])
     results = run_experiment(cfg)
     columns: dict[str, dict[int, float]] = {}

@@ -14,7 +14,9 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
+from oldpf_td.modules.mlp_kernels import set_network_kernels, uses_fast_kernels
 from oldpf_td.runtime import configure_cpu
 
 N = 4_000_000
@@ -53,3 +55,17 @@ def test_a_pool_started_earlier_keeps_its_threads_unflushed() -> None:
 def test_configure_cpu_refuses_no_threads() -> None:
     with pytest.raises(ValueError, match="threads must be >= 1, got 0"):
         configure_cpu(0)
+
+
+def test_configure_cpu_sets_the_network_kernels() -> None:
+    threads = torch.get_num_threads()
+    try:
+        configure_cpu(threads, network_kernels="fast")
+        assert uses_fast_kernels()
+        configure_cpu(threads)  # None leaves the choice
+        assert uses_fast_kernels()
+        with pytest.raises(ValueError, match="'fastest'"):
+            configure_cpu(threads, network_kernels="fastest")
+    finally:
+        set_network_kernels("reference")
+    assert not uses_fast_kernels()

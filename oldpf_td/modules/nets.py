@@ -24,6 +24,8 @@ from torch.nn.modules.module import (
     _global_forward_pre_hooks,
 )
 
+from oldpf_td.modules.mlp_kernels import MIN_ROWS, tanh_mlp, uses_fast_kernels
+
 __all__ = ["MLP", "EnsembleLinear", "ensemble_view", "load_into_ensemble", "member_parameter"]
 
 
@@ -140,21 +142,26 @@ class EnsembleLinear(nn.Module):
             self.bias = nn.Parameter(b)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.shape[-1] != self.in_features:
-            raise ValueError(f"expected last dimension {self.in_features}, got shape {tuple(x.shape)}")
+        self._check_input(x)
         weight, bias = self._weight_bias()
         if self.ensemble_size is None:
             return _affine(x, weight, bias, self.out_features)
         members = self.ensemble_size
-        if x.dim() < 2 or x.shape[0] % members:
-            raise ValueError(
-                f"input of shape {tuple(x.shape)}: leading dimension must be a multiple of "
-                f"the ensemble size {members}"
-            )
         lead = x.shape[:-1]
         flat = x.reshape(members, -1, self.in_features)
         out = _batched_affine(flat, weight.transpose(1, 2), bias, self.out_features)
         return out.reshape(*lead, self.out_features)
+
+    def _check_input(self, x: torch.Tensor) -> None:
+        """Raise, naming the shape, unless ``x`` is ``(*batch, in)`` with ``batch[0]`` a multiple of ``E``."""
+        if x.shape[-1] != self.in_features:
+            raise ValueError(f"expected last dimension {self.in_features}, got shape {tuple(x.shape)}")
+        members = self.ensemble_size
+        if members is not None and (x.dim() < 2 or x.shape[0] % members):
+            raise ValueError(
+                f"input of shape {tuple(x.shape)}: leading dimension must be a multiple of "
+                f"the ensemble size {members}"
+            )
 
     def _weight_bias(self) -> tuple[torch.Tensor, torch.Tensor]:
         # Read from the parameter dict: ``nn.Module.__getattr__`` costs about half a
@@ -184,6 +191,25 @@ class EnsembleLinear(nn.Module):
         >>> torch.allclose(layer.forward_with_context(x, c), joint, atol=1e-6)
         True
         """
+        share = self._context_share(x, context)
+        if share is None:
+            # A context to broadcast, or one row for every member: the concatenated form.
+            expanded = context.unsqueeze(-2).expand(*x.shape[:-1], context.shape[-1])
+            return self(torch.cat([x, expanded], -1))
+        weight, _ = self._weight_bias()
+        k = x.shape[-1]
+        if self.ensemble_size is None:
+            return nn.functional.linear(x, weight[:, :k]) + share.unsqueeze(-2)
+        flat = x.reshape(self.ensemble_size, -1, k)
+        out = torch.bmm(flat, weight[:, :, :k].transpose(1, 2)).reshape(*x.shape[:-1], self.out_features)
+        return out + share.unsqueeze(-2)
+
+    def _context_share(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor | None:
+        """The context's share of the output with the bias, ``(*context.shape[:-1], out)``.
+
+        ``None`` when the context is not one row per row of ``x.shape[:-1]`` (see
+        :meth:`forward_with_context`); raises, naming both shapes, when they do not fit.
+        """
         k = x.shape[-1]
         if context.dim() != x.dim() - 1 or k + context.shape[-1] != self.in_features:
             raise ValueError(
@@ -192,24 +218,18 @@ class EnsembleLinear(nn.Module):
             )
         members = self.ensemble_size
         if context.shape[:-1] != x.shape[:-2] or (members is not None and x.dim() < 3):
-            # A context to broadcast, or one row for every member: the concatenated form.
-            expanded = context.unsqueeze(-2).expand(*x.shape[:-1], context.shape[-1])
-            return self(torch.cat([x, expanded], -1))
+            return None
         weight, bias = self._weight_bias()
         if members is None:
-            out = nn.functional.linear(x, weight[:, :k])
-            shared = nn.functional.linear(context, weight[:, k:], bias)
-            return out + shared.unsqueeze(-2)
+            return nn.functional.linear(context, weight[:, k:], bias)
         if x.shape[0] % members:
             raise ValueError(
                 f"input of shape {tuple(x.shape)}: leading dimension must be a multiple of "
                 f"the ensemble size {members}"
             )
-        flat = x.reshape(members, -1, k)
-        out = torch.bmm(flat, weight[:, :, :k].transpose(1, 2)).reshape(*x.shape[:-1], self.out_features)
         flat_context = context.reshape(members, -1, context.shape[-1])
-        shared = torch.baddbmm(bias.unsqueeze(1), flat_context, weight[:, :, k:].transpose(1, 2))
-        return out + shared.reshape(*context.shape[:-1], 1, self.out_features)
+        share = torch.baddbmm(bias.unsqueeze(1), flat_context, weight[:, :, k:].transpose(1, 2))
+        return share.reshape(*context.shape[:-1], self.out_features)
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, ensemble={self.ensemble_size}"
@@ -260,12 +280,68 @@ class MLP(nn.Sequential):
         >>> torch.allclose(mlp.forward_with_context(x, c), joint, atol=1e-6)
         True
         """
+        affine = self._kernel_layers(x)
+        if affine is not None:
+            share = affine[0]._context_share(x, context)
+            if share is not None:
+                return _run_kernels(affine, x, share, context.shape[:-1])
         layers = iter(self._modules.values())
         return _run_layers(layers, next(layers).forward_with_context(x, context))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The layers in order, as ``nn.Sequential`` (see :func:`_run_layers`)."""
-        return _run_layers(self._modules.values(), x)
+        """The layers in order, as ``nn.Sequential`` (see :func:`_run_layers`).
+
+        With the ``fast`` network kernels (:mod:`oldpf_td.modules.mlp_kernels`), a tanh MLP
+        of plain :class:`EnsembleLinear` layers with no hooks runs as one hand-written pass.
+        """
+        affine = self._kernel_layers(x)
+        if affine is None:
+            return _run_layers(self._modules.values(), x)
+        first = affine[0]
+        first._check_input(x)
+        return _run_kernels(affine, x, first._weight_bias()[1], ())
+
+    def _kernel_layers(self, x: torch.Tensor) -> list[EnsembleLinear] | None:
+        """The affine layers when :func:`~oldpf_td.modules.mlp_kernels.tanh_mlp` runs this MLP on ``x``.
+
+        That is with the ``fast`` kernels, for at least ``MIN_ROWS`` input rows (fewer run
+        faster layer by layer), and a tanh MLP of plain layers with no hooks.
+        """
+        if not uses_fast_kernels() or x.numel() < MIN_ROWS * x.shape[-1]:
+            return None
+        modules = list(self._modules.values())
+        affine, activations = modules[0::2], modules[1::2]
+        if len(affine) < 2 or len(activations) != len(affine) - 1:
+            return None
+        if not all(type(m) is EnsembleLinear and calls_directly(m) for m in affine):
+            return None
+        if not all(type(m) is nn.Tanh and calls_directly(m) for m in activations):
+            return None
+        return affine
+
+
+def _run_kernels(
+    affine: list[EnsembleLinear], x: torch.Tensor, share: torch.Tensor, context_batch: tuple[int, ...]
+) -> torch.Tensor:
+    """Run the layers ``affine`` (tanh between) through ``tanh_mlp``, in ``x``'s batch shape.
+
+    ``share`` is the first layer's bias, or a context's share of it with the bias, of shape
+    ``(*context_batch, out)``: one row per block of ``x``'s rows along its last batch dimension.
+    """
+    members = affine[0].ensemble_size or 1
+    params = [layer._weight_bias() for layer in affine]
+    weights = [weight for weight, _ in params]
+    biases = [bias for _, bias in params[1:]]
+    if affine[0].ensemble_size is None:
+        weights = [weight.unsqueeze(0) for weight in weights]
+        biases = [bias.unsqueeze(0) for bias in biases]
+    k = x.shape[-1]
+    if context_batch:
+        weights[0] = weights[0][:, :, :k]
+    flat = x.reshape(members, -1, k)
+    shift = share.reshape(members, -1, share.shape[-1])
+    out = tanh_mlp(flat, shift, weights, biases)
+    return out.reshape(*x.shape[:-1], out.shape[-1])
 
 
 def _run_layers(layers: Iterable[nn.Module], x: torch.Tensor) -> torch.Tensor:
