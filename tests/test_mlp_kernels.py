@@ -177,3 +177,13 @@ def test_bad_shift_is_refused_by_shape() -> None:
     x, shift = torch.randn(2, 6, 3), torch.randn(2, 4, 5)
     with pytest.raises(ValueError, match=r"shift of shape \(2, 4, 5\)"):
         tanh_mlp(x, shift, [torch.randn(2, 5, 3), torch.randn(2, 2, 5)], [torch.randn(2, 2)])
+
+
+def test_second_derivatives_are_refused_not_wrong() -> None:
+    """The hand-written backward is not itself differentiable: a double backward raises."""
+    mlp = _randomised(MLP(4, 3, hidden=(8,), ensemble_size=2), seed=11)
+    x = torch.randn(4, 5, 4, requires_grad=True)
+    with network_kernels("fast"):
+        (grad,) = torch.autograd.grad(mlp(x).square().sum(), [x], create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        grad.sum().backward()

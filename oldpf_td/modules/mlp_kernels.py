@@ -19,6 +19,7 @@ layer-by-layer modules and autograd's generic formulas do slowly on CPU
 
 Its values equal the layer-by-layer ones to float tolerance, not to the bit
 (``tests/test_mlp_kernels.py`` checks them against float64 layers and finite differences).
+It gives first derivatives only: a second backward through it (``create_graph=True``) raises.
 
 The choice is process-wide: ``"reference"`` (the default: the layer-by-layer modules, the
 arithmetic every committed result was computed with, to the bit) or ``"fast"`` (these passes,
@@ -34,6 +35,7 @@ from collections.abc import Iterator, Sequence
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 __all__ = ["KERNELS", "MIN_ROWS", "network_kernels", "set_network_kernels", "tanh_mlp", "uses_fast_kernels"]
 
@@ -131,6 +133,7 @@ class _TanhMLP(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:
         num_layers = ctx.num_layers
         saved = ctx.saved_tensors
