@@ -42,6 +42,7 @@ _EXPORTS = {
     ),
     **dict.fromkeys(["Flow", "realnvp"], f"{_MODULES}.flows"),
     **dict.fromkeys(["DiagonalGaussianNoise", "FullGaussianNoise"], f"{_MODULES}.noise"),
+    **dict.fromkeys(["network_kernels", "set_network_kernels"], f"{_MODULES}.mlp_kernels"),
     **dict.fromkeys(["LinearMap", "ResidualMLP"], f"{_MODULES}.maps"),
     **dict.fromkeys(["MixtureProposal", "RobustTransition", "defend"], f"{_MODULES}.defensive"),
     # objectives
