@@ -12,7 +12,8 @@ N = 100) for each gradient-accumulation ``chunk_size`` and each choice of networ
 the choices in each of ``--rounds`` rounds on the same machine. Each run starts from the
 same seed and takes ``--steps`` steps; its first step (memory warm-up) is not timed. It
 prints the median seconds per step, the trajectories per second (members x 10 / seconds)
-and the ratio to the first kernel choice's, with the process's peak resident memory so far.
+and the ratio to the first kernel choice's, then the process's peak resident memory (one
+figure for all the runs: they share the process).
 ``--profile`` prints the ``torch.profiler`` operator table of one more step of the first
 choice.
 """
@@ -77,8 +78,8 @@ def main() -> None:
         f"torch {torch.__version__}, threads={args.threads}, members={args.members}, {shape}, N=100, "
         f"batch {BATCH} x 50 steps per member; {args.rounds} rounds of {args.steps - 1} timed steps"
     )
-    print("| chunk | kernels | s / step (median) | trajectories / s | ratio | peak RSS GiB |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| chunk | kernels | s / step (median) | trajectories / s | ratio |")
+    print("| --- | --- | --- | --- | --- |")
     for chunk_size in args.chunk_sizes:
         seconds: dict[str, list[float]] = {kernels: [] for kernels in args.kernels}
         for _ in range(args.rounds):
@@ -87,11 +88,11 @@ def main() -> None:
         first = statistics.median(seconds[args.kernels[0]])
         for kernels, times in seconds.items():
             median = statistics.median(times)
-            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
             rate = args.members * BATCH / median
-            ratio = first / median
-            cells = [chunk_size, kernels, f"{median:.2f}", f"{rate:.1f}", f"{ratio:.2f}", f"{peak:.2f}"]
+            cells = [chunk_size, kernels, f"{median:.2f}", f"{rate:.1f}", f"{first / median:.2f}"]
             print("| " + " | ".join(map(str, cells)) + " |", flush=True)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"peak resident memory of the process (all runs): {peak:.2f} GiB")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

@@ -43,8 +43,8 @@ __all__ = ["KERNELS", "MIN_ROWS", "network_kernels", "set_network_kernels", "tan
 KERNELS = ("fast", "reference")
 
 #: The fewest input rows (all members together) the fast kernels take; below it the
-#: layer-by-layer modules are faster (``benchmarks/mlp_kernels.py``: at 1 x 100 and
-#: 1 x 1,000 rows the hand-written passes cost more, from 5 x 100 on less).
+#: layer-by-layer modules are faster (``benchmarks/mlp_kernels.py``: forward and backward at
+#: 1 x 100, 1 x 1,000 and 5 x 100 rows the hand-written passes cost more, at 10 x 1,000 less).
 MIN_ROWS = 2048
 
 _choice = {"kernels": "reference"}
