@@ -9,9 +9,11 @@ factor), estimate, resample, with no module, TensorDict or check in between. Bot
 steps; forward (no gradient) and forward+backward (the log-evidence differentiated with respect
 to ``A`` and ``C``). The library runs its fused step (``ParticleFilter``'s ``fused``, the default
 where the step allows it) and, in the same rounds, the generic step (``fused=False``), each
-recording all the per-step outputs and the log-evidence alone. The implementations alternate
-within each round and the figure is the median over rounds, so a busy machine slows all alike;
-the ratio is the one to read.
+recording all the per-step outputs and the log-evidence alone; ``--compile`` adds the generic
+step through ``torch.compile`` and the fused step compiled (``compile_step=True``). The
+implementations alternate within each round and the figure is the median over rounds, so a busy
+machine slows all alike; the ratio is the one to read. The first round warms up (and compiles)
+untimed; its seconds are printed below the table.
 """
 
 from __future__ import annotations
@@ -69,11 +71,13 @@ def _library(
     outputs: tuple[str, ...] | None = None,
     compiled: bool = False,
     fused: bool = True,
+    compile_step: bool = False,
 ) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
     """The library's bootstrap filter; ``outputs``: the per-step outputs it records (all by
     default); ``compiled``: its step through ``torch.compile`` (compiled in the warm-up round;
     the generic step); ``fused``: the fused step (``ParticleFilter``'s ``fused``), else the
-    generic one (a ``TensorDictSequential`` over TensorDicts)."""
+    generic one (a ``TensorDictSequential`` over TensorDicts); ``compile_step``: the fused step
+    through ``torch.compile`` (``ParticleFilter``'s ``compile_step``)."""
     dynamics, measurement, prior = linear_gaussian_model(params)
     pf = build_filter(
         dynamics=dynamics,
@@ -83,6 +87,7 @@ def _library(
         resampler="multinomial",
         outputs=outputs,
         fused=fused and not compiled,
+        compile_step=compile_step,
     )
     if compiled:
         pf.step = torch.compile(pf.step)
@@ -122,6 +127,7 @@ def print_table(
     each round on LGSSM observations from ``params``, forward and forward+backward, at each number
     of streams; print the Markdown table of the medians over rounds (ms per step) and the ratios."""
     library = [name for name in implementations if name != "floor"]
+    first_rounds: list[str] = []
     print("| B | pass | floor | " + " | ".join(f"{name} | ratio" for name in library) + " |")
     print("| --- | --- | --- |" + " --- | --- |" * len(library))
     for batch in streams:
@@ -136,6 +142,13 @@ def print_table(
             cells = " | ".join(f"{medians[name]:.3f} | {medians[name] / floor:.2f}" for name in library)
             kind = "fwd+bwd" if backward else "fwd"
             print(f"| {batch} | {kind} | {floor:.3f} | {cells} |", flush=True)
+            first_rounds.append(
+                f"B = {batch} {kind}: "
+                + ", ".join(f"{name} {times[name][0] * steps:.1f}" for name in implementations)
+            )
+    print("\nseconds of the untimed first round (warm-up, compiling):")
+    for line in first_rounds:
+        print(f"  {line}")
 
 
 def main() -> None:
@@ -144,7 +157,11 @@ def main() -> None:
     parser.add_argument("--streams", type=int, nargs="+", default=[1, 64])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--compile", action="store_true", help="also time the step through torch.compile")
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also time the generic and the fused step through torch.compile",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM)
@@ -158,7 +175,8 @@ def main() -> None:
         "fused, log-evidence only": _library(params, N_PARTICLES, outputs=evidence),
     }
     if args.compile:
-        implementations["compiled step"] = _library(params, N_PARTICLES, compiled=True)
+        implementations["compiled generic step"] = _library(params, N_PARTICLES, compiled=True)
+        implementations["fused, compiled"] = _library(params, N_PARTICLES, compile_step=True)
     print_table(implementations, params, args.streams, args.steps, args.rounds)
 
 

@@ -1,6 +1,6 @@
 """The library's NF-DPF step against a hand-written plain-torch floor, timed in the same rounds.
 
-    python benchmarks/nfdpf_floor.py [--threads 1] [--streams 1 64] [--steps 100] [--rounds 9]
+    python benchmarks/nfdpf_floor.py [--threads 1] [--streams 1 64] [--steps 100] [--rounds 9] [--compile]
 
 The filter is ``nf_dpf(5, 5, GaussianPrior(...), num_particles=100, hidden=(32,), num_blocks=2,
 resampler="multinomial")`` on the paper's pre-training LGSSM at d = 5 (``lgssm_params(5,
@@ -20,7 +20,8 @@ tensor operations on the library filter's own parameter tensors (read from its m
 module call, no TensorDict, no check inside the loop). Shared parameters: forward+backward
 differentiates the summed log-evidence of both with respect to the same tensors (all of the
 filter's parameters). The library runs its fused step (the default) with all its per-step
-outputs and, in the same rounds, with the log-evidence alone. The implementations alternate
+outputs and, in the same rounds, with the log-evidence alone (``--compile`` adds the fused step
+through ``torch.compile``, ``compile_step=True``, all outputs). The implementations alternate
 within each round and the figure is the median over rounds (the timing loop:
 ``floor_speed.print_table``); the ratio is the one to read.
 
@@ -240,6 +241,9 @@ def main() -> None:
     parser.add_argument("--streams", type=int, nargs="+", default=[1, 64])
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument(
+        "--compile", action="store_true", help="also time the fused step through torch.compile"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM, **STAGE)
@@ -258,6 +262,11 @@ def main() -> None:
         "fused step": _library_run(pf),
         "fused, log-evidence only": _library_run(evidence_only),
     }
+    if args.compile:
+        compiled = _library()
+        compiled.load_state_dict(pf.state_dict())
+        compiled.compile_step = True
+        implementations["fused, compiled"] = _library_run(compiled)
     print(
         f"threads {torch.get_num_threads()}; d = {DIM}, N = {N_PARTICLES}, T = {args.steps}, float32; "
         "ms per step, median of rounds"

@@ -81,6 +81,7 @@ def build_filter(
     ess_threshold: float = 1.0,
     outputs: Sequence[str] | None = None,
     fused: bool | None = None,
+    compile_step: bool = False,
 ) -> ParticleFilter:
     """Compose a particle filter from its models.
 
@@ -96,6 +97,7 @@ def build_filter(
         outputs: the per-step outputs to record (see :class:`ParticleFilter`); without
             ``estimate`` the step does not compute it. The losses need the default (all).
         fused: run the step fused (see :class:`ParticleFilter`).
+        compile_step: run the fused step through ``torch.compile`` (see :class:`ParticleFilter`).
 
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -119,7 +121,9 @@ def build_filter(
     modules["resample"] = resampler
     step = FilterStep(modules)
     state_dim = _given_or_stated(None, [dynamics, prior], "state_dim", "the dynamics or the prior")
-    return ParticleFilter(step, prior, num_particles, state_dim, outputs=outputs, fused=fused)
+    return ParticleFilter(
+        step, prior, num_particles, state_dim, outputs=outputs, fused=fused, compile_step=compile_step
+    )
 
 
 class FilterStep(TensorDictSequential):
@@ -271,6 +275,14 @@ class ParticleFilter(nn.Module):
             no hooks, not the ``marginal`` gradient; otherwise the generic step), ``True``
             always (a ``ValueError`` saying why where the step does not allow it), ``False``
             never. An attribute, which may be changed.
+        compile_step: run each step of the fused step through ``torch.compile``
+            (:func:`~oldpf_td.modules.fused.compiled_advance`: the same random draws, outputs
+            equal to float tolerance rather than to the bit). The first window of each new
+            shape, gradient mode or model compiles (seconds to a minute on a CPU, less from
+            inductor's disk cache); after that a step costs less where the per-operation
+            overhead dominates, as for the flow filters at few streams
+            (``benchmarks/nfdpf_floor.py``, ``docs/speed.md``). Needs a step that runs fused
+            (a ``ValueError`` saying why otherwise). An attribute, which may be changed.
 
     Raises:
         ValueError: a dimension that is not given and that its part does not state, or an
@@ -291,6 +303,8 @@ class ParticleFilter(nn.Module):
 
     #: See ``fused`` above (a class default too, for filters pickled before the attribute).
     fused: bool | None = None
+    #: See ``compile_step`` above (a class default too, for filters pickled before it).
+    compile_step: bool = False
 
     def __init__(
         self,
@@ -302,6 +316,7 @@ class ParticleFilter(nn.Module):
         observation_key: str = "observation",
         outputs: Sequence[str] | None = None,
         fused: bool | None = None,
+        compile_step: bool = False,
     ) -> None:
         super().__init__()
         check_integer("num_particles", num_particles, 1)
@@ -318,6 +333,7 @@ class ParticleFilter(nn.Module):
         self.obs_dim = _given_or_stated(obs_dim, measurements, "obs_dim", "the step's measurement model")
         self.observation_key = observation_key
         self.fused = fused
+        self.compile_step = compile_step
 
     def _reference(self) -> torch.Tensor:
         for tensor in (*self.parameters(), *self.buffers()):
@@ -417,11 +433,14 @@ class ParticleFilter(nn.Module):
     def _fused_step(self, particles: TensorDictBase | None) -> FusedStep | None:
         """The fused step for this window, or ``None`` for the generic one (see ``fused``)."""
         if self.fused is False:
+            if self.compile_step:
+                raise ValueError("compile_step=True compiles the fused step, and fused is False")
             return None
         fused = fuse(self.step, self.observation_key, self.outputs, STEP_OUTPUT_KEYS, particles)
         if isinstance(fused, str):
-            if self.fused:
-                raise ValueError(f"fused=True: the step cannot run fused: {fused}")
+            for name in ("fused", "compile_step"):
+                if getattr(self, name):
+                    raise ValueError(f"{name}=True: the step cannot run fused: {fused}")
             return None
         return fused
 
@@ -443,7 +462,13 @@ class ParticleFilter(nn.Module):
             observed = None if observed is None else observed.to(device)
         outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled(), keys=self.outputs)
         x, log_weight = fused.run(
-            particles.get("x"), particles.get("log_weight"), observation, observed, outputs.record, labels
+            particles.get("x"),
+            particles.get("log_weight"),
+            observation,
+            observed,
+            outputs.record,
+            labels,
+            compiled=self.compile_step,
         )
         state = new_particles({"x": x, "log_weight": log_weight}, x, device)
         return outputs.tensordict(batch, device), state

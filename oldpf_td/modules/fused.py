@@ -43,7 +43,7 @@ from oldpf_td.modules.components import (
 from oldpf_td.modules.gradients import current_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, gather_leaf
 
-__all__ = ["FusedStep", "Labels", "fuse"]
+__all__ = ["FusedStep", "Labels", "compiled_advance", "fuse"]
 
 _HOOKS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
 _GLOBAL_HOOKS = (
@@ -134,6 +134,7 @@ class FusedStep:
         observed: torch.Tensor | None,
         record: Callable[[int, dict[str, torch.Tensor]], None],
         labels: Labels | None = None,
+        compiled: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Filter the window from the particles ``(x, log_weight)``; return the last ones.
 
@@ -145,38 +146,67 @@ class FusedStep:
             record: called after each step ``t`` with the step's outputs by key.
             labels: exact labels the cloud is conditioned on after each step's outputs
                 (:class:`Labels`), or ``None``.
+            compiled: run each step through :func:`compiled_advance` (``torch.compile``) instead
+                of :meth:`advance`.
         """
-        propose, transition, resampler, mode = self.propose, self.transition, self.resampler, self.mode
-        measurement = self.likelihood.measurement
+        advance = compiled_advance() if compiled else FusedStep.advance
         for t in range(observation.shape[1]):
-            y = observation[:, t]
             row_observed = None if observed is None else observed[:, t]
-            candidates, log_q, log_p = propose.draw(x, y, row_observed, mode)
-            if transition is not None:
-                log_p = transition.density(candidates, x, mode)
-            log_l = measurement.log_prob(y, candidates)
-            candidate_log_weight, log_evidence, degenerate = weigh(
-                log_weight, log_l, log_p, log_q, row_observed, mode
-            )
-            outputs = {"log_evidence": log_evidence, "degenerate": degenerate}
-            if self.estimate:
-                outputs["estimate"] = weighted_mean(candidate_log_weight, candidates)
-            ess, index, new_log_weight, resampled, ancestor_log_prob = resampler.draw(
-                candidate_log_weight, mode, self.ess
-            )
-            outputs["resampled"] = resampled
-            if ess is not None:
-                outputs["ess"] = ess
-            if ancestor_log_prob is not None:
-                outputs[ANCESTOR_LOG_PROB_KEY] = ancestor_log_prob
-            if index is None:
-                x, log_weight = candidates, candidate_log_weight
-            else:
-                x, log_weight = gather_leaf(candidates, index), new_log_weight
+            x, log_weight, outputs = advance(self, x, log_weight, observation[:, t], row_observed)
             record(t, outputs)
             if labels is not None:
                 x, log_weight = labels.condition(x, log_weight, t)
         return x, log_weight
+
+    def advance(
+        self, x: torch.Tensor, log_weight: torch.Tensor, y: torch.Tensor, observed: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """One step from the particles ``(x, log_weight)`` given the observation row ``y``
+        ``(B, d_y)`` and its ``(B,)`` mask ``observed`` (``None``: all observed): the next
+        particles and the step's outputs by key."""
+        propose, transition, resampler, mode = self.propose, self.transition, self.resampler, self.mode
+        candidates, log_q, log_p = propose.draw(x, y, observed, mode)
+        if transition is not None:
+            log_p = transition.density(candidates, x, mode)
+        log_l = self.likelihood.measurement.log_prob(y, candidates)
+        candidate_log_weight, log_evidence, degenerate = weigh(
+            log_weight, log_l, log_p, log_q, observed, mode
+        )
+        outputs = {"log_evidence": log_evidence, "degenerate": degenerate}
+        if self.estimate:
+            outputs["estimate"] = weighted_mean(candidate_log_weight, candidates)
+        ess, index, new_log_weight, resampled, ancestor_log_prob = resampler.draw(
+            candidate_log_weight, mode, self.ess
+        )
+        outputs["resampled"] = resampled
+        if ess is not None:
+            outputs["ess"] = ess
+        if ancestor_log_prob is not None:
+            outputs[ANCESTOR_LOG_PROB_KEY] = ancestor_log_prob
+        if index is None:
+            return candidates, candidate_log_weight, outputs
+        return gather_leaf(candidates, index), new_log_weight, outputs
+
+
+_COMPILED: dict[str, Callable] = {}
+
+
+def compiled_advance() -> Callable:
+    """:meth:`FusedStep.advance` through ``torch.compile`` (made at the first call, then kept).
+
+    Inductor with ``fallback_random``: the random draws are eager torch's, from the default
+    generator in the same order, so a compiled window draws what an eager one draws; the
+    arithmetic is fused into generated kernels, which round differently, so its outputs equal
+    the eager step's to float tolerance, not to the bit (and a resampling draw that falls on a
+    boundary between two particles may pick the other one). Each new input shape, dtype,
+    device, gradient mode or model compiles anew (a graph per case, ``dynamic=False``);
+    past dynamo's recompile limit a case runs eagerly.
+    """
+    if "advance" not in _COMPILED:
+        _COMPILED["advance"] = torch.compile(
+            FusedStep.advance, dynamic=False, options={"fallback_random": True}
+        )
+    return _COMPILED["advance"]
 
 
 def fuse(

@@ -1,0 +1,84 @@
+"""The compiled fused step (``compile_step=True``) against the eager fused step.
+
+``torch.compile`` with inductor's ``fallback_random`` draws the same random numbers as the eager
+step (eager torch's kernels, the default generator, the same order), and fuses the arithmetic
+into generated kernels that round differently: so from one seed the per-step outputs, the final
+particles and the gradients must equal the eager ones to float32 tolerance (a few ulp of each
+quantity's scale, compounded over the window's steps), and the resampling flags exactly. The
+model is a small NF-DPF (every parameter moved off the identity start, so that the flows act)
+over a short window, where no resampling draw lands within rounding of a boundary between two
+particles (the same ancestors: checked through the final particles). The first call compiles
+(about a minute on a 2-core CPU).
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.priors import GaussianPrior
+
+D, B, L, N = 2, 3, 6, 16
+
+needs_compiler = pytest.mark.skipif(
+    shutil.which("c++") is None and shutil.which("g++") is None,
+    reason="torch.compile's CPU backend needs a C++ compiler",
+)
+
+
+def _filter() -> torch.nn.Module:
+    params = lgssm_params(D)
+    prior = GaussianPrior(params.initial_mean, params.initial_cov)
+    torch.manual_seed(0)
+    pf = nf_dpf(D, D, prior, num_particles=N, hidden=(8,), num_blocks=2, resampler="multinomial")
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for parameter in pf.parameters():
+            parameter.add_(0.05 * torch.randn(parameter.shape, generator=generator))
+    return pf
+
+
+def _window() -> TensorDict:
+    y = simulate_lgssm(lgssm_params(D), B, L, generator=torch.Generator().manual_seed(2))["observation"]
+    return TensorDict({"observation": y}, batch_size=[B, L])
+
+
+def _run(pf, window: TensorDict, compiled: bool):
+    pf.compile_step = compiled
+    outputs, particles = pf(window, generator=torch.Generator().manual_seed(3))
+    grads = torch.autograd.grad(outputs["log_evidence"].sum(), list(pf.parameters()))
+    return outputs, particles, grads
+
+
+@needs_compiler
+def test_compiled_step_equals_eager_to_float_tolerance():
+    pf, window = _filter(), _window()
+    eager_outputs, eager_particles, eager_grads = _run(pf, window, compiled=False)
+    outputs, particles, grads = _run(pf, window, compiled=True)
+    assert set(outputs.keys()) == set(eager_outputs.keys())
+    for key in ("resampled", "degenerate"):
+        assert torch.equal(outputs[key], eager_outputs[key]), key
+    for key in ("log_evidence", "estimate", "ess"):
+        scale = eager_outputs[key].abs().max().item()
+        torch.testing.assert_close(outputs[key], eager_outputs[key], rtol=0, atol=1e-5 * max(scale, 1.0))
+    torch.testing.assert_close(particles["x"], eager_particles["x"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(particles["log_weight"], eager_particles["log_weight"], rtol=0, atol=1e-6)
+    for grad, eager in zip(grads, eager_grads, strict=True):
+        torch.testing.assert_close(grad, eager, rtol=0, atol=1e-4 * max(eager.abs().max().item(), 1e-3))
+
+
+def test_compile_step_refuses_a_step_that_cannot_run_fused():
+    pf, window = _filter(), _window()
+    pf.compile_step, pf.fused = True, False
+    with pytest.raises(ValueError, match="compile_step=True compiles the fused step, and fused is False"):
+        pf(window)
+    pf.fused = None
+    handle = pf.step.register_forward_hook(lambda module, args, out: None)
+    with pytest.raises(ValueError, match=r"compile_step=True: the step cannot run fused: .*hooks"):
+        pf(window)
+    handle.remove()
