@@ -3,17 +3,19 @@
     python benchmarks/pretrain_speed.py --members 50 --dim 5 --rounds 3
     python benchmarks/pretrain_speed.py --experiment tracking --members 50
     python benchmarks/pretrain_speed.py --members 50 --chunk-sizes 1 2 5 --kernels fast
+    python benchmarks/pretrain_speed.py --members 50 --compile
 
 Builds the reproduction's LGSSM (or tracking) NF-DPF for ``--members`` seeds in one ensemble
 and times pre-training steps (a mini-batch of 10 trajectories of 50 steps per member,
 N = 100) for each gradient-accumulation ``chunk_size`` and each choice of network kernels
 (:mod:`oldpf_td.modules.mlp_kernels`: ``fast``, the hand-written MLP passes, and
 ``reference``, the layer-by-layer arithmetic the library had before them), alternating
-the choices in each of ``--rounds`` rounds on the same machine. Each run starts from the
-same seed and takes ``--steps`` steps; its first step (memory warm-up) is not timed. It
-prints the median seconds per step, the trajectories per second (members x 10 / seconds)
-and the ratio to the first kernel choice's, then the process's peak resident memory (one
-figure for all the runs: they share the process).
+the choices in each of ``--rounds`` rounds on the same machine; ``--compile`` adds each kernel
+choice with the filter's step through ``torch.compile`` (``compile_step=True``). Each run starts
+from the same seed and takes ``--steps`` steps; its first step (memory warm-up, and compiling)
+is not timed. It prints the median seconds per step, the trajectories per second (members x 10
+/ seconds), the ratio to the first choice's and the median seconds of the untimed first steps,
+then the process's peak resident memory (one figure for all the runs: they share the process).
 ``--profile`` prints the ``torch.profiler`` operator table of one more step of the first
 choice.
 """
@@ -37,10 +39,11 @@ from oldpf_td.training import make_optimizer, pretrain
 BATCH = 10
 
 
-def _step_seconds(data, chunk_size: int, kernels: str) -> list[float]:
-    """Seconds of each pre-training step over ``data`` (one epoch) but the first."""
+def _step_seconds(data, chunk_size: int, kernels: str, compile_step: bool = False) -> list[float]:
+    """Seconds of each pre-training step over ``data`` (one epoch), the first one first."""
     torch.manual_seed(0)
     pf = make_filter(data, OmegaConf.load("configs/filter/nf.yaml"), 100)
+    pf.compile_step = compile_step
     optimizer = make_optimizer(pf.parameters(), lr=0.002)
     stamps = [time.perf_counter()]
     with network_kernels(kernels):
@@ -53,7 +56,7 @@ def _step_seconds(data, chunk_size: int, kernels: str) -> list[float]:
             chunk_size=chunk_size,
             callback=lambda step, loss: stamps.append(time.perf_counter()),
         )
-    return [b - a for a, b in itertools.pairwise(stamps[1:])]
+    return [b - a for a, b in itertools.pairwise(stamps)]
 
 
 def main() -> None:
@@ -66,6 +69,7 @@ def main() -> None:
     parser.add_argument("--chunk-sizes", type=int, nargs="+", default=[2])
     parser.add_argument("--kernels", nargs="+", choices=KERNELS, default=list(KERNELS))
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--compile", action="store_true", help="also each kernel choice with compile_step")
     parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()
     if args.steps < 2:
@@ -78,18 +82,25 @@ def main() -> None:
         f"torch {torch.__version__}, threads={args.threads}, members={args.members}, {shape}, N=100, "
         f"batch {BATCH} x 50 steps per member; {args.rounds} rounds of {args.steps - 1} timed steps"
     )
-    print("| chunk | kernels | s / step (median) | trajectories / s | ratio |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| chunk | kernels | step | s / step (median) | trajectories / s | ratio | first step (s) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    choices = [
+        (kernels, compiled) for compiled in (False, True)[: 1 + args.compile] for kernels in args.kernels
+    ]
     for chunk_size in args.chunk_sizes:
-        seconds: dict[str, list[float]] = {kernels: [] for kernels in args.kernels}
+        seconds: dict[tuple[str, bool], list[float]] = {choice: [] for choice in choices}
+        firsts: dict[tuple[str, bool], list[float]] = {choice: [] for choice in choices}
         for _ in range(args.rounds):
-            for kernels in args.kernels:
-                seconds[kernels] += _step_seconds(data, chunk_size, kernels)
-        first = statistics.median(seconds[args.kernels[0]])
-        for kernels, times in seconds.items():
+            for kernels, compiled in choices:
+                first_step, *steps = _step_seconds(data, chunk_size, kernels, compiled)
+                seconds[kernels, compiled] += steps
+                firsts[kernels, compiled].append(first_step)
+        first = statistics.median(seconds[choices[0]])
+        for (kernels, compiled), times in seconds.items():
             median = statistics.median(times)
             rate = args.members * BATCH / median
-            cells = [chunk_size, kernels, f"{median:.2f}", f"{rate:.1f}", f"{first / median:.2f}"]
+            cells = [chunk_size, kernels, "compiled" if compiled else "eager", f"{median:.2f}", f"{rate:.1f}"]
+            cells += [f"{first / median:.2f}", f"{statistics.median(firsts[kernels, compiled]):.1f}"]
             print("| " + " | ".join(map(str, cells)) + " |", flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"peak resident memory of the process (all runs): {peak:.2f} GiB")

@@ -73,6 +73,7 @@ class FilterConfig:
     defensive_fraction: float | None = None
     jump: float = 0.01
     state_scaling: str = "data"
+    compile_step: bool = False
 
 
 @dataclass

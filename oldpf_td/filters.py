@@ -125,7 +125,9 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     )
     if data.name not in FILTER_BUILDERS:
         raise ValueError(f"no filter for the task {data.name!r}; known: {sorted(FILTER_BUILDERS)}")
-    return FILTER_BUILDERS[data.name](data, filter_cfg, num_particles, common)
+    particle_filter = FILTER_BUILDERS[data.name](data, filter_cfg, num_particles, common)
+    particle_filter.compile_step = bool(getattr(filter_cfg, "compile_step", False))
+    return particle_filter
 
 
 def _tracking_task_filter(

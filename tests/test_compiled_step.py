@@ -14,12 +14,15 @@ particles (the same ancestors: checked through the final particles). The first c
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.experiments import make_data, make_filter
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 
@@ -82,3 +85,12 @@ def test_compile_step_refuses_a_step_that_cannot_run_fused():
     with pytest.raises(ValueError, match=r"compile_step=True: the step cannot run fused: .*hooks"):
         pf(window)
     handle.remove()
+
+
+def test_the_filter_config_switches_the_compiled_step():
+    config = OmegaConf.load(Path(__file__).parents[1] / "configs" / "filter" / "nf.yaml")
+    experiment = OmegaConf.create({"name": "lgssm", "d": D, "variant": "code"})
+    data = make_data(experiment, [0], 2, 4, 5)
+    assert make_filter(data, config, N).compile_step is False
+    config.compile_step = True
+    assert make_filter(data, config, N).compile_step is True
