@@ -34,11 +34,20 @@ needs_compiler = pytest.mark.skipif(
 )
 
 
-def _filter() -> torch.nn.Module:
+def _filter(resampler: str = "multinomial", ess_threshold: float = 1.0) -> torch.nn.Module:
     params = lgssm_params(D)
     prior = GaussianPrior(params.initial_mean, params.initial_cov)
     torch.manual_seed(0)
-    pf = nf_dpf(D, D, prior, num_particles=N, hidden=(8,), num_blocks=2, resampler="multinomial")
+    pf = nf_dpf(
+        D,
+        D,
+        prior,
+        num_particles=N,
+        hidden=(8,),
+        num_blocks=2,
+        resampler=resampler,
+        ess_threshold=ess_threshold,
+    )
     generator = torch.Generator().manual_seed(1)
     with torch.no_grad():
         for parameter in pf.parameters():
@@ -46,8 +55,11 @@ def _filter() -> torch.nn.Module:
     return pf
 
 
-def _window() -> TensorDict:
+def _window(missing: bool = False) -> TensorDict:
     y = simulate_lgssm(lgssm_params(D), B, L, generator=torch.Generator().manual_seed(2))["observation"]
+    if missing:
+        y[0, 1] = float("nan")
+        y[:, 3] = float("nan")
     return TensorDict({"observation": y}, batch_size=[B, L])
 
 
@@ -73,6 +85,25 @@ def test_compiled_step_equals_eager_to_float_tolerance():
     torch.testing.assert_close(particles["log_weight"], eager_particles["log_weight"], rtol=0, atol=1e-6)
     for grad, eager in zip(grads, eager_grads, strict=True):
         torch.testing.assert_close(grad, eager, rtol=0, atol=1e-4 * max(eager.abs().max().item(), 1e-3))
+
+
+@needs_compiler
+def test_compiled_step_with_missing_rows_and_adaptive_resampling():
+    """Forward only: missing observation rows (the mask enters the compiled step) and systematic
+    resampling where the ESS falls below half (the resampled flags must agree exactly)."""
+    pf, window = _filter("systematic", ess_threshold=0.5), _window(missing=True)
+    results = {}
+    for compiled in (False, True):
+        pf.compile_step = compiled
+        with torch.no_grad():
+            results[compiled] = pf(window, generator=torch.Generator().manual_seed(3))
+    (eager_outputs, eager_particles), (outputs, particles) = results[False], results[True]
+    assert not eager_outputs["resampled"].all() and eager_outputs["resampled"].any()
+    assert torch.equal(outputs["resampled"], eager_outputs["resampled"])
+    for key in ("log_evidence", "estimate", "ess"):
+        scale = eager_outputs[key].abs().max().item()
+        torch.testing.assert_close(outputs[key], eager_outputs[key], rtol=0, atol=1e-5 * max(scale, 1.0))
+    torch.testing.assert_close(particles["x"], eager_particles["x"], rtol=0, atol=1e-5)
 
 
 def test_compile_step_refuses_a_step_that_cannot_run_fused():
