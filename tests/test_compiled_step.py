@@ -23,6 +23,9 @@ from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, build_filter
+from oldpf_td.modules.fused import FusedStep, fuse
+from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 
@@ -125,3 +128,47 @@ def test_the_filter_config_switches_the_compiled_step():
     assert make_filter(data, config, N).compile_step is False
     config.compile_step = True
     assert make_filter(data, config, N).compile_step is True
+
+
+def _bootstrap_lgssm() -> torch.nn.Module:
+    dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+    return build_filter(
+        dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N, resampler="multinomial"
+    )
+
+
+@pytest.mark.parametrize("make", [_filter, _bootstrap_lgssm], ids=["nf_dpf", "bootstrap_lgssm"])
+def test_the_compiled_step_is_one_graph(make):
+    """A graph break would run the step as several graphs with Python between them (slower than
+    eager at few streams): the fused step of both filters must trace whole, also after eager
+    windows (which fill the modules' caches)."""
+    pf = make()
+    with torch.no_grad():
+        pf(_window())
+    fused = fuse(pf.step, pf.observation_key, pf.outputs, STEP_OUTPUT_KEYS, None)
+    particles = pf.init_particles(B)
+    y = _window()["observation"][:, 0]
+    with torch.no_grad():
+        explained = torch._dynamo.explain(FusedStep.advance)(
+            fused, particles["x"], particles["log_weight"], y, None
+        )
+    assert explained.graph_break_count == 0, [str(reason) for reason in explained.break_reasons]
+    assert explained.graph_count == 1
+
+
+@needs_compiler
+def test_compiled_bootstrap_lgssm_equals_eager():
+    """The linear Gaussian bootstrap filter: its likelihood's inverse factor is solved inside the
+    graph (``FullGaussianNoise``'s cache is eager-only), the same values."""
+    pf, window = _bootstrap_lgssm(), _window()
+    results = {}
+    for compiled in (False, True):
+        pf.compile_step = compiled
+        with torch.no_grad():
+            results[compiled] = pf(window, generator=torch.Generator().manual_seed(3))
+    (eager_outputs, eager_particles), (outputs, particles) = results[False], results[True]
+    assert torch.equal(outputs["resampled"], eager_outputs["resampled"])
+    for key in ("log_evidence", "estimate", "ess"):
+        scale = eager_outputs[key].abs().max().item()
+        torch.testing.assert_close(outputs[key], eager_outputs[key], rtol=0, atol=1e-5 * max(scale, 1.0))
+    torch.testing.assert_close(particles["x"], eager_particles["x"], rtol=0, atol=1e-5)

@@ -188,8 +188,12 @@ class FullGaussianNoise(nn.Module):
 
     def _whitener(self) -> torch.Tensor:
         """``L^{-1}``, solved once and kept while the factor is the same tensor, unchanged (a
-        ``load_state_dict`` or a move to another device or dtype solves it again)."""
+        ``load_state_dict`` or a move to another device or dtype solves it again). Inside
+        ``torch.compile`` (which cannot trace the cache's key) it is solved in the graph."""
         factor = self.scale_tril
+        if torch.compiler.is_compiling():
+            eye = torch.eye(self.dim, dtype=factor.dtype, device=factor.device)
+            return torch.linalg.solve_triangular(factor, eye, upper=False)
         key = (factor.data_ptr(), factor._version, factor.dtype, factor.device)
         cached = getattr(self, "_whitener_cache", None)
         if cached is None or cached[0] != key:
