@@ -73,12 +73,19 @@ def _run(pf, window: TensorDict, compiled: bool):
     return outputs, particles, grads
 
 
-@needs_compiler
-def test_compiled_step_equals_eager_to_float_tolerance():
-    pf, window = _filter(), _window()
-    eager_outputs, eager_particles, eager_grads = _run(pf, window, compiled=False)
-    outputs, particles, grads = _run(pf, window, compiled=True)
-    assert set(outputs.keys()) == set(eager_outputs.keys())
+def _forward_both(pf, window: TensorDict):
+    """``(eager, compiled)``: the filter's ``(outputs, particles)`` over ``window`` without gradient
+    under each choice, from one seed."""
+    results = []
+    for compiled in (False, True):
+        pf.compile_step = compiled
+        with torch.no_grad():
+            results.append(pf(window, generator=torch.Generator().manual_seed(3)))
+    return results
+
+
+def _assert_same_filter(outputs, particles, eager_outputs, eager_particles) -> None:
+    """The flags equal, the values within 1e-5 of each quantity's scale (at least 1)."""
     for key in ("resampled", "degenerate"):
         assert torch.equal(outputs[key], eager_outputs[key]), key
     for key in ("log_evidence", "estimate", "ess"):
@@ -86,6 +93,15 @@ def test_compiled_step_equals_eager_to_float_tolerance():
         torch.testing.assert_close(outputs[key], eager_outputs[key], rtol=0, atol=1e-5 * max(scale, 1.0))
     torch.testing.assert_close(particles["x"], eager_particles["x"], rtol=0, atol=1e-5)
     torch.testing.assert_close(particles["log_weight"], eager_particles["log_weight"], rtol=0, atol=1e-6)
+
+
+@needs_compiler
+def test_compiled_step_equals_eager_to_float_tolerance():
+    pf, window = _filter(), _window()
+    eager_outputs, eager_particles, eager_grads = _run(pf, window, compiled=False)
+    outputs, particles, grads = _run(pf, window, compiled=True)
+    assert set(outputs.keys()) == set(eager_outputs.keys())
+    _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
     for grad, eager in zip(grads, eager_grads, strict=True):
         torch.testing.assert_close(grad, eager, rtol=0, atol=1e-4 * max(eager.abs().max().item(), 1e-3))
 
@@ -94,19 +110,10 @@ def test_compiled_step_equals_eager_to_float_tolerance():
 def test_compiled_step_with_missing_rows_and_adaptive_resampling():
     """Forward only: missing observation rows (the mask enters the compiled step) and systematic
     resampling where the ESS falls below half (the resampled flags must agree exactly)."""
-    pf, window = _filter("systematic", ess_threshold=0.5), _window(missing=True)
-    results = {}
-    for compiled in (False, True):
-        pf.compile_step = compiled
-        with torch.no_grad():
-            results[compiled] = pf(window, generator=torch.Generator().manual_seed(3))
-    (eager_outputs, eager_particles), (outputs, particles) = results[False], results[True]
+    pf = _filter("systematic", ess_threshold=0.5)
+    (eager_outputs, eager_particles), (outputs, particles) = _forward_both(pf, _window(missing=True))
     assert not eager_outputs["resampled"].all() and eager_outputs["resampled"].any()
-    assert torch.equal(outputs["resampled"], eager_outputs["resampled"])
-    for key in ("log_evidence", "estimate", "ess"):
-        scale = eager_outputs[key].abs().max().item()
-        torch.testing.assert_close(outputs[key], eager_outputs[key], rtol=0, atol=1e-5 * max(scale, 1.0))
-    torch.testing.assert_close(particles["x"], eager_particles["x"], rtol=0, atol=1e-5)
+    _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
 
 
 def test_compile_step_refuses_a_step_that_cannot_run_fused():
@@ -160,15 +167,5 @@ def test_the_compiled_step_is_one_graph(make):
 def test_compiled_bootstrap_lgssm_equals_eager():
     """The linear Gaussian bootstrap filter: its likelihood's inverse factor is solved inside the
     graph (``FullGaussianNoise``'s cache is eager-only), the same values."""
-    pf, window = _bootstrap_lgssm(), _window()
-    results = {}
-    for compiled in (False, True):
-        pf.compile_step = compiled
-        with torch.no_grad():
-            results[compiled] = pf(window, generator=torch.Generator().manual_seed(3))
-    (eager_outputs, eager_particles), (outputs, particles) = results[False], results[True]
-    assert torch.equal(outputs["resampled"], eager_outputs["resampled"])
-    for key in ("log_evidence", "estimate", "ess"):
-        scale = eager_outputs[key].abs().max().item()
-        torch.testing.assert_close(outputs[key], eager_outputs[key], rtol=0, atol=1e-5 * max(scale, 1.0))
-    torch.testing.assert_close(particles["x"], eager_particles["x"], rtol=0, atol=1e-5)
+    (eager_outputs, eager_particles), (outputs, particles) = _forward_both(_bootstrap_lgssm(), _window())
+    _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
