@@ -14,8 +14,9 @@ the choices in each of ``--rounds`` rounds on the same machine; ``--compile`` ad
 choice with the filter's step through ``torch.compile`` (``compile_step=True``). Each run starts
 from the same seed and takes ``--steps`` steps; its first step (memory warm-up, and compiling)
 is not timed. It prints the median seconds per step, the trajectories per second (members x 10
-/ seconds), the ratio to the first choice's and the median seconds of the untimed first steps,
-then the process's peak resident memory (one figure for all the runs: they share the process).
+/ seconds), the ratio to the first row's (the first chunk size's first choice) and the median
+seconds of the untimed first steps, then the process's peak resident memory (one figure for all
+the runs: they share the process).
 ``--profile`` prints the ``torch.profiler`` operator table of one more step of the first
 choice.
 """
@@ -95,7 +96,8 @@ def main() -> None:
                 first_step, *steps = _step_seconds(data, chunk_size, kernels, compiled)
                 seconds[kernels, compiled] += steps
                 firsts[kernels, compiled].append(first_step)
-        first = statistics.median(seconds[choices[0]])
+        if chunk_size == args.chunk_sizes[0]:
+            first = statistics.median(seconds[choices[0]])
         for (kernels, compiled), times in seconds.items():
             median = statistics.median(times)
             rate = args.members * BATCH / median
