@@ -21,6 +21,7 @@ cloud leaves live in the particle TensorDict), carried particles with leaves bes
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -188,9 +189,7 @@ class FusedStep:
         return gather_leaf(candidates, index), new_log_weight, outputs
 
 
-_COMPILED: dict[str, Callable] = {}
-
-
+@functools.cache
 def compiled_advance() -> Callable:
     """:meth:`FusedStep.advance` through ``torch.compile`` (made at the first call, then kept).
 
@@ -202,11 +201,7 @@ def compiled_advance() -> Callable:
     device, gradient mode or model compiles anew (a graph per case, ``dynamic=False``);
     past dynamo's recompile limit a case runs eagerly.
     """
-    if "advance" not in _COMPILED:
-        _COMPILED["advance"] = torch.compile(
-            FusedStep.advance, dynamic=False, options={"fallback_random": True}
-        )
-    return _COMPILED["advance"]
+    return torch.compile(FusedStep.advance, dynamic=False, options={"fallback_random": True})
 
 
 def fuse(

@@ -158,6 +158,12 @@ class DiagonalGaussianNoise(nn.Module):
         return eps * log_scale.exp(), standard_normal_log_prob(eps) - log_scale.sum(-1)
 
 
+def _inverse_lower(factor: torch.Tensor) -> torch.Tensor:
+    """``L^{-1}`` of a lower-triangular ``L``, by one triangular solve against the identity."""
+    eye = torch.eye(factor.shape[-1], dtype=factor.dtype, device=factor.device)
+    return torch.linalg.solve_triangular(factor, eye, upper=False)
+
+
 class FullGaussianNoise(nn.Module):
     """Fixed zero-mean Gaussian noise ``N(0, cov)`` with a full covariance.
 
@@ -192,13 +198,11 @@ class FullGaussianNoise(nn.Module):
         ``torch.compile`` (which cannot trace the cache's key) it is solved in the graph."""
         factor = self.scale_tril
         if torch.compiler.is_compiling():
-            eye = torch.eye(self.dim, dtype=factor.dtype, device=factor.device)
-            return torch.linalg.solve_triangular(factor, eye, upper=False)
+            return _inverse_lower(factor)
         key = (factor.data_ptr(), factor._version, factor.dtype, factor.device)
         cached = getattr(self, "_whitener_cache", None)
         if cached is None or cached[0] != key:
-            eye = torch.eye(self.dim, dtype=factor.dtype, device=factor.device)
-            cached = (key, torch.linalg.solve_triangular(factor, eye, upper=False))
+            cached = (key, _inverse_lower(factor))
             self._whitener_cache = cached
         return cached[1]
 
