@@ -1,6 +1,7 @@
 """The library's bootstrap filter against a hand-written torch floor, timed in the same rounds.
 
-    python benchmarks/floor_speed.py [--threads 1] [--streams 1 64] [--steps 200] [--rounds 5] [--compile]
+    python benchmarks/floor_speed.py [--threads 1] [--streams 1 64] [--steps 200] [--rounds 5]
+                                      [--compile [--unroll 10]]
 
 The linear Gaussian model of the paper at d = 5 (``lgssm_params(5)``), N = 100 particles,
 multinomial resampling at every step, float32. The floor is the same filter written directly
@@ -10,7 +11,8 @@ steps; forward (no gradient) and forward+backward (the log-evidence differentiat
 to ``A`` and ``C``). The library runs its fused step (``ParticleFilter``'s ``fused``, the default
 where the step allows it) and, in the same rounds, the generic step (``fused=False``), each
 recording all the per-step outputs and the log-evidence alone; ``--compile`` adds the generic
-step through ``torch.compile`` and the fused step compiled (``compile_step=True``). The
+step through ``torch.compile`` and the fused step compiled (``compile_step=True``), and
+``--unroll K`` the fused step compiled with ``K`` steps a compiled call (``compile_unroll=K``). The
 implementations alternate within each round and the figure is the median over rounds, so a busy
 machine slows all alike; the ratio is the one to read. The first round warms up (and compiles)
 untimed; its seconds are printed below the table.
@@ -72,12 +74,14 @@ def _library(
     compiled: bool = False,
     fused: bool = True,
     compile_step: bool = False,
+    compile_unroll: int = 1,
 ) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
     """The library's bootstrap filter; ``outputs``: the per-step outputs it records (all by
     default); ``compiled``: its step through ``torch.compile`` (compiled in the warm-up round;
     the generic step); ``fused``: the fused step (``ParticleFilter``'s ``fused``), else the
     generic one (a ``TensorDictSequential`` over TensorDicts); ``compile_step``: the fused step
-    through ``torch.compile`` (``ParticleFilter``'s ``compile_step``)."""
+    through ``torch.compile`` (``ParticleFilter``'s ``compile_step``), ``compile_unroll`` steps a
+    compiled call."""
     dynamics, measurement, prior = linear_gaussian_model(params)
     pf = build_filter(
         dynamics=dynamics,
@@ -88,6 +92,7 @@ def _library(
         outputs=outputs,
         fused=fused and not compiled,
         compile_step=compile_step,
+        compile_unroll=compile_unroll,
     )
     if compiled:
         pf.step = torch.compile(pf.step)
@@ -151,6 +156,17 @@ def print_table(
         print(f"  {line}")
 
 
+def add_unroll_argument(parser: argparse.ArgumentParser) -> None:
+    """``--unroll K ...``: also the compiled fused step with ``K`` steps a compiled call."""
+    parser.add_argument(
+        "--unroll",
+        type=int,
+        nargs="*",
+        default=[],
+        help="with --compile, also the compiled fused step with this many steps a compiled call",
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -162,6 +178,7 @@ def main() -> None:
         action="store_true",
         help="also time the generic and the fused step through torch.compile",
     )
+    add_unroll_argument(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM)
@@ -177,6 +194,10 @@ def main() -> None:
     if args.compile:
         implementations["compiled generic step"] = _library(params, N_PARTICLES, compiled=True)
         implementations["fused, compiled"] = _library(params, N_PARTICLES, compile_step=True)
+        for unroll in args.unroll:
+            implementations[f"fused, compiled, {unroll} steps a call"] = _library(
+                params, N_PARTICLES, compile_step=True, compile_unroll=unroll
+            )
     print_table(implementations, params, args.streams, args.steps, args.rounds)
 
 

@@ -1,6 +1,7 @@
 """The library's NF-DPF step against a hand-written plain-torch floor, timed in the same rounds.
 
-    python benchmarks/nfdpf_floor.py [--threads 1] [--streams 1 64] [--steps 100] [--rounds 9] [--compile]
+    python benchmarks/nfdpf_floor.py [--threads 1] [--streams 1 64] [--steps 100] [--rounds 9]
+                                      [--compile [--unroll 10]]
 
 The filter is ``nf_dpf(5, 5, GaussianPrior(...), num_particles=100, hidden=(32,), num_blocks=2,
 resampler="multinomial")`` on the paper's pre-training LGSSM at d = 5 (``lgssm_params(5,
@@ -21,7 +22,8 @@ module call, no TensorDict, no check inside the loop). Shared parameters: forwar
 differentiates the summed log-evidence of both with respect to the same tensors (all of the
 filter's parameters). The library runs its fused step (the default) with all its per-step
 outputs and, in the same rounds, with the log-evidence alone (``--compile`` adds the fused step
-through ``torch.compile``, ``compile_step=True``, all outputs). The implementations alternate
+through ``torch.compile``, ``compile_step=True``, all outputs; ``--unroll K`` that with ``K`` steps
+a compiled call, ``compile_unroll=K``). The implementations alternate
 within each round and the figure is the median over rounds (the timing loop:
 ``floor_speed.print_table``); the ratio is the one to read.
 
@@ -42,7 +44,7 @@ import math
 from collections.abc import Callable
 
 import torch
-from floor_speed import print_table
+from floor_speed import add_unroll_argument, print_table
 from tensordict import TensorDict
 from torch.nn.functional import linear
 
@@ -244,6 +246,7 @@ def main() -> None:
     parser.add_argument(
         "--compile", action="store_true", help="also time the fused step through torch.compile"
     )
+    add_unroll_argument(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     params = lgssm_params(DIM, **STAGE)
@@ -263,10 +266,12 @@ def main() -> None:
         "fused, log-evidence only": _library_run(evidence_only),
     }
     if args.compile:
-        compiled = _library()
-        compiled.load_state_dict(pf.state_dict())
-        compiled.compile_step = True
-        implementations["fused, compiled"] = _library_run(compiled)
+        for unroll in (1, *args.unroll):
+            compiled = _library()
+            compiled.load_state_dict(pf.state_dict())
+            compiled.compile_step, compiled.compile_unroll = True, unroll
+            name = "fused, compiled" + (f", {unroll} steps a call" if unroll > 1 else "")
+            implementations[name] = _library_run(compiled)
     print(
         f"threads {torch.get_num_threads()}; d = {DIM}, N = {N_PARTICLES}, T = {args.steps}, float32; "
         "ms per step, median of rounds"

@@ -74,6 +74,7 @@ class FilterConfig:
     jump: float = 0.01
     state_scaling: str = "data"
     compile_step: bool = False
+    compile_unroll: int = 1
 
 
 @dataclass

@@ -147,17 +147,17 @@ def _bootstrap_lgssm() -> torch.nn.Module:
 @pytest.mark.parametrize("make", [_filter, _bootstrap_lgssm], ids=["nf_dpf", "bootstrap_lgssm"])
 def test_the_compiled_step_is_one_graph(make):
     """A graph break would run the step as several graphs with Python between them (slower than
-    eager at few streams): the fused step of both filters must trace whole, also after eager
-    windows (which fill the modules' caches)."""
+    eager at few streams): three fused steps of both filters must trace as one graph, also after
+    eager windows (which fill the modules' caches)."""
     pf = make()
     with torch.no_grad():
         pf(_window())
     fused = fuse(pf.step, pf.observation_key, pf.outputs, STEP_OUTPUT_KEYS, None)
     particles = pf.init_particles(B)
-    y = _window()["observation"][:, 0]
+    ys = _window()["observation"][:, :3]
     with torch.no_grad():
-        explained = torch._dynamo.explain(FusedStep.advance)(
-            fused, particles["x"], particles["log_weight"], y, None
+        explained = torch._dynamo.explain(FusedStep.advance_steps)(
+            fused, particles["x"], particles["log_weight"], ys, None
         )
     assert explained.graph_break_count == 0, [str(reason) for reason in explained.break_reasons]
     assert explained.graph_count == 1
@@ -169,3 +169,43 @@ def test_compiled_bootstrap_lgssm_equals_eager():
     graph (``FullGaussianNoise``'s cache is eager-only), the same values."""
     (eager_outputs, eager_particles), (outputs, particles) = _forward_both(_bootstrap_lgssm(), _window())
     _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
+
+
+@needs_compiler
+def test_unrolled_compiled_calls_equal_eager():
+    """Four steps a compiled call over a six-step window (a call of four, then one of the last
+    two), with missing rows: the same draws in the same order, the same values as eager."""
+    pf = _bootstrap_lgssm()
+    pf.compile_unroll = 4
+    (eager_outputs, eager_particles), (outputs, particles) = _forward_both(pf, _window(missing=True))
+    _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
+
+
+@needs_compiler
+def test_unrolled_compiled_calls_condition_on_labels_after_each_step():
+    """With labels the compiled calls run a step each, so the cloud is conditioned after every
+    labelled step, as in the eager filter."""
+    pf = _bootstrap_lgssm()
+    pf.compile_unroll = 4
+    labels = simulate_lgssm(lgssm_params(D), B, L, generator=torch.Generator().manual_seed(2))["state"]
+    labels[:, ::2] = float("nan")
+    results = []
+    for compiled in (False, True):
+        pf.compile_step = compiled
+        with torch.no_grad():
+            results.append(pf(_window(), labels=labels, generator=torch.Generator().manual_seed(3)))
+    (eager_outputs, eager_particles), (outputs, particles) = results
+    assert torch.equal(eager_particles["x"][0, 0], labels[0, -1])
+    _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
+
+
+def test_compile_unroll_must_be_a_positive_integer():
+    with pytest.raises(ValueError, match="compile_unroll must be an integer >= 1, got 0"):
+        dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+        build_filter(
+            dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N, compile_unroll=0
+        )
+    pf = _bootstrap_lgssm()
+    pf.compile_step, pf.compile_unroll = True, 2.5
+    with pytest.raises(ValueError, match=r"compile_unroll must be an integer >= 1, got 2\.5"):
+        pf(_window())

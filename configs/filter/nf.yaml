@@ -16,3 +16,4 @@ defensive_fraction: null # tracking: share of particles from a defensive proposa
 jump: 0.01               # with defensive_fraction: per-step probability of a re-draw from the broad birth density in the model the filter targets
 state_scaling: data      # tracking networks' state scaling: data (pre-training mean and spread) | fixed (physical scales, shift-free)
 compile_step: false      # true: each filter step through torch.compile (the same random draws, numbers equal to float tolerance, not to the bit; compiles for a while at the first window of each shape; pays for the flow filters at few streams: docs/speed.md)
+compile_unroll: 1        # with compile_step: filter steps per compiled call, unrolled into one graph (more: less call overhead at few streams, longer compiling)

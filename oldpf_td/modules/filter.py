@@ -82,6 +82,7 @@ def build_filter(
     outputs: Sequence[str] | None = None,
     fused: bool | None = None,
     compile_step: bool = False,
+    compile_unroll: int = 1,
 ) -> ParticleFilter:
     """Compose a particle filter from its models.
 
@@ -98,6 +99,7 @@ def build_filter(
             ``estimate`` the step does not compute it. The losses need the default (all).
         fused: run the step fused (see :class:`ParticleFilter`).
         compile_step: run the fused step through ``torch.compile`` (see :class:`ParticleFilter`).
+        compile_unroll: steps per compiled call (see :class:`ParticleFilter`).
 
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -122,7 +124,14 @@ def build_filter(
     step = FilterStep(modules)
     state_dim = _given_or_stated(None, [dynamics, prior], "state_dim", "the dynamics or the prior")
     return ParticleFilter(
-        step, prior, num_particles, state_dim, outputs=outputs, fused=fused, compile_step=compile_step
+        step,
+        prior,
+        num_particles,
+        state_dim,
+        outputs=outputs,
+        fused=fused,
+        compile_step=compile_step,
+        compile_unroll=compile_unroll,
     )
 
 
@@ -276,13 +285,18 @@ class ParticleFilter(nn.Module):
             always (a ``ValueError`` saying why where the step does not allow it), ``False``
             never. An attribute, which may be changed.
         compile_step: run each step of the fused step through ``torch.compile``
-            (:func:`~oldpf_td.modules.fused.compiled_advance`: the same random draws, outputs
+            (:func:`~oldpf_td.modules.fused.compiled_steps`: the same random draws, outputs
             equal to float tolerance rather than to the bit). The first window of each new
             shape, gradient mode or model compiles (seconds to a minute on a CPU, less from
             inductor's disk cache); after that a step costs less where the per-operation
             overhead dominates, as for the flow filters at few streams
             (``benchmarks/nfdpf_floor.py``, ``docs/speed.md``). Needs a step that runs fused
             (a ``ValueError`` saying why otherwise). An attribute, which may be changed.
+        compile_unroll: with ``compile_step``, the steps of a window that each compiled call
+            runs, unrolled into one graph (the last call of a window runs the rest; one with
+            labels). More steps a call spread the call's own cost (its guards and wrappers,
+            about 0.2 ms on a CPU) over more steps, which pays at few streams and small models
+            such as the bootstrap filter; the compilation grows with it. An attribute.
 
     Raises:
         ValueError: a dimension that is not given and that its part does not state, or an
@@ -305,6 +319,8 @@ class ParticleFilter(nn.Module):
     fused: bool | None = None
     #: See ``compile_step`` above (a class default too, for filters pickled before it).
     compile_step: bool = False
+    #: See ``compile_unroll`` above (a class default too, for filters pickled before it).
+    compile_unroll: int = 1
 
     def __init__(
         self,
@@ -317,9 +333,11 @@ class ParticleFilter(nn.Module):
         outputs: Sequence[str] | None = None,
         fused: bool | None = None,
         compile_step: bool = False,
+        compile_unroll: int = 1,
     ) -> None:
         super().__init__()
         check_integer("num_particles", num_particles, 1)
+        check_integer("compile_unroll", compile_unroll, 1)
         known = (*STEP_OUTPUT_KEYS, *OPTIONAL_STEP_OUTPUT_KEYS)
         unknown = [] if outputs is None else [k for k in outputs if k not in known]
         if unknown:
@@ -334,6 +352,7 @@ class ParticleFilter(nn.Module):
         self.observation_key = observation_key
         self.fused = fused
         self.compile_step = compile_step
+        self.compile_unroll = compile_unroll
 
     def _reference(self) -> torch.Tensor:
         for tensor in (*self.parameters(), *self.buffers()):
@@ -469,6 +488,7 @@ class ParticleFilter(nn.Module):
             outputs.record,
             labels,
             compiled=self.compile_step,
+            unroll=check_integer("compile_unroll", self.compile_unroll, 1),
         )
         state = new_particles({"x": x, "log_weight": log_weight}, x, device)
         return outputs.tensordict(batch, device), state

@@ -21,6 +21,7 @@ cloud leaves live in the particle TensorDict), carried particles with leaves bes
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -44,7 +45,7 @@ from oldpf_td.modules.components import (
 from oldpf_td.modules.gradients import current_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, gather_leaf
 
-__all__ = ["FusedStep", "Labels", "compiled_advance", "fuse"]
+__all__ = ["FusedStep", "Labels", "compiled_steps", "fuse"]
 
 _HOOKS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
 _GLOBAL_HOOKS = (
@@ -54,6 +55,9 @@ _GLOBAL_HOOKS = (
     "_global_backward_pre_hooks",
 )
 _DEFAULT_KEYS: dict[type, dict[str, object]] = {}
+#: Graphs the compiled step keeps (dynamo's ``recompile_limit`` while it runs; dynamo's default, 8,
+#: is shared by every filter, gradient mode and unrolled length in a process).
+RECOMPILE_LIMIT = 64
 
 
 def _keys(module: nn.Module) -> dict[str, object]:
@@ -136,6 +140,7 @@ class FusedStep:
         record: Callable[[int, dict[str, torch.Tensor]], None],
         labels: Labels | None = None,
         compiled: bool = False,
+        unroll: int = 1,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Filter the window from the particles ``(x, log_weight)``; return the last ones.
 
@@ -147,17 +152,37 @@ class FusedStep:
             record: called after each step ``t`` with the step's outputs by key.
             labels: exact labels the cloud is conditioned on after each step's outputs
                 (:class:`Labels`), or ``None``.
-            compiled: run each step through :func:`compiled_advance` (``torch.compile``) instead
-                of :meth:`advance`.
+            compiled: run the steps through :func:`compiled_steps` (``torch.compile``) instead
+                of :meth:`advance_steps`.
+            unroll: with ``compiled``, the steps each compiled call runs (the last call of a
+                window runs the rest); with labels, one (they condition the cloud between steps).
         """
-        advance = compiled_advance() if compiled else FusedStep.advance
-        for t in range(observation.shape[1]):
-            row_observed = None if observed is None else observed[:, t]
-            x, log_weight, outputs = advance(self, x, log_weight, observation[:, t], row_observed)
-            record(t, outputs)
-            if labels is not None:
-                x, log_weight = labels.condition(x, log_weight, t)
+        advance_steps = compiled_steps() if compiled else FusedStep.advance_steps
+        block = unroll if compiled and labels is None else 1
+        limit = torch._dynamo.config.patch(recompile_limit=RECOMPILE_LIMIT)
+        with limit if compiled else contextlib.nullcontext():
+            for start in range(0, observation.shape[1], block):
+                rows = slice(start, start + block)
+                x, log_weight, outputs = advance_steps(
+                    self, x, log_weight, observation[:, rows], None if observed is None else observed[:, rows]
+                )
+                for t, step_outputs in enumerate(outputs, start):
+                    record(t, step_outputs)
+                    if labels is not None:
+                        x, log_weight = labels.condition(x, log_weight, t)
         return x, log_weight
+
+    def advance_steps(
+        self, x: torch.Tensor, log_weight: torch.Tensor, ys: torch.Tensor, observed: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
+        """:meth:`advance` over each observation row of ``ys`` ``(B, k, d_y)`` in turn (its
+        ``(B, k)`` mask ``observed``, or ``None``): the last particles and each step's outputs."""
+        outputs = []
+        for t in range(ys.shape[1]):
+            row_observed = None if observed is None else observed[:, t]
+            x, log_weight, step_outputs = self.advance(x, log_weight, ys[:, t], row_observed)
+            outputs.append(step_outputs)
+        return x, log_weight, outputs
 
     def advance(
         self, x: torch.Tensor, log_weight: torch.Tensor, y: torch.Tensor, observed: torch.Tensor | None
@@ -190,18 +215,20 @@ class FusedStep:
 
 
 @functools.cache
-def compiled_advance() -> Callable:
-    """:meth:`FusedStep.advance` through ``torch.compile`` (made at the first call, then kept).
+def compiled_steps() -> Callable:
+    """:meth:`FusedStep.advance_steps` through ``torch.compile`` (made at the first call, then
+    kept): the ``k`` steps of a call unrolled into one graph.
 
     Inductor with ``fallback_random``: the random draws are eager torch's, from the default
     generator in the same order, so a compiled window draws what an eager one draws; the
     arithmetic is fused into generated kernels, which round differently, so its outputs equal
     the eager step's to float tolerance, not to the bit (and a resampling draw that falls on a
-    boundary between two particles may pick the other one). Each new input shape, dtype,
-    device, gradient mode or model compiles anew (a graph per case, ``dynamic=False``);
-    past dynamo's recompile limit a case runs eagerly.
+    boundary between two particles may pick the other one). Each new input shape (``k``
+    among them), dtype, device, gradient mode or model compiles anew (a graph per case,
+    ``dynamic=False``); past :data:`RECOMPILE_LIMIT` cases a new one runs eagerly, with
+    dynamo's warning.
     """
-    return torch.compile(FusedStep.advance, dynamic=False, options={"fallback_random": True})
+    return torch.compile(FusedStep.advance_steps, dynamic=False, options={"fallback_random": True})
 
 
 def fuse(
