@@ -4,6 +4,7 @@
     python benchmarks/pretrain_speed.py --experiment tracking --members 50
     python benchmarks/pretrain_speed.py --members 50 --chunk-sizes 1 2 5 --kernels fast
     python benchmarks/pretrain_speed.py --members 50 --compile
+    python benchmarks/pretrain_speed.py --converged --rounds 3 [--against ../baseline]
 
 Builds the reproduction's LGSSM (or tracking) NF-DPF for ``--members`` seeds in one ensemble
 and times pre-training steps (a mini-batch of 10 trajectories of 50 steps per member,
@@ -19,15 +20,27 @@ seconds of the untimed first steps, then the process's peak resident memory (one
 the runs: they share the process).
 ``--profile`` prints the ``torch.profiler`` operator table of one more step of the first
 choice.
+
+``--converged`` times the main job's pre-training instead (``examples/online_tracking.py`` on
+its defaults: the converged profile, the likelihood objective, one filter, 900 steps), eager and
+with ``filter.compile_step=true``, each choice in a fresh process per round that pre-trains
+twice and times the second run (the first, with its compiling, is printed beside it);
+``--against DIR`` adds the eager run of the library in ``DIR`` (a checkout of an earlier commit,
+``git worktree add DIR <commit>``) in the same rounds, the ratio's reference.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
+import os
 import resource
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
@@ -60,7 +73,61 @@ def _step_seconds(data, chunk_size: int, kernels: str, compile_step: bool = Fals
     return [b - a for a, b in itertools.pairwise(stamps)]
 
 
+def _converged_seconds(overrides: list[str]) -> list[float]:
+    """Seconds of two runs of the main job's pre-training in this process (the library on
+    ``sys.path``), each from the same seed, the data simulated outside the timing."""
+    from hydra import compose, initialize_config_dir
+
+    import oldpf_td.pretraining as pretraining
+    from oldpf_td.config_schema import register_configs
+
+    register_configs()
+    configure_cpu(1)
+    configs = Path.cwd() / "configs"  # the timed tree's own
+    with initialize_config_dir(config_dir=str(configs), version_base="1.3"):
+        cfg = compose("online_tracking", overrides=["logger=none", *overrides])
+    seconds, untimed = [], pretraining.pretrain
+
+    def timed(*args, **kwargs):
+        started = time.perf_counter()
+        losses = untimed(*args, **kwargs)
+        seconds.append(time.perf_counter() - started)
+        return losses
+
+    pretraining.pretrain = timed
+    for _ in range(2):
+        pretraining.pretrained_filter(cfg)
+    return seconds
+
+
+def _converged_table(rounds: int, against: str | None) -> None:
+    """The main job's pre-training, eager and compiled (and ``against``'s eager), alternating."""
+    here = str(Path(__file__).resolve().parents[1])
+    choices = {"this tree, eager": (here, []), "this tree, compiled": (here, ["filter.compile_step=true"])}
+    if against is not None:
+        choices = {"--against tree, eager": (str(Path(against).resolve()), []), **choices}
+    seconds: dict[str, list[list[float]]] = {name: [] for name in choices}
+    for _ in range(rounds):
+        for name, (tree, overrides) in choices.items():
+            env = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1"}
+            command = [sys.executable, __file__, "--converged-worker", json.dumps(overrides)]
+            done = subprocess.run(command, env=env, cwd=tree, capture_output=True, text=True, check=True)
+            seconds[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    print(f"torch {torch.__version__}, one thread; the main job's pre-training (900 steps), {rounds} rounds")
+    print("| tree, step | s (median of the second runs) | steps / s | ratio | first run (s) |")
+    print("| --- | --- | --- | --- | --- |")
+    first = statistics.median(runs[1] for runs in next(iter(seconds.values())))
+    for name, runs in seconds.items():
+        median = statistics.median(run[1] for run in runs)
+        cells = [name, f"{median:.2f}", f"{900 / median:.0f}", f"{first / median:.2f}"]
+        cells.append(f"{statistics.median(run[0] for run in runs):.2f}")
+        print("| " + " | ".join(cells) + " |", flush=True)
+
+
 def main() -> None:
+    if sys.argv[1:2] == ["--converged-worker"]:
+        print(json.dumps(_converged_seconds(json.loads(sys.argv[2]))))
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--members", type=int, default=50)
     parser.add_argument("--experiment", choices=["lgssm", "tracking"], default="lgssm")
@@ -72,7 +139,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--compile", action="store_true", help="also each kernel choice with compile_step")
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--converged", action="store_true", help="the main job's pre-training instead")
+    parser.add_argument("--against", help="with --converged: an earlier checkout, timed eager")
     args = parser.parse_args()
+    if args.converged:
+        _converged_table(args.rounds, args.against)
+        return
     if args.steps < 2:
         parser.error("--steps must be at least 2 (the first step of a run is not timed)")
     configure_cpu(args.threads)

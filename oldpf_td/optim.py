@@ -37,9 +37,9 @@ def make_optimizer(
     """
     params = [p for p in params if p.requires_grad]
     if name == "adam":
-        return torch.optim.Adam(params, lr=lr)
+        return torch.optim.Adam(params, lr=lr, foreach=True)
     if name == "adamw":
-        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, foreach=True)
     raise ValueError(f"unknown optimiser {name!r}; known: ['adam', 'adamw']")
 
 
@@ -67,8 +67,7 @@ def clip_gradients(
     if not grads:
         return torch.zeros((), dtype=torch.float64)
     if max_norm is None or ensemble_size is None:
-        norms = [torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads]
-        total = torch.linalg.vector_norm(torch.stack(norms))
+        total = total_norm(grads)
         if max_norm is not None:
             torch.nn.utils.clip_grads_with_norm_(parameters, max_norm, total)
         return total
@@ -77,6 +76,16 @@ def clip_gradients(
     for g in grads:
         g.mul_(scale.to(g.dtype).reshape(-1, *([1] * (g.dim() - 1))))
     return torch.linalg.vector_norm(per_member)
+
+
+def total_norm(grads: list[torch.Tensor]) -> torch.Tensor:
+    """The norm of all the gradients together (each tensor's norm summed in float64, in one
+    multi-tensor call).
+
+    >>> total_norm([torch.tensor([3.0]), torch.tensor([4.0])]).item()
+    5.0
+    """
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2, dtype=torch.float64)))
 
 
 def member_norms(grads: list[torch.Tensor], members: int) -> list[torch.Tensor]:

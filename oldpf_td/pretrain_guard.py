@@ -135,6 +135,13 @@ class MemberStepScale:
         before = [p.detach().clone() for p in self.parameters]
         optimizer.step()
         with torch.no_grad():
+            if not self.ensemble and len({(p.dtype, p.device) for p in self.parameters}) == 1:
+                # One factor for all: the same arithmetic in three multi-tensor calls.
+                p = self.parameters[0]
+                moves = torch._foreach_sub(self.parameters, before)
+                torch._foreach_mul_(moves, self.factors.to(p.dtype).to(p.device).reshape(()))
+                torch._foreach_copy_(self.parameters, torch._foreach_add(before, moves))
+                return
             for p, p0 in zip(self.parameters, before, strict=True):
                 shape = (-1, *([1] * (p.dim() - 1))) if self.ensemble else ()
                 s = self.factors.to(p.dtype).to(p.device).reshape(shape)

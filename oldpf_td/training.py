@@ -26,6 +26,7 @@ from oldpf_td.optim import (
     guard_finite,
     make_optimizer,
     member_norms,
+    total_norm,
 )
 from oldpf_td.pretrain_guard import (
     AdaptiveClip,
@@ -119,6 +120,11 @@ def pretrain(
     :class:`~oldpf_td.objectives.ComponentLikelihoodLoss` instead of the filtering error
     (``"filter"``, the paper's): each component fitted by teacher-forced maximum likelihood.
 
+    A filter with ``compile_step=True`` pre-trains compiled: the filtering objective runs its
+    compiled step, the likelihood objective its densities through ``torch.compile``
+    (:class:`~oldpf_td.objectives.ComponentLikelihoodLoss`'s ``compiled``); the numbers equal
+    the eager ones to float tolerance.
+
     Returns:
         the loss of every step (summed over the members).
     """
@@ -140,7 +146,9 @@ def pretrain(
     if objective not in PRETRAIN_OBJECTIVES:
         raise ValueError(f"objective must be one of {list(PRETRAIN_OBJECTIVES)}, got {objective!r}")
     if objective == "likelihood":
-        loss_module, loss_key = ComponentLikelihoodLoss(particle_filter, ensemble_size), "loss_likelihood"
+        compiled = particle_filter.compile_step
+        loss_module = ComponentLikelihoodLoss(particle_filter, ensemble_size, compiled=compiled)
+        loss_key = "loss_likelihood"
     else:
         loss_module = SupervisedLoss(particle_filter, error=error, ensemble_size=ensemble_size)
         loss_key = "loss_supervised"
@@ -269,17 +277,15 @@ def _member_grad_norms(parameters: list[nn.Parameter], members: int) -> torch.Te
     if not grads:
         return torch.zeros(members, dtype=torch.float64)
     if members == 1:
-        return (
-            torch.linalg.vector_norm(
-                torch.stack([torch.linalg.vector_norm(g, dtype=torch.float64) for g in grads])
-            )
-            .reshape(1)
-            .cpu()
-        )
+        return total_norm(grads).reshape(1).cpu()
     return torch.linalg.vector_norm(torch.stack(member_norms(grads, members)), dim=0).cpu()
 
 
 def _scale_member_grads(parameters: list[nn.Parameter], factors: torch.Tensor, members: int) -> None:
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if members == 1 and grads and len({(g.dtype, g.device) for g in grads}) == 1:
+        torch._foreach_mul_(grads, factors.to(grads[0].dtype).to(grads[0].device).reshape(()))
+        return
     for p in parameters:
         if p.grad is None:
             continue

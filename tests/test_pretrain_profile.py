@@ -5,12 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 from test_training import A_TRUE, C_ONLINE, _linear_filter, _linear_params
+from torch import nn
 
 from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.objectives import ComponentLikelihoodLoss
-from oldpf_td.pretrain_guard import ConvergedOptions, PretrainReport
+from oldpf_td.pretrain_guard import ConvergedOptions, MemberStepScale, PretrainReport
 from oldpf_td.training import make_optimizer, pretrain
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -161,3 +162,27 @@ def test_the_profile_needs_a_validation_set():
     pf = _linear_filter(0)
     with pytest.raises(ValueError, match="validation"):
         pretrain(pf, _data(10, 5), make_optimizer(pf.parameters()), converged=ConvergedOptions())
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_member_step_scale_moves_each_member_by_its_factor(members):
+    """``p0 + s (p1 - p0)`` with ``p1`` the unscaled Adam step, taken on a copy: one filter (one
+    factor, the multi-tensor path) and an ensemble (a factor per member)."""
+    torch.manual_seed(0)
+    shapes = [(members, 4, 3), (members, 3)] if members > 1 else [(4, 3), (3,)]
+    params = [nn.Parameter(torch.randn(shape)) for shape in shapes]
+    copies = [nn.Parameter(p.detach().clone()) for p in params]
+    scale = MemberStepScale(params, members)
+    scale.factors = torch.linspace(0.25, 0.75, members, dtype=torch.float64)
+    optimizers = [torch.optim.AdamW(group, lr=0.1) for group in (params, copies)]
+    for p, q in zip(params, copies, strict=True):
+        p.grad = torch.randn(p.shape)
+        q.grad = p.grad.clone()
+    before = [p.detach().clone() for p in params]
+    scale.step(optimizers[0])
+    optimizers[1].step()
+    for p, p0, p1 in zip(params, before, copies, strict=True):
+        s = scale.factors.float()
+        s = s.reshape(-1, *([1] * (p.dim() - 1))) if members > 1 else s.reshape(())
+        torch.testing.assert_close(p.detach(), p0 + s * (p1.detach() - p0), rtol=0, atol=1e-7)
+        assert not torch.equal(p.detach(), p1.detach())

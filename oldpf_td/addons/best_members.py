@@ -65,14 +65,17 @@ class BestMembers:
         self.count = 0
         self.saved = [self._tensors(p) for p in parameters]
 
-    def _tensors(self, parameter: nn.Parameter) -> dict[str, torch.Tensor]:
+    def _tensors(self, parameter: nn.Parameter, copy: bool = True) -> dict[str, torch.Tensor]:
         """The parameter, its optimiser moments (zeros before the optimiser's first step,
-        which is what Adam starts from) and the optimiser's step count, per member."""
+        which is what Adam starts from) and the optimiser's step count, per member; with
+        ``copy=False`` the live tensors, detached (for ``torch.where``, which copies)."""
         state = self.optimizer.state.get(parameter, {})
-        tensors = {"parameter": parameter.detach().clone()}
+        tensors = {"parameter": parameter.detach()}
         for name, value in state.items():
             if torch.is_tensor(value) and value.shape == parameter.shape:
-                tensors[name] = value.detach().clone()
+                tensors[name] = value.detach()
+        if copy:
+            tensors = {name: value.clone() for name, value in tensors.items()}
         tensors[_STEP] = torch.full((self.members,), float(state.get("step", 0.0)), dtype=torch.float64)
         return tensors
 
@@ -92,8 +95,10 @@ class BestMembers:
         self.lowest = torch.where(improved, scores, self.lowest)
         self.best_steps = torch.where(improved, torch.tensor(self.count), self.best_steps)
         self.count += 1
+        if not bool(improved.any()):
+            return
         for p, saved in zip(self.parameters, self.saved, strict=True):
-            for name, value in self._tensors(p).items():
+            for name, value in self._tensors(p, copy=False).items():
                 mask = improved if name == _STEP else self._per_member(improved, value)
                 saved[name] = torch.where(mask, value, saved.get(name, torch.zeros_like(value)))
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
+import functools
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -11,7 +13,7 @@ from torchrl.objectives import LossModule
 
 from oldpf_td.modules.filter import ParticleFilter
 
-__all__ = ["ComponentLikelihoodLoss", "filter_components"]
+__all__ = ["ComponentLikelihoodLoss", "component_log_density", "filter_components", "has_density"]
 
 
 def filter_components(particle_filter: ParticleFilter) -> dict[str, torch.nn.Module | None]:
@@ -46,6 +48,9 @@ class ComponentLikelihoodLoss(LossModule):
     Args:
         particle_filter: the filter whose components are fitted.
         ensemble_size: ``E`` independent members (member-contiguous rows), or ``None``.
+        compiled: the densities through ``torch.compile`` (:func:`compiled_log_density`: the
+            same values to float tolerance; a first call compiles, then a step costs less where
+            per-operation overhead dominates, as at one filter's few hundred rows).
 
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -66,10 +71,13 @@ class ComponentLikelihoodLoss(LossModule):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, particle_filter: ParticleFilter, ensemble_size: int | None = None) -> None:
+    def __init__(
+        self, particle_filter: ParticleFilter, ensemble_size: int | None = None, compiled: bool = False
+    ) -> None:
         super().__init__()
         self.particle_filter = particle_filter
         self.ensemble_size = ensemble_size
+        self.compiled = compiled
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -91,14 +99,10 @@ class ComponentLikelihoodLoss(LossModule):
         x_prev = state[:, :-1].reshape(-1, 1, state.shape[-1])
         x = state[:, 1:].reshape(-1, 1, state.shape[-1])
         y = observation[:, 1:].reshape(-1, observation.shape[-1])
-        terms = []
         components = filter_components(self.particle_filter)
-        with contextlib.suppress(NotImplementedError):  # a dynamic model without a density
-            terms.append(components["dynamics"].log_prob(x, x_prev))
-        if components["proposal"] is not None:
-            terms.append(components["proposal"].log_prob(x, x_prev, y))
-        terms.append(components["measurement"].log_prob(y, x))
-        log_density = torch.stack(terms).sum(0).reshape(batch, steps - 1)
+        with_dynamics = has_density(components["dynamics"], x, x_prev)
+        density = compiled_log_density() if self.compiled else component_log_density
+        log_density = density(components, with_dynamics, x, x_prev, y).reshape(batch, steps - 1)
         learnable = any(p.requires_grad for p in self.particle_filter.parameters())
         if torch.is_grad_enabled() and learnable and not log_density.requires_grad:
             raise ValueError(
@@ -111,3 +115,47 @@ class ComponentLikelihoodLoss(LossModule):
         return TensorDict(
             {"loss_likelihood": per_member.sum(), "loss_per_member": per_member.detach()}, batch_size=[]
         )
+
+
+def has_density(dynamics: torch.nn.Module, x: torch.Tensor, x_prev: torch.Tensor) -> bool:
+    """Whether ``dynamics.log_prob`` exists: a model without a density says so by raising
+    ``NotImplementedError`` (asked once per model, without gradient)."""
+    known = _DENSITY_KNOWN.get(dynamics)
+    if known is None:
+        with torch.no_grad():
+            try:
+                dynamics.log_prob(x, x_prev)
+                known = True
+            except NotImplementedError:
+                known = False
+        _DENSITY_KNOWN[dynamics] = known
+    return known
+
+
+_DENSITY_KNOWN: weakref.WeakKeyDictionary[torch.nn.Module, bool] = weakref.WeakKeyDictionary()
+
+
+def component_log_density(
+    components: dict[str, torch.nn.Module | None],
+    with_dynamics: bool,
+    x: torch.Tensor,
+    x_prev: torch.Tensor,
+    y: torch.Tensor,
+) -> torch.Tensor:
+    """The summed log-densities of the labelled rows under each component
+    (:func:`filter_components`; the dynamics' only ``with_dynamics``)."""
+    terms = []
+    if with_dynamics:
+        terms.append(components["dynamics"].log_prob(x, x_prev))
+    if components["proposal"] is not None:
+        terms.append(components["proposal"].log_prob(x, x_prev, y))
+    terms.append(components["measurement"].log_prob(y, x))
+    return torch.stack(terms).sum(0)
+
+
+@functools.cache
+def compiled_log_density() -> Callable:
+    """:func:`component_log_density` through ``torch.compile`` (made at the first call): no random
+    draw, so the same values as eager to float tolerance; a graph per shape, gradient mode and
+    filter."""
+    return torch.compile(component_log_density, dynamic=False)
