@@ -18,8 +18,8 @@ is not timed. It prints the median seconds per step, the trajectories per second
 / seconds), the ratio to the first row's (the first chunk size's first choice) and the median
 seconds of the untimed first steps, then the process's peak resident memory (one figure for all
 the runs: they share the process).
-``--profile`` prints the ``torch.profiler`` operator table of one more step of the first
-choice.
+``--profile`` prints the ``torch.profiler`` operator table of two more steps of the last choice
+(with ``--compile``, the last kernels compiled).
 
 ``--converged`` times the main job's pre-training instead (``examples/online_tracking.py`` on
 its defaults: the converged profile, the likelihood objective, one filter, 900 steps), eager and
@@ -183,7 +183,7 @@ def main() -> None:
 
         one = make_data(experiment, list(range(args.members)), 10, 2 * BATCH, 50)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
-            _step_seconds(one, args.chunk_sizes[0], args.kernels[0])
+            _step_seconds(one, args.chunk_sizes[0], *choices[-1])
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
 
 

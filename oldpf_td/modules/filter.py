@@ -291,7 +291,9 @@ class ParticleFilter(nn.Module):
             inductor's disk cache); after that a step costs less where the per-operation
             overhead dominates, as for the flow filters at few streams
             (``benchmarks/nfdpf_floor.py``, ``docs/speed.md``). Needs a step that runs fused
-            (a ``ValueError`` saying why otherwise). An attribute, which may be changed.
+            (a ``ValueError`` saying why otherwise). Pre-training such a filter with the
+            likelihood objective compiles its densities too (:func:`~oldpf_td.training.pretrain`).
+            An attribute, which may be changed.
         compile_unroll: with ``compile_step``, the steps of a window that each compiled call
             runs, unrolled into one graph (the last call of a window runs the rest; one with
             labels). More steps a call spread the call's own cost (its guards and wrappers,
