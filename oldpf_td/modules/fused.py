@@ -45,7 +45,7 @@ from oldpf_td.modules.components import (
 from oldpf_td.modules.gradients import current_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, gather_leaf
 
-__all__ = ["FusedStep", "Labels", "compiled_steps", "fuse"]
+__all__ = ["RECOMPILE_LIMIT", "FusedStep", "Labels", "compiled_steps", "fuse", "recompile_limit"]
 
 _HOOKS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
 _GLOBAL_HOOKS = (
@@ -55,8 +55,8 @@ _GLOBAL_HOOKS = (
     "_global_backward_pre_hooks",
 )
 _DEFAULT_KEYS: dict[type, dict[str, object]] = {}
-#: Graphs the compiled step keeps (dynamo's ``recompile_limit`` while it runs; dynamo's default, 8,
-#: is shared by every filter, gradient mode and unrolled length in a process).
+#: Graphs a compiled function of the library keeps (dynamo's ``recompile_limit`` while it runs:
+#: its default, 8, is shared by every filter, gradient mode and unrolled length in a process).
 RECOMPILE_LIMIT = 64
 
 
@@ -159,8 +159,7 @@ class FusedStep:
         """
         advance_steps = compiled_steps() if compiled else FusedStep.advance_steps
         block = unroll if compiled and labels is None else 1
-        limit = torch._dynamo.config.patch(recompile_limit=RECOMPILE_LIMIT)
-        with limit if compiled else contextlib.nullcontext():
+        with recompile_limit() if compiled else contextlib.nullcontext():
             for start in range(0, observation.shape[1], block):
                 rows = slice(start, start + block)
                 x, log_weight, outputs = advance_steps(
@@ -212,6 +211,12 @@ class FusedStep:
         if index is None:
             return candidates, candidate_log_weight, outputs
         return gather_leaf(candidates, index), new_log_weight, outputs
+
+
+def recompile_limit() -> contextlib.AbstractContextManager:
+    """Dynamo's ``recompile_limit`` at :data:`RECOMPILE_LIMIT` inside the block (the library's
+    compiled calls run in one)."""
+    return torch._dynamo.config.patch(recompile_limit=RECOMPILE_LIMIT)
 
 
 @functools.cache

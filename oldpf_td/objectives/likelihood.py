@@ -12,6 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
 from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.fused import recompile_limit
 
 __all__ = ["ComponentLikelihoodLoss", "component_log_density", "filter_components", "has_density"]
 
@@ -101,8 +102,12 @@ class ComponentLikelihoodLoss(LossModule):
         y = observation[:, 1:].reshape(-1, observation.shape[-1])
         components = filter_components(self.particle_filter)
         with_dynamics = has_density(components["dynamics"], x, x_prev)
-        density = compiled_log_density() if self.compiled else component_log_density
-        log_density = density(components, with_dynamics, x, x_prev, y).reshape(batch, steps - 1)
+        if self.compiled:
+            with recompile_limit():
+                log_density = compiled_log_density()(components, with_dynamics, x, x_prev, y)
+        else:
+            log_density = component_log_density(components, with_dynamics, x, x_prev, y)
+        log_density = log_density.reshape(batch, steps - 1)
         learnable = any(p.requires_grad for p in self.particle_filter.parameters())
         if torch.is_grad_enabled() and learnable and not log_density.requires_grad:
             raise ValueError(
@@ -119,7 +124,17 @@ class ComponentLikelihoodLoss(LossModule):
 
 def has_density(dynamics: torch.nn.Module, x: torch.Tensor, x_prev: torch.Tensor) -> bool:
     """Whether ``dynamics.log_prob`` exists: a model without a density says so by raising
-    ``NotImplementedError`` (asked once per model, without gradient)."""
+    ``NotImplementedError`` (asked once per model, without gradient).
+
+    >>> from oldpf_td.data.tracking import initial_state, tracking_params
+    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> from oldpf_td.modules.tracking_models import TrackingDynamics
+    >>> x = initial_state(tracking_params("online"), 3)[:, None]
+    >>> has_density(TrackingDynamics(tracking_params("online")), x, x)
+    False
+    >>> has_density(random_walk_dynamics(5), x, x)
+    True
+    """
     known = _DENSITY_KNOWN.get(dynamics)
     if known is None:
         with torch.no_grad():
@@ -143,7 +158,16 @@ def component_log_density(
     y: torch.Tensor,
 ) -> torch.Tensor:
     """The summed log-densities of the labelled rows under each component
-    (:func:`filter_components`; the dynamics' only ``with_dynamics``)."""
+    (:func:`filter_components`; the dynamics' only ``with_dynamics``).
+
+    >>> from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    >>> components = {"dynamics": random_walk_dynamics(1), "proposal": None,
+    ...               "measurement": identity_measurement(1)}
+    >>> x = torch.zeros(2, 1, 1)
+    >>> density = component_log_density(components, True, x, x, torch.zeros(2, 1))
+    >>> density.shape, round(density[0, 0].item(), 4)  # two N(0, 1) log-densities at 0 a row
+    (torch.Size([2, 1]), -1.8379)
+    """
     terms = []
     if with_dynamics:
         terms.append(components["dynamics"].log_prob(x, x_prev))
