@@ -73,9 +73,9 @@ def _step_seconds(data, chunk_size: int, kernels: str, compile_step: bool = Fals
     return [b - a for a, b in itertools.pairwise(stamps)]
 
 
-def _converged_seconds(overrides: list[str]) -> list[float]:
-    """Seconds of two runs of the main job's pre-training in this process (the library on
-    ``sys.path``), each from the same seed, the data simulated outside the timing."""
+def _converged_seconds(overrides: list[str]) -> list[tuple[float, int]]:
+    """Seconds and steps of two runs of the main job's pre-training in this process (the library
+    on ``sys.path``), each from the same seed, the data simulated outside the timing."""
     from hydra import compose, initialize_config_dir
 
     import oldpf_td.pretraining as pretraining
@@ -91,7 +91,7 @@ def _converged_seconds(overrides: list[str]) -> list[float]:
     def timed(*args, **kwargs):
         started = time.perf_counter()
         losses = untimed(*args, **kwargs)
-        seconds.append(time.perf_counter() - started)
+        seconds.append((time.perf_counter() - started, len(losses)))
         return losses
 
     pretraining.pretrain = timed
@@ -107,19 +107,22 @@ def _converged_table(rounds: int, against: str | None) -> None:
     if against is not None:
         choices = {"--against tree, eager": (str(Path(against).resolve()), []), **choices}
     seconds: dict[str, list[list[float]]] = {name: [] for name in choices}
+    script = str(Path(__file__).resolve())
     for _ in range(rounds):
         for name, (tree, overrides) in choices.items():
             env = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1"}
-            command = [sys.executable, __file__, "--converged-worker", json.dumps(overrides)]
+            command = [sys.executable, script, "--converged-worker", json.dumps(overrides)]
             done = subprocess.run(command, env=env, cwd=tree, capture_output=True, text=True, check=True)
-            seconds[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
-    print(f"torch {torch.__version__}, one thread; the main job's pre-training (900 steps), {rounds} rounds")
+            (first_run, steps), (second_run, _) = json.loads(done.stdout.strip().splitlines()[-1])
+            seconds[name].append([first_run, second_run])
+    print(f"torch {torch.__version__}, one thread; the main job's pre-training ({steps} steps)", end="")
+    print(f", {rounds} rounds")
     print("| tree, step | s (median of the second runs) | steps / s | ratio | first run (s) |")
     print("| --- | --- | --- | --- | --- |")
     first = statistics.median(runs[1] for runs in next(iter(seconds.values())))
     for name, runs in seconds.items():
         median = statistics.median(run[1] for run in runs)
-        cells = [name, f"{median:.2f}", f"{900 / median:.0f}", f"{first / median:.2f}"]
+        cells = [name, f"{median:.2f}", f"{steps / median:.0f}", f"{first / median:.2f}"]
         cells.append(f"{statistics.median(run[0] for run in runs):.2f}")
         print("| " + " | ".join(cells) + " |", flush=True)
 

@@ -9,7 +9,6 @@ from typing import Any
 import torch
 from torch import nn
 
-from oldpf_td.checks import check_integer
 from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.data.tracking import tracking_params
 from oldpf_td.modules.filter import ParticleFilter, build_filter
@@ -128,9 +127,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         raise ValueError(f"no filter for the task {data.name!r}; known: {sorted(FILTER_BUILDERS)}")
     particle_filter = FILTER_BUILDERS[data.name](data, filter_cfg, num_particles, common)
     particle_filter.compile_step = bool(getattr(filter_cfg, "compile_step", False))
-    particle_filter.compile_unroll = check_integer(
-        "filter.compile_unroll", getattr(filter_cfg, "compile_unroll", 1), 1
-    )
+    particle_filter.compile_unroll = getattr(filter_cfg, "compile_unroll", 1)
     return particle_filter
 
 

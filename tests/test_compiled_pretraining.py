@@ -11,31 +11,14 @@ step for step within the same tolerance compounded over its steps. The first cal
 from __future__ import annotations
 
 import torch
-from test_compiled_step import needs_compiler
+from test_compiled_step import D, _filter, needs_compiler
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import initial_state, tracking_params
-from oldpf_td.modules.nfdpf import nf_dpf
-from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.tracking_models import TrackingDynamics
 from oldpf_td.objectives import ComponentLikelihoodLoss, likelihood
 from oldpf_td.objectives.likelihood import component_log_density, filter_components, has_density
 from oldpf_td.training import make_optimizer, pretrain
-
-D = 2
-
-
-def _filter() -> torch.nn.Module:
-    """A small NF-DPF (flow dynamics, conditional proposal, flow measurement: three densities),
-    every parameter moved off the identity start so that the flows act."""
-    params = lgssm_params(D)
-    torch.manual_seed(0)
-    pf = nf_dpf(D, D, GaussianPrior(params.initial_mean, params.initial_cov), num_particles=8, hidden=(8,))
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for parameter in pf.parameters():
-            parameter.add_(0.05 * torch.randn(parameter.shape, generator=generator))
-    return pf
 
 
 def _trajectories(count: int = 6):

@@ -23,6 +23,7 @@ from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.modules import fused as fused_module
 from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, build_filter
 from oldpf_td.modules.fused import FusedStep, fuse
 from oldpf_td.modules.known import linear_gaussian_model
@@ -73,15 +74,29 @@ def _run(pf, window: TensorDict, compiled: bool):
     return outputs, particles, grads
 
 
-def _forward_both(pf, window: TensorDict):
+def _forward_both(pf, window: TensorDict, **call):
     """``(eager, compiled)``: the filter's ``(outputs, particles)`` over ``window`` without gradient
-    under each choice, from one seed."""
+    under each choice, from one seed (``call``: more arguments of the call)."""
     results = []
     for compiled in (False, True):
         pf.compile_step = compiled
         with torch.no_grad():
-            results.append(pf(window, generator=torch.Generator().manual_seed(3)))
+            results.append(pf(window, generator=torch.Generator().manual_seed(3), **call))
     return results
+
+
+@pytest.fixture
+def call_lengths(monkeypatch) -> list[int]:
+    """The number of steps of each compiled call (through the real compiled function)."""
+    lengths: list[int] = []
+    compiled = fused_module.compiled_steps()
+
+    def counted(step, x, log_weight, ys, observed):
+        lengths.append(ys.shape[1])
+        return compiled(step, x, log_weight, ys, observed)
+
+    monkeypatch.setattr(fused_module, "compiled_steps", lambda: counted)
+    return lengths
 
 
 def _assert_same_filter(outputs, particles, eager_outputs, eager_particles) -> None:
@@ -172,29 +187,26 @@ def test_compiled_bootstrap_lgssm_equals_eager():
 
 
 @needs_compiler
-def test_unrolled_compiled_calls_equal_eager():
+def test_unrolled_compiled_calls_equal_eager(call_lengths):
     """Four steps a compiled call over a six-step window (a call of four, then one of the last
     two), with missing rows: the same draws in the same order, the same values as eager."""
     pf = _bootstrap_lgssm()
     pf.compile_unroll = 4
     (eager_outputs, eager_particles), (outputs, particles) = _forward_both(pf, _window(missing=True))
+    assert call_lengths == [4, 2]
     _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
 
 
 @needs_compiler
-def test_unrolled_compiled_calls_condition_on_labels_after_each_step():
+def test_unrolled_compiled_calls_condition_on_labels_after_each_step(call_lengths):
     """With labels the compiled calls run a step each, so the cloud is conditioned after every
     labelled step, as in the eager filter."""
     pf = _bootstrap_lgssm()
     pf.compile_unroll = 4
     labels = simulate_lgssm(lgssm_params(D), B, L, generator=torch.Generator().manual_seed(2))["state"]
     labels[:, ::2] = float("nan")
-    results = []
-    for compiled in (False, True):
-        pf.compile_step = compiled
-        with torch.no_grad():
-            results.append(pf(_window(), labels=labels, generator=torch.Generator().manual_seed(3)))
-    (eager_outputs, eager_particles), (outputs, particles) = results
+    (eager_outputs, eager_particles), (outputs, particles) = _forward_both(pf, _window(), labels=labels)
+    assert call_lengths == [1] * L
     assert torch.equal(eager_particles["x"][0, 0], labels[0, -1])
     _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
 
@@ -206,6 +218,5 @@ def test_compile_unroll_must_be_a_positive_integer():
             dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N, compile_unroll=0
         )
     pf = _bootstrap_lgssm()
-    pf.compile_step, pf.compile_unroll = True, 2.5
     with pytest.raises(ValueError, match=r"compile_unroll must be an integer >= 1, got 2\.5"):
-        pf(_window())
+        pf.compile_unroll = 2.5

@@ -298,7 +298,8 @@ class ParticleFilter(nn.Module):
             runs, unrolled into one graph (the last call of a window runs the rest; one with
             labels). More steps a call spread the call's own cost (its guards and wrappers,
             about 0.2 ms on a CPU) over more steps, which pays at few streams and small models
-            such as the bootstrap filter; the compilation grows with it. An attribute.
+            such as the bootstrap filter; the compilation grows with it. An attribute (an
+            integer of at least 1, checked when set).
 
     Raises:
         ValueError: a dimension that is not given and that its part does not state, or an
@@ -321,8 +322,8 @@ class ParticleFilter(nn.Module):
     fused: bool | None = None
     #: See ``compile_step`` above (a class default too, for filters pickled before it).
     compile_step: bool = False
-    #: See ``compile_unroll`` above (a class default too, for filters pickled before it).
-    compile_unroll: int = 1
+    #: ``compile_unroll``'s value (a class default too, for filters pickled before it).
+    _compile_unroll: int = 1
 
     def __init__(
         self,
@@ -339,7 +340,6 @@ class ParticleFilter(nn.Module):
     ) -> None:
         super().__init__()
         check_integer("num_particles", num_particles, 1)
-        check_integer("compile_unroll", compile_unroll, 1)
         known = (*STEP_OUTPUT_KEYS, *OPTIONAL_STEP_OUTPUT_KEYS)
         unknown = [] if outputs is None else [k for k in outputs if k not in known]
         if unknown:
@@ -355,6 +355,15 @@ class ParticleFilter(nn.Module):
         self.fused = fused
         self.compile_step = compile_step
         self.compile_unroll = compile_unroll
+
+    @property
+    def compile_unroll(self) -> int:
+        """Steps a compiled call runs (see the class); checked when set."""
+        return self._compile_unroll
+
+    @compile_unroll.setter
+    def compile_unroll(self, value: int) -> None:
+        self._compile_unroll = check_integer("compile_unroll", value, 1)
 
     def _reference(self) -> torch.Tensor:
         for tensor in (*self.parameters(), *self.buffers()):
@@ -490,7 +499,7 @@ class ParticleFilter(nn.Module):
             outputs.record,
             labels,
             compiled=self.compile_step,
-            unroll=check_integer("compile_unroll", self.compile_unroll, 1),
+            unroll=self.compile_unroll,
         )
         state = new_particles({"x": x, "log_weight": log_weight}, x, device)
         return outputs.tensordict(batch, device), state
