@@ -22,11 +22,14 @@ the runs: they share the process).
 (with ``--compile``, the last kernels compiled).
 
 ``--converged`` times the main job's pre-training instead (``examples/online_tracking.py`` on
-its defaults: the converged profile, the likelihood objective, one filter, 900 steps), eager and
-with ``filter.compile_step=true``, each choice in a fresh process per round that pre-trains
-twice and times the second run (the first, with its compiling, is printed beside it);
-``--against DIR`` adds the eager run of the library in ``DIR`` (a checkout of an earlier commit,
-``git worktree add DIR <commit>``) in the same rounds, the ratio's reference.
+its defaults: the converged profile, the likelihood objective, one filter, 900 steps), eager,
+with ``filter.compile_step=true`` and with that and ``optimizer.fused=true``, each choice in a
+fresh process per round that pre-trains twice and times the second run (the first, with its
+compiling, is printed beside it); ``--against DIR`` adds the eager run of the library in ``DIR``
+(a checkout of an earlier commit, ``git worktree add DIR <commit>``) in the same rounds, the
+ratio's reference. Beside the ratio of the medians it prints the range of the ratios within a
+round (each choice against the first one of the same round: this shared machine's speed drifts
+by a quarter over minutes, which the paired ratios mostly cancel).
 """
 
 from __future__ import annotations
@@ -103,7 +106,12 @@ def _converged_seconds(overrides: list[str]) -> list[tuple[float, int]]:
 def _converged_table(rounds: int, against: str | None) -> None:
     """The main job's pre-training, eager and compiled (and ``against``'s eager), alternating."""
     here = str(Path(__file__).resolve().parents[1])
-    choices = {"this tree, eager": (here, []), "this tree, compiled": (here, ["filter.compile_step=true"])}
+    compiled = ["filter.compile_step=true"]
+    choices = {
+        "this tree, eager": (here, []),
+        "this tree, compiled": (here, compiled),
+        "this tree, compiled, fused optimiser": (here, [*compiled, "optimizer.fused=true"]),
+    }
     if against is not None:
         choices = {"--against tree, eager": (str(Path(against).resolve()), []), **choices}
     seconds: dict[str, list[list[float]]] = {name: [] for name in choices}
@@ -117,13 +125,16 @@ def _converged_table(rounds: int, against: str | None) -> None:
             seconds[name].append([first_run, second_run])
     print(f"torch {torch.__version__}, one thread; the main job's pre-training ({steps} steps)", end="")
     print(f", {rounds} rounds")
-    print("| tree, step | s (median of the second runs) | steps / s | ratio | first run (s) |")
-    print("| --- | --- | --- | --- | --- |")
-    first = statistics.median(runs[1] for runs in next(iter(seconds.values())))
+    columns = ["tree, step", "s (median of the second runs)", "steps / s", "ratio", "ratio per round"]
+    print("| " + " | ".join([*columns, "first run (s)"]) + " |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    reference = next(iter(seconds.values()))
+    first = statistics.median(runs[1] for runs in reference)
     for name, runs in seconds.items():
         median = statistics.median(run[1] for run in runs)
+        paired = [base[1] / run[1] for base, run in zip(reference, runs, strict=True)]
         cells = [name, f"{median:.2f}", f"{steps / median:.0f}", f"{first / median:.2f}"]
-        cells.append(f"{statistics.median(run[0] for run in runs):.2f}")
+        cells += [f"{min(paired):.2f}-{max(paired):.2f}", f"{statistics.median(run[0] for run in runs):.2f}"]
         print("| " + " | ".join(cells) + " |", flush=True)
 
 

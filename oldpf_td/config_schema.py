@@ -130,6 +130,7 @@ class AdamConfig:
 
     name: str = "adam"
     lr: float = MISSING
+    fused: bool = False
 
 
 @dataclass

@@ -28,18 +28,26 @@ def guard_finite(value: torch.Tensor, quantity: str, where: str) -> bool:
 
 
 def make_optimizer(
-    params, name: str = "adamw", lr: float = 0.005, weight_decay: float = 0.01
+    params, name: str = "adamw", lr: float = 0.005, weight_decay: float = 0.01, fused: bool = False
 ) -> torch.optim.Optimizer:
     """An optimiser by name: ``adam`` or ``adamw`` (elementwise, so ensembles stay independent).
 
+    The step runs as multi-tensor calls (``foreach``), the arithmetic every committed result
+    was computed with; ``fused=True`` takes torch's fused step instead, one kernel for all the
+    parameters: faster where a step has few small tensors (a few hundred microseconds less for
+    the main job's filter), equal to ``foreach`` to float tolerance, not to the bit.
+
     >>> make_optimizer([nn.Parameter(torch.zeros(2))], "adam", lr=0.1).defaults["lr"]
     0.1
+    >>> make_optimizer([nn.Parameter(torch.zeros(2))], fused=True).defaults["fused"]
+    True
     """
     params = [p for p in params if p.requires_grad]
+    kernel = {"fused": True} if fused else {"foreach": True}
     if name == "adam":
-        return torch.optim.Adam(params, lr=lr, foreach=True)
+        return torch.optim.Adam(params, lr=lr, **kernel)
     if name == "adamw":
-        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, foreach=True)
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, **kernel)
     raise ValueError(f"unknown optimiser {name!r}; known: ['adam', 'adamw']")
 
 

@@ -170,10 +170,13 @@ def pretrain(
                 chunk_loss.backward()
                 step_losses = step_losses + out["loss_per_member"] / chunks
             step_losses = step_losses.cpu()  # one transfer per step, not per chunk
-            guard_finite(clip_gradients(parameters, grad_clip, ensemble_size), "gradient norm", where)
+            grad_norm = clip_gradients(parameters, grad_clip, ensemble_size)
+            guard_finite(grad_norm, "gradient norm", where)
             if best is not None:
                 best.record(step_losses)
-            profile.step(len(losses), step_losses)
+            # One filter's norm before clipping is the adaptive clip's (the same call's value).
+            unclipped = grad_norm.reshape(1).cpu() if grad_clip is None and members == 1 else None
+            profile.step(len(losses), step_losses, unclipped)
             losses.append(step_losses.sum().item())
             if member_losses is not None:
                 member_losses.append(step_losses.tolist())
@@ -222,8 +225,9 @@ class _Profile:
         for group, base in zip(self.optimizer.param_groups, self.base_lrs, strict=True):
             group["lr"] = base * factor
 
-    def step(self, step: int, step_losses: torch.Tensor) -> None:
-        """Validate, guard, clip, then take the (per-member scaled) optimiser step."""
+    def step(self, step: int, step_losses: torch.Tensor, grad_norm: torch.Tensor | None = None) -> None:
+        """Validate, guard, clip, then take the (per-member scaled) optimiser step; ``grad_norm``
+        (one filter's gradient norm, when already computed) saves computing it again."""
         self.report.train.append(step_losses.tolist())
         options = self.options
         if options is None:
@@ -245,9 +249,11 @@ class _Profile:
             self.scale.factors = torch.where(blown, self.scale.factors / 2, self.scale.factors)
             self.report.restores += [(step, int(m)) for m in blown.nonzero().flatten()]
         if self.clip is not None:
-            norms = _member_grad_norms(self.parameters, self.members)
+            norms = _member_grad_norms(self.parameters, self.members) if grad_norm is None else grad_norm
             limits = self.clip.limits(norms)
-            _scale_member_grads(self.parameters, (limits / (norms + 1e-12)).clamp(max=1.0), self.members)
+            clip_scale = (limits / (norms + 1e-12)).clamp(max=1.0)
+            if not bool((clip_scale == 1.0).all()):  # a scale of 1 leaves every gradient as it is
+                _scale_member_grads(self.parameters, clip_scale, self.members)
         factors = self.scale.factors
         self.scale.factors = torch.where(blown, 0.0, factors)  # a restored member skips this step
         self.scale.step(self.optimizer)

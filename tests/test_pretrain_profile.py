@@ -56,10 +56,10 @@ def test_likelihood_pretraining_recovers_the_true_matrices():
     assert losses[-1] < losses[0]
 
 
-def _profile_run(lr: float, options: ConvergedOptions | None, seed: int = 0):
+def _profile_run(lr: float, options: ConvergedOptions | None, seed: int = 0, name: str = "adam", **kernel):
     torch.manual_seed(seed)
     pf = _linear_filter(0, C=0.5 * torch.eye(2))
-    optimizer = make_optimizer(pf.parameters(), "adam", lr=lr)
+    optimizer = make_optimizer(pf.parameters(), name, lr=lr, **kernel)
     report = PretrainReport()
     validation = _data(20, 20, seed=9)
     pretrain(
@@ -76,6 +76,21 @@ def _profile_run(lr: float, options: ConvergedOptions | None, seed: int = 0):
     )
     final = ComponentLikelihoodLoss(pf)(validation)["loss_likelihood"].item()
     return final, report, optimizer
+
+
+@pytest.mark.parametrize("name", ["adam", "adamw"])
+def test_the_fused_optimiser_takes_the_multi_tensor_step_to_float_tolerance(name):
+    # 100 steps of the whole profile (schedule, validation, clip, guard) on the likelihood loss,
+    # which draws nothing at random: the two kernels differ only in rounding, about 1e-7 of a
+    # parameter a step, so 1e-4 leaves room while a missed weight decay (0.05 * 0.01 of a
+    # parameter a step, 5e-2 over the run) or bias correction would fail.
+    options = ConvergedOptions(validate_every=10)
+    runs = {fused: _profile_run(0.05, options, name=name, fused=fused) for fused in (False, True)}
+    (_, report, multi_tensor), (_, fused_report, fused) = runs[False], runs[True]
+    assert fused.defaults["fused"] and not multi_tensor.defaults["fused"]
+    assert fused_report.chosen_steps == report.chosen_steps
+    for p, q in zip(multi_tensor.param_groups[0]["params"], fused.param_groups[0]["params"], strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6)
 
 
 def test_parameters_end_at_the_lowest_validation_loss():

@@ -713,6 +713,35 @@ def test_keep_best_ends_each_member_at_its_lowest_loss() -> None:
                 torch.testing.assert_close(restored, expected, rtol=1e-6, atol=0.0)
 
 
+def test_one_filters_best_parameters_are_those_of_its_lowest_loss_step() -> None:
+    """One filter keeps its tensors by copying them in place (no member mask): after later steps
+    move them, restore gives the parameter and the bias-corrected Adam moments of the step with
+    the lowest loss, as snapshotted then, and the same as the one-member ensemble's masked path."""
+    losses = [5.0, 3.0, 4.0, 2.0, 6.0, 2.5]  # lowest at record 3, after an earlier improvement
+    kept: dict[str, dict[str, torch.Tensor]] = {}
+    for name, members in (("one filter", None), ("one-member ensemble", 1)):
+        weight = torch.nn.Parameter(torch.tensor([[1.0, -2.0, 0.5]]))
+        optimizer = torch.optim.Adam([weight], lr=0.1)
+        best = BestMembers([weight], optimizer, members)
+        generator = torch.Generator().manual_seed(0)
+        snapshot = {}
+        for step, loss in enumerate(losses):
+            best.record(torch.tensor([loss]))
+            if step == 3:
+                state = optimizer.state[weight]
+                snapshot = {"parameter": weight.detach().clone(), "exp_avg": state["exp_avg"].clone()}
+            weight.grad = torch.randn(weight.shape, generator=generator)
+            optimizer.step()
+        best.restore()
+        assert best.best_steps.tolist() == [3]
+        assert torch.equal(weight.detach(), snapshot["parameter"])
+        corrected = optimizer.state[weight]["exp_avg"] / (1 - 0.9 ** len(losses))
+        torch.testing.assert_close(corrected, snapshot["exp_avg"] / (1 - 0.9**3), rtol=1e-6, atol=0.0)
+        kept[name] = {"parameter": weight.detach().clone(), **optimizer.state[weight]}
+    for key, value in kept["one filter"].items():
+        assert torch.equal(value, kept["one-member ensemble"][key]), key
+
+
 def test_keep_best_needs_the_member_axis_and_one_loss_per_member() -> None:
     weight = torch.nn.Parameter(torch.zeros(3, 2))
     optimizer = torch.optim.SGD([weight], lr=0.1)

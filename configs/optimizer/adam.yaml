@@ -3,3 +3,4 @@ defaults:
   - _self_
 name: adam
 lr: ${experiment.lr}
+fused: false        # true: torch's fused step, one kernel (faster; equal to float tolerance, not to the bit)

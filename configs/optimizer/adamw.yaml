@@ -3,4 +3,5 @@ defaults:
   - _self_
 name: adamw
 lr: ${experiment.lr}
+fused: false        # true: torch's fused step, one kernel (faster; equal to float tolerance, not to the bit)
 weight_decay: 0.01

@@ -97,10 +97,30 @@ class BestMembers:
         self.count += 1
         if not bool(improved.any()):
             return
+        if not self.ensemble:
+            self._keep_all()
+            return
         for p, saved in zip(self.parameters, self.saved, strict=True):
             for name, value in self._tensors(p, copy=False).items():
                 mask = improved if name == _STEP else self._per_member(improved, value)
                 saved[name] = torch.where(mask, value, saved.get(name, torch.zeros_like(value)))
+
+    def _keep_all(self) -> None:
+        """One filter that improved: copy every tensor into its kept one (what ``torch.where``
+        with a true mask gives), in one multi-tensor call."""
+        targets, sources = [], []
+        for p, saved in zip(self.parameters, self.saved, strict=True):
+            for name, value in self._tensors(p, copy=False).items():
+                kept = saved.get(name)
+                if name == _STEP:
+                    saved[name] = value  # a fresh tensor
+                elif kept is None or kept.shape != value.shape or kept.dtype != value.dtype:
+                    saved[name] = value.clone()
+                else:
+                    targets.append(kept)
+                    sources.append(value)
+        if targets:
+            torch._foreach_copy_(targets, sources)
 
     def restore(self, members: torch.Tensor | None = None) -> None:
         """Write each member's kept parameters and moments back (moments that did not exist at

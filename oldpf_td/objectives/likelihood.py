@@ -108,8 +108,11 @@ class ComponentLikelihoodLoss(LossModule):
         else:
             log_density = component_log_density(components, with_dynamics, x, x_prev, y)
         log_density = log_density.reshape(batch, steps - 1)
-        learnable = any(p.requires_grad for p in self.particle_filter.parameters())
-        if torch.is_grad_enabled() and learnable and not log_density.requires_grad:
+        if (
+            torch.is_grad_enabled()
+            and not log_density.requires_grad
+            and any(p.requires_grad for p in self.particle_filter.parameters())
+        ):
             raise ValueError(
                 "ComponentLikelihoodLoss: no learned parameter of this filter enters a density "
                 "(e.g. known dynamics without log_prob and a fixed measurement model); pre-train it "
