@@ -8,6 +8,7 @@ exports are re-exported here, where earlier code imports them.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 
 import torch
@@ -17,6 +18,7 @@ from torch import nn
 from oldpf_td.addons.best_members import BestMembers
 from oldpf_td.addons.replay import member_orders
 from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.fused import recompile_limit
 from oldpf_td.objectives import ComponentLikelihoodLoss, SupervisedLoss
 from oldpf_td.online import OnlineLearner, OnlineResult, step_errors
 from oldpf_td.optim import (
@@ -157,31 +159,33 @@ def pretrain(
     profile = _Profile(converged, validation, loss_module, parameters, optimizer, ensemble_size, report)
     total_steps = epochs * (per_member // batch_size)
     losses: list[float] = []
-    for _ in range(epochs):
-        for index in _member_batches(members, per_member, batch_size, generator):
-            profile.schedule(len(losses), total_steps)
-            optimizer.zero_grad(set_to_none=True)
-            where = f"pre-training step {len(losses)}"
-            step_losses = torch.zeros(())  # becomes (E,) on the loss's device
-            for part in index.reshape(members, chunks, chunk_size).unbind(1):
-                out = loss_module(trajectories[part.reshape(-1)])
-                chunk_loss = out[loss_key] / chunks
-                guard_finite(chunk_loss.detach(), "loss", where)
-                chunk_loss.backward()
-                step_losses = step_losses + out["loss_per_member"] / chunks
-            step_losses = step_losses.cpu()  # one transfer per step, not per chunk
-            grad_norm = clip_gradients(parameters, grad_clip, ensemble_size)
-            guard_finite(grad_norm, "gradient norm", where)
-            if best is not None:
-                best.record(step_losses)
-            # One filter's norm before clipping is the adaptive clip's (the same call's value).
-            unclipped = grad_norm.reshape(1).cpu() if grad_clip is None and members == 1 else None
-            profile.step(len(losses), step_losses, unclipped)
-            losses.append(step_losses.sum().item())
-            if member_losses is not None:
-                member_losses.append(step_losses.tolist())
-            if callback is not None:
-                callback(len(losses), losses[-1])
+    # One raised recompile limit for the whole run, not a config patch a compiled call.
+    with recompile_limit() if particle_filter.compile_step else contextlib.nullcontext():
+        for _ in range(epochs):
+            for index in _member_batches(members, per_member, batch_size, generator):
+                profile.schedule(len(losses), total_steps)
+                optimizer.zero_grad(set_to_none=True)
+                where = f"pre-training step {len(losses)}"
+                step_losses = torch.zeros(())  # becomes (E,) on the loss's device
+                for part in index.reshape(members, chunks, chunk_size).unbind(1):
+                    out = loss_module(trajectories[part.reshape(-1)])
+                    chunk_loss = out[loss_key] / chunks
+                    guard_finite(chunk_loss.detach(), "loss", where)
+                    chunk_loss.backward()
+                    step_losses = step_losses + out["loss_per_member"] / chunks
+                step_losses = step_losses.cpu()  # one transfer per step, not per chunk
+                grad_norm = clip_gradients(parameters, grad_clip, ensemble_size)
+                guard_finite(grad_norm, "gradient norm", where)
+                if best is not None:
+                    best.record(step_losses)
+                # One filter's norm before clipping is the adaptive clip's (the same call's value).
+                unclipped = grad_norm.reshape(1).cpu() if grad_clip is None and members == 1 else None
+                profile.step(len(losses), step_losses, unclipped)
+                losses.append(step_losses.sum().item())
+                if member_losses is not None:
+                    member_losses.append(step_losses.tolist())
+                if callback is not None:
+                    callback(len(losses), losses[-1])
     if best is not None:
         best.restore()
     profile.finish(len(losses))

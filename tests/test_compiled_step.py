@@ -220,3 +220,15 @@ def test_compile_unroll_must_be_a_positive_integer():
     pf = _bootstrap_lgssm()
     with pytest.raises(ValueError, match=r"compile_unroll must be an integer >= 1, got 2\.5"):
         pf.compile_unroll = 2.5
+
+
+@pytest.mark.parametrize("outside", [8, fused_module.RECOMPILE_LIMIT, 1000])
+def test_the_recompile_limit_is_raised_never_lowered(outside: int) -> None:
+    """Inside the block dynamo keeps at least ``RECOMPILE_LIMIT`` graphs a function (its default 8
+    sent a case eagerly); a higher limit set by the user stays, and the old one comes back."""
+    import torch._dynamo
+
+    with torch._dynamo.config.patch(recompile_limit=outside):
+        with fused_module.recompile_limit():
+            assert torch._dynamo.config.recompile_limit == max(outside, fused_module.RECOMPILE_LIMIT)
+        assert torch._dynamo.config.recompile_limit == outside

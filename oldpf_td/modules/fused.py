@@ -214,8 +214,17 @@ class FusedStep:
 
 
 def recompile_limit() -> contextlib.AbstractContextManager:
-    """Dynamo's ``recompile_limit`` at :data:`RECOMPILE_LIMIT` inside the block (the library's
-    compiled calls run in one)."""
+    """Dynamo's ``recompile_limit`` at least :data:`RECOMPILE_LIMIT` inside the block (the
+    library's compiled calls run in one); a higher limit already in force is left alone, and
+    then the block patches nothing (a loop of compiled calls inside one block pays for one patch).
+
+    >>> import torch._dynamo
+    >>> with recompile_limit():
+    ...     torch._dynamo.config.recompile_limit >= RECOMPILE_LIMIT
+    True
+    """
+    if torch._dynamo.config.recompile_limit >= RECOMPILE_LIMIT:
+        return contextlib.nullcontext()
     return torch._dynamo.config.patch(recompile_limit=RECOMPILE_LIMIT)
 
 
