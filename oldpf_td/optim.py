@@ -34,8 +34,9 @@ def make_optimizer(
 
     The step runs as multi-tensor calls (``foreach``), the arithmetic every committed result
     was computed with; ``fused=True`` takes torch's fused step instead, one kernel for all the
-    parameters: faster where the parameters are a few small tensors (the main job's filter: 0.4
-    instead of 0.7 ms a step), equal to ``foreach`` to float tolerance, not to the bit.
+    parameters: faster where the parameters are a few small tensors, as in the main job's filter
+    (``benchmarks/pretrain_speed.py --converged``), equal to ``foreach`` to float tolerance, not
+    to the bit.
 
     >>> make_optimizer([nn.Parameter(torch.zeros(2))], "adam", lr=0.1).defaults["lr"]
     0.1
