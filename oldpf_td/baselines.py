@@ -6,6 +6,10 @@ gives, per seed and step:
 
 - ``reference_N<n>``: the filter that knows the true online model (the exact Kalman filter
   on the linear Gaussian task; on tracking a bootstrap filter with ``n`` particles);
+- ``observation_inversion``: the best memoryless estimate that knows the sensor: each
+  observation inverted alone with the true sensor's constants, no dynamics, no filter (on
+  tracking, :func:`~oldpf_td.data.tracking.invert_observations`; on the linear Gaussian task
+  the least-squares ``C^+ y``). A filter that knows the sensor earns its dynamics only below it;
 - ``constant_prior_mean``: the constant estimate at the initial distribution's mean (what a
   filter that never moves scores);
 - ``constant_stream_mean*``: the constant at each stream's own mean state, which needs the
@@ -21,16 +25,26 @@ import torch
 
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.data.tracking import tracking_params
+from oldpf_td.data.tracking import invert_observations
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
 from oldpf_td.online import step_errors
 from oldpf_td.tasks import ExperimentData
 
-__all__ = ["STREAM_MEAN", "baseline_errors", "constant_errors", "optimal_reference_errors", "prior_mean"]
+__all__ = [
+    "INVERSION",
+    "STREAM_MEAN",
+    "baseline_errors",
+    "constant_errors",
+    "inversion_errors",
+    "optimal_reference_errors",
+    "prior_mean",
+]
 
 #: The name of the unattainable stream-mean constant (the ``*`` marks it).
 STREAM_MEAN = "constant_stream_mean*"
+#: The name of the memoryless baseline (each observation inverted alone).
+INVERSION = "observation_inversion"
 
 
 def prior_mean(prior: torch.nn.Module) -> torch.Tensor:
@@ -76,7 +90,7 @@ def _true_tracking_reference(
     data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
 ) -> torch.Tensor:
     stream = data.stream
-    pf = bootstrap_tracking_filter(tracking_params("online", variant), particles, data.prior, noise_inflation)
+    pf = bootstrap_tracking_filter(data.params["online"], particles, data.prior, noise_inflation)
     errors, state = [], None
     with torch.no_grad():
         for chunk in RollingWindows(stream, window):
@@ -89,6 +103,38 @@ def _true_tracking_reference(
 #: the tasks in :data:`EXACT_REFERENCES` have one exact reference, whatever the particles.
 REFERENCES = {"lgssm": _kalman_reference, "tracking": _true_tracking_reference}
 EXACT_REFERENCES = {"lgssm": "reference_kalman"}
+
+
+def _invert_tracking(data: ExperimentData) -> torch.Tensor:
+    first_velocity = prior_mean(data.prior)[2:4]
+    return invert_observations(data.stream.get("observation"), data.params["online"], first_velocity)
+
+
+def _invert_lgssm(data: ExperimentData) -> torch.Tensor:
+    emission = data.params["online"].emission.to(torch.float64)
+    observation = data.stream.get("observation").to(torch.float64)
+    return (observation @ torch.linalg.pinv(emission).mT).to(data.stream.get("state").dtype)
+
+
+#: Per task, ``invert(data) -> states (E, T, d_x)``: each observation inverted alone.
+INVERSIONS = {"lgssm": _invert_lgssm, "tracking": _invert_tracking}
+
+
+def inversion_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
+    """Per-step errors ``(E, T)`` of the memoryless inverted observation (see the module), under
+    :data:`INVERSION`; empty for a task without an inversion.
+
+    >>> from types import SimpleNamespace
+    >>> from oldpf_td.experiments import make_data
+    >>> data = make_data(SimpleNamespace(name="tracking", variant="code"), [0, 1], 200, 4, 5)
+    >>> errors = inversion_errors(data)[INVERSION]
+    >>> errors.shape, 50 < errors.mean().item() < 400
+    (torch.Size([2, 200]), True)
+    """
+    invert = INVERSIONS.get(data.name)
+    if invert is None:
+        return {}
+    return {INVERSION: step_errors(invert(data), data.stream.get("state"))}
 
 
 def constant_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
@@ -114,7 +160,7 @@ def baseline_errors(
     >>> from oldpf_td.experiments import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> sorted(baseline_errors(data, "code", [{"particles": 100, "noise_inflation": 1.0}]))
-    ['constant_prior_mean', 'constant_stream_mean*', 'reference_kalman']
+    ['constant_prior_mean', 'constant_stream_mean*', 'observation_inversion', 'reference_kalman']
     """
     out: dict[str, torch.Tensor] = {}
     references = list(references)
@@ -127,4 +173,4 @@ def baseline_errors(
             out[f"reference_N{particles}"] = optimal_reference_errors(
                 data, variant, particles, float(reference["noise_inflation"])
             )
-    return {**out, **constant_errors(data)}
+    return {**out, **inversion_errors(data), **constant_errors(data)}

@@ -8,7 +8,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for hydra.main)
-from oldpf_td.baselines import baseline_errors
+from oldpf_td.baselines import INVERSION, baseline_errors
 from oldpf_td.experiments import run_experiment
 from oldpf_td.loggers import close_logger, make_logger
 from oldpf_td.reporting import (
@@ -23,7 +23,7 @@ from oldpf_td.reporting import (
 from oldpf_td.runtime import configure_cpu
 from oldpf_td.tasks import experiment_data
 
-__all__ = ["pretraining_time", "run_and_report"]
+__all__ = ["pretraining_time", "run_and_report", "run_baseline_errors", "run_baselines"]
 
 
 def run_and_report(cfg: DictConfig) -> dict:
@@ -45,11 +45,13 @@ def run_and_report(cfg: DictConfig) -> dict:
     if cfg.pretrain.keep_best:
         print("keep_best: each seed's filter is the one of its lowest pre-training loss")
     seeds = list(cfg.seeds or [cfg.seed])
-    baselines = run_baselines(cfg, seeds)
+    errors = run_baseline_errors(cfg, seeds)
+    baselines = baseline_summaries(errors)
     print(format_table(results))
     print(format_baselines(baselines))
     write_results(results, out_dir / "results.json", seeds, baselines)
-    plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name)
+    plotted = {key: value for key, value in errors.items() if key == INVERSION or key.startswith("reference")}
+    plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name, baselines=plotted)
     print(f"results written to {out_dir}")
     return results
 
@@ -68,8 +70,13 @@ def pretraining_time(result: dict) -> str:
     return f"pre-training: {seconds:.1f} s"
 
 
-def run_baselines(cfg: DictConfig, seeds: list[int]) -> dict:
-    """The summaries of :func:`~oldpf_td.baselines.baseline_errors` on the run's streams."""
+def run_baseline_errors(cfg: DictConfig, seeds: list[int]) -> dict:
+    """The per-step errors of :func:`~oldpf_td.baselines.baseline_errors` on the run's streams."""
     references = list(cfg.baselines.references)
     data = experiment_data(cfg, seeds)
-    return baseline_summaries(baseline_errors(data, cfg.experiment.variant, references))
+    return baseline_errors(data, cfg.experiment.variant, references)
+
+
+def run_baselines(cfg: DictConfig, seeds: list[int]) -> dict:
+    """The summaries of :func:`run_baseline_errors` (``rmse``, ``rmse_final``, ``rmse_per_seed``)."""
+    return baseline_summaries(run_baseline_errors(cfg, seeds))

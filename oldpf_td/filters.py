@@ -10,7 +10,6 @@ import torch
 from torch import nn
 
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.data.tracking import tracking_params
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
@@ -163,7 +162,7 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     dx, dy = states.shape[-1], data.pretrain.get("observation").shape[-1]
     measurement = None
     if filter_cfg.measurement == "known":
-        params = tracking_params("pretrain", data.variant)
+        params = data.params["pretrain"]
         measurement = TrackingMeasurement(params, True, True, ensemble_size=data.ensemble_size)
     encoder = BearingEncoder()
     state_normaliser = (
@@ -180,7 +179,7 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     )
     fraction = filter_cfg.defensive_fraction
     if fraction:
-        params = tracking_params("pretrain", data.variant)
+        params = data.params["pretrain"]
         networks["defensive"] = (
             tracking_birth(params) if measurement is None else SensorInversionProposal(measurement)
         )
@@ -200,7 +199,7 @@ def _known_tracking_filter(
         raise ValueError(
             "filter.dynamics=known needs filter.measurement=known (a bootstrap filter, no networks)"
         )
-    params = tracking_params("pretrain", data.variant)
+    params = data.params["pretrain"]
     inflation = float(filter_cfg.noise_inflation)
     return build_filter(
         dynamics=TrackingDynamics(params, inflation, learn_turn=True, ensemble_size=data.ensemble_size),

@@ -163,26 +163,62 @@ def format_baselines(baselines: dict[str, dict[str, Any]]) -> str:
 
 
 def plot_rmse(
-    results: dict[str, dict[str, Any]], path: str | Path, window: int = 10, title: str = ""
+    results: dict[str, dict[str, Any]],
+    path: str | Path,
+    window: int = 10,
+    title: str = "",
+    baselines: dict[str, torch.Tensor] | None = None,
+    smooth: int = 25,
 ) -> None:
-    """Per-window RMSE against time, one line per method (like the paper's Fig. 2)."""
+    """Per-window RMSE against time (like the paper's Fig. 2): each method's per-window error
+    faint, its rolling mean over ``smooth`` windows bold; each baseline's per-step errors
+    ``(E, T)`` in ``baselines`` as a dashed rolling mean (the inverted observation, the
+    true-model filter), so that a reader can tell the methods apart and see where they stand."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = plt.subplots(figsize=(8, 4))
     for method, r in results.items():
-        errors: torch.Tensor = r["errors"].mean(0)
-        usable = errors.shape[0] // window * window
-        per_window = errors[:usable].reshape(-1, window).mean(-1)
-        steps = torch.arange(per_window.shape[0]) * window + window
-        ax.plot(steps.numpy(), per_window.numpy(), label=method, linewidth=1)
+        steps, raw = _per_window(r["errors"], window)
+        (line,) = ax.plot(steps, raw, linewidth=0.5, alpha=0.25)
+        ax.plot(steps, _rolling_mean(raw, smooth), color=line.get_color(), label=method, linewidth=1.5)
+    for name, errors in (baselines or {}).items():
+        steps, raw = _per_window(errors, window)
+        ax.plot(
+            steps,
+            _rolling_mean(raw, smooth),
+            linestyle="--",
+            linewidth=1.2,
+            label=name,
+            color="0.35" if name.startswith("reference") else "0.6",
+        )
     ax.set_xlabel("time step")
-    ax.set_ylabel("RMSE (per window)")
+    ax.set_ylabel(f"RMSE (per window; bold: rolling mean of {smooth})")
     ax.set_yscale("log")
     ax.set_title(title)
-    ax.legend()
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _per_window(errors: torch.Tensor, window: int):
+    """The streams' mean error per window of ``window`` steps, and each window's last step."""
+    mean = errors.mean(0)
+    usable = mean.shape[0] // window * window
+    per_window = mean[:usable].reshape(-1, window).mean(-1)
+    return (torch.arange(per_window.shape[0]) * window + window).numpy(), per_window.numpy()
+
+
+def _rolling_mean(values, width: int):
+    """The trailing mean over up to ``width`` values (shorter at the start).
+
+    >>> _rolling_mean(torch.tensor([1.0, 3.0, 5.0]).numpy(), 2).tolist()
+    [1.0, 2.0, 4.0]
+    """
+    cumulative = torch.cat([torch.zeros(1, dtype=torch.float64), torch.as_tensor(values).double().cumsum(0)])
+    index = torch.arange(1, cumulative.shape[0])
+    start = (index - width).clamp_min(0)
+    return ((cumulative[index] - cumulative[start]) / (index - start)).numpy()

@@ -7,7 +7,7 @@ directly. The tasks (``tracking``, ``lgssm``) are a registry, :data:`TASKS`.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -31,6 +31,8 @@ class ExperimentData:
     stream: TensorDictBase
     prior: nn.Module
     num_seeds: int = 1
+    #: The task's model parameters by stage (``pretrain``, ``online``), as simulated.
+    params: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ensemble_size(self) -> int | None:
@@ -88,7 +90,12 @@ def get_task(name: str) -> Task:
 register_task(
     Task(
         "tracking",
-        params=lambda experiment, stage: tracking_params(stage, experiment.variant),
+        params=lambda experiment, stage: tracking_params(
+            stage,
+            experiment.variant,
+            float(getattr(experiment, "pretrain_turn", 5.0)),
+            float(getattr(experiment, "online_turn", -5.0)),
+        ),
         simulate=simulate_tracking,
         prior=tracking_prior,
     )
@@ -148,8 +155,10 @@ def make_data(
     pairs = [_simulate(experiment, seed, steps, trajectories, length, pretrain_stage) for seed in seeds]
     train = torch.cat([pair[0] for pair in pairs], 0)
     stream = torch.cat([pair[1] for pair in pairs], 0)
-    prior = get_task(experiment.name).prior(train.get("state"))
-    return ExperimentData(experiment.name, experiment.variant, train, stream, prior, len(seeds))
+    task = get_task(experiment.name)
+    prior = task.prior(train.get("state"))
+    params = {stage: task.params(experiment, stage) for stage in ("pretrain", "online")}
+    return ExperimentData(experiment.name, experiment.variant, train, stream, prior, len(seeds), params)
 
 
 def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:

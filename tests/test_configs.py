@@ -460,16 +460,27 @@ def _check_run_folder(folder: Path) -> dict:
     assert sorted(baselines) == [
         "constant_prior_mean",
         "constant_stream_mean*",
+        "observation_inversion",
         "reference_N100",
         "reference_N10000",
     ]
-    # The constants against a computation of their own on the run's stream.
+    # The constants and the inversion's position error against computations of their own on
+    # the run's stream (the inversion's position: the sensor plus the RSS's range along the bearing).
     data = experiments.experiment_data(config, [config.seed])
-    state = data.stream.get("state")[0]
+    state, observation = data.stream.get("state")[0], data.stream.get("observation")[0]
     box_centre = (data.prior.low + data.prior.high) / 2
+    params = data.params["online"]
+    distance = (params.p0 / 10 ** (observation[:, 0] / 10)) ** (1 / params.beta)
+    position = torch.tensor(params.sensor) + distance[:, None] * torch.stack(
+        [observation[:, 1].cos(), observation[:, 1].sin()], -1
+    )
+    first_velocity = box_centre[2:4]
+    velocity = torch.cat([first_velocity[None], position.diff(dim=0) / params.sampling_period])
+    inverted = torch.cat([position, velocity, torch.zeros_like(position[:, :1])], -1)
     expected = {
         "constant_prior_mean": (state - box_centre).norm(dim=-1).mean().item(),
         "constant_stream_mean*": (state - state.mean(0)).norm(dim=-1).mean().item(),
+        "observation_inversion": (inverted - state).norm(dim=-1).mean().item(),
     }
     for name, value in expected.items():
         assert baselines[name]["rmse"] == pytest.approx(value, rel=1e-5)
@@ -596,3 +607,22 @@ def test_a_saved_pre_training_of_another_config_is_refused_by_name(tmp_path) -> 
     assert lines[0].startswith(f"pre-trained filter {tmp_path / 'pretraining.pt'} was saved with another")
     differences = [line.strip() for line in lines[1:]]
     assert differences == ["num_particles: saved 20, given 30", "pretrain.epochs: saved 1, given 2"]
+
+
+def test_turn_constants_are_config_keys() -> None:
+    """``experiment.online_turn`` sets the online stream's turn constant: at the pre-training
+    value the no-shift control's pre-training set is the shifted run's (the same draws under
+    the same law); elsewhere the stream, the true-model reference and the inversion follow it."""
+    overrides = [*TINY, "logger=none"]
+    shifted = experiments.experiment_data(_compose("online_tracking", overrides), [0])
+    same_law = experiments.experiment_data(
+        _compose("online_tracking", [*overrides, "experiment.online_turn=5.0", "pretrain.stage=online"]), [0]
+    )
+    assert shifted.params["online"].a == -5.0 and same_law.params["online"].a == 5.0
+    assert torch.equal(same_law.pretrain.get("state"), shifted.pretrain.get("state"))
+    assert not torch.equal(same_law.stream.get("state"), shifted.stream.get("state"))
+    moved_cfg = _compose("online_tracking", [*overrides, "experiment.pretrain_turn=2.0"])
+    moved = experiments.experiment_data(moved_cfg, [0])
+    assert moved.params["pretrain"].a == 2.0
+    assert not torch.equal(moved.pretrain.get("state"), shifted.pretrain.get("state"))
+    assert torch.equal(moved.stream.get("state"), shifted.stream.get("state"))

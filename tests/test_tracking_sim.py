@@ -11,6 +11,7 @@ from torch import distributions as D
 from oldpf_td.data.tracking import (
     TrackingParams,
     initial_state,
+    invert_observations,
     measurement_function,
     noise_gain,
     simulate_tracking,
@@ -361,3 +362,17 @@ def test_bad_arguments_raise():
         simulate_tracking(p, 1, 0)
     with pytest.raises(ValueError, match="params: expected TrackingParams"):
         simulate_tracking("params", 1, 1)
+
+
+def test_observation_inversion_recovers_noise_free_states() -> None:
+    """Noise-free observations invert to the positions exactly, and the chord velocity of a
+    straight, constant-velocity path is its velocity."""
+    params = TrackingParams()
+    steps = torch.arange(6.0)[:, None]
+    position = torch.tensor([30.0, -40.0]) + steps * params.sampling_period * torch.tensor([3.0, 2.0])
+    velocity = torch.tensor([3.0, 2.0]).expand(6, 2)
+    state = torch.cat([position, velocity, torch.zeros(6, 1)], -1)
+    inverted = invert_observations(measurement_function(state, params), params, torch.tensor([3.0, 2.0]))
+    torch.testing.assert_close(inverted, state, rtol=1e-4, atol=1e-3)
+    with pytest.raises(ValueError, match=r"observations: expected shape \(\.\.\., T, 2\)"):
+        invert_observations(torch.zeros(4, 3), params)

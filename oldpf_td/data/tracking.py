@@ -28,6 +28,7 @@ __all__ = [
     "VARIANTS",
     "TrackingParams",
     "initial_state",
+    "invert_observations",
     "measurement_function",
     "noise_gain",
     "simulate_tracking",
@@ -192,15 +193,20 @@ class TrackingParams:
         return std[..., None] * eps
 
 
-def tracking_params(stage: str = "online", variant: str = "code") -> TrackingParams:
-    """The experiment's parameters: ``a = +5`` for ``"pretrain"``, ``a = -5`` for ``"online"``.
+def tracking_params(
+    stage: str = "online", variant: str = "code", pretrain_turn: float = 5.0, online_turn: float = -5.0
+) -> TrackingParams:
+    """The experiment's parameters: ``a = pretrain_turn`` (``+5``) for ``"pretrain"``,
+    ``a = online_turn`` (``-5``, the paper's shift) for ``"online"``.
 
     >>> tracking_params("pretrain").a, tracking_params("online", "paper").a
     (5.0, -5.0)
+    >>> tracking_params("online", online_turn=2.5).a
+    2.5
     """
     if stage not in STAGES:
         raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
-    return TrackingParams(a=5.0 if stage == "pretrain" else -5.0, variant=variant)
+    return TrackingParams(a=pretrain_turn if stage == "pretrain" else online_turn, variant=variant)
 
 
 def turn_matrix(omega: torch.Tensor, sampling_period: float) -> torch.Tensor:
@@ -415,6 +421,47 @@ def measurement_function(state: torch.Tensor, params: TrackingParams) -> torch.T
     rss = 10.0 * math.log10(params.p0) - 5.0 * params.beta * torch.log10(sq)
     bearing = torch.atan2(diff2, diff1)
     return torch.stack([rss, bearing], dim=-1)
+
+
+def invert_observations(
+    observations: torch.Tensor, params: TrackingParams, first_velocity: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The memoryless estimate: each observation inverted alone through the sensor's form.
+
+    No dynamics and no filter: the position is the sensor plus the range read from the RSS
+    (``10 ** ((10 log10 p0 - h1) / (10 beta))``) in the direction of the bearing; the
+    velocity is the chord from the previous inverted position (``first_velocity``, zero by
+    default, at the first step); the turn rate is 0. It is the yardstick of a filter that
+    knows the sensor: a filter earns its dynamics only below it.
+
+    Args:
+        observations: ``(..., T, 2)`` (RSS in dB, bearing in radians).
+        params: the model whose sensor constants are inverted.
+        first_velocity: ``(..., 2)`` or ``(2,)``, the velocity given at the first step.
+
+    Returns:
+        ``(..., T, 5)`` states.
+
+    >>> p = TrackingParams()
+    >>> x = torch.tensor([[12.0, 2.0, 0.0, 0.0, 0.0], [2.0, 17.0, 0.0, 0.0, 0.0]])
+    >>> invert_observations(measurement_function(x, p), p).round(decimals=3)
+    tensor([[12.,  2.,  0.,  0.,  0.],
+            [ 2., 17., -2.,  3.,  0.]])
+    """
+    if not isinstance(params, TrackingParams):
+        raise ValueError(f"params: expected TrackingParams, got {type(params).__name__}")
+    if not isinstance(observations, torch.Tensor) or observations.dim() < 2 or observations.shape[-1] != 2:
+        raise ValueError(f"observations: expected shape (..., T, 2), got {_shape(observations)}")
+    log10_range = (10.0 * math.log10(params.p0) - observations[..., 0]) / (10.0 * params.beta)
+    distance = torch.pow(10.0, log10_range)
+    bearing = observations[..., 1]
+    sensor = observations.new_tensor(params.sensor)
+    position = sensor + distance.unsqueeze(-1) * torch.stack([bearing.cos(), bearing.sin()], -1)
+    first = position.new_zeros(position[..., :1, :].shape)
+    if first_velocity is not None:
+        first = first + first_velocity.to(position).unsqueeze(-2)
+    velocity = torch.cat([first, torch.diff(position, dim=-2) / params.sampling_period], -2)
+    return torch.cat([position, velocity, torch.zeros_like(position[..., :1])], -1)
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
