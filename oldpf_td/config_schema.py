@@ -122,6 +122,8 @@ class TrackingExperimentConfig:
     name: str = "tracking"
     variant: str = "code"
     lr: float = 0.005
+    pretrain_turn: float = 5.0
+    online_turn: float = -5.0
 
 
 @dataclass
@@ -199,6 +201,17 @@ class ReplayConfig:
 
 
 @dataclass
+class GateConfig:
+    """``gate``: the evidence gate of online learning (:mod:`oldpf_td.addons.gate`)."""
+
+    enabled: bool = False
+    threshold: float = 10.0
+    discount: float = 0.9
+    shrink: float = 0.5
+    grow: float = 2.0
+
+
+@dataclass
 class _RunKeys:
     """The keys every run config has: ``online/default``, ``study/none``, ``runtime/default``
     (merged at the top level) and the seeds, stream and filter size."""
@@ -212,6 +225,7 @@ class _RunKeys:
     reset_optimizer: bool = False
     online_learn: list[str] = field(default_factory=lambda: ["dynamics", "proposal", "measurement"])
     oracle_learn: list[str] | None = None
+    gate: GateConfig = field(default_factory=GateConfig)
     labels: LabelsConfig = field(default_factory=LabelsConfig)
     # study/none.yaml
     anchor_rate: float = 0.0

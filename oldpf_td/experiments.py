@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDictBase
 
 from oldpf_td.addons.anchor import ParameterAnchor
+from oldpf_td.addons.gate import EvidenceGate
 from oldpf_td.addons.multistart import replicate_streams, widen_to_starts
 from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.addons.selection import followed_windows, select_by_evidence, window_scores_from_errors
@@ -37,6 +38,7 @@ from oldpf_td.filters import (
     proposal_kind,
     resampling_gradient,
 )
+from oldpf_td.methods import get_method
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
@@ -157,6 +159,22 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     check_obs_norm_supported(data.name)
     reference = standardiser(data.pretrain.get("observation"))  # the filter's own normaliser
     return RunningObservationNorm(reference.shift, reference.scale)
+
+
+def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
+    """The evidence gate ``method`` learns behind (``cfg.gate``), as a plug-in list.
+
+    >>> from omegaconf import OmegaConf
+    >>> options = {"enabled": True, "threshold": 10.0, "discount": 0.9, "shrink": 0.5, "grow": 2.0}
+    >>> cfg = OmegaConf.create({"gate": options})
+    >>> [type(p).__name__ for p in evidence_gate(cfg, "ol_dpf")], evidence_gate(cfg, "pretrained")
+    (['EvidenceGate'], [])
+    """
+    options = cfg.gate
+    if not options.enabled or not get_method(method.removesuffix("_starts")).learns:
+        return []
+    keys = ("threshold", "discount", "shrink", "grow")
+    return [EvidenceGate(**{key: float(options[key]) for key in keys})]
 
 
 def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> PretrainReplay | None:
@@ -371,6 +389,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         anchor_rate, replay = float(cfg.anchor_rate), pretrain_replay(cfg, data, method, seeds[0])
         plugins = [] if anchor_rate == 0.0 else [ParameterAnchor(anchor_rate)]
         plugins += [] if replay is None else [SupervisedReplay(replay)]
+        plugins += evidence_gate(cfg, method)
         learner = OnlineLearner(
             plan.particle_filter,
             plan.method,

@@ -121,6 +121,13 @@ class OnlineLearner:
               window (``Method.learns_from_window`` false: ``replay``) learns from these
               terms alone and needs a plug-in with ``extra_loss``; one that never learns
               (``pretrained``) refuses such a plug-in;
+            - ``before_window(learner, window, particles, window_index)``: before a learning
+              method learns from a window (``window`` as the loss sees it, ``particles`` the
+              carried state, ``None`` on the first window);
+            - ``review(learner, window, particles, output, window_index) -> TensorDict | None``:
+              sees the window's first learning pass (``output``, the loss module's) before its
+              optimiser step; what it returns is recorded and carried for the window in its
+              place (for example a pass with other parameters), ``None`` keeps the pass's;
             - ``after_step(learner, window_index)``: after each optimiser step, before the
               ``hooks``;
             - ``metrics(learner, window_index) -> dict[str, float]``: entries joined to each
@@ -132,8 +139,9 @@ class OnlineLearner:
               the checkpoints.
 
             :mod:`oldpf_td.addons` has the library's: ``ParameterAnchor(rate)`` (pull the
-            parameters toward their pre-trained values) and ``SupervisedReplay(draws)``
-            (rehearse the labelled pre-training set).
+            parameters toward their pre-trained values), ``SupervisedReplay(draws)``
+            (rehearse the labelled pre-training set) and ``EvidenceGate()`` (filter with
+            parameters that change only on held-out evidence; see :mod:`oldpf_td.addons.gate`).
 
     >>> from oldpf_td.modules.nfdpf import nf_dpf
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -369,6 +377,8 @@ class OnlineLearner:
             with torch.no_grad():
                 out = self.loss_module(window, particles)
         if self.spec.learns:
+            for plugin in self._plugins_with("before_window"):
+                plugin.before_window(self, window, particles, index)
             learned, grad_norm = self._learn(window, particles, index)
             out = out if learned is None else learned
         guard_finite(out["estimate"], "state estimate", f"window {index} ({self.method})")
@@ -400,13 +410,14 @@ class OnlineLearner:
         first, first_grad_norm = None, None
         where = f"window {index} ({self.method})"
         adding, acting = self._plugins_with("extra_loss"), self._plugins_with("after_step")
-        for _ in range(self.steps_per_window):
+        for step in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
-            out, loss = None, torch.zeros(())
+            out, loss, recorded = None, torch.zeros(()), None
             if self.spec.learns_from_window:
                 out = self.loss_module(window, particles)
                 loss = total_loss(out)
                 guard_finite(loss.detach(), "loss", where)
+                recorded = out if step > 0 else self._review(window, particles, out, index)
             for plugin in adding:
                 extra = plugin.extra_loss(self, where)
                 if extra is not None:
@@ -420,9 +431,19 @@ class OnlineLearner:
             for hook in self.hooks:
                 hook(self, index)
             if first_grad_norm is None:
-                first, first_grad_norm = out, grad_norm
+                first, first_grad_norm = recorded, grad_norm
         assert first_grad_norm is not None
         return first, first_grad_norm
+
+    def _review(
+        self, window: TensorDictBase, particles: TensorDictBase | None, out: TensorDictBase, index: int
+    ) -> TensorDictBase:
+        """The window's output to record: the learning pass's, or a reviewing plug-in's."""
+        for plugin in self._plugins_with("review"):
+            replacement = plugin.review(self, window, particles, out, index)
+            if replacement is not None:
+                out = replacement
+        return out
 
     def _log(self, metrics: dict[str, float], index: int) -> None:
         if self.logger is None:

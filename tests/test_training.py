@@ -20,6 +20,7 @@ from tensordict import TensorDict
 
 from oldpf_td.addons.anchor import ParameterAnchor
 from oldpf_td.addons.best_members import BestMembers
+from oldpf_td.addons.gate import EvidenceGate
 from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
@@ -295,16 +296,23 @@ def test_non_finite_error_is_a_floating_point_error() -> None:
 # --- checkpoints and resuming ------------------------------------------------------------------
 
 
-def _comparable(metrics: list[dict[str, float]]) -> list[dict[str, float]]:
-    return [{k: v for k, v in m.items() if k != "wall_time"} for m in metrics]
+def _comparable(metrics: list[dict[str, float]]) -> list[dict[str, float | str]]:
+    return [{k: "nan" if math.isnan(v) else v for k, v in m.items() if k != "wall_time"} for m in metrics]
 
 
 def _learner(
-    method: str, path, every: int = 1, norm: bool = False, anchor_rate: float = 0.0, replay: bool = False
+    method: str,
+    path,
+    every: int = 1,
+    norm: bool = False,
+    anchor_rate: float = 0.0,
+    replay: bool = False,
+    checked: bool = False,
 ) -> tuple[OnlineLearner, ParticleFilter]:
     pf = _nf_filter(seed=0)
     observation_norm = RunningObservationNorm(torch.zeros(D), torch.ones(D)) if norm else None
     plugins = [ParameterAnchor(anchor_rate)] if anchor_rate else []
+    plugins += [EvidenceGate()] if checked else []
     if replay:
         draws = PretrainReplay(_short_stream(batch=4, seed=5), 0.5, batch_size=2, length=7)
         plugins.append(SupervisedReplay(draws))
@@ -321,29 +329,31 @@ def _learner(
 
 
 @pytest.mark.parametrize(
-    "method, every, norm, replay",
+    "method, every, norm, replay, checked",
     [
-        ("ol_dpf", 1, False, False),
-        ("oracle", 1, False, False),
-        ("ol_dpf", 2, False, False),
-        ("ol_dpf", 2, True, False),
-        ("ol_dpf", 2, False, True),
-        ("replay", 1, False, True),
+        ("ol_dpf", 1, False, False, False),
+        ("oracle", 1, False, False, False),
+        ("ol_dpf", 2, False, False, False),
+        ("ol_dpf", 2, True, False, False),
+        ("ol_dpf", 2, False, True, False),
+        ("replay", 1, False, True, False),
+        ("ol_dpf", 2, False, False, True),
+        ("oracle", 1, False, False, True),
     ],
 )
 def test_resume_equals_the_uninterrupted_run(
-    tmp_path, method: str, every: int, norm: bool, replay: bool
+    tmp_path, method: str, every: int, norm: bool, replay: bool, checked: bool
 ) -> None:
     """``norm``: with the observation norm and an anchor; ``replay``: with replayed pre-training
-    draws (all three carry state across windows)."""
+    draws; ``checked``: behind the evidence gate (each carries state across windows)."""
     anchor = 0.2 if norm else 0.0
     stream = _short_stream(steps=30)  # 6 windows of 5 steps
-    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm, anchor, replay)
+    learner_a, pf_a = _learner(method, tmp_path / "a.pt", every, norm, anchor, replay, checked)
     torch.manual_seed(1)
     full = learner_a.run(stream)
     assert (tmp_path / "a.pt").exists()
 
-    learner, _ = _learner(method, tmp_path / "b.pt", every, norm, anchor, replay)
+    learner, _ = _learner(method, tmp_path / "b.pt", every, norm, anchor, replay, checked)
     torch.manual_seed(1)
     partial = learner.run(stream, stop_after=3)
     assert len(partial.metrics) == 3
@@ -351,7 +361,7 @@ def test_resume_equals_the_uninterrupted_run(
     assert torch.isnan(partial.evidence[:, 3:]).all() and not torch.isnan(partial.evidence[:, :3]).any()
 
     resumed_learner, pf_b = _learner(
-        method, tmp_path / "b.pt", every, norm, anchor, replay
+        method, tmp_path / "b.pt", every, norm, anchor, replay, checked
     )  # a fresh filter, optimiser and replay generator
     torch.manual_seed(12345)  # the RNG state must come from the checkpoint
     resumed = resumed_learner.run(stream, resume=True)

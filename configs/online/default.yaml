@@ -7,6 +7,12 @@ online_lr: null          # learning rate of online learning (null: the pre-train
 online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
+gate:                     # filter with an incumbent; the learning challenger replaces it only on held-out evidence (oldpf_td.addons.gate)
+  enabled: false
+  threshold: 10.0         # discounted held-out log-evidence gain (nats per stream) that promotes the challenger; minus it resets the challenger
+  discount: 0.9           # weight of the earlier windows' gains
+  shrink: 0.5             # a member's step scale at a reset is multiplied by this
+  grow: 2.0               # and at a promotion by this (at most 1: never longer than the optimiser's step)
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)
 labels:                   # method semi: which steps of the stream carry their true state (one rule)
   every: null             # every k-th step

@@ -8,7 +8,9 @@ its ``plugins=`` protocol:
   learned parameters toward their pre-trained values after each step;
 - :class:`~oldpf_td.addons.replay.SupervisedReplay` (:mod:`oldpf_td.addons.replay`): add a
   supervised loss on labelled pre-training trajectories
-  (:class:`~oldpf_td.addons.replay.PretrainReplay`) to each step.
+  (:class:`~oldpf_td.addons.replay.PretrainReplay`) to each step;
+- :class:`~oldpf_td.addons.gate.EvidenceGate` (:mod:`oldpf_td.addons.gate`): filter with an
+  incumbent and promote the learning challenger only on held-out evidence.
 
 The others are used beside the learner:
 
@@ -28,6 +30,7 @@ from oldpf_td._exports import lazy_exports
 
 _EXPORTS = {
     "ParameterAnchor": "oldpf_td.addons.anchor",
+    **dict.fromkeys(["EvidenceGate", "member_evidence"], "oldpf_td.addons.gate"),
     **dict.fromkeys(["PretrainReplay", "SupervisedReplay"], "oldpf_td.addons.replay"),
 }
 

@@ -1,0 +1,253 @@
+"""An evidence gate between the filter in use and the one that learns, as a learner plug-in.
+
+Online learning here keeps two sets of parameters per ensemble member: the *incumbent*, which
+filters the stream (its estimates are recorded and its particles carried), and the
+*challenger*, which takes the optimiser's steps. On every window, before the step, the window
+is filtered by both from the same carried particles with the same random draws (common random
+numbers), and the challenger's gain in log-evidence over the incumbent is added to a
+discounted sum ``D <- discount * D + gain``. The challenger has not seen the window: its gain
+is a held-out (prequential) score. When ``D`` rises above ``threshold`` nats, the challenger
+is promoted (the incumbent takes its parameters); when it falls below ``-threshold``, the
+challenger is reset to the incumbent (parameters and optimiser moments). A member's step scale
+(every optimiser step is multiplied by it, at most 1) is multiplied by ``grow`` at a promotion
+and by ``shrink`` at a reset, so a member whose steps are too long learns with shorter ones.
+
+So the filter in use changes only when a change has earned its place on data it was not
+learned from, and online learning that cannot improve the held-out evidence does no harm. The
+recorded estimates of a window are the incumbent's from before the window's decision: causal.
+``threshold=0`` and ``discount=0`` judge each step alone on the next window.
+
+The score is the window's log-evidence (``log_evidence``, every library loss's output),
+whatever the method minimises: a supervised method is judged by the evidence too.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import TensorDictBase
+
+if TYPE_CHECKING:
+    from oldpf_td.online import OnlineLearner
+
+__all__ = ["EvidenceGate", "member_evidence"]
+
+
+def member_evidence(out: TensorDictBase, members: int) -> torch.Tensor:
+    """Each ensemble member's window log-evidence ``(E,)``: the mean over its streams of the
+    window's summed ``log_evidence`` (member ``k`` owns rows ``[k B/E, (k+1) B/E)``).
+
+    >>> from tensordict import TensorDict
+    >>> out = TensorDict({"log_evidence": torch.tensor([[1.0, 2.0], [3.0, 4.0], [0.0, 0.0]])}, [])
+    >>> member_evidence(out, 1).tolist(), member_evidence(out, 3).tolist()
+    ([3.3333332538604736], [3.0, 7.0, 0.0])
+    """
+    if "log_evidence" not in out.keys():
+        keys = sorted(out.keys())
+        raise KeyError(f"the evidence gate needs the loss output's 'log_evidence'; keys: {keys}")
+    per_stream = out.get("log_evidence").sum(-1)
+    if per_stream.shape[0] % members:
+        raise ValueError(f"'log_evidence': {per_stream.shape[0]} streams do not split into {members} members")
+    return per_stream.reshape(members, -1).mean(-1)
+
+
+class EvidenceGate:
+    """Filter with an incumbent; promote the learning challenger only on held-out evidence.
+
+    Args:
+        threshold: the discounted held-out log-evidence gain (nats per stream) that promotes
+            the challenger, and minus which resets it; ``>= 0``.
+        discount: the weight of the earlier windows' gains in ``[0, 1)`` (0: the last window's alone).
+        shrink: factor of a member's step scale at a reset, in ``(0, 1)``.
+        grow: factor of its step scale at a promotion (the scale is at most 1), ``>= 1``.
+
+    >>> from tensordict import TensorDict
+    >>> from oldpf_td import GaussianPrior, OnlineLearner, make_optimizer, nf_dpf
+    >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+    >>> learner = OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), plugins=[EvidenceGate(5.0)])
+    >>> run = learner.run(TensorDict({"observation": torch.randn(2, 40, 2)}, [2, 40]))
+    >>> sorted(k for k in run.metrics[0] if k.startswith("gate"))
+    ['gate_evidence', 'gate_promoted', 'gate_reset', 'gate_step_scale']
+    """
+
+    def __init__(
+        self, threshold: float = 10.0, discount: float = 0.9, shrink: float = 0.5, grow: float = 2.0
+    ) -> None:
+        for name, value, ok in (
+            ("threshold", threshold, threshold >= 0.0),
+            ("discount", discount, 0.0 <= discount < 1.0),
+            ("shrink", shrink, 0.0 < shrink < 1.0),
+            ("grow", grow, grow >= 1.0),
+        ):
+            if not ok:
+                raise ValueError(f"gate.{name}: got {value!r}; expected {_RANGES[name]}")
+        self.threshold, self.discount = float(threshold), float(discount)
+        self.shrink, self.grow = float(shrink), float(grow)
+        self.ensemble, self.members = False, 1
+        self.parameters: list[torch.nn.Parameter] = []
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.incumbent: list[torch.Tensor] = []
+        self.incumbent_moments: dict[int, dict[str, Any]] = {}
+        self.evidence = torch.zeros(1)
+        self.scale = torch.ones(1)
+        self.last: list[torch.Tensor] = []
+        self._recorded: TensorDictBase | None = None
+        self._reset = torch.zeros(1, dtype=torch.bool)
+        self._promoted = torch.zeros(1, dtype=torch.bool)
+
+    def attach(self, learner: OnlineLearner) -> None:
+        """The incumbent and the challenger start as the learner's parameters."""
+        if learner.optimizer is None:
+            raise ValueError("EvidenceGate gates optimiser steps: the learner has no optimizer")
+        self.ensemble, self.members = learner.ensemble_size is not None, learner.ensemble_size or 1
+        self.parameters, self.optimizer = list(learner.parameters), learner.optimizer
+        self.incumbent = [p.detach().clone() for p in self.parameters]
+        self.incumbent_moments = self._moments()
+        self.evidence, self.scale = torch.zeros(self.members), torch.ones(self.members)
+
+    @torch.no_grad()
+    def before_window(
+        self,
+        learner: OnlineLearner,
+        window: TensorDictBase,
+        particles: TensorDictBase | None,
+        window_index: int,
+    ) -> None:
+        """Filter ``window`` with the incumbent, with the draws the learning pass will make."""
+        self.last = [p.detach().clone() for p in self.parameters]
+        self._reset = torch.zeros(self.members, dtype=torch.bool)
+        self._promoted = torch.zeros(self.members, dtype=torch.bool)
+        self._recorded = None
+        if all(torch.equal(p, q) for p, q in zip(self.parameters, self.incumbent, strict=True)):
+            return  # the challenger is the incumbent: its pass is the incumbent's
+        with torch.random.fork_rng(devices=[]):
+            _copy_into(self.parameters, self.incumbent)
+            try:
+                self._recorded = learner.loss_module(window, particles)
+            finally:
+                _copy_into(self.parameters, self.last)
+
+    @torch.no_grad()
+    def review(
+        self,
+        learner: OnlineLearner,
+        window: TensorDictBase,
+        particles: TensorDictBase | None,
+        output: TensorDictBase,
+        window_index: int,
+    ) -> TensorDictBase | None:
+        """Score the challenger (``output``) against the incumbent on ``window``, decide, and
+        return the incumbent's output to record (``None`` while the two are the same)."""
+        recorded, self._recorded = self._recorded, None
+        if recorded is None:
+            self.evidence = self.discount * self.evidence  # a gain of 0
+            return None
+        gain = member_evidence(output, self.members) - member_evidence(recorded, self.members)
+        gain = torch.nan_to_num(gain.to(self.evidence), nan=-torch.inf)  # a NaN challenger loses
+        self.evidence = self.discount * self.evidence + gain
+        self._promoted, self._reset = self.evidence > self.threshold, self.evidence < -self.threshold
+        self._promote(self._promoted)
+        decided = self._promoted | self._reset
+        self.evidence = torch.where(decided, torch.zeros_like(self.evidence), self.evidence)
+        factor = torch.where(self._promoted, self.grow, torch.where(self._reset, self.shrink, 1.0))
+        self.scale = (self.scale * factor).clamp(max=1.0)
+        return recorded
+
+    @torch.no_grad()
+    def after_step(self, learner: OnlineLearner, window_index: int) -> None:
+        """Scale each member's step; a member reset this window goes back to the incumbent."""
+        for parameter, last in zip(self.parameters, self.last, strict=True):
+            scale = self._rows(self.scale, parameter)
+            parameter.copy_(torch.where(scale == 1.0, parameter, last + scale * (parameter - last)))
+        if bool(self._reset.any()):
+            self._give_back(self._reset)
+        for parameter, last in zip(self.parameters, self.last, strict=True):
+            last.copy_(parameter)
+
+    def metrics(self, learner: OnlineLearner, window_index: int) -> dict[str, float]:
+        """The members' shares promoted and reset at this window, and their mean discounted
+        gain and step scale."""
+        return {
+            "gate_promoted": self._promoted.float().mean().item(),
+            "gate_reset": self._reset.float().mean().item(),
+            "gate_evidence": self.evidence.mean().item(),
+            "gate_step_scale": self.scale.mean().item(),
+        }
+
+    def setup(self) -> dict[str, Any]:
+        """The gate's settings: a resume must use the same."""
+        keys = ("threshold", "discount", "shrink", "grow")
+        return {"gate": {key: getattr(self, key) for key in keys}}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The incumbent, its moments, the discounted gains and the step scales, for checkpoints."""
+        return {
+            "incumbent": self.incumbent,
+            "incumbent_moments": self.incumbent_moments,
+            "evidence": self.evidence.clone(),
+            "scale": self.scale.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.incumbent, self.incumbent_moments = state["incumbent"], state["incumbent_moments"]
+        self.evidence, self.scale = state["evidence"].clone(), state["scale"].clone()
+
+    def _moments(self) -> dict[int, dict[str, Any]]:
+        assert self.optimizer is not None
+        return copy.deepcopy(self.optimizer.state_dict()["state"])
+
+    def _promote(self, promoted: torch.Tensor) -> None:
+        """The promoted members' incumbent rows (and moments) take the challenger's."""
+        if not bool(promoted.any()):
+            return
+        for index, (parameter, incumbent) in enumerate(zip(self.parameters, self.incumbent, strict=True)):
+            incumbent.copy_(self._pick(promoted, parameter.detach(), incumbent))
+            moments, saved = self._live_moments(index), self.incumbent_moments.setdefault(index, {})
+            for name, value in moments.items():
+                if name not in saved:
+                    saved[name] = torch.zeros_like(value)
+                saved[name].copy_(self._moment_rows(promoted, value, saved[name], parameter))
+
+    def _give_back(self, reset: torch.Tensor) -> None:
+        """The reset members' parameters and optimiser moments become the incumbent's."""
+        for index, (parameter, incumbent) in enumerate(zip(self.parameters, self.incumbent, strict=True)):
+            parameter.copy_(self._pick(reset, incumbent, parameter.detach()))
+            saved = self.incumbent_moments.get(index, {})
+            for name, value in self._live_moments(index).items():
+                before = saved.get(name, torch.zeros_like(value))
+                value.copy_(self._moment_rows(reset, before, value, parameter))
+
+    def _live_moments(self, index: int) -> dict[str, torch.Tensor]:
+        """The optimiser's tensors for the ``index``-th parameter (empty before its first step)."""
+        assert self.optimizer is not None
+        state = self.optimizer.state.get(self.parameters[index], {})
+        return {name: value for name, value in state.items() if isinstance(value, torch.Tensor)}
+
+    def _moment_rows(
+        self, rows: torch.Tensor, chosen: torch.Tensor, other: torch.Tensor, parameter: torch.Tensor
+    ) -> torch.Tensor:
+        """``chosen`` for the members in ``rows``, else ``other``; a per-tensor moment (Adam's
+        step count) follows the choice alone without an ensemble, and is kept with one."""
+        if other.shape == parameter.shape:
+            return self._pick(rows, chosen, other)
+        return chosen.clone() if not self.ensemble and bool(rows.all()) else other.clone()
+
+    def _pick(self, rows: torch.Tensor, chosen: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+        return torch.where(self._rows(rows, other), chosen, other)
+
+    def _rows(self, per_member: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """A per-member ``(E,)`` tensor shaped to broadcast over a parameter (member axis first)."""
+        if not self.ensemble:
+            return per_member.reshape(()).to(like.device)
+        return per_member.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
+
+
+_RANGES = {"threshold": ">= 0", "discount": "in [0, 1)", "shrink": "in (0, 1)", "grow": ">= 1"}
+
+
+def _copy_into(parameters: list[torch.nn.Parameter], values: list[torch.Tensor]) -> None:
+    for parameter, value in zip(parameters, values, strict=True):
+        parameter.copy_(value)
