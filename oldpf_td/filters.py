@@ -13,10 +13,11 @@ from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
-from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.nfdpf import flow_dynamics, nf_dpf
 from oldpf_td.modules.resampling import Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
+    KinematicMean,
     SensorInversionProposal,
     TrackingDynamics,
     TrackingMeasurement,
@@ -77,9 +78,10 @@ def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | No
         raise ValueError(f"filter.dynamics_linear_init must be one of {list(LINEAR_INITS)}, got {kind!r}")
     if kind == "identity":
         return None
-    if filter_cfg.dynamics == "known":
+    if filter_cfg.dynamics != "flow":
         raise ValueError(
-            "filter.dynamics_linear_init applies to the generic dynamics; with dynamics=known use identity"
+            "filter.dynamics_linear_init applies to the generic dynamics (dynamics=flow); with "
+            f"dynamics={filter_cfg.dynamics} use identity"
         )
     return torch.zeros(state_dim, state_dim)
 
@@ -135,7 +137,18 @@ def _tracking_task_filter(
 ) -> ParticleFilter:
     if filter_cfg.dynamics == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
+    _check_dynamics(filter_cfg, TRACKING_DYNAMICS, "tracking")
     return _tracking_filter(data, filter_cfg, common)
+
+
+#: ``filter.dynamics`` on tracking: the generic flow, the grey-box kinematic mean, the true form.
+TRACKING_DYNAMICS = ("flow", "kinematic", "known")
+
+
+def _check_dynamics(filter_cfg: Any, known: Sequence[str], task: str) -> None:
+    if filter_cfg.dynamics not in known:
+        kind = filter_cfg.dynamics
+        raise ValueError(f"filter.dynamics must be one of {list(known)} on {task}, got {kind!r}")
 
 
 def _lgssm_task_filter(
@@ -143,6 +156,7 @@ def _lgssm_task_filter(
 ) -> ParticleFilter:
     if "known" in (filter_cfg.dynamics, filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
+    _check_dynamics(filter_cfg, ("flow", "known"), "lgssm")
     states, observations = data.pretrain.get("state"), data.pretrain.get("observation")
     return nf_dpf(
         states.shape[-1],
@@ -177,6 +191,8 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
         obs_features=encoder.out_features,
         measurement=measurement,
     )
+    if filter_cfg.dynamics == "kinematic":
+        networks["dynamics"] = _kinematic_dynamics(data, state_normaliser, common)
     fraction = filter_cfg.defensive_fraction
     if fraction:
         params = data.params["pretrain"]
@@ -187,6 +203,22 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
             birth=tracking_birth(params), defensive_fraction=float(fraction), jump=float(filter_cfg.jump)
         )
     return nf_dpf(dx, dy, data.prior, **networks, **common)
+
+
+def _kinematic_dynamics(data: ExperimentData, state_normaliser: FixedAffine, common: dict[str, Any]):
+    """``filter.dynamics=kinematic``: the generic flow dynamics around a grey-box mean, the
+    coordinated-turn kinematics plus the learned correction (:class:`KinematicMean`)."""
+    dynamics = flow_dynamics(
+        data.pretrain.get("state").shape[-1],
+        common["hidden"],
+        common["num_blocks"],
+        common["dynamics_scale"],
+        state_normaliser,
+        common["ensemble_size"],
+        common["dynamics_linear_weight"],
+    )
+    dynamics.mean_map = KinematicMean(dynamics.mean_map, data.params["pretrain"].sampling_period)
+    return dynamics
 
 
 def _known_tracking_filter(

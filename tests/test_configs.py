@@ -626,3 +626,39 @@ def test_turn_constants_are_config_keys() -> None:
     assert moved.params["pretrain"].a == 2.0
     assert not torch.equal(moved.pretrain.get("state"), shifted.pretrain.get("state"))
     assert torch.equal(moved.stream.get("state"), shifted.stream.get("state"))
+
+
+def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
+    """``filter.dynamics=kinematic``: the generic flow dynamics around the coordinated-turn
+    kinematics. Its mean starts as the simulator's noise-free move (the learned correction
+    starts at the identity, up to the mean network's soft bound) and its parameters are the
+    generic dynamics' (the same names and shapes: the kinematics add none); other tasks and
+    linear starts are refused by name."""
+    from oldpf_td.data.tracking import turn_move
+    from oldpf_td.modules.tracking_models import KinematicMean
+
+    overrides = [*TINY, "logger=none"]
+    cfg = _compose("online_tracking", [*overrides, "filter.dynamics=kinematic"])
+    data = experiments.experiment_data(cfg, [0])
+    torch.manual_seed(0)
+    kinematic = make_filter(data, cfg.filter, cfg.num_particles)
+    torch.manual_seed(0)
+    generic = make_filter(data, _compose("online_tracking", overrides).filter, cfg.num_particles)
+    means = [m for m in kinematic.modules() if isinstance(m, KinematicMean)]
+    assert len(means) == 1
+    states = data.stream.get("state")[0, :50]
+    expected = turn_move(states[:, 4], states[:, :4], data.params["pretrain"].sampling_period)
+    torch.testing.assert_close(means[0](states)[:, :4], expected, rtol=1e-3, atol=1e-2)
+    shapes = {name: p.shape for name, p in kinematic.named_parameters()}
+    renamed = {
+        name.replace("mean_map.", "mean_map.learned.", 1): p.shape for name, p in generic.named_parameters()
+    }
+    assert shapes == renamed
+    cfg.filter.dynamics_linear_init = "zero"
+    with pytest.raises(
+        ValueError, match=r"dynamics_linear_init applies to the generic dynamics \(dynamics=flow\)"
+    ):
+        make_filter(data, cfg.filter, cfg.num_particles)
+    lgssm = _compose("online_lgssm", [*overrides, "experiment.d=2", "filter.dynamics=kinematic"])
+    with pytest.raises(ValueError, match=r"filter.dynamics must be one of \['flow', 'known'\] on lgssm"):
+        make_filter(experiments.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)

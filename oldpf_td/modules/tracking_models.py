@@ -26,7 +26,7 @@ import math
 import torch
 from torch import nn
 
-from oldpf_td.data.tracking import TrackingParams, tracking_transition, wrap_angle
+from oldpf_td.data.tracking import TrackingParams, tracking_transition, turn_move, wrap_angle
 from oldpf_td.modules.defensive import IndependentGaussian
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import FixedAffine, check_last_dim
@@ -37,6 +37,7 @@ from oldpf_td.modules.resampling import Resampler
 
 __all__ = [
     "BearingEncoder",
+    "KinematicMean",
     "SensorInversionProposal",
     "TrackingDynamics",
     "TrackingMeasurement",
@@ -158,6 +159,41 @@ class TrackingDynamics(nn.Module):
     def extra_repr(self) -> str:
         a = f"learned (from {self.params.a})" if self.learn_turn else self.params.a
         return f"a={a}, variant={self.params.variant!r}, noise_inflation={self.noise_inflation}"
+
+
+class KinematicMean(nn.Module):
+    """A grey-box dynamics mean: the coordinated-turn kinematics plus a learned correction.
+
+    ``mean(x) = k(x) + learned(x) - x``, where ``k`` moves the position along the velocity and
+    turns the velocity at the state's own turn rate over one sampling period
+    (:func:`~oldpf_td.data.tracking.turn_move`), keeping the turn rate, and ``learned`` is a
+    generic mean network that starts at the identity (the NF-DPF's): the model starts as the
+    kinematics, and what it learns is the correction. Only the physics a user of a tracker
+    knows is built in (a target moves with its velocity and turns at its turn rate); how the
+    turn rate evolves, and everything else, is learned. The velocity then stays what moves
+    the position, so the observations keep constraining it.
+
+    Args:
+        learned: the learned mean ``(..., 5) -> (..., 5)``.
+        sampling_period: ``Ts`` of the kinematics.
+
+    At the start (the identity learned) it is the simulator's own move:
+
+    >>> mean = KinematicMean(nn.Identity(), 5.0)
+    >>> x = torch.tensor([[0.0, 0.0, 10.0, 0.0, 0.0], [3.0, 1.0, 10.0, -2.0, 0.1]])
+    >>> torch.allclose(mean(x)[:, :4], turn_move(x[:, 4], x[:, :4], 5.0)), mean(x)[0].tolist()
+    (True, [50.0, 0.0, 10.0, 0.0, 0.0])
+    """
+
+    def __init__(self, learned: nn.Module, sampling_period: float) -> None:
+        super().__init__()
+        self.learned = learned
+        self.sampling_period = _check_float("sampling_period", sampling_period, "positive")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_last_dim(x, STATE_DIM, "previous state")
+        moved = torch.cat([turn_move(x[..., 4], x[..., :4], self.sampling_period), x[..., 4:]], -1)
+        return moved + (self.learned(x) - x)
 
 
 class TrackingMeasurement(nn.Module):
