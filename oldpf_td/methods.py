@@ -8,6 +8,9 @@ built-in methods:
 - ``ol_dpf``: minimise :class:`~oldpf_td.objectives.OnlineELBOLoss` (no ground truth);
 - ``oracle``: minimise :class:`~oldpf_td.objectives.SupervisedLoss` (a label every step);
 - ``replay``: learn only from replayed pre-training trajectories (a control);
+- ``oracle_likelihood``: minimise :class:`~oldpf_td.objectives.WindowLikelihoodLoss`, each
+  component's teacher-forced likelihood on the window's labels (the pre-training objective,
+  online; a label every step);
 - ``semi``: minimise :class:`~oldpf_td.objectives.SemiSupervisedLoss`, the ELBO plus the
   labels the stream carries now and then (``label_scale`` and ``weight`` in the options).
 
@@ -19,7 +22,7 @@ A loss's value is the sum of its scalar ``loss_*`` entries (torchrl's convention
 ...                        "loss_per_member": torch.ones(3)}, []))
 tensor(3.)
 >>> sorted(method_names())
-['ol_dpf', 'oracle', 'pretrained', 'replay', 'semi']
+['ol_dpf', 'oracle', 'oracle_likelihood', 'pretrained', 'replay', 'semi']
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.objectives import OnlineELBOLoss, SemiSupervisedLoss, SupervisedLoss
+from oldpf_td.objectives import OnlineELBOLoss, SemiSupervisedLoss, SupervisedLoss, WindowLikelihoodLoss
 
 __all__ = ["Method", "get_method", "method_names", "register_method", "total_loss"]
 
@@ -110,6 +113,10 @@ def _supervised(pf: ParticleFilter, ensemble_size: int | None, given: Mapping[st
     return SupervisedLoss(pf, ensemble_size=ensemble_size)
 
 
+def _window_likelihood(pf: ParticleFilter, ensemble_size: int | None, given: Mapping[str, Any]) -> LossModule:
+    return WindowLikelihoodLoss(pf, ensemble_size=ensemble_size)
+
+
 def _semi(pf: ParticleFilter, ensemble_size: int | None, given: Mapping[str, Any]) -> LossModule:
     options = dict(given)
     if "label_scale" not in options:
@@ -126,3 +133,4 @@ register_method(Method("ol_dpf", _elbo(True), takes_options=True))
 register_method(Method("oracle", _supervised, needs=("state",)))
 register_method(Method("replay", _elbo(False), learns_from_window=False))
 register_method(Method("semi", _semi, takes_options=True))
+register_method(Method("oracle_likelihood", _window_likelihood, needs=("state",)))

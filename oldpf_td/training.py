@@ -55,7 +55,7 @@ PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
 #: Pre-training objectives: the filtering error (the paper's) or each component's likelihood.
 PRETRAIN_OBJECTIVES = ("filter", "likelihood")
 #: The built-in methods of :mod:`oldpf_td.methods`.
-METHODS = (*PAPER_METHODS, "replay", "semi")
+METHODS = (*PAPER_METHODS, "replay", "semi", "oracle_likelihood")
 
 
 def _member_batches(

@@ -544,3 +544,35 @@ def test_elbo_gradients_reach_every_nf_dpf_parameter() -> None:
     assert not missing, f"no gradient for: {missing}"
     assert not zero, f"identically zero gradient for: {zero}"
     assert not non_finite, f"non-finite gradient for: {non_finite}"
+
+
+def test_window_likelihood_fits_the_labels_and_records_the_filter() -> None:
+    """``WindowLikelihoodLoss``: its loss is the exact mean Gaussian log-density of the
+    window's labelled transitions and observations under the linear Gaussian model (computed by
+    hand), its gradient is that of the teacher-forced loss alone, and what it records (the
+    estimates, the evidence, the carried particles) is the filter's pass, draw for draw."""
+    from oldpf_td.objectives import ComponentLikelihoodLoss, WindowLikelihoodLoss
+
+    pf = _known_filter(1.0, learnable=True)
+    window = _data()
+    p = _params()
+    x, y = window.get("state"), window.get("observation")
+    transition = _gauss_log_prob(x[:, 1:] - x[:, :-1] @ p.transition.mT, p.transition_cov)
+    emission = _gauss_log_prob(y[:, 1:] - x[:, 1:] @ p.emission.mT, p.emission_cov)
+    torch.manual_seed(3)
+    out = WindowLikelihoodLoss(pf)(window)
+    torch.testing.assert_close(out["loss_likelihood"], -(transition + emission).mean())
+    torch.manual_seed(3)
+    filtered = OnlineELBOLoss(pf)(window)
+    for key in ("estimate", "log_evidence"):
+        assert torch.equal(out[key], filtered[key])
+    assert torch.equal(out["particles", "x"], filtered["particles", "x"])
+    assert "loss_elbo" not in out.keys()
+    out["loss_likelihood"].backward()
+    grads = {name: param.grad.clone() for name, param in pf.named_parameters() if param.grad is not None}
+    pf.zero_grad()
+    ComponentLikelihoodLoss(pf)(window)["loss_likelihood"].backward()
+    alone = {name: param.grad for name, param in pf.named_parameters() if param.grad is not None}
+    assert grads.keys() == alone.keys() and len(grads) == 2  # A and C
+    for name in grads:
+        assert torch.equal(grads[name], alone[name])

@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 from oldpf_td.objectives.elbo import OnlineELBOLoss
-from oldpf_td.objectives.likelihood import ComponentLikelihoodLoss
+from oldpf_td.objectives.likelihood import ComponentLikelihoodLoss, WindowLikelihoodLoss
 from oldpf_td.objectives.semi import SemiSupervisedLoss
 from oldpf_td.objectives.supervised import SupervisedLoss
 
-__all__ = ["ComponentLikelihoodLoss", "OnlineELBOLoss", "SemiSupervisedLoss", "SupervisedLoss"]
+__all__ = [
+    "ComponentLikelihoodLoss",
+    "OnlineELBOLoss",
+    "SemiSupervisedLoss",
+    "SupervisedLoss",
+    "WindowLikelihoodLoss",
+]

@@ -13,8 +13,15 @@ from torchrl.objectives import LossModule
 
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.fused import recompile_limit
+from oldpf_td.objectives.elbo import OnlineELBOLoss
 
-__all__ = ["ComponentLikelihoodLoss", "component_log_density", "filter_components", "has_density"]
+__all__ = [
+    "ComponentLikelihoodLoss",
+    "WindowLikelihoodLoss",
+    "component_log_density",
+    "filter_components",
+    "has_density",
+]
 
 
 def filter_components(particle_filter: ParticleFilter) -> dict[str, torch.nn.Module | None]:
@@ -186,3 +193,48 @@ def compiled_log_density() -> Callable:
     draw, so the same values as eager to float tolerance; a graph per shape, gradient mode and
     filter."""
     return torch.compile(component_log_density, dynamic=False)
+
+
+class WindowLikelihoodLoss(LossModule):
+    """The oracle's online objective with the pre-training loss: each component's teacher-forced
+    likelihood on the window's labelled steps.
+
+    The window is filtered from the carried particles without gradient (the estimates, the
+    evidence and the carried particles are the filter's, as for every method), and the loss is
+    :class:`ComponentLikelihoodLoss` on the window's true states and observations: what the
+    components were pre-trained on, now on the online regime. It needs a label at every step
+    (``state``), as the MSE oracle (:class:`~oldpf_td.objectives.SupervisedLoss`) does.
+
+    Args:
+        particle_filter: the filter whose components are fitted.
+        ensemble_size: ``E`` independent members (member-contiguous rows), or ``None``.
+
+    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.priors import GaussianPrior
+    >>> from oldpf_td.modules.filter import build_filter
+    >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
+    ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=10)
+    >>> window = TensorDict({"observation": torch.zeros(3, 5, 2), "state": torch.zeros(3, 5, 2)}, [3, 5])
+    >>> out = WindowLikelihoodLoss(pf)(window)
+    >>> round(out["loss_likelihood"].item(), 4), out["particles"].batch_size
+    (3.6758, torch.Size([3, 10]))
+    """
+
+    def __init__(self, particle_filter: ParticleFilter, ensemble_size: int | None = None) -> None:
+        super().__init__()
+        self.particle_filter = particle_filter
+        self.filtering = OnlineELBOLoss(particle_filter, ensemble_size)
+        self.likelihood = ComponentLikelihoodLoss(particle_filter, ensemble_size)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase, particles: TensorDictBase | None = None) -> TensorDict:
+        """Filter the window (no gradient), then ``loss_likelihood`` on its labels."""
+        with torch.no_grad():
+            filtered = self.filtering(tensordict, particles)
+        fit = self.likelihood(tensordict)
+        out = filtered.exclude("loss_elbo")
+        out.set("loss_likelihood", fit.get("loss_likelihood"))
+        out.set("loss_per_member", fit.get("loss_per_member"))
+        return out
