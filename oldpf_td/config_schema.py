@@ -205,8 +205,9 @@ class GateConfig:
     """``gate``: the evidence gate of online learning (:mod:`oldpf_td.addons.gate`)."""
 
     enabled: bool = False
-    threshold: float = 10.0
-    discount: float = 0.9
+    threshold: float = 3.0
+    discount: float = 0.95
+    min_windows: float = 5.0
     shrink: float = 0.5
     grow: float = 2.0
 

@@ -165,7 +165,8 @@ def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
     """The evidence gate ``method`` learns behind (``cfg.gate``), as a plug-in list.
 
     >>> from omegaconf import OmegaConf
-    >>> options = {"enabled": True, "threshold": 10.0, "discount": 0.9, "shrink": 0.5, "grow": 2.0}
+    >>> options = {"enabled": True, "threshold": 3, "discount": 0.95, "min_windows": 5}
+    >>> options.update(shrink=0.5, grow=2)
     >>> cfg = OmegaConf.create({"gate": options})
     >>> [type(p).__name__ for p in evidence_gate(cfg, "ol_dpf")], evidence_gate(cfg, "pretrained")
     (['EvidenceGate'], [])
@@ -173,7 +174,7 @@ def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
     options = cfg.gate
     if not options.enabled or not get_method(method.removesuffix("_starts")).learns:
         return []
-    keys = ("threshold", "discount", "shrink", "grow")
+    keys = ("threshold", "discount", "min_windows", "shrink", "grow")
     return [EvidenceGate(**{key: float(options[key]) for key in keys})]
 
 

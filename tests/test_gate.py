@@ -58,7 +58,7 @@ def test_promotions_resets_and_scales_as_worked_out_by_hand() -> None:
     step is promoted. The recorded estimate of a window is the incumbent's before the
     window's decision."""
     loss = _Quadratic([1.0, 0.1])
-    gate = EvidenceGate(threshold=0.0, discount=0.0)
+    gate = EvidenceGate(threshold=0.0, discount=0.0, min_windows=1)
     thetas = []
     learner = OnlineLearner(
         _placeholder_filter(),
@@ -82,11 +82,13 @@ def test_promotions_resets_and_scales_as_worked_out_by_hand() -> None:
     torch.testing.assert_close(recorded[1], torch.tensor([0.0, 0.0, 0.3, 0.51]))
 
 
-def test_a_discounted_threshold_waits_for_evidence() -> None:
-    """Threshold 0.5, discount 0.5, member 1 alone: its gains 0.051, 0.0657... never add up to
-    0.5, so the incumbent stays at the start while the challenger goes on learning."""
+def test_the_test_waits_for_enough_windows_and_its_statistic_is_the_weighted_t() -> None:
+    """Discount 0.5 never reaches 3 effective windows (``(sum w)^2 / sum w^2 -> 3``), so with
+    ``min_windows=3`` the incumbent stays at the start while the challenger learns; the test's
+    statistic is the weighted mean gain over its standard error, worked out here from the gains
+    ``0.1 (1 - 0.49^k)`` of the challengers ``theta_k = 1 - 0.7^k`` against ``theta = 0``."""
     loss = _Quadratic([0.1])
-    gate = EvidenceGate(threshold=0.5, discount=0.5)
+    gate = EvidenceGate(threshold=0.0, discount=0.5, min_windows=3)
     learner = OnlineLearner(
         _placeholder_filter(),
         "quadratic",
@@ -98,12 +100,14 @@ def test_a_discounted_threshold_waits_for_evidence() -> None:
     run = learner.run(_stream(1, 4))
     assert all(m["gate_promoted"] == 0.0 and m["gate_reset"] == 0.0 for m in run.metrics)
     assert gate.incumbent[0].item() == 0.0 and loss.theta.item() == pytest.approx(1 - 0.7**4)
-    torch.testing.assert_close(run.errors, torch.zeros(1, 20))
-    gains = [0.1 * (1 - (0.7**k - 1) ** 2 * 0 - 0.7 ** (2 * k)) for k in range(1, 4)]
-    expected = 0.0
-    for gain in gains:
-        expected = 0.5 * expected + gain
-    assert gate.evidence.item() == pytest.approx(expected, rel=1e-5)
+    torch.testing.assert_close(run.errors, torch.zeros(1, 20))  # the incumbent's estimates
+    gains = torch.tensor([0.1 * (1 - 0.49**k) for k in (1, 2, 3)], dtype=torch.float64)
+    weights = torch.tensor([0.25, 0.5, 1.0], dtype=torch.float64)
+    mean = (weights * gains).sum() / weights.sum()
+    windows = weights.sum() ** 2 / weights.square().sum()
+    variance = ((weights * gains.square()).sum() / weights.sum() - mean**2) * windows / (windows - 1)
+    assert gate.statistic.item() == pytest.approx((mean / (variance / windows).sqrt()).item(), rel=1e-4)
+    assert run.metrics[-1]["gate_gain"] == pytest.approx(mean.item(), rel=1e-5)
 
 
 def test_a_reset_gives_back_the_optimiser_moments() -> None:
@@ -116,7 +120,7 @@ def test_a_reset_gives_back_the_optimiser_moments() -> None:
         optimizer,
         window_length=5,
         loss_module=loss,
-        plugins=[EvidenceGate(threshold=0.0, discount=0.0)],
+        plugins=[EvidenceGate(threshold=0.0, discount=0.0, min_windows=1)],
     )
     run = learner.run(_stream(1, 2))
     assert run.metrics[1]["gate_reset"] == 1.0 and loss.theta.item() == 0.0
@@ -136,7 +140,7 @@ def test_a_challenger_that_never_earns_its_place_leaves_the_frozen_filter() -> N
     stream = TensorDict({"observation": torch.randn(2, 60, 2).cumsum(1) * 0.3}, [2, 60])
     pf = make()
     torch.manual_seed(1)
-    gate = EvidenceGate(threshold=1.0)
+    gate = EvidenceGate(threshold=1.0, discount=0.0, min_windows=1)
     run = OnlineLearner(pf, "ol_dpf", torch.optim.SGD(pf.parameters(), lr=0.1), plugins=[gate]).run(stream)
     frozen_learner = OnlineLearner(make(), "pretrained")
     torch.manual_seed(1)
@@ -151,6 +155,7 @@ def test_member_evidence_and_bad_settings_are_refused_by_name() -> None:
         member_evidence(TensorDict({"loss_a": torch.tensor(2.0)}, []), 1)
     with pytest.raises(ValueError, match="3 streams do not split into 2 members"):
         member_evidence(TensorDict({"log_evidence": torch.zeros(3, 4)}, []), 2)
-    for name, value in (("threshold", -1.0), ("discount", 1.0), ("shrink", 1.0), ("grow", 0.5)):
+    settings = (("threshold", -1.0), ("discount", 1.0), ("min_windows", 0.5), ("shrink", 1.0), ("grow", 0.5))
+    for name, value in settings:
         with pytest.raises(ValueError, match=f"gate.{name}: got"):
             EvidenceGate(**{name: value})

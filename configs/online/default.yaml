@@ -9,8 +9,9 @@ reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-t
 online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 gate:                     # filter with an incumbent; the learning challenger replaces it only on held-out evidence (oldpf_td.addons.gate)
   enabled: false
-  threshold: 10.0         # discounted held-out log-evidence gain (nats per stream) that promotes the challenger; minus it resets the challenger
-  discount: 0.9           # weight of the earlier windows' gains
+  threshold: 3.0          # t statistic of the challenger's held-out log-evidence gains that promotes it; minus it resets it
+  discount: 0.95          # weight of the earlier windows' gains in the test
+  min_windows: 5.0        # effective number of windows the test needs before it decides
   shrink: 0.5             # a member's step scale at a reset is multiplied by this
   grow: 2.0               # and at a promotion by this (at most 1: never longer than the optimiser's step)
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)

@@ -4,18 +4,22 @@ Online learning here keeps two sets of parameters per ensemble member: the *incu
 filters the stream (its estimates are recorded and its particles carried), and the
 *challenger*, which takes the optimiser's steps. On every window, before the step, the window
 is filtered by both from the same carried particles with the same random draws (common random
-numbers), and the challenger's gain in log-evidence over the incumbent is added to a
-discounted sum ``D <- discount * D + gain``. The challenger has not seen the window: its gain
-is a held-out (prequential) score. When ``D`` rises above ``threshold`` nats, the challenger
-is promoted (the incumbent takes its parameters); when it falls below ``-threshold``, the
-challenger is reset to the incumbent (parameters and optimiser moments). A member's step scale
+numbers), and the challenger's gain in log-evidence over the incumbent is one more sample of a
+sequential test. The challenger has not seen the window: its gain is a held-out (prequential)
+score. The test's statistic is the discounted mean gain over its standard error (a ``t``
+statistic with the windows weighted ``discount ** age``, so the effective number of windows
+is ``(sum w)^2 / sum w^2``). Once that number reaches ``min_windows``, a statistic above
+``threshold`` promotes the challenger (the incumbent takes its parameters), one below
+``-threshold`` resets it to the incumbent (parameters and optimiser moments), and the test
+starts again. A challenger whose evidence is not finite is reset at once. A member's step scale
 (every optimiser step is multiplied by it, at most 1) is multiplied by ``grow`` at a promotion
 and by ``shrink`` at a reset, so a member whose steps are too long learns with shorter ones.
 
 So the filter in use changes only when a change has earned its place on data it was not
 learned from, and online learning that cannot improve the held-out evidence does no harm. The
 recorded estimates of a window are the incumbent's from before the window's decision: causal.
-``threshold=0`` and ``discount=0`` judge each step alone on the next window.
+``threshold=0``, ``discount=0`` and ``min_windows=1`` judge each step alone on the next
+window by the sign of its gain.
 
 The score is the window's log-evidence (``log_evidence``, every library loss's output),
 whatever the method minimises: a supervised method is judged by the evidence too.
@@ -57,40 +61,52 @@ class EvidenceGate:
     """Filter with an incumbent; promote the learning challenger only on held-out evidence.
 
     Args:
-        threshold: the discounted held-out log-evidence gain (nats per stream) that promotes
-            the challenger, and minus which resets it; ``>= 0``.
+        threshold: the ``t`` statistic of the held-out gains that promotes the challenger, and
+            minus which resets it; ``>= 0`` (3: a one-sided 0.1% level for one look).
         discount: the weight of the earlier windows' gains in ``[0, 1)`` (0: the last window's alone).
+        min_windows: the effective number of windows the test needs before it decides, ``>= 1``.
         shrink: factor of a member's step scale at a reset, in ``(0, 1)``.
         grow: factor of its step scale at a promotion (the scale is at most 1), ``>= 1``.
 
     >>> from tensordict import TensorDict
     >>> from oldpf_td import GaussianPrior, OnlineLearner, make_optimizer, nf_dpf
     >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
-    >>> learner = OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), plugins=[EvidenceGate(5.0)])
+    >>> learner = OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), plugins=[EvidenceGate()])
     >>> run = learner.run(TensorDict({"observation": torch.randn(2, 40, 2)}, [2, 40]))
     >>> sorted(k for k in run.metrics[0] if k.startswith("gate"))
-    ['gate_evidence', 'gate_promoted', 'gate_reset', 'gate_step_scale']
+    ['gate_gain', 'gate_promoted', 'gate_reset', 'gate_statistic', 'gate_step_scale']
     """
 
     def __init__(
-        self, threshold: float = 10.0, discount: float = 0.9, shrink: float = 0.5, grow: float = 2.0
+        self,
+        threshold: float = 3.0,
+        discount: float = 0.95,
+        min_windows: float = 5.0,
+        shrink: float = 0.5,
+        grow: float = 2.0,
     ) -> None:
         for name, value, ok in (
             ("threshold", threshold, threshold >= 0.0),
             ("discount", discount, 0.0 <= discount < 1.0),
+            ("min_windows", min_windows, min_windows >= 1.0),
             ("shrink", shrink, 0.0 < shrink < 1.0),
             ("grow", grow, grow >= 1.0),
         ):
             if not ok:
                 raise ValueError(f"gate.{name}: got {value!r}; expected {_RANGES[name]}")
-        self.threshold, self.discount = float(threshold), float(discount)
+        self.threshold, self.discount, self.min_windows = (
+            float(threshold),
+            float(discount),
+            float(min_windows),
+        )
         self.shrink, self.grow = float(shrink), float(grow)
         self.ensemble, self.members = False, 1
         self.parameters: list[torch.nn.Parameter] = []
         self.optimizer: torch.optim.Optimizer | None = None
         self.incumbent: list[torch.Tensor] = []
         self.incumbent_moments: dict[int, dict[str, Any]] = {}
-        self.evidence = torch.zeros(1)
+        self.sums = torch.zeros(4, 1)  # per member: sum w, sum w g, sum w g^2, sum w^2
+        self.statistic = torch.zeros(1)
         self.scale = torch.ones(1)
         self.last: list[torch.Tensor] = []
         self._recorded: TensorDictBase | None = None
@@ -105,7 +121,8 @@ class EvidenceGate:
         self.parameters, self.optimizer = list(learner.parameters), learner.optimizer
         self.incumbent = [p.detach().clone() for p in self.parameters]
         self.incumbent_moments = self._moments()
-        self.evidence, self.scale = torch.zeros(self.members), torch.ones(self.members)
+        self.sums, self.scale = torch.zeros(4, self.members), torch.ones(self.members)
+        self.statistic = torch.zeros(self.members)
 
     @torch.no_grad()
     def before_window(
@@ -142,15 +159,17 @@ class EvidenceGate:
         return the incumbent's output to record (``None`` while the two are the same)."""
         recorded, self._recorded = self._recorded, None
         if recorded is None:
-            self.evidence = self.discount * self.evidence  # a gain of 0
             return None
         gain = member_evidence(output, self.members) - member_evidence(recorded, self.members)
-        gain = torch.nan_to_num(gain.to(self.evidence), nan=-torch.inf)  # a NaN challenger loses
-        self.evidence = self.discount * self.evidence + gain
-        self._promoted, self._reset = self.evidence > self.threshold, self.evidence < -self.threshold
+        gain = gain.to(self.sums)
+        self.statistic = self._test(gain)
+        enough = _effective_windows(self.sums) >= self.min_windows
+        lost = ~torch.isfinite(gain)  # a challenger whose evidence is not finite loses at once
+        self._promoted = enough & ~lost & (self.statistic > self.threshold)
+        self._reset = lost | (enough & (self.statistic < -self.threshold))
         self._promote(self._promoted)
         decided = self._promoted | self._reset
-        self.evidence = torch.where(decided, torch.zeros_like(self.evidence), self.evidence)
+        self.sums = torch.where(decided, torch.zeros_like(self.sums), self.sums)
         factor = torch.where(self._promoted, self.grow, torch.where(self._reset, self.shrink, 1.0))
         self.scale = (self.scale * factor).clamp(max=1.0)
         return recorded
@@ -168,32 +187,47 @@ class EvidenceGate:
 
     def metrics(self, learner: OnlineLearner, window_index: int) -> dict[str, float]:
         """The members' shares promoted and reset at this window, and their mean discounted
-        gain and step scale."""
+        gain (nats a window, NaN right after a decision), test statistic and step scale."""
         return {
             "gate_promoted": self._promoted.float().mean().item(),
             "gate_reset": self._reset.float().mean().item(),
-            "gate_evidence": self.evidence.mean().item(),
+            "gate_gain": _discounted_mean(self.sums).nanmean().item(),
+            "gate_statistic": self.statistic.mean().item(),
             "gate_step_scale": self.scale.mean().item(),
         }
 
     def setup(self) -> dict[str, Any]:
         """The gate's settings: a resume must use the same."""
-        keys = ("threshold", "discount", "shrink", "grow")
+        keys = ("threshold", "discount", "min_windows", "shrink", "grow")
         return {"gate": {key: getattr(self, key) for key in keys}}
 
     def state_dict(self) -> dict[str, Any]:
-        """The incumbent, its moments, the discounted gains and the step scales, for checkpoints."""
+        """The incumbent, its moments, the test's sums and the step scales, for checkpoints."""
         return {
             "incumbent": self.incumbent,
             "incumbent_moments": self.incumbent_moments,
-            "evidence": self.evidence.clone(),
+            "sums": self.sums.clone(),
             "scale": self.scale.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`."""
         self.incumbent, self.incumbent_moments = state["incumbent"], state["incumbent_moments"]
-        self.evidence, self.scale = state["evidence"].clone(), state["scale"].clone()
+        self.sums, self.scale = state["sums"].clone(), state["scale"].clone()
+
+    def _test(self, gain: torch.Tensor) -> torch.Tensor:
+        """Add ``gain`` ``(E,)`` to the discounted sums; the ``t`` statistic of their mean."""
+        finite = torch.nan_to_num(gain, nan=0.0, posinf=0.0, neginf=0.0)
+        decay = torch.tensor([self.discount, self.discount, self.discount, self.discount**2])[:, None]
+        self.sums = decay * self.sums + torch.stack(
+            [torch.ones_like(finite), finite, finite**2, torch.ones_like(finite)]
+        )
+        mean, windows = _discounted_mean(self.sums), _effective_windows(self.sums)
+        spread = (self.sums[2] / self.sums[0] - mean**2).clamp(min=0.0)
+        variance = torch.where(windows > 1, spread * windows / (windows - 1).clamp(min=1e-12), spread)
+        error = (variance / windows).sqrt()
+        signed = torch.where(mean == 0, torch.zeros_like(mean), mean.sign() * torch.inf)
+        return torch.where(error > 0, mean / error, signed)
 
     def _moments(self) -> dict[int, dict[str, Any]]:
         assert self.optimizer is not None
@@ -245,7 +279,22 @@ class EvidenceGate:
         return per_member.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
 
 
-_RANGES = {"threshold": ">= 0", "discount": "in [0, 1)", "shrink": "in (0, 1)", "grow": ">= 1"}
+_RANGES = {
+    "threshold": ">= 0",
+    "discount": "in [0, 1)",
+    "min_windows": ">= 1",
+    "shrink": "in (0, 1)",
+    "grow": ">= 1",
+}
+
+
+def _discounted_mean(sums: torch.Tensor) -> torch.Tensor:
+    return sums[1] / sums[0]
+
+
+def _effective_windows(sums: torch.Tensor) -> torch.Tensor:
+    """``(sum w)^2 / sum w^2`` (0 before any window)."""
+    return torch.where(sums[3] > 0, sums[0] ** 2 / sums[3].clamp(min=1e-30), torch.zeros_like(sums[0]))
 
 
 def _copy_into(parameters: list[torch.nn.Parameter], values: list[torch.Tensor]) -> None:
