@@ -184,12 +184,13 @@ def plot_rmse(
         steps, raw = _per_window(r["errors"], window)
         (line,) = ax.plot(steps, raw, linewidth=0.5, alpha=0.25)
         ax.plot(steps, _rolling_mean(raw, smooth), color=line.get_color(), label=method, linewidth=1.5)
-    for name, errors in (baselines or {}).items():
+    styles = ["--", ":", "-.", (0, (5, 1))]
+    for index, (name, errors) in enumerate((baselines or {}).items()):
         steps, raw = _per_window(errors, window)
         ax.plot(
             steps,
             _rolling_mean(raw, smooth),
-            linestyle="--",
+            linestyle=styles[index % len(styles)],
             linewidth=1.2,
             label=name,
             color="0.35" if name.startswith("reference") else "0.6",
