@@ -412,12 +412,13 @@ class OnlineLearner:
         adding, acting = self._plugins_with("extra_loss"), self._plugins_with("after_step")
         for step in range(self.steps_per_window):
             self.optimizer.zero_grad(set_to_none=True)
-            out, loss, recorded = None, torch.zeros(()), None
+            loss = torch.zeros(())
             if self.spec.learns_from_window:
                 out = self.loss_module(window, particles)
                 loss = total_loss(out)
                 guard_finite(loss.detach(), "loss", where)
-                recorded = out if step > 0 else self._review(window, particles, out, index)
+                if step == 0:
+                    first = self._review(window, particles, out, index)
             for plugin in adding:
                 extra = plugin.extra_loss(self, where)
                 if extra is not None:
@@ -431,7 +432,7 @@ class OnlineLearner:
             for hook in self.hooks:
                 hook(self, index)
             if first_grad_norm is None:
-                first, first_grad_norm = recorded, grad_norm
+                first_grad_norm = grad_norm
         assert first_grad_norm is not None
         return first, first_grad_norm
 

@@ -13,11 +13,23 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["BestMembers"]
+__all__ = ["BestMembers", "member_rows"]
 
 _STEP = "step at best"
 # Adam's moment -> the index of its decay in ``betas``.
 _ADAM_BETA = {"exp_avg": 0, "exp_avg_sq": 1, "max_exp_avg_sq": 1}
+
+
+def member_rows(values: torch.Tensor, like: torch.Tensor, ensemble: bool) -> torch.Tensor:
+    """``values`` (one per member, ``(E,)``) shaped to broadcast over a tensor ``like`` a
+    parameter (member axis first); without an ensemble the single value as a scalar.
+
+    >>> member_rows(torch.tensor([1.0, 2.0]), torch.zeros(2, 3, 4), True).shape
+    torch.Size([2, 1, 1])
+    """
+    if not ensemble:
+        return values.reshape(()).to(like.device)
+    return values.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
 
 
 class BestMembers:
@@ -80,10 +92,7 @@ class BestMembers:
         return tensors
 
     def _per_member(self, values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        """``values`` (one per member) shaped to broadcast over a tensor ``like`` a parameter."""
-        if not self.ensemble:
-            return values.reshape(()).to(like.device)
-        return values.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
+        return member_rows(values, like, self.ensemble)
 
     def record(self, losses: torch.Tensor) -> None:
         """Keep the current parameters of every member whose loss (shape ``(E,)``) is its lowest
@@ -95,15 +104,39 @@ class BestMembers:
         self.lowest = torch.where(improved, scores, self.lowest)
         self.best_steps = torch.where(improved, torch.tensor(self.count), self.best_steps)
         self.count += 1
-        if not bool(improved.any()):
+        self.keep(improved)
+
+    def keep(self, members: torch.Tensor) -> None:
+        """Keep the current parameters and moments of the members in a boolean ``(E,)`` mask
+        (whatever their loss), as :meth:`record` does for those that improved."""
+        if not bool(members.any()):
             return
         if not self.ensemble:
             self._keep_all()
             return
         for p, saved in zip(self.parameters, self.saved, strict=True):
             for name, value in self._tensors(p, copy=False).items():
-                mask = improved if name == _STEP else self._per_member(improved, value)
+                mask = members if name == _STEP else self._per_member(members, value)
                 saved[name] = torch.where(mask, value, saved.get(name, torch.zeros_like(value)))
+
+    @property
+    def kept_parameters(self) -> list[torch.Tensor]:
+        """The kept parameters, in the order of ``parameters``."""
+        return [saved["parameter"] for saved in self.saved]
+
+    def state_dict(self) -> dict[str, object]:
+        """What is kept, for checkpoints."""
+        return {
+            "saved": self.saved,
+            "lowest": self.lowest,
+            "best_steps": self.best_steps,
+            "count": self.count,
+        }
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.saved, self.lowest = state["saved"], state["lowest"]
+        self.best_steps, self.count = state["best_steps"], int(state["count"])
 
     def _keep_all(self) -> None:
         """One filter that improved: copy every tensor into its kept one (what ``torch.where``

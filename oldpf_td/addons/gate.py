@@ -27,11 +27,12 @@ whatever the method minimises: a supervised method is judged by the evidence too
 
 from __future__ import annotations
 
-import copy
 from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDictBase
+
+from oldpf_td.addons.best_members import BestMembers, member_rows
 
 if TYPE_CHECKING:
     from oldpf_td.online import OnlineLearner
@@ -102,9 +103,7 @@ class EvidenceGate:
         self.shrink, self.grow = float(shrink), float(grow)
         self.ensemble, self.members = False, 1
         self.parameters: list[torch.nn.Parameter] = []
-        self.optimizer: torch.optim.Optimizer | None = None
-        self.incumbent: list[torch.Tensor] = []
-        self.incumbent_moments: dict[int, dict[str, Any]] = {}
+        self.kept: BestMembers | None = None  # the incumbent's parameters and optimiser moments
         self.sums = torch.zeros(4, 1)  # per member: sum w, sum w g, sum w g^2, sum w^2
         self.statistic = torch.zeros(1)
         self.scale = torch.ones(1)
@@ -118,9 +117,8 @@ class EvidenceGate:
         if learner.optimizer is None:
             raise ValueError("EvidenceGate gates optimiser steps: the learner has no optimizer")
         self.ensemble, self.members = learner.ensemble_size is not None, learner.ensemble_size or 1
-        self.parameters, self.optimizer = list(learner.parameters), learner.optimizer
-        self.incumbent = [p.detach().clone() for p in self.parameters]
-        self.incumbent_moments = self._moments()
+        self.parameters = list(learner.parameters)
+        self.kept = BestMembers(self.parameters, learner.optimizer, learner.ensemble_size)
         self.sums, self.scale = torch.zeros(4, self.members), torch.ones(self.members)
         self.statistic = torch.zeros(self.members)
 
@@ -167,7 +165,7 @@ class EvidenceGate:
         lost = ~torch.isfinite(gain)  # a challenger whose evidence is not finite loses at once
         self._promoted = enough & ~lost & (self.statistic > self.threshold)
         self._reset = lost | (enough & (self.statistic < -self.threshold))
-        self._promote(self._promoted)
+        self._incumbent_store().keep(self._promoted)
         decided = self._promoted | self._reset
         self.sums = torch.where(decided, torch.zeros_like(self.sums), self.sums)
         factor = torch.where(self._promoted, self.grow, torch.where(self._reset, self.shrink, 1.0))
@@ -178,10 +176,10 @@ class EvidenceGate:
     def after_step(self, learner: OnlineLearner, window_index: int) -> None:
         """Scale each member's step; a member reset this window goes back to the incumbent."""
         for parameter, last in zip(self.parameters, self.last, strict=True):
-            scale = self._rows(self.scale, parameter)
+            scale = member_rows(self.scale, parameter, self.ensemble)
             parameter.copy_(torch.where(scale == 1.0, parameter, last + scale * (parameter - last)))
         if bool(self._reset.any()):
-            self._give_back(self._reset)
+            self._incumbent_store().restore(self._reset)
         for parameter, last in zip(self.parameters, self.last, strict=True):
             last.copy_(parameter)
 
@@ -204,15 +202,14 @@ class EvidenceGate:
     def state_dict(self) -> dict[str, Any]:
         """The incumbent, its moments, the test's sums and the step scales, for checkpoints."""
         return {
-            "incumbent": self.incumbent,
-            "incumbent_moments": self.incumbent_moments,
+            "incumbent": self._incumbent_store().state_dict(),
             "sums": self.sums.clone(),
             "scale": self.scale.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`."""
-        self.incumbent, self.incumbent_moments = state["incumbent"], state["incumbent_moments"]
+        self._incumbent_store().load_state_dict(state["incumbent"])
         self.sums, self.scale = state["sums"].clone(), state["scale"].clone()
 
     def _test(self, gain: torch.Tensor) -> torch.Tensor:
@@ -229,54 +226,15 @@ class EvidenceGate:
         signed = torch.where(mean == 0, torch.zeros_like(mean), mean.sign() * torch.inf)
         return torch.where(error > 0, mean / error, signed)
 
-    def _moments(self) -> dict[int, dict[str, Any]]:
-        assert self.optimizer is not None
-        return copy.deepcopy(self.optimizer.state_dict()["state"])
+    @property
+    def incumbent(self) -> list[torch.Tensor]:
+        """The incumbent's parameters, in the order of the learner's."""
+        return self._incumbent_store().kept_parameters
 
-    def _promote(self, promoted: torch.Tensor) -> None:
-        """The promoted members' incumbent rows (and moments) take the challenger's."""
-        if not bool(promoted.any()):
-            return
-        for index, (parameter, incumbent) in enumerate(zip(self.parameters, self.incumbent, strict=True)):
-            incumbent.copy_(self._pick(promoted, parameter.detach(), incumbent))
-            moments, saved = self._live_moments(index), self.incumbent_moments.setdefault(index, {})
-            for name, value in moments.items():
-                if name not in saved:
-                    saved[name] = torch.zeros_like(value)
-                saved[name].copy_(self._moment_rows(promoted, value, saved[name], parameter))
-
-    def _give_back(self, reset: torch.Tensor) -> None:
-        """The reset members' parameters and optimiser moments become the incumbent's."""
-        for index, (parameter, incumbent) in enumerate(zip(self.parameters, self.incumbent, strict=True)):
-            parameter.copy_(self._pick(reset, incumbent, parameter.detach()))
-            saved = self.incumbent_moments.get(index, {})
-            for name, value in self._live_moments(index).items():
-                before = saved.get(name, torch.zeros_like(value))
-                value.copy_(self._moment_rows(reset, before, value, parameter))
-
-    def _live_moments(self, index: int) -> dict[str, torch.Tensor]:
-        """The optimiser's tensors for the ``index``-th parameter (empty before its first step)."""
-        assert self.optimizer is not None
-        state = self.optimizer.state.get(self.parameters[index], {})
-        return {name: value for name, value in state.items() if isinstance(value, torch.Tensor)}
-
-    def _moment_rows(
-        self, rows: torch.Tensor, chosen: torch.Tensor, other: torch.Tensor, parameter: torch.Tensor
-    ) -> torch.Tensor:
-        """``chosen`` for the members in ``rows``, else ``other``; a per-tensor moment (Adam's
-        step count) follows the choice alone without an ensemble, and is kept with one."""
-        if other.shape == parameter.shape:
-            return self._pick(rows, chosen, other)
-        return chosen.clone() if not self.ensemble and bool(rows.all()) else other.clone()
-
-    def _pick(self, rows: torch.Tensor, chosen: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-        return torch.where(self._rows(rows, other), chosen, other)
-
-    def _rows(self, per_member: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        """A per-member ``(E,)`` tensor shaped to broadcast over a parameter (member axis first)."""
-        if not self.ensemble:
-            return per_member.reshape(()).to(like.device)
-        return per_member.reshape(-1, *([1] * (like.dim() - 1))).to(like.device)
+    def _incumbent_store(self) -> BestMembers:
+        if self.kept is None:
+            raise RuntimeError("EvidenceGate is not attached to a learner")
+        return self.kept
 
 
 _RANGES = {
