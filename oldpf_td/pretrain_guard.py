@@ -10,7 +10,8 @@ loss falls for a few steps, then climbs to hundreds of times its lowest
   which needs no threshold in the loss's units;
 - a guard (:class:`MemberStepScale` with :class:`~oldpf_td.addons.best_members.BestMembers`): a
   member whose loss climbs above its lowest by more than ``guard_factor - 1`` times the fall
-  from its first loss to its lowest (a blow-up, whatever the loss's sign or units) is put
+  from its first loss to its lowest, or than its step-to-step loss noise when that is larger
+  (:class:`LossNoise`; a blow-up, whatever the loss's sign or units), is put
   back to the parameters
   (and optimiser moments) of that lowest loss, and its learning rate is halved; each member's
   step is scaled by itself, so the members of an ensemble stay independent;
@@ -28,7 +29,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-__all__ = ["AdaptiveClip", "ConvergedOptions", "MemberStepScale", "PretrainReport", "cosine_factor"]
+__all__ = [
+    "AdaptiveClip",
+    "ConvergedOptions",
+    "LossNoise",
+    "MemberStepScale",
+    "NoProgressError",
+    "PretrainReport",
+    "cosine_factor",
+]
 
 
 @dataclass(frozen=True)
@@ -43,7 +52,8 @@ class ConvergedOptions:
             recent norms (``None``: no clipping).
         clip_window: how many recent norms the median looks at.
         guard_factor: a member's loss above its lowest by more than ``guard_factor - 1``
-            times its fall so far (first minus lowest) triggers the guard (``None``: no guard).
+            times its fall so far (first minus lowest) or its loss noise, whichever is larger,
+            triggers the guard (``None``: no guard).
     """
 
     validation_fraction: float = 0.1
@@ -104,6 +114,40 @@ class AdaptiveClip:
         return limit
 
 
+class LossNoise:
+    """Each member's step-to-step loss noise: the median absolute change over its recent steps.
+
+    The guard's tolerance is at least this floor, so that a member whose loss has barely
+    fallen yet (its first steps, a plateau) is not restored for the noise of its minibatch
+    losses: without it, a member's fall is 0 at its first step, any rise is a "blow-up", and
+    each restore halves its step until it no longer learns. The floor is infinite until two
+    changes are recorded (no guard before there is a noise to compare with).
+
+    >>> noise = LossNoise(window=4, members=2)
+    >>> for losses in ([5.0, 5.0], [4.0, 5.5], [4.5, 5.0]):
+    ...     noise.record(torch.tensor(losses, dtype=torch.float64))
+    >>> noise.floor().tolist()
+    [0.5, 0.5]
+    """
+
+    def __init__(self, window: int, members: int) -> None:
+        self.window = int(window)
+        self.history = torch.empty(0, members, dtype=torch.float64)
+
+    def record(self, losses: torch.Tensor) -> None:
+        """Add this step's losses ``(E,)`` (non-finite ones are kept out of the floor)."""
+        self.history = torch.cat([self.history, losses.detach().cpu().double().reshape(1, -1)])
+        self.history = self.history[-(self.window + 1) :]
+
+    def floor(self) -> torch.Tensor:
+        """Each member's median absolute loss change ``(E,)``; ``inf`` before two changes."""
+        changes = self.history.diff(dim=0).abs()
+        if changes.shape[0] < 2:
+            return torch.full((self.history.shape[1],), math.inf, dtype=torch.float64)
+        changes = torch.where(torch.isfinite(changes), changes, torch.nan)
+        return changes.nanmedian(0).values
+
+
 class MemberStepScale:
     """Scale each ensemble member's optimiser step by its own factor.
 
@@ -148,6 +192,13 @@ class MemberStepScale:
                 p.copy_(p0 + s * (p - p0))
 
 
+class NoProgressError(RuntimeError):
+    """A member's validation loss never fell below its first pass: its pre-training did nothing.
+
+    Raised rather than handing on the untrained filter as if it were pre-trained.
+    """
+
+
 @dataclass
 class PretrainReport:
     """What a pre-training did, step by step.
@@ -163,6 +214,32 @@ class PretrainReport:
     validation: list[tuple[int, list[float]]] = field(default_factory=list)
     restores: list[tuple[int, int]] = field(default_factory=list)
     chosen_steps: list[int] = field(default_factory=list)
+
+    def check_progress(self) -> None:
+        """Raise :class:`NoProgressError` naming each member that ended at its first
+        validation pass although later passes were made (it never improved).
+
+        >>> report = PretrainReport([], [(0, [2.0, 1.0]), (5, [1.0, 1.5])], [], [5, 0])
+        >>> try:
+        ...     report.check_progress()
+        ... except NoProgressError as error:
+        ...     print(str(error)[:58])
+        pre-training never improved member(s) [1] on their validat
+        """
+        if len(self.validation) < 2:
+            return
+        first_step = self.validation[0][0]
+        stuck = [m for m, step in enumerate(self.chosen_steps) if step == first_step]
+        if not stuck:
+            return
+        first = [self.validation[0][1][m] for m in stuck]
+        later = [min(losses[m] for _, losses in self.validation[1:]) for m in stuck]
+        raise NoProgressError(
+            f"pre-training never improved member(s) {stuck} on their validation loss in "
+            f"{self.validation[-1][0]} steps (first pass {', '.join(f'{v:.4g}' for v in first)}, "
+            f"lowest later pass {', '.join(f'{v:.4g}' for v in later)}): they would be their "
+            "untrained filters; lower the learning rate or check their data"
+        )
 
     def summary(self) -> str:
         """One printed paragraph: losses first, lowest, last; validation; restores.

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +23,7 @@ from oldpf_td.checkpoints import (
 from oldpf_td.filters import COMPONENTS, frozen_components, make_filter
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.optim import make_optimizer
-from oldpf_td.pretrain_guard import ConvergedOptions, PretrainReport
+from oldpf_td.pretrain_guard import ConvergedOptions, NoProgressError, PretrainReport
 from oldpf_td.tasks import ExperimentData, experiment_data
 from oldpf_td.training import pretrain
 
@@ -53,6 +55,15 @@ def _untrained(cfg: Any) -> tuple[list[int], ExperimentData, ParticleFilter, tor
     return seeds, data, particle_filter, make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
 
 
+@contextlib.contextmanager
+def _seeds_named(seeds: list[int]) -> Iterator[None]:
+    """A :class:`NoProgressError` raised inside names the seeds of its members."""
+    try:
+        yield
+    except NoProgressError as error:
+        raise NoProgressError(f"{error} (member i is the seed seeds[i], seeds = {seeds})") from error
+
+
 def pretrained_filter(cfg: Any) -> Pretrained:
     """Simulate ``cfg``'s data and pre-train its filter (the start of :func:`run_experiment`).
 
@@ -68,7 +79,10 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     learn = cfg.pretrain.learn
     converged, train, validation = converged_profile(cfg.pretrain, data)
     report = PretrainReport()
-    with frozen_components(particle_filter, list(COMPONENTS) if learn is None else list(learn)):
+    with (
+        frozen_components(particle_filter, list(COMPONENTS) if learn is None else list(learn)),
+        _seeds_named(seeds),
+    ):
         losses = pretrain(
             particle_filter,
             train.to(device),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +11,7 @@ import torch
 
 __all__ = [
     "baseline_summaries",
+    "fall_given_back",
     "format_baselines",
     "format_table",
     "last_over_lowest",
@@ -84,25 +86,41 @@ def member_last_over_lowest(member_losses: list[list[float]]) -> list[float]:
     return [last_over_lowest(list(member)) for member in zip(*member_losses)]
 
 
-def member_pretraining_summary(
-    member_losses: list[list[float]], seeds: list[int], factor: float = 2.0
-) -> str:
-    """One line on each seed's pre-training: the median of :func:`member_last_over_lowest`
-    and the seeds whose last loss ends above ``factor`` times their lowest.
+def fall_given_back(losses: list[float]) -> float:
+    """The share of its fall (first loss to lowest) that a run's last loss gives back:
+    0 for a run that ended at its lowest, 1 for one back at its first loss, above 1 for one
+    that ended worse than it started. Unlike :func:`last_over_lowest` it holds for losses of
+    any sign (a negative log-likelihood is often below 0); a run that never fell gives 0 if
+    it ended where it started and ``inf`` if it ended higher.
 
-    >>> print(member_pretraining_summary([[4.0, 3.0, 2.0], [1.0, 2.0, 1.0], [2.0, 1.5, 9.0]], [7, 8, 9]))
-    pre-training last / lowest loss per seed: median 2.00; above 2 on 1 of 3 seeds: 9 (9.0)
+    >>> fall_given_back([4.0, 1.0, 2.0]), fall_given_back([1.0, -3.0, -2.0]), fall_given_back([1.0, 1.5])
+    (0.3333333333333333, 0.25, inf)
     """
-    growth = member_last_over_lowest(member_losses)
-    if not growth:
+    first, lowest, last = losses[0], min(losses), losses[-1]
+    if first > lowest:
+        return (last - lowest) / (first - lowest)
+    return 0.0 if last == lowest else math.inf
+
+
+def member_pretraining_summary(member_losses: list[list[float]], seeds: list[int], share: float = 0.5) -> str:
+    """One line on each seed's pre-training: the median of each seed's :func:`fall_given_back`
+    and the seeds whose last loss gives back more than ``share`` of their fall.
+
+    >>> print(member_pretraining_summary([[4.0, 3.0, 2.0], [1.0, 2.0, 1.0], [2.0, -1.5, 9.0]], [7, 8, 9]))
+    pre-training, share of the fall given back per seed: median 0.33; above 0.5 on 1 of 3 seeds: 9 (8.00)
+    """
+    members = [list(member) for member in zip(*member_losses)]
+    if not members:
         return "pre-training: no steps"
-    if len(growth) != len(seeds):
-        raise ValueError(f"{len(seeds)} seeds, but member_losses has {len(growth)} members")
-    above = [(seed, g) for seed, g in zip(seeds, growth, strict=True) if not g <= factor]
-    listed = ", ".join(f"{seed} ({g:.1f})" for seed, g in above)
+    if len(members) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds, but member_losses has {len(members)} members")
+    given_back = [fall_given_back(member) for member in members]
+    above = [(seed, g) for seed, g in zip(seeds, given_back, strict=True) if not g <= share]
+    listed = ", ".join(f"{seed} ({g:.2f})" for seed, g in above)
     return (
-        f"pre-training last / lowest loss per seed: median {torch.tensor(growth).median().item():.2f}; "
-        f"above {factor:g} on {len(above)} of {len(growth)} seeds" + (f": {listed}" if above else "")
+        f"pre-training, share of the fall given back per seed: median "
+        f"{torch.tensor(given_back).median().item():.2f}; "
+        f"above {share:g} on {len(above)} of {len(members)} seeds" + (f": {listed}" if above else "")
     )
 
 

@@ -425,7 +425,7 @@ def setting_summary(result: dict[str, Any], epochs: int) -> str:
     ...           "pretrain_member_losses": [[2.0, 1.0], [1.0, 0.5], [2.0, 0.5], [0.5, 0.5]], "seeds": [0, 1]}
     >>> print(setting_summary(result, epochs=2))
     lgssm2: 12 s; pre-training loss per epoch (sum over members) 3, 2
-    lgssm2: pre-training last / lowest loss per seed: median 1.00; above 2 on 0 of 2 seeds
+    lgssm2: pre-training, share of the fall given back per seed: median 0.00; above 0.5 on 0 of 2 seeds
     """
     name = result["setting"]
     losses = torch.tensor(result["pretrain_losses"])

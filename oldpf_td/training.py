@@ -33,6 +33,7 @@ from oldpf_td.optim import (
 from oldpf_td.pretrain_guard import (
     AdaptiveClip,
     ConvergedOptions,
+    LossNoise,
     MemberStepScale,
     PretrainReport,
     cosine_factor,
@@ -220,6 +221,7 @@ class _Profile:
         if options.clip_factor is not None:
             self.clip = AdaptiveClip(options.clip_factor, options.clip_window, self.members)
         self.train_best = BestMembers(parameters, optimizer, ensemble_size)
+        self.noise = LossNoise(options.clip_window, self.members)
         self.validation_best = BestMembers(parameters, optimizer, ensemble_size)
 
     def schedule(self, step: int, total: int) -> None:
@@ -245,8 +247,10 @@ class _Profile:
             self.first = losses
         if options.guard_factor is not None:
             lowest = self.train_best.lowest
-            blown = losses - lowest > (options.guard_factor - 1.0) * (self.first - lowest).clamp_min(0.0)
+            tolerance = torch.maximum((self.first - lowest).clamp_min(0.0), self.noise.floor())
+            blown = losses - lowest > (options.guard_factor - 1.0) * tolerance
             blown &= torch.isfinite(lowest)
+        self.noise.record(losses)
         self.train_best.record(torch.where(blown, torch.inf, losses))
         if bool(blown.any()):
             self.train_best.restore(blown)
@@ -279,6 +283,7 @@ class _Profile:
         self.validation_best.restore()
         passes = [s for s, _ in self.report.validation]
         self.report.chosen_steps = [passes[i] for i in self.validation_best.best_steps.tolist()]
+        self.report.check_progress()
 
 
 def _member_grad_norms(parameters: list[nn.Parameter], members: int) -> torch.Tensor:

@@ -201,3 +201,36 @@ def test_member_step_scale_moves_each_member_by_its_factor(members):
         s = s.reshape(-1, *([1] * (p.dim() - 1))) if members > 1 else s.reshape(())
         torch.testing.assert_close(p.detach(), p0 + s * (p1.detach() - p0), rtol=0, atol=1e-7)
         assert not torch.equal(p.detach(), p1.detach())
+
+
+def _guard_on(losses: list[list[float]]) -> list[tuple[int, int]]:
+    """The guard's restores when the members' per-step losses are ``losses`` (no validation
+    pass after step 0, an SGD step of rate 0 so that only the guard's bookkeeping acts)."""
+    from oldpf_td.training import _Profile
+
+    members = len(losses[0])
+    weight = nn.Parameter(torch.zeros(members, 1))
+    optimizer = torch.optim.SGD([weight], lr=0.0)
+    options = ConvergedOptions(validate_every=10_000, clip_factor=None, guard_factor=4.0)
+    report = PretrainReport()
+
+    class _Validation(nn.Module):
+        def forward(self, _):
+            return {"loss_per_member": torch.zeros(members)}
+
+    profile = _Profile(options, torch.zeros(1), _Validation(), [weight], optimizer, members, report)
+    for step, step_losses in enumerate(losses):
+        weight.grad = torch.zeros_like(weight)
+        profile.step(step, torch.tensor(step_losses))
+    return report.restores
+
+
+def test_the_guard_leaves_a_noisy_plateau_alone_and_restores_a_blow_up():
+    # Member 0 sits on a plateau whose minibatch losses wander by about 0.1 and fall by 0.05 in
+    # all: a guard that compares a rise with the fall alone (0 at the first step) restores it
+    # at its first rise and halves its step each time, until it no longer learns. Member 1
+    # falls from 10 to 2, then blows up to 40 (more than 3 times its fall above its lowest).
+    plateau = [10.0, 10.1, 9.98, 10.06, 9.95, 10.04, 9.99, 10.08, 9.97, 10.02]
+    falling = [10.0, 8.0, 6.0, 5.0, 4.0, 3.0, 2.5, 2.0, 40.0, 2.2]
+    restores = _guard_on([list(pair) for pair in zip(plateau, falling, strict=True)])
+    assert restores == [(8, 1)]
