@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from oldpf_td.data.lgssm import lgssm_params
+from oldpf_td.modules.dynamics import FlowDynamics, TranslationInvariantDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
@@ -141,8 +142,9 @@ def _tracking_task_filter(
     return _tracking_filter(data, filter_cfg, common)
 
 
-#: ``filter.dynamics`` on tracking: the generic flow, the grey-box kinematic mean, the true form.
-TRACKING_DYNAMICS = ("flow", "kinematic", "known")
+#: ``filter.dynamics`` on tracking: the generic flow, the same translation-invariant, the
+#: grey-box kinematic mean, the true form.
+TRACKING_DYNAMICS = ("flow", "invariant", "kinematic", "known")
 
 
 def _check_dynamics(filter_cfg: Any, known: Sequence[str], task: str) -> None:
@@ -193,6 +195,9 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     )
     if filter_cfg.dynamics == "kinematic":
         networks["dynamics"] = _kinematic_dynamics(data, state_normaliser, common)
+    if filter_cfg.dynamics == "invariant":
+        generic = _generic_dynamics(data, state_normaliser, common)
+        networks["dynamics"] = TranslationInvariantDynamics(generic, position_dims=2)
     fraction = filter_cfg.defensive_fraction
     if fraction:
         params = data.params["pretrain"]
@@ -205,10 +210,11 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     return nf_dpf(dx, dy, data.prior, **networks, **common)
 
 
-def _kinematic_dynamics(data: ExperimentData, state_normaliser: FixedAffine, common: dict[str, Any]):
-    """``filter.dynamics=kinematic``: the generic flow dynamics around a grey-box mean, the
-    coordinated-turn kinematics plus the learned correction (:class:`KinematicMean`)."""
-    dynamics = flow_dynamics(
+def _generic_dynamics(
+    data: ExperimentData, state_normaliser: FixedAffine, common: dict[str, Any]
+) -> FlowDynamics:
+    """The generic flow dynamics that :func:`~oldpf_td.modules.nfdpf.nf_dpf` would build."""
+    return flow_dynamics(
         data.pretrain.get("state").shape[-1],
         common["hidden"],
         common["num_blocks"],
@@ -217,6 +223,12 @@ def _kinematic_dynamics(data: ExperimentData, state_normaliser: FixedAffine, com
         common["ensemble_size"],
         common["dynamics_linear_weight"],
     )
+
+
+def _kinematic_dynamics(data: ExperimentData, state_normaliser: FixedAffine, common: dict[str, Any]):
+    """``filter.dynamics=kinematic``: the generic flow dynamics around a grey-box mean, the
+    coordinated-turn kinematics plus the learned correction (:class:`KinematicMean`)."""
+    dynamics = _generic_dynamics(data, state_normaliser, common)
     dynamics.mean_map = KinematicMean(dynamics.mean_map, data.params["pretrain"].sampling_period)
     return dynamics
 

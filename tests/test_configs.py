@@ -628,6 +628,18 @@ def test_turn_constants_are_config_keys() -> None:
     assert torch.equal(moved.stream.get("state"), shifted.stream.get("state"))
 
 
+def _beside_generic_dynamics(overrides: list[str], dynamics: str):
+    """``(cfg, data, filter, generic)``: the tracking filter with ``filter.dynamics=dynamics`` and
+    the generic one, each built from the same seed."""
+    cfg = _compose("online_tracking", [*overrides, f"filter.dynamics={dynamics}"])
+    data = experiments.experiment_data(cfg, [0])
+    torch.manual_seed(0)
+    built = make_filter(data, cfg.filter, cfg.num_particles)
+    torch.manual_seed(0)
+    generic = make_filter(data, _compose("online_tracking", overrides).filter, cfg.num_particles)
+    return cfg, data, built, generic
+
+
 def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
     """``filter.dynamics=kinematic``: the generic flow dynamics around the coordinated-turn
     kinematics. Its mean starts as the simulator's noise-free move (the learned correction
@@ -638,12 +650,7 @@ def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
     from oldpf_td.modules.tracking_models import KinematicMean
 
     overrides = [*TINY, "logger=none"]
-    cfg = _compose("online_tracking", [*overrides, "filter.dynamics=kinematic"])
-    data = experiments.experiment_data(cfg, [0])
-    torch.manual_seed(0)
-    kinematic = make_filter(data, cfg.filter, cfg.num_particles)
-    torch.manual_seed(0)
-    generic = make_filter(data, _compose("online_tracking", overrides).filter, cfg.num_particles)
+    cfg, data, kinematic, generic = _beside_generic_dynamics(overrides, "kinematic")
     means = [m for m in kinematic.modules() if isinstance(m, KinematicMean)]
     assert len(means) == 1
     states = data.stream.get("state")[0, :50]
@@ -662,3 +669,39 @@ def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
     lgssm = _compose("online_lgssm", [*overrides, "experiment.d=2", "filter.dynamics=kinematic"])
     with pytest.raises(ValueError, match=r"filter.dynamics must be one of \['flow', 'known'\] on lgssm"):
         make_filter(experiments.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)
+
+
+def test_invariant_dynamics_move_with_the_state_and_start_where_the_target_is() -> None:
+    """``filter.dynamics=invariant``: the generic flow dynamics made translation-invariant.
+    Moving the previous state by a displacement moves every draw by it under the same random
+    numbers, and leaves the density of the moved pair unchanged; the density is the inner
+    flow's of the state relative to the previous position, with the position hidden from it
+    (an exact change of variables with a unit Jacobian); at the start the mean keeps the
+    position; the parameters are the generic dynamics' (the wrapper adds none)."""
+    from oldpf_td.modules.dynamics import TranslationInvariantDynamics
+
+    cfg, data, invariant, generic = _beside_generic_dynamics([*TINY, "logger=none"], "invariant")
+    (dynamics,) = [m for m in invariant.modules() if isinstance(m, TranslationInvariantDynamics)]
+    shapes = {name.replace("inner.", "", 1): p.shape for name, p in invariant.named_parameters()}
+    assert shapes == {name: p.shape for name, p in generic.named_parameters()}
+    with torch.no_grad():  # a trained-looking inner model: every parameter moved off its start
+        for p in dynamics.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    x_prev = data.stream.get("state")[:, :20]
+    displacement = torch.tensor([731.0, -412.0, 0.0, 0.0, 0.0])
+    torch.manual_seed(1)
+    x = dynamics.sample(x_prev)
+    torch.manual_seed(1)
+    moved = dynamics.sample(x_prev + displacement)
+    torch.testing.assert_close(moved, x + displacement, rtol=0, atol=1e-3)
+    log_p = dynamics.log_prob(x, x_prev)
+    torch.testing.assert_close(dynamics.log_prob(x + displacement, x_prev + displacement), log_p)
+    hidden = torch.cat([torch.zeros_like(x_prev[..., :2]), x_prev[..., 2:]], -1)
+    relative = x - torch.cat([x_prev[..., :2], torch.zeros_like(x_prev[..., 2:])], -1)
+    torch.testing.assert_close(log_p, dynamics.inner.log_prob(relative, hidden))
+    start = make_filter(data, cfg.filter, cfg.num_particles)
+    (fresh,) = [m for m in start.modules() if isinstance(m, TranslationInvariantDynamics)]
+    mean = fresh.inner.mean_map(hidden)
+    torch.testing.assert_close(mean, hidden, rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match=r"position_dims must lie in \[1, 4\] for a 5-d state, got 5"):
+        TranslationInvariantDynamics(dynamics.inner, 5)

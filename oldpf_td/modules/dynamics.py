@@ -15,7 +15,7 @@ from torch import nn
 from oldpf_td.modules.flows import Flow
 from oldpf_td.modules.maps import check_last_dim
 
-__all__ = ["FlowDynamics"]
+__all__ = ["FlowDynamics", "TranslationInvariantDynamics"]
 
 
 class FlowDynamics(nn.Module):
@@ -99,3 +99,98 @@ class FlowDynamics(nn.Module):
             return self.noise.log_prob(x - self.mean_map(x_prev))
         base, log_det_inverse = self.flow.inverse(x)
         return self.noise.log_prob(base - self.mean_map(x_prev)) + log_det_inverse
+
+
+class TranslationInvariantDynamics(nn.Module):
+    """A dynamic model that does not depend on where the state is: the first ``position_dims``
+    coordinates are positions, which the inner model never sees.
+
+    ``x_t = s(x_{t-1}) + r_t`` with ``r_t ~ inner(. | z_{t-1})``, where ``z`` is the state with
+    its positions set to 0 and ``s(x) = (positions of x, 0, ..., 0)``: the inner model draws
+    the position increment and the other coordinates (velocities, turn rate) from what it sees
+    of the previous state without its position. A target's motion law is the same wherever the
+    target is, so a model pre-trained in one region of space applies in another (the
+    maneuvering-target task's online circle lies where no pre-training trajectory went). The
+    shift by ``s`` has a unit Jacobian: ``log p(x_t | x_{t-1}) = log inner(x_t - s(x_{t-1}) | z_{t-1})``.
+
+    At the start (an inner model whose mean is the identity) the position stays where it was.
+
+    Args:
+        inner: the dynamic model of the relative state (``sample``, ``log_prob``; optionally
+            ``sample_with_log_prob``), e.g. a :class:`FlowDynamics`.
+        position_dims: how many leading coordinates are positions.
+
+    >>> from oldpf_td.modules.maps import LinearMap
+    >>> from oldpf_td.modules.noise import DiagonalGaussianNoise
+    >>> dyn = TranslationInvariantDynamics(FlowDynamics(3, LinearMap(3, 3), DiagonalGaussianNoise(3)), 2)
+    >>> x_prev = torch.tensor([[[1.0, 2.0, 0.5]]])
+    >>> x = torch.tensor([[[1.5, 2.0, 0.4]]])
+    >>> moved = x_prev + torch.tensor([100.0, -50.0, 0.0])   # the same state elsewhere
+    >>> bool(torch.allclose(dyn.log_prob(x, x_prev), dyn.log_prob(x + moved - x_prev, moved)))
+    True
+    """
+
+    def __init__(self, inner: nn.Module, position_dims: int) -> None:
+        super().__init__()
+        self.state_dim = int(inner.state_dim)
+        if not 0 < position_dims < self.state_dim:
+            raise ValueError(
+                f"position_dims must lie in [1, {self.state_dim - 1}] for a {self.state_dim}-d state, "
+                f"got {position_dims!r}"
+            )
+        self.inner = inner
+        self.position_dims = int(position_dims)
+
+    def _split(self, x_prev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(z, s)``: the previous state without its positions, and the positions' shift."""
+        check_last_dim(x_prev, self.state_dim, "previous state")
+        k = self.position_dims
+        rest = x_prev[..., k:]
+        z = torch.cat([torch.zeros_like(x_prev[..., :k]), rest], -1)
+        shift = torch.cat([x_prev[..., :k], torch.zeros_like(rest)], -1)
+        return z, shift
+
+    def sample(self, x_prev: torch.Tensor) -> torch.Tensor:
+        """Draw ``x_t`` for each particle ``x_prev`` (gradients flow through)."""
+        z, shift = self._split(x_prev)
+        return shift + self.inner.sample(z)
+
+    def sample_with_log_prob(self, x_prev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draw ``x_t`` and return its log-density."""
+        z, shift = self._split(x_prev)
+        joint = getattr(self.inner, "sample_with_log_prob", None)
+        if joint is None:
+            relative = self.inner.sample(z)
+            return shift + relative, self.inner.log_prob(relative, z)
+        relative, log_prob = joint(z)
+        return shift + relative, log_prob
+
+    def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+        """``log p(x | x_prev)``: the inner density of ``x`` relative to ``x_prev``'s position."""
+        check_last_dim(x, self.state_dim, "state")
+        z, shift = self._split(x_prev)
+        return self.inner.log_prob(x - shift, z)
+
+    def pairwise_log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+        """``log p(x_i | x_prev_j)`` for every pair: ``(B, N, d)`` and ``(B, M, d)`` give ``(B, N, M)``
+        (row ``i`` is the particle ``x_i``, column ``j`` the previous particle ``x_prev_j``).
+
+        Each pair has its own relative state, so the inner density runs on all ``N * M`` pairs.
+
+        >>> from oldpf_td.modules.maps import LinearMap
+        >>> from oldpf_td.modules.noise import DiagonalGaussianNoise
+        >>> dyn = TranslationInvariantDynamics(FlowDynamics(3, LinearMap(3, 3), DiagonalGaussianNoise(3)), 1)
+        >>> x, x_prev = torch.randn(1, 3, 3), torch.randn(1, 4, 3)
+        >>> direct = dyn.log_prob(x[:, 1:2].expand(1, 4, 3), x_prev)
+        >>> torch.allclose(dyn.pairwise_log_prob(x, x_prev)[:, 1], direct, atol=1e-5)
+        True
+        """
+        check_last_dim(x, self.state_dim, "state")
+        n, m = x.shape[-2], x_prev.shape[-2]
+        pairs_x = x.unsqueeze(-2).expand(*x.shape[:-1], m, self.state_dim)
+        pairs_prev = x_prev.unsqueeze(-3).expand(*x_prev.shape[:-2], n, m, self.state_dim)
+        batch = x.shape[:-2]
+        flat = self.log_prob(
+            pairs_x.reshape(*batch, n * m, self.state_dim), pairs_prev.reshape(*batch, n * m, self.state_dim)
+        )
+        return flat.reshape(*batch, n, m)
