@@ -40,7 +40,7 @@ from oldpf_td.checks import check_integer
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.methods import Method, get_method, total_loss
-from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.filter import ParticleFilter, drawing_from
 from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
 
 __all__ = ["OnlineLearner", "OnlineResult", "step_errors"]
@@ -251,6 +251,7 @@ class OnlineLearner:
         resume: bool = False,
         progress: bool = False,
         stop_after: int | None = None,
+        generator: torch.Generator | None = None,
     ) -> OnlineResult:
         """Filter and learn over ``stream`` (batch ``[B, T]``).
 
@@ -265,6 +266,12 @@ class OnlineLearner:
                 stream; follow a growing stream in whole windows.
             progress: show a progress bar.
             stop_after: stop after this many windows (simulates an interruption).
+            generator: where every random draw of the run comes from (the filter's, the loss
+                module's and the plug-ins'), advanced by it (see
+                :func:`~oldpf_td.modules.filter.drawing_from`); ``None``: torch's default
+                generator. Two runs from the same parameters with equally seeded generators
+                are identical to the bit. A checkpoint saves the state of the stream the run
+                draws from, and ``resume`` puts it back there (into ``generator`` where given).
 
         Raises:
             oldpf_td.checkpoints.CheckpointError: the checkpoint is unreadable, corrupted
@@ -287,28 +294,31 @@ class OnlineLearner:
         errors = torch.full((batch, total), math.nan) if has_truth else torch.empty(0)
         evidence = torch.full((batch, len(RollingWindows(stream, self.window_length))), math.nan)
         result = OnlineResult(errors=errors, evidence=evidence)
-        fingerprint, start_window = StreamFingerprint(), 0
-        if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
-            start_window, particles = self._resume(stream, setup, fingerprint, result)
-        windows = RollingWindows(stream, self.window_length, start_window)
-        iterator = _progress(windows, progress, self.method)
-        started = time.perf_counter()
-        for offset, window in enumerate(iterator):
-            index = start_window + offset
-            seen = window if self.observation_norm is None else self.observation_norm(window)
-            particles, metrics = self._process(seen, particles, result, index)
-            if self.observation_norm is not None:
-                self.observation_norm.update(window)
-            fingerprint.update(window.get(self._observation_key))
-            self._log(metrics, index)
-            result.metrics.append(metrics)
-            done = index + 1
-            last = done == len(windows) + start_window
-            if self.checkpoint_path is not None and (done % self.checkpoint_every == 0 or last):
-                steps = min(done * self.window_length, total)
-                self._save_checkpoint(done, steps, particles, result, setup, fingerprint)
-            if stop_after is not None and offset + 1 >= stop_after:
-                break
+        # Every draw of the run (the filter's, the plug-ins') and a resumed checkpoint's
+        # generator state go through ``generator`` where one is given.
+        with drawing_from(generator):
+            fingerprint, start_window = StreamFingerprint(), 0
+            if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
+                start_window, particles = self._resume(stream, setup, fingerprint, result)
+            windows = RollingWindows(stream, self.window_length, start_window)
+            iterator = _progress(windows, progress, self.method)
+            started = time.perf_counter()
+            for offset, window in enumerate(iterator):
+                index = start_window + offset
+                seen = window if self.observation_norm is None else self.observation_norm(window)
+                particles, metrics = self._process(seen, particles, result, index)
+                if self.observation_norm is not None:
+                    self.observation_norm.update(window)
+                fingerprint.update(window.get(self._observation_key))
+                self._log(metrics, index)
+                result.metrics.append(metrics)
+                done = index + 1
+                last = done == len(windows) + start_window
+                if self.checkpoint_path is not None and (done % self.checkpoint_every == 0 or last):
+                    steps = min(done * self.window_length, total)
+                    self._save_checkpoint(done, steps, particles, result, setup, fingerprint)
+                if stop_after is not None and offset + 1 >= stop_after:
+                    break
         result.particles = particles
         result.wall_time = time.perf_counter() - started
         return result

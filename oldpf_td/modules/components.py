@@ -20,12 +20,15 @@ about 50 us a call, several times the arithmetic.
 from __future__ import annotations
 
 import math
+import warnings
+import weakref
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from oldpf_td.checks import check_output, require_method
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density
 
@@ -35,7 +38,9 @@ __all__ = [
     "Propose",
     "TransitionDensity",
     "Weigh",
+    "check_pairwise_orientation",
     "condition_on_label",
+    "transition_log_prob",
     "weigh",
     "weighted_mean",
 ]
@@ -125,32 +130,126 @@ class Propose(TensorDictModuleBase):
             proposal in a gradient mode: see :mod:`~oldpf_td.modules.gradients`), else ``None``.
         """
         if self.proposal is None:
-            x = self.dynamics.sample(x_prev)
+            x = check_output(self.dynamics.sample(x_prev), x_prev.shape, self.dynamics, "sample(x_prev)")
             if mode == "values":
                 return x, None, None
             # The transition density (with its gradient) and the same density as a constant
             # proposal density; the candidates are constants.
+            require_method(self.dynamics, "log_prob", "dynamics", f"a bootstrap filter's {mode} gradient")
             drawn = x.detach()
             if mode == "marginal":
                 log_p = _marginal_transition(self.dynamics, drawn, particles)
             else:
-                log_p = self.dynamics.log_prob(drawn, x_prev)
+                log_p = transition_log_prob(self.dynamics, drawn, x_prev)
             return x.detach(), log_p.detach(), log_p
         x, log_q = self.proposal.sample(x_prev, y)
+        check_output(x, x_prev.shape, self.proposal, "sample(x_prev, y)[0]")
+        check_output(log_q, x_prev.shape[:2], self.proposal, "sample(x_prev, y)[1]")
         if observed is not None:
             x = torch.where(observed[:, None, None], x, self.dynamics.sample(x_prev))
         if mode != "values":  # particle values are constants; the proposal density a constant too
             x = x.detach()
             if mode == "marginal":
-                log_q = marginal_log_density(lambda a, b: self.proposal.log_prob(a, b, y), x, particles)
+                log_q = marginal_log_density(lambda a, b: self._proposal_log_prob(a, b, y), x, particles)
             log_q = log_q.detach()
         return x, log_q, None
+
+    def _proposal_log_prob(self, x: torch.Tensor, x_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The proposal's ``log_prob(x, x_prev, y)``, its shape checked."""
+        log_q = self.proposal.log_prob(x, x_prev, y)
+        return check_output(log_q, x.shape[:2], self.proposal, "log_prob(x, x_prev, y)")
+
+
+def transition_log_prob(dynamics: nn.Module, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+    """``dynamics.log_prob(x, x_prev)`` ``(B, N)``, its shape checked (:func:`~oldpf_td.checks.check_output`).
+
+    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> transition_log_prob(random_walk_dynamics(2), torch.zeros(3, 4, 2), torch.zeros(3, 4, 2)).shape
+    torch.Size([3, 4])
+    """
+    return check_output(dynamics.log_prob(x, x_prev), x.shape[:2], dynamics, "log_prob(x, x_prev)")
+
+
+#: Dynamics whose ``pairwise_log_prob`` was compared with ``log_prob`` (once each), and
+#: dynamics classes warned about the broadcast fallback (once each).
+_PAIRWISE_CHECKED: weakref.WeakSet = weakref.WeakSet()
+_FALLBACK_WARNED: set[type] = set()
 
 
 def _marginal_transition(dynamics: nn.Module, x: torch.Tensor, particles: TensorDictBase) -> torch.Tensor:
     """The ``marginal`` mode's transition density, all pairs at once where the dynamics can."""
     pairwise = getattr(dynamics, "pairwise_log_prob", None)
-    return marginal_log_density(dynamics.log_prob, x, particles, pairwise)
+    if pairwise is None:
+        _warn_broadcast_fallback(dynamics)
+    elif dynamics not in _PAIRWISE_CHECKED:
+        check_pairwise_orientation(dynamics, x, particles.get("x"))
+        _PAIRWISE_CHECKED.add(dynamics)
+
+    def log_prob(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return transition_log_prob(dynamics, a, b)
+
+    def pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        out = pairwise(a, b)
+        expected = (*a.shape[:2], b.shape[1])
+        return check_output(out, expected, dynamics, "pairwise_log_prob(x, x_prev)")
+
+    return marginal_log_density(log_prob, x, particles, None if pairwise is None else pairs)
+
+
+def _warn_broadcast_fallback(dynamics: nn.Module) -> None:
+    """Warn once per dynamics class that the ``marginal`` mode broadcasts ``log_prob``."""
+    kind = type(dynamics)
+    if kind in _FALLBACK_WARNED:
+        return
+    _FALLBACK_WARNED.add(kind)
+    warnings.warn(
+        f"dynamics {kind.__name__} has no pairwise_log_prob(x, x_prev): the marginal resampling "
+        "gradient evaluates log_prob on all N x M expanded pairs instead, several times slower; "
+        "see docs/model-protocol.md",
+        stacklevel=3,
+    )
+
+
+def check_pairwise_orientation(dynamics: nn.Module, x: torch.Tensor, x_prev: torch.Tensor) -> None:
+    """A ``ValueError`` unless ``dynamics.pairwise_log_prob(x, x_prev)[b, i, j]`` is
+    ``log_prob(x[b, i], x_prev[b, j])``, checked on the first (up to) three of each.
+
+    A transposed matrix (``[b, j, i]``) is named as such; a kernel symmetric in its two
+    arguments cannot be told from its transpose, and passes.
+
+    Args:
+        dynamics: a model with ``log_prob(x, x_prev)`` and ``pairwise_log_prob(x, x_prev)``.
+        x: new particles ``(B, N, d_x)``.
+        x_prev: previous particles ``(B, M, d_x)``.
+
+    >>> from oldpf_td.modules.known import linear_gaussian_dynamics
+    >>> dynamics = linear_gaussian_dynamics(2.0 * torch.eye(1), torch.eye(1))
+    >>> check_pairwise_orientation(dynamics, torch.randn(1, 3, 1), torch.randn(1, 3, 1))
+    """
+    k = min(x.shape[1], x_prev.shape[1], 3)
+    a, b = x[:, :k].detach(), x_prev[:, :k].detach()
+    batch, d = a.shape[0], a.shape[-1]
+    with torch.no_grad():
+        pairs = dynamics.pairwise_log_prob(a, b)
+        check_output(pairs, (batch, k, k), dynamics, "pairwise_log_prob(x, x_prev)")
+        reference = dynamics.log_prob(
+            a.unsqueeze(2).expand(batch, k, k, d).reshape(batch, k * k, d),
+            b.unsqueeze(1).expand(batch, k, k, d).reshape(batch, k * k, d),
+        ).reshape(batch, k, k)
+    if _close(pairs, reference):
+        return
+    name = f"{type(dynamics).__name__}.pairwise_log_prob(x, x_prev)"
+    if _close(pairs, reference.transpose(1, 2)):
+        raise ValueError(
+            f"{name} looks transposed: expected out[b, i, j] = log p(x[b, i] | x_prev[b, j]) "
+            "(new particles on the middle axis, previous ones on the last), got out[b, j, i]"
+        )
+    raise ValueError(f"{name} disagrees with log_prob(x, x_prev) on the pairs it was checked on")
+
+
+def _close(a: torch.Tensor, b: torch.Tensor) -> bool:
+    tolerance = 1e-3 if a.dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
+    return bool(torch.allclose(a, b, rtol=tolerance, atol=tolerance * (1.0 + b.abs().max().item())))
 
 
 class TransitionDensity(TensorDictModuleBase):
@@ -184,7 +283,7 @@ class TransitionDensity(TensorDictModuleBase):
         state, read in the ``marginal`` mode only, where the density is the mixture over it)."""
         if mode == "marginal":
             return _marginal_transition(self.dynamics, x, particles)
-        return self.dynamics.log_prob(x, x_prev)
+        return transition_log_prob(self.dynamics, x, x_prev)
 
 
 class Likelihood(TensorDictModuleBase):
@@ -206,9 +305,13 @@ class Likelihood(TensorDictModuleBase):
         self.out_keys = [log_likelihood_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        log_l = self.measurement.log_prob(tensordict.get(self.observation_key), tensordict.get(self.x_key))
+        log_l = self.density(tensordict.get(self.observation_key), tensordict.get(self.x_key))
         tensordict.set(self.log_likelihood_key, log_l)
         return tensordict
+
+    def density(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``log p(y | x)`` ``(B, N)`` on plain tensors, its shape checked."""
+        return check_output(self.measurement.log_prob(y, x), x.shape[:2], self.measurement, "log_prob(y, x)")
 
 
 class Weigh(TensorDictModuleBase):

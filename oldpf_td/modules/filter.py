@@ -20,7 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential, skip_existing
 from torch import nn
 
-from oldpf_td.checks import check_integer
+from oldpf_td.checks import check_integer, check_output, require_method
 from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
@@ -113,6 +113,8 @@ def build_filter(
     if isinstance(resampler, str):
         resampler = Resampler(resampler, ess_threshold=ess_threshold)
     bootstrap = proposal is None
+    if not bootstrap:
+        require_method(dynamics, "log_prob", "dynamics", "a filter with a proposal (its transition density)")
     modules: dict[str, TensorDictModuleBase] = {"propose": Propose(proposal, dynamics)}
     if not bootstrap:
         modules["transition"] = TransitionDensity(dynamics)
@@ -375,6 +377,7 @@ class ParticleFilter(nn.Module):
         """Fresh particles from the prior with uniform normalised log-weights, batch ``[B, N]``."""
         n = self.num_particles
         x = self.prior.sample(batch_size, n)
+        check_output(x, (batch_size, n, self.state_dim), self.prior, "sample(batch_size, num_particles)")
         log_weight = torch.full((batch_size, n), -math.log(n), dtype=x.dtype, device=x.device)
         return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
 

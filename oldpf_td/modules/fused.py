@@ -193,7 +193,7 @@ class FusedStep:
         candidates, log_q, log_p = propose.draw(x, y, observed, mode)
         if transition is not None:
             log_p = transition.density(candidates, x, mode)
-        log_l = self.likelihood.measurement.log_prob(y, candidates)
+        log_l = self.likelihood.density(y, candidates)
         candidate_log_weight, log_evidence, degenerate = weigh(
             log_weight, log_l, log_p, log_q, observed, mode
         )

@@ -17,9 +17,11 @@ def run_window(
     observation_key,
     particles: TensorDictBase | None,
     labels: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
 ) -> tuple[TensorDict, TensorDictBase]:
     """Run ``particle_filter`` on the observations of ``tensordict`` (batch ``[B, L]``),
-    conditioning its cloud on ``labels`` where given (see :class:`ParticleFilter`)."""
+    conditioning its cloud on ``labels`` where given, drawing from ``generator`` (``None``:
+    torch's default generator; see :class:`ParticleFilter`)."""
     if tensordict.batch_dims != 2:
         raise ValueError(
             f"window: expected a TensorDict of batch size [B, L], got {list(tensordict.batch_size)}"
@@ -31,7 +33,7 @@ def run_window(
         batch_size=tensordict.batch_size,
         device=tensordict.device,
     )
-    return particle_filter(window, particles, labels=labels)
+    return particle_filter(window, particles, labels=labels, generator=generator)
 
 
 def window_diagnostics(outputs: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -9,7 +9,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
-from oldpf_td.checks import check_integer
+from oldpf_td.checks import check_integer, require_method
+from oldpf_td.modules.components import Propose
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.gradients import FILTER_MODES, resampling_gradient_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY
@@ -113,9 +114,17 @@ class OnlineELBOLoss(LossModule):
     Args:
         particle_filter: the filter whose parameters are learned.
         ensemble_size: number of independent members ``E`` (``None``: one).
-        resampling_gradient: ``values`` or ``score`` (see above).
+        resampling_gradient: one of :data:`RESAMPLING_GRADIENTS` (``values``, ``score``,
+            ``stop_gradient``, ``marginal``; see above). ``stop_gradient`` and ``marginal`` need
+            the dynamics' ``log_prob`` (and ``marginal`` with a proposal the proposal's): a model
+            without it is refused here, by name.
         score_baseline: the score term's baseline (``none`` or ``leave_one_out``).
         score_horizon: later steps in the score term's reward (``None``: the window).
+
+    Raises:
+        ValueError: an unknown ``resampling_gradient`` or ``score_baseline``, or a bad
+            ``score_horizon``.
+        TypeError: a gradient whose densities a model of the filter lacks.
 
     Returns (from ``forward``):
         A TensorDict (batch ``[]``) with ``loss_elbo``, ``elbo`` (per stream mean,
@@ -161,6 +170,7 @@ class OnlineELBOLoss(LossModule):
             raise ValueError(f"unknown score_baseline {score_baseline!r}; known: {list(SCORE_BASELINES)}")
         if score_horizon is not None:
             check_integer("score_horizon", score_horizon, 1)
+        _check_densities(particle_filter, resampling_gradient)
         self.particle_filter = particle_filter
         self.ensemble_size = ensemble_size
         self.resampling_gradient = resampling_gradient
@@ -169,8 +179,23 @@ class OnlineELBOLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def forward(self, tensordict: TensorDictBase, particles: TensorDictBase | None = None) -> TensorDict:
-        """Run the window and return the loss, diagnostics and the carried particles."""
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        particles: TensorDictBase | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> TensorDict:
+        """Run the window and return the loss, diagnostics and the carried particles.
+
+        Args:
+            tensordict: the window, batch ``[B, L]``, with the observations.
+            particles: the carried particle state (``None``: drawn from the prior).
+            generator: where the filter's random draws come from, advanced by the call, as in
+                :meth:`~oldpf_td.modules.filter.ParticleFilter.forward` (``None``: torch's
+                default generator). Two calls with equally seeded generators give the same
+                loss and gradient, to the bit.
+        """
         mode = self.resampling_gradient if self.resampling_gradient in FILTER_MODES else "values"
         with resampling_gradient_mode(mode):
             outputs, final = run_window(
@@ -179,6 +204,7 @@ class OnlineELBOLoss(LossModule):
                 self.tensor_keys.observation,
                 particles,
                 self._conditioning_labels(tensordict),
+                generator,
             )
         log_evidence = outputs.get("log_evidence")
         per_stream = log_evidence.sum(-1)
@@ -225,3 +251,17 @@ class OnlineELBOLoss(LossModule):
             self.score_baseline,
             self.score_horizon,
         )
+
+
+def _check_densities(particle_filter: ParticleFilter, resampling_gradient: str) -> None:
+    """A ``TypeError`` naming the model when ``resampling_gradient`` needs a density it lacks."""
+    if resampling_gradient not in ("stop_gradient", "marginal"):
+        return
+    step = getattr(particle_filter, "step", None)
+    propose = next((m for m in step.modules() if isinstance(m, Propose)), None) if step is not None else None
+    if propose is None:
+        return
+    why = f"resampling_gradient={resampling_gradient!r}"
+    require_method(propose.dynamics, "log_prob", "dynamics", why)
+    if resampling_gradient == "marginal" and propose.proposal is not None:
+        require_method(propose.proposal, "log_prob", "proposal", why)
