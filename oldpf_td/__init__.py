@@ -53,7 +53,7 @@ _EXPORTS = {
     **dict.fromkeys(["Method", "get_method", "method_names", "register_method"], "oldpf_td.methods"),
     **dict.fromkeys(["label_mask", "with_labels"], "oldpf_td.data.labels"),
     # data
-    **dict.fromkeys(["RollingWindows", "load_stream", "save_stream"], "oldpf_td.data.windows"),
+    **dict.fromkeys(["RollingWindows", "as_stream", "load_stream", "save_stream"], "oldpf_td.data.windows"),
     **dict.fromkeys(["LGSSMParams", "lgssm_params", "simulate_lgssm"], "oldpf_td.data.lgssm"),
     "kalman_filter": "oldpf_td.data.kalman",
     **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),

@@ -349,3 +349,45 @@ def test_save_stream_writes_whole_pt_files_only(tmp_path) -> None:
     save_stream(_stream(steps=9), tmp_path / "stream.pt")  # replaced, no temporary left behind
     assert [p.name for p in tmp_path.iterdir()] == ["stream.pt"]
     assert load_stream(tmp_path / "stream.pt").batch_size == torch.Size([2, 9])
+
+
+def test_as_stream_converts_float64_arrays_to_the_models_dtype_and_the_filter_takes_them() -> None:
+    from oldpf_td import as_stream, build_filter
+    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.priors import GaussianPrior
+
+    pf = build_filter(
+        dynamics=random_walk_dynamics(2),
+        measurement=identity_measurement(2),
+        prior=GaussianPrior(torch.zeros(2), torch.eye(2)),
+        num_particles=16,
+    )
+    y = np.random.default_rng(0).normal(size=(30, 2))  # float64, as numpy makes it
+    y[4] = np.nan  # a missing measurement stays one
+    stream = as_stream(y, states=y[:, :1].tolist(), like=pf)
+    assert stream.batch_size == torch.Size([1, 30]) and stream["observation"].dtype == torch.float32
+    np.testing.assert_array_equal(stream["observation"][0].numpy(), y.astype(np.float32))
+    assert stream["state"].shape == (1, 30, 1)
+    with pytest.raises(ValueError, match=r"expected dtype torch\.float32"):
+        pf(TensorDict({"observation": torch.as_tensor(y)[None]}, [1, 30]))  # what as_stream spares
+    outputs, _ = pf(stream)
+    assert bool(torch.isfinite(outputs["log_evidence"]).all())
+    assert as_stream(torch.as_tensor(y), dtype=torch.float64)["observation"].dtype == torch.float64
+    assert as_stream(np.arange(6).reshape(2, 3, 1))["observation"].shape == (2, 3, 1)
+
+
+@pytest.mark.parametrize(
+    ("observations", "states", "message"),
+    [
+        (np.array([1e300, 0.0]), None, "'observation' holds 1e\\+300, which overflows torch.float32"),
+        (np.zeros((2, 3, 4, 1)), None, r"shape \(T,\), \(T, d\) or \(B, T, d\), got \(2, 3, 4, 1\)"),
+        (np.zeros((5, 2)), np.zeros((4, 2)), r"'state' has \(B, T\) \(1, 4\), the observations \(1, 5\)"),
+        (np.array([[1.0, np.nan]]), None, "partly NaN"),
+        (np.array(["a", "b"]), None, "expected real numbers"),
+    ],
+)
+def test_as_stream_refuses_what_the_filter_would_refuse_naming_it(observations, states, message) -> None:
+    from oldpf_td import as_stream
+
+    with pytest.raises(ValueError, match=message):
+        as_stream(observations, states)

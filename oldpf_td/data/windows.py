@@ -20,7 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from oldpf_td.checks import check_integer
 from oldpf_td.data.labels import labelled_rows
 
-__all__ = ["RollingWindows", "load_stream", "save_stream"]
+__all__ = ["RollingWindows", "as_stream", "load_stream", "save_stream"]
 
 
 class RollingWindows:
@@ -118,8 +118,9 @@ _NPY_MAGIC = b"\x93NUMPY"
 _READERS = {".pt": _read_pt, ".npy": _read_npy, ".csv": _read_csv}
 
 
-def _numbers(path: Path, key: str, value: object, dtype: torch.dtype) -> torch.Tensor:
-    """``value`` as a real tensor of ``dtype``, or a ``ValueError`` naming the file and key."""
+def _numbers(path: Path | str, key: str, value: object, dtype: torch.dtype) -> torch.Tensor:
+    """``value`` as a real tensor of ``dtype``, or a ``ValueError`` naming the file (or the
+    function) and key."""
     if isinstance(value, np.ndarray) and value.dtype.kind not in "biuf":
         raise ValueError(f"{path}: {key!r} is an array of dtype {value.dtype}, expected real numbers")
     try:
@@ -129,6 +130,90 @@ def _numbers(path: Path, key: str, value: object, dtype: torch.dtype) -> torch.T
     if tensor.is_complex():
         raise ValueError(f"{path}: {key!r} holds complex values, expected real numbers")
     return tensor.to(dtype)
+
+
+def as_stream(
+    observations: object,
+    states: object | None = None,
+    *,
+    dtype: torch.dtype | None = None,
+    like: torch.nn.Module | None = None,
+    device: torch.device | str | None = None,
+) -> TensorDict:
+    """A stream TensorDict of batch ``[B, T]`` from arrays, lists or tensors, in the model's dtype.
+
+    The filter takes observations of its parameters' dtype and device and refuses others
+    (a float64 numpy array against a float32 model, say); this converts them. A 1-d series
+    ``(T,)`` is one stream of scalar observations, a 2-d array ``(T, d_y)`` one stream, a
+    3-d one ``(B, T, d_y)`` ``B`` streams. NaN rows stay missing measurements (a ``state``
+    may label only some steps the same way); integers become floating point.
+
+    Args:
+        observations: the observations, a numpy array, a (nested) list or a tensor.
+        states: the true states, laid out as ``observations`` (``(T,)``, ``(T, d_x)`` or
+            ``(B, T, d_x)``), or ``None``.
+        dtype: the floating dtype of the stream. ``None``: that of ``like``'s first floating
+            parameter or buffer; without ``like``, torch's default dtype (``float32`` unless
+            changed), not the input's (numpy's ``float64``).
+        like: a filter or model whose dtype (unless ``dtype`` is given) and device (unless
+            ``device`` is given) the stream takes.
+        device: the stream's device (``None``: ``like``'s, else the CPU).
+
+    Raises:
+        ValueError: values that are not real numbers, a shape that is not ``(T,)``,
+            ``(T, d)`` or ``(B, T, d)``, states whose ``(B, T)`` differ from the observations',
+            an infinite value, a finite one that overflows ``dtype``, or a partly NaN row.
+
+    >>> import numpy as np
+    >>> stream = as_stream(np.linspace(0.0, 1.0, 5), states=np.zeros(5))
+    >>> stream.batch_size, stream["observation"].shape, stream["observation"].dtype
+    (torch.Size([1, 5]), torch.Size([1, 5, 1]), torch.float32)
+    >>> as_stream([[0.5, 1.0], [1.5, 2.0]], dtype=torch.float64)["observation"].dtype
+    torch.float64
+    """
+    reference = _floating_reference(like)
+    if dtype is None:
+        dtype = torch.get_default_dtype() if reference is None else reference.dtype
+    if not dtype.is_floating_point:
+        raise ValueError(f"as_stream: dtype must be a floating dtype, got {dtype}")
+    if device is None and reference is not None:
+        device = reference.device
+    entries = {"observation": _stream_entry("observation", observations, dtype)}
+    if states is not None:
+        entries["state"] = _stream_entry("state", states, dtype)
+    batch = entries["observation"].shape[:2]
+    for key, tensor in entries.items():
+        if tensor.shape[:2] != batch:
+            given, expected = tuple(tensor.shape[:2]), tuple(batch)
+            raise ValueError(f"as_stream: {key!r} has (B, T) {given}, the observations {expected}")
+        labelled_rows(tensor, key=f"as_stream: {key!r}")  # NaN rows or finite rows only
+    return TensorDict(entries, batch_size=batch, device=device)
+
+
+def _floating_reference(like: torch.nn.Module | None) -> torch.Tensor | None:
+    """``like``'s first floating parameter or buffer (``None``: none, or no ``like``)."""
+    if like is None:
+        return None
+    if not isinstance(like, torch.nn.Module):
+        raise ValueError(f"as_stream: like must be a torch.nn.Module, got a {type(like).__name__}")
+    tensors = (*like.parameters(), *like.buffers())
+    return next((t for t in tensors if t.is_floating_point()), None)
+
+
+def _stream_entry(key: str, value: object, dtype: torch.dtype) -> torch.Tensor:
+    """One entry of :func:`as_stream`: converted to ``dtype`` and laid out as ``(B, T, d)``."""
+    wide = _numbers("as_stream", key, value, torch.float64)
+    if wide.dim() not in (1, 2, 3):
+        shape = tuple(wide.shape)
+        raise ValueError(f"as_stream: {key!r} must have shape (T,), (T, d) or (B, T, d), got {shape}")
+    tensor = wide.to(dtype)
+    overflow = torch.isinf(tensor) & ~torch.isinf(wide)
+    if bool(overflow.any()):
+        value = wide[overflow][0].item()
+        raise ValueError(f"as_stream: {key!r} holds {value:g}, which overflows {dtype}")
+    if tensor.dim() == 1:
+        return tensor.reshape(1, -1, 1)
+    return tensor.unsqueeze(0) if tensor.dim() == 2 else tensor
 
 
 def save_stream(stream: TensorDictBase, path: str | Path) -> None:
