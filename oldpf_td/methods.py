@@ -72,7 +72,11 @@ _REGISTRY: dict[str, Method] = {}
 
 
 def register_method(method: Method) -> Method:
-    """Add ``method`` to the registry under its name (refusing a name already taken)."""
+    """Add ``method`` to the registry under its name (refusing a name already taken).
+
+    Args:
+        method: the method, registered under ``method.name``.
+    """
     if method.name in _REGISTRY:
         raise ValueError(f"method {method.name!r} is already registered")
     _REGISTRY[method.name] = method
@@ -80,7 +84,11 @@ def register_method(method: Method) -> Method:
 
 
 def get_method(method: str | Method) -> Method:
-    """The registered method of that name (a :class:`Method` is returned as it is)."""
+    """The registered method of that name (a :class:`Method` is returned as it is).
+
+    Args:
+        method: a registered name (see :func:`method_names`) or a :class:`Method`.
+    """
     if isinstance(method, Method):
         return method
     if method not in _REGISTRY:

@@ -38,6 +38,13 @@ def make_optimizer(
     (``benchmarks/pretrain_speed.py --converged``), equal to ``foreach`` to float tolerance, not
     to the bit.
 
+    Args:
+        params: the parameters (those without ``requires_grad`` are left out).
+        name: ``adam`` or ``adamw``.
+        lr: the learning rate.
+        weight_decay: ``adamw``'s decoupled weight decay (``adam`` takes none).
+        fused: torch's fused step instead of ``foreach`` (see above).
+
     >>> make_optimizer([nn.Parameter(torch.zeros(2))], "adam", lr=0.1).defaults["lr"]
     0.1
     >>> make_optimizer([nn.Parameter(torch.zeros(2))], fused=True).defaults["fused"]

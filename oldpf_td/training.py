@@ -127,6 +127,26 @@ def pretrain(
     (:class:`~oldpf_td.objectives.ComponentLikelihoodLoss`'s ``compiled``); the numbers equal
     the eager ones to float tolerance.
 
+    Args:
+        particle_filter: the filter whose parameters are fitted.
+        trajectories: TensorDict of batch ``[B, T]`` with ``observation`` and ``state``.
+        optimizer: the optimiser of the filter's parameters.
+        epochs: passes over the trajectories.
+        batch_size: trajectories per member in a mini-batch.
+        error: :class:`SupervisedLoss`'s error (``mse`` for chunked passes).
+        ensemble_size: independent members ``E`` (``None``: one).
+        grad_clip: the gradient-norm bound (see above; ``None``: none).
+        generator: where the mini-batches' order comes from (``None``: seeded with 0); the
+            filter draws from torch's default generator.
+        callback: called as ``callback(step, loss)`` after each optimiser step.
+        chunk_size: trajectories per member in a backward pass (see above).
+        member_losses: receives each step's loss per member (see above).
+        keep_best: end each member at its lowest loss (see above).
+        converged: the converged profile's options (see above; ``None``: off).
+        validation: held-out trajectories for ``converged``.
+        report: receives what the converged profile did.
+        objective: ``filter`` (the paper's) or ``likelihood`` (see above).
+
     Returns:
         the loss of every step (summed over the members).
     """

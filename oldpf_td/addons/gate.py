@@ -44,6 +44,10 @@ def member_evidence(out: TensorDictBase, members: int) -> torch.Tensor:
     """Each ensemble member's window log-evidence ``(E,)``: the mean over its streams of the
     window's summed ``log_evidence`` (member ``k`` owns rows ``[k B/E, (k+1) B/E)``).
 
+    Args:
+        out: a loss module's output with the window's ``log_evidence`` ``(B, L)``.
+        members: the ensemble members ``E`` (dividing ``B``).
+
     >>> from tensordict import TensorDict
     >>> out = TensorDict({"log_evidence": torch.tensor([[1.0, 2.0], [3.0, 4.0], [0.0, 0.0]])}, [])
     >>> member_evidence(out, 1).tolist(), member_evidence(out, 3).tolist()

@@ -129,6 +129,11 @@ def with_labels(stream: TensorDictBase, mask: torch.Tensor, key: str = LABEL_KEY
 
     The stream's own ``state`` (the full truth) stays, for evaluation only.
 
+    Args:
+        stream: a stream TensorDict of batch ``[B, T]`` with ``state``.
+        mask: ``(B, T)`` booleans, true at the labelled steps (:func:`label_mask`).
+        key: where the labels are written.
+
     >>> from tensordict import TensorDict
     >>> stream = TensorDict({"state": torch.ones(1, 3, 2)}, [1, 3])
     >>> with_labels(stream, torch.tensor([[True, False, False]]))["label"][0, :, 0].tolist()

@@ -199,6 +199,12 @@ def tracking_params(
     """The experiment's parameters: ``a = pretrain_turn`` (``+5``) for ``"pretrain"``,
     ``a = online_turn`` (``-5``, the paper's shift) for ``"online"``.
 
+    Args:
+        stage: ``"pretrain"`` or ``"online"``.
+        variant: ``"code"`` or ``"paper"`` (the released code's constants or the paper's).
+        pretrain_turn: the turn constant ``a`` of the pre-training stage.
+        online_turn: the turn constant ``a`` of the online stage.
+
     >>> tracking_params("pretrain").a, tracking_params("online", "paper").a
     (5.0, -5.0)
     >>> tracking_params("online", online_turn=2.5).a

@@ -222,6 +222,10 @@ def save_stream(stream: TensorDictBase, path: str | Path) -> None:
     The file is written whole or not at all (a temporary file, then a rename), so a process
     following a growing recording (``examples/follow_growing_file.py``) never reads half of one.
 
+    Args:
+        stream: a stream TensorDict of batch ``[B, T]``.
+        path: the file to write, with the suffix ``.pt``.
+
     >>> import tempfile, os
     >>> path = os.path.join(tempfile.mkdtemp(), "stream.pt")
     >>> save_stream(TensorDict({"observation": torch.zeros(1, 4, 2)}, [1, 4]), path)

@@ -56,6 +56,16 @@ class Propose(TensorDictModuleBase):
             for the bootstrap proposal.
         dynamics: the dynamic model (``sample(x_prev)``): the bootstrap proposal
             and the fallback for unobserved rows.
+        particles_key: the previous particles' key.
+        candidates_key: where the candidate particles are written.
+        observation_key: the observation's key.
+        observed_key: the optional ``(B,)`` mask of observed rows.
+        log_proposal_key: where ``log q`` ``(B, N)`` is written (not for the bootstrap proposal).
+        log_transition_key: where a bootstrap proposal writes ``log p(x_t | x_{t-1})`` in the
+            gradient modes that need it (:mod:`~oldpf_td.modules.gradients`).
+
+    The models' outputs are checked against the protocol's shapes (``docs/model-protocol.md``):
+    another shape raises a ``ValueError`` naming the model and the shape expected.
 
     >>> from tensordict import TensorDict
     >>> from oldpf_td.modules.known import random_walk_dynamics
@@ -253,7 +263,14 @@ def _close(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 class TransitionDensity(TensorDictModuleBase):
-    """Write ``log_transition = log p(x_t | x_{t-1})`` for every candidate."""
+    """Write ``log_transition = log p(x_t | x_{t-1})`` for every candidate.
+
+    Args:
+        dynamics: the dynamic model, ``log_prob(x, x_prev)`` to ``(B, N)`` (checked).
+        particles_key: the previous particles' key.
+        candidates_key: the candidate particles' key.
+        log_transition_key: where ``log p(x_t | x_{t-1})`` ``(B, N)`` is written.
+    """
 
     def __init__(
         self,
@@ -287,7 +304,15 @@ class TransitionDensity(TensorDictModuleBase):
 
 
 class Likelihood(TensorDictModuleBase):
-    """Write ``log_likelihood = log p(y_t | x_t)`` for every candidate."""
+    """Write ``log_likelihood = log p(y_t | x_t)`` for every candidate.
+
+    Args:
+        measurement: the measurement model, ``log_prob(y, x)`` ``(B, d_y)``, ``(B, N, d_x)`` to
+            ``(B, N)`` (checked: another shape raises naming the model).
+        candidates_key: the candidate particles' key.
+        observation_key: the observation's key.
+        log_likelihood_key: where ``log p(y_t | x_t)`` ``(B, N)`` is written.
+    """
 
     def __init__(
         self,
@@ -327,6 +352,14 @@ class Weigh(TensorDictModuleBase):
 
     Args:
         bootstrap: skip the transition and proposal densities (they cancel).
+        particles_key: the previous particles' key (their normalised ``log_weight``).
+        candidates_key: where the candidates' normalised ``log_weight`` is written.
+        observed_key: the optional ``(B,)`` mask of observed rows.
+        log_likelihood_key: the ``log p(y_t | x_t)`` key.
+        log_transition_key: the ``log p(x_t | x_{t-1})`` key.
+        log_proposal_key: the ``log q`` key.
+        log_evidence_key: where the ``(B,)`` log-evidence increment is written.
+        degenerate_key: where the ``(B,)`` degenerate flag is written.
     """
 
     def __init__(
@@ -424,7 +457,12 @@ def weigh(
 
 
 class Estimate(TensorDictModuleBase):
-    """Write the weighted-mean state estimate ``sum_i w_t^i x_t^i`` ``(B, d_x)``."""
+    """Write the weighted-mean state estimate ``sum_i w_t^i x_t^i`` ``(B, d_x)``.
+
+    Args:
+        candidates_key: the weighted candidate particles' key.
+        estimate_key: where the estimate is written.
+    """
 
     def __init__(self, candidates_key: str = "candidates", estimate_key: str = "estimate") -> None:
         super().__init__()

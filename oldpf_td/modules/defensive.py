@@ -115,6 +115,9 @@ class RobustTransition(nn.Module):
         birth: a broad density with ``log_prob(x)`` and ``draw(like)``
             (e.g. :class:`IndependentGaussian`).
         jump: the probability ``0 < jump < 1`` of a re-draw from ``birth`` at each step.
+        density: a :class:`TransitionProposal` of ``dynamics`` whose ``log_prob(x, x_prev, None)``
+            stands for the dynamics' (it hands back the value it computed for the mixture
+            proposal; ``None``: ``dynamics.log_prob``). :func:`defend` passes it.
 
     >>> from oldpf_td.modules.known import random_walk_dynamics
     >>> birth = IndependentGaussian(torch.zeros(2), 10 * torch.ones(2))
@@ -256,6 +259,14 @@ def defend(
     ``proposal=None`` (a bootstrap filter) makes the dynamics the main component. Pass the
     result to :func:`~oldpf_td.modules.filter.build_filter` (or ``nf_dpf``) as its dynamics and
     proposal.
+
+    Args:
+        dynamics: the dynamic model (``sample``, ``log_prob``).
+        proposal: the main proposal, or ``None`` (the dynamics proposes).
+        defensive: the defensive proposal mixed in (``sample(x_prev, y)``, ``log_prob``).
+        birth: the broad density of the dynamics' jump (see :class:`RobustTransition`).
+        fraction: the defensive proposal's share of the particles (see :class:`MixtureProposal`).
+        jump: the jump probability of :class:`RobustTransition`.
 
     >>> from oldpf_td.modules.known import random_walk_dynamics
     >>> broad = IndependentGaussian(torch.zeros(2), torch.full((2,), 10.0))

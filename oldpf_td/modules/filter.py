@@ -218,6 +218,9 @@ def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
     generator gets its own state back. ``None`` leaves the default generator in use.
     The default generator is process-wide: threads that draw at the same time share it.
 
+    Args:
+        generator: a CPU or CUDA ``torch.Generator``, or ``None``.
+
     >>> g = torch.Generator().manual_seed(0)
     >>> with drawing_from(g):
     ...     a = torch.rand(2)

@@ -60,7 +60,11 @@ _MODE: ContextVar[str] = ContextVar("resampling_gradient", default="values")
 
 @contextlib.contextmanager
 def resampling_gradient_mode(mode: str) -> Iterator[None]:
-    """Within the block every filter step differentiates its resampling as ``mode`` says."""
+    """Within the block every filter step differentiates its resampling as ``mode`` says.
+
+    Args:
+        mode: one of :data:`FILTER_MODES` (see the module docstring).
+    """
     if mode not in FILTER_MODES:
         raise ValueError(f"unknown resampling gradient mode {mode!r}; known: {list(FILTER_MODES)}")
     token = _MODE.set(mode)

@@ -26,6 +26,10 @@ __all__ = [
 def linear_gaussian_dynamics(transition: torch.Tensor, transition_cov: torch.Tensor) -> FlowDynamics:
     """``x_t = A x_{t-1} + N(0, Q)`` with fixed ``A`` and ``Q``.
 
+    Args:
+        transition: ``A`` ``(d_x, d_x)``.
+        transition_cov: ``Q`` ``(d_x, d_x)``, positive definite.
+
     >>> linear_gaussian_dynamics(torch.eye(2), torch.eye(2)).state_dim
     2
     """
@@ -35,6 +39,10 @@ def linear_gaussian_dynamics(transition: torch.Tensor, transition_cov: torch.Ten
 
 def linear_gaussian_measurement(emission: torch.Tensor, emission_cov: torch.Tensor) -> GaussianMeasurement:
     """``y_t = C x_t + N(0, R)`` with fixed ``C`` and ``R``.
+
+    Args:
+        emission: ``C`` ``(d_y, d_x)``.
+        emission_cov: ``R`` ``(d_y, d_y)``, positive definite.
 
     >>> linear_gaussian_measurement(torch.ones(1, 3), torch.eye(1)).obs_dim
     1
@@ -47,6 +55,12 @@ def linear_gaussian_measurement(emission: torch.Tensor, emission_cov: torch.Tens
 
 def linear_gaussian_model(params: LGSSMParams) -> tuple[FlowDynamics, GaussianMeasurement, GaussianPrior]:
     """Dynamics, measurement and prior of a linear Gaussian state-space model.
+
+    The prior is ``p(x_0) = N(initial_mean, initial_cov)``: the first observation is weighed
+    at ``x_1 = A x_0 + w`` (``docs/model-protocol.md``, the prior).
+
+    Args:
+        params: the model's matrices (:class:`~oldpf_td.data.lgssm.LGSSMParams`).
 
     >>> from oldpf_td.data.lgssm import lgssm_params
     >>> dynamics, measurement, prior = linear_gaussian_model(lgssm_params(2))

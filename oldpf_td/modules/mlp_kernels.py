@@ -53,6 +53,9 @@ _choice = {"kernels": "reference"}
 def set_network_kernels(kernels: str) -> str:
     """Choose the MLP kernels for this process; returns the previous choice.
 
+    Args:
+        kernels: one of :data:`KERNELS`.
+
     >>> previous = set_network_kernels("reference")
     >>> uses_fast_kernels()
     False
@@ -68,6 +71,9 @@ def set_network_kernels(kernels: str) -> str:
 @contextlib.contextmanager
 def network_kernels(kernels: str) -> Iterator[None]:
     """Use ``kernels`` inside the block (see :func:`set_network_kernels`).
+
+    Args:
+        kernels: one of :data:`KERNELS`.
 
     >>> with network_kernels("reference"):
     ...     uses_fast_kernels()

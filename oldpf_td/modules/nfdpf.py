@@ -62,6 +62,15 @@ def flow_dynamics(
     ``(d_x, d_x)``); by default the identity. Far outside the training states the MLP's tanh
     units saturate and the linear part alone sets how fast the mean pulls a state back.
 
+    Args:
+        state_dim: ``d_x``.
+        hidden: the hidden widths of the mean network and of the flow's couplings.
+        num_blocks: the flow's coupling blocks.
+        scale: the base Gaussian's initial standard deviation (a float or ``(d_x,)``).
+        state_normaliser: the affine map into normalised state units (``None``: none).
+        ensemble_size: independent parameter copies ``E`` (``None``: one).
+        linear_weight: the mean network's starting linear part (``None``: the identity).
+
     >>> flow_dynamics(3).sample(torch.zeros(2, 5, 3)).shape
     torch.Size([2, 5, 3])
     >>> still = flow_dynamics(3, linear_weight=torch.zeros(3, 3))
@@ -91,6 +100,17 @@ def flow_proposal(
     ensemble_size: int | None = None,
 ) -> FlowProposal:
     """The learned proposal (base Gaussian given ``[x_{t-1}, e(y_t)]``, conditional flow ``F``).
+
+    Args:
+        state_dim: ``d_x``.
+        obs_dim: ``d_y``.
+        hidden: the hidden widths of the mean network and of the flow's couplings.
+        num_blocks: the flow's coupling blocks.
+        scale: the base Gaussian's initial standard deviation (a float or ``(d_x,)``).
+        state_normaliser: the affine map into normalised state units (``None``: none).
+        obs_encoder: the observation's features ``e(y)`` (``None``: ``y`` itself).
+        obs_features: the encoder's output width (``None``: ``d_y``).
+        ensemble_size: independent parameter copies ``E`` (``None``: one).
 
     >>> x, log_q = flow_proposal(3, 2).sample(torch.zeros(2, 5, 3), torch.zeros(2, 2))
     >>> log_q.shape
@@ -126,6 +146,15 @@ def flow_measurement(
     ensemble_size: int | None = None,
 ) -> FlowMeasurement:
     """The learned conditional-flow measurement model ``y = G(z; x)``.
+
+    Args:
+        state_dim: ``d_x``.
+        obs_dim: ``d_y``.
+        hidden: the hidden widths of the conditional couplings.
+        num_blocks: the flow's coupling blocks.
+        state_normaliser: the affine map of the conditioning state (``None``: none).
+        obs_normaliser: the affine map into normalised observation units (``None``: none).
+        ensemble_size: independent parameter copies ``E`` (``None``: one).
 
     >>> flow_measurement(3, 2).log_prob(torch.zeros(2, 2), torch.zeros(2, 5, 3)).shape
     torch.Size([2, 5])

@@ -167,6 +167,9 @@ def _inverse_lower(factor: torch.Tensor) -> torch.Tensor:
 class FullGaussianNoise(nn.Module):
     """Fixed zero-mean Gaussian noise ``N(0, cov)`` with a full covariance.
 
+    Args:
+        cov: the covariance ``(d, d)``, positive definite.
+
     >>> noise = FullGaussianNoise(torch.eye(2))
     >>> round(noise.log_prob(torch.zeros(2)).item(), 4)
     -1.8379

@@ -14,6 +14,10 @@ __all__ = ["GaussianPrior", "UniformBoxPrior"]
 class UniformBoxPrior(nn.Module):
     """Uniform over the box ``[low, high]`` (per dimension).
 
+    Args:
+        low: the lower corner ``(d_x,)``.
+        high: the upper corner ``(d_x,)``, at least ``low``.
+
     >>> prior = UniformBoxPrior(torch.zeros(2), torch.ones(2))
     >>> prior.sample(3, 4).shape
     torch.Size([3, 4, 2])
@@ -47,7 +51,17 @@ class UniformBoxPrior(nn.Module):
 
 
 class GaussianPrior(nn.Module):
-    """``N(mean, cov)``.
+    """``N(mean, cov)``: the prior ``p(x_0)`` of the state one step before the first observation.
+
+    The filter draws ``x_0`` from it and propagates it through the dynamics before weighing the
+    first observation at ``x_1`` (``docs/model-protocol.md``, the prior). ``mean`` and ``cov``
+    are fixed (buffers, copied); a prior that learns, or shares parameters with the dynamics,
+    is a module of one's own whose ``sample`` computes its draws from them (the protocol's
+    prior section shows one).
+
+    Args:
+        mean: the mean ``(d_x,)``.
+        cov: the covariance ``(d_x, d_x)``, positive definite.
 
     >>> GaussianPrior(torch.zeros(3), torch.eye(3)).sample(2, 5).shape
     torch.Size([2, 5, 3])

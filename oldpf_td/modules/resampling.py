@@ -57,6 +57,10 @@ def register_resampler(name: str, independent_draws: bool = False) -> Callable[[
     independently from the weights, so that the joint log-probability of the
     indices is ``sum_i log w_{a_i}`` (see :func:`independent_schemes`).
 
+    Args:
+        name: the scheme's name (:class:`Resampler`'s ``scheme``).
+        independent_draws: whether each ancestor index is drawn independently (see above).
+
     >>> @register_resampler("first_only")
     ... def first_only(log_weight):
     ...     return torch.zeros_like(log_weight, dtype=torch.long)
