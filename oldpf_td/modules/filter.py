@@ -25,6 +25,7 @@ from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.fused import FusedStep, Labels, fuse
+from oldpf_td.modules.gradients import detaches_values
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
 
 __all__ = [
@@ -377,10 +378,23 @@ class ParticleFilter(nn.Module):
         return torch.empty(0)
 
     def init_particles(self, batch_size: int) -> TensorDict:
-        """Fresh particles from the prior with uniform normalised log-weights, batch ``[B, N]``."""
+        """Fresh particles from the prior with uniform normalised log-weights, batch ``[B, N]``.
+
+        The draws keep their graph: a prior whose ``sample`` is computed from learned
+        parameters (a stationary prior sharing the dynamics', say) passes the gradient of the
+        first window's loss on through its reparameterised draws, in the ``values`` resampling
+        gradient. The ``stop_gradient`` and ``marginal`` gradients treat particle values as
+        constants, the prior's draws too: the prior gets no gradient from them
+        (``docs/model-protocol.md``, the prior).
+
+        Args:
+            batch_size: the streams ``B``.
+        """
         n = self.num_particles
         x = self.prior.sample(batch_size, n)
         check_output(x, (batch_size, n, self.state_dim), self.prior, "sample(batch_size, num_particles)")
+        if detaches_values():
+            x = x.detach()
         log_weight = torch.full((batch_size, n), -math.log(n), dtype=x.dtype, device=x.device)
         return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
 
