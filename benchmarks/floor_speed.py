@@ -89,6 +89,7 @@ def _library(
         prior=prior,
         num_particles=num_particles,
         resampler="multinomial",
+        ess_threshold=1.0,  # every step: the committed figures' setting
         outputs=outputs,
         fused=fused and not compiled,
         compile_step=compile_step,

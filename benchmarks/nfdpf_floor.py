@@ -74,6 +74,7 @@ def _library(outputs: tuple[str, ...] | None = None, seed: int = 0):
         hidden=(32,),
         num_blocks=2,
         resampler="multinomial",
+        ess_threshold=1.0,  # every step: the committed figures' setting
     )
     pf.outputs = outputs  # nf_dpf takes no outputs; the filter's attribute (see ParticleFilter)
     generator = torch.Generator().manual_seed(seed)

@@ -54,7 +54,7 @@ def build(dim: int, particles: int, seed: int, ensemble_size: int | None = None)
     """An NF-DPF with ``d_x = d_y = dim`` and perturbed parameters (``ensemble_size`` members)."""
     torch.manual_seed(seed)
     prior = GaussianPrior(torch.zeros(dim), torch.eye(dim))
-    pf = nf_dpf(dim, dim, prior, num_particles=particles, ensemble_size=ensemble_size)
+    pf = nf_dpf(dim, dim, prior, num_particles=particles, ensemble_size=ensemble_size, ess_threshold=1.0)
     # The flows and residual MLPs start at the identity (zero last layers); perturb
     # every parameter so that no block is trivial (the cost is the same either way).
     with torch.no_grad():

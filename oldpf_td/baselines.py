@@ -90,7 +90,9 @@ def _true_tracking_reference(
     data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
 ) -> torch.Tensor:
     stream = data.stream
-    pf = bootstrap_tracking_filter(data.params["online"], particles, data.prior, noise_inflation)
+    pf = bootstrap_tracking_filter(
+        data.params["online"], particles, data.prior, noise_inflation, ess_threshold=1.0  # every step
+    )
     errors, state = [], None
     with torch.no_grad():
         for chunk in RollingWindows(stream, window):

@@ -62,7 +62,7 @@ class FilterConfig:
     dynamics_linear_init: str = "identity"
     proposal: str = "flow"
     resampler: str = "systematic"
-    ess_threshold: float = 1.0
+    ess_threshold: float = 1.0  # the paper's (every step), not the library's 0.5: the experiments' own
     soft_alpha: float | None = None
     resampling_gradient: str = "values"
     score_baseline: str = "none"

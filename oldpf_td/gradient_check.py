@@ -93,6 +93,7 @@ def gradient_filter(
         prior=prior,
         num_particles=num_particles,
         resampler=resampler,
+        ess_threshold=1.0,  # every step, as the committed figures were computed
     )
     return pf.double()
 
@@ -241,6 +242,7 @@ def flow_filter(num_particles: int, members: int | None = None) -> ParticleFilte
         prior=GaussianPrior(p.initial_mean, p.initial_cov),
         num_particles=num_particles,
         resampler="systematic",
+        ess_threshold=1.0,  # every step, as the committed figures were computed
     )
     return pf.double()
 

@@ -53,6 +53,7 @@ def filter_statistics(
         prior=GaussianPrior(params.initial_mean, params.initial_cov),
         num_particles=num_particles,
         proposal=LinearGaussianProposal(dynamics, measurement) if proposal == "optimal" else None,
+        ess_threshold=1.0,  # every step: the committed figures' setting
     )
     with torch.no_grad():
         outputs, _ = pf(TensorDict({"observation": data["observation"]}, data.batch_size))

@@ -51,6 +51,25 @@ def _compose(name: str, overrides: list[str] | None = None):
 # --- composition -------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("name", ["online_tracking", "online_lgssm", "reproduce"])
+def test_the_experiments_resample_every_step_whatever_the_librarys_default(name) -> None:
+    """The paper's setting (ESS threshold 1: every step) is the experiments' own config; the
+    library's default (0.5, adaptive) does not reach them (issue 37, item 7)."""
+    from oldpf_td import Resampler, build_filter
+    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.priors import GaussianPrior
+
+    cfg = _compose(name)
+    assert cfg.filter.ess_threshold == 1.0
+    pf = build_filter(
+        dynamics=random_walk_dynamics(1),
+        measurement=identity_measurement(1),
+        prior=GaussianPrior(torch.zeros(1), torch.eye(1)),
+        num_particles=4,
+    )
+    assert pf.step.module["resample"].ess_threshold == Resampler().ess_threshold == 0.5
+
+
 def test_tracking_config_defaults() -> None:
     cfg = _compose("online_tracking")
     assert cfg.experiment.name == "tracking"

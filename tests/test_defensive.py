@@ -160,8 +160,10 @@ def test_a_lost_filter_comes_back_within_100_steps_only_with_the_defensive_share
     if defended:
         birth = tracking_birth(tracking_params("pretrain"))
         dynamics, proposal = defend(dynamics, None, SensorInversionProposal(measurement), birth)
-    pf = build_filter(
-        dynamics=dynamics, proposal=proposal, measurement=measurement, prior=prior, num_particles=100
+    pf = build_filter(  # resampling every step, as the experiments do (adaptive resampling lets
+        # the undefended cloud spread and come back by itself here)
+        dynamics=dynamics, proposal=proposal, measurement=measurement, prior=prior, num_particles=100,
+        ess_threshold=1.0,
     )
     errors, moved = _run_with_jump(pf, stream, at=100, offset=5000.0)
     state = stream.get("state")[0]

@@ -306,7 +306,7 @@ def test_bootstrap_nf_dpf_weighs_the_dynamics_draws_by_the_likelihood() -> None:
     dynamics' noise and the offset), so every per-step value must agree to rounding.
     """
     prior = GaussianPrior(torch.zeros(3), torch.eye(3))
-    pf = nf_dpf(3, 2, prior, num_particles=16, hidden=(8,), bootstrap=True)
+    pf = nf_dpf(3, 2, prior, num_particles=16, hidden=(8,), bootstrap=True, ess_threshold=1.0)
     assert not any(name.startswith("step.module.propose.proposal") for name, _ in pf.named_parameters())
     with torch.no_grad():
         for p in pf.parameters():

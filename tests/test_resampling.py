@@ -305,7 +305,8 @@ def test_soft_resampling_importance_weights(scheme: str) -> None:
     log_weight = log_w.expand(b, n).clone().requires_grad_(True)
     ident = torch.arange(n).expand(b, n).clone()
     x = values[None, :, None].expand(b, n, 1).clone()
-    out = Resampler(scheme, soft_alpha=alpha)(_particles(x, log_weight, id=ident))["particles"]
+    resampler = Resampler(scheme, ess_threshold=1.0, soft_alpha=alpha)
+    out = resampler(_particles(x, log_weight, id=ident))["particles"]
     a = out["id"]
 
     # The kept weights are the importance ratios w_a / q_a, q = alpha w + (1 - alpha) / N.
@@ -365,5 +366,7 @@ def test_bad_soft_alpha(alpha: float) -> None:
 
 def test_soft_alpha_one_is_plain_resampling() -> None:
     log_weight = torch.log_softmax(torch.randn(3, 7, dtype=F64), -1)
-    out = Resampler("systematic", soft_alpha=1.0)(_particles(torch.randn(3, 7, 1, dtype=F64), log_weight))
+    resampler = Resampler("systematic", ess_threshold=1.0, soft_alpha=1.0)
+    out = resampler(_particles(torch.randn(3, 7, 1, dtype=F64), log_weight))
     torch.testing.assert_close(out["particles", "log_weight"], torch.full((3, 7), -math.log(7), dtype=F64))
+

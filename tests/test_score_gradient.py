@@ -37,7 +37,7 @@ def _filter():
     dynamics = FlowDynamics(1, LinearMap(1, 1, 0.9 * eye), FullGaussianNoise(0.5 * eye))
     measurement = GaussianMeasurement(1, 1, LinearMap(1, 1, 0.8 * eye), FullGaussianNoise(0.3 * eye))
     prior = GaussianPrior(torch.zeros(1, dtype=F64), eye)
-    resampler = Resampler("multinomial", record_ancestor_log_prob=True)
+    resampler = Resampler("multinomial", ess_threshold=1.0, record_ancestor_log_prob=True)
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N, resampler=resampler
     )
@@ -153,7 +153,7 @@ def test_resampler_records_the_drawn_ancestors_log_probability():
     log_weight = torch.log_softmax(torch.randn(3, 6, dtype=F64), -1)
     identity = torch.arange(6, dtype=F64).expand(3, 6).unsqueeze(-1)
     td = TensorDict({"candidates": TensorDict({"x": identity, "log_weight": log_weight}, [3, 6])}, [3])
-    out = Resampler("multinomial", record_ancestor_log_prob=True)(td)
+    out = Resampler("multinomial", ess_threshold=1.0, record_ancestor_log_prob=True)(td)
     ancestors = out["particles", "x"].squeeze(-1).long()
     expected = log_weight.gather(-1, ancestors).sum(-1)
     torch.testing.assert_close(out[ANCESTOR_LOG_PROB_KEY], expected)

@@ -4,7 +4,7 @@ num_blocks: 2
 dynamics_linear_init: identity  # identity | zero: the starting linear part of the generic dynamics' mean network
 proposal: flow           # flow (the learned conditional flow proposal) | bootstrap (the dynamics propose, no proposal network)
 resampler: systematic    # multinomial | systematic | stratified | residual
-ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step)
+ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step, the paper's setting; the library's default is 0.5)
 soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / N, weights corrected (null: off)
 resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled values, the paper) | score (plus a score-function term for the ancestor draws; needs resampler=multinomial) | stop_gradient (Scibior and Wood) | marginal (Poyiadjis et al., O(N^2) a step)
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)

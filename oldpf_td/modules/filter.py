@@ -26,7 +26,7 @@ from oldpf_td.modules.components import Estimate, Likelihood, Propose, Transitio
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.fused import FusedStep, Labels, fuse
 from oldpf_td.modules.gradients import detaches_values
-from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, DEFAULT_ESS_THRESHOLD, Resampler
 
 __all__ = [
     "OPTIONAL_STEP_OUTPUT_KEYS",
@@ -79,7 +79,7 @@ def build_filter(
     num_particles: int,
     proposal: nn.Module | None = None,
     resampler: Resampler | str = "systematic",
-    ess_threshold: float = 1.0,
+    ess_threshold: float = DEFAULT_ESS_THRESHOLD,
     outputs: Sequence[str] | None = None,
     fused: bool | None = None,
     compile_step: bool = False,
@@ -95,7 +95,10 @@ def build_filter(
         num_particles: ``N >= 1``.
         proposal: ``sample(x_prev, y) -> (x, log_q)``; ``None`` is the bootstrap filter.
         resampler: a :class:`Resampler` or a scheme name.
-        ess_threshold: used when ``resampler`` is a name (see :class:`Resampler`).
+        ess_threshold: used when ``resampler`` is a name: resample a row once its ESS falls
+            below ``ess_threshold * N`` (``1.0``: every step, as the paper's experiments do in
+            their config; ``0``: never). The default ``0.5`` is the standard adaptive choice,
+            the :class:`Resampler`'s (see there for why).
         outputs: the per-step outputs to record (see :class:`ParticleFilter`); without
             ``estimate`` the step does not compute it. The losses need the default (all).
         fused: run the step fused (see :class:`ParticleFilter`).

@@ -30,7 +30,7 @@ from oldpf_td.modules.maps import FixedAffine, LinearMap, Normalised, ResidualML
 from oldpf_td.modules.measurement import FlowMeasurement
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.proposals import FlowProposal
-from oldpf_td.modules.resampling import Resampler
+from oldpf_td.modules.resampling import DEFAULT_ESS_THRESHOLD, Resampler
 
 __all__ = ["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"]
 
@@ -190,7 +190,7 @@ def nf_dpf(
     proposal: nn.Module | None = None,
     measurement: nn.Module | None = None,
     resampler: Resampler | str = "systematic",
-    ess_threshold: float = 1.0,
+    ess_threshold: float = DEFAULT_ESS_THRESHOLD,
     ensemble_size: int | None = None,
     bootstrap: bool = False,
     dynamics_linear_weight: torch.Tensor | None = None,
@@ -218,7 +218,8 @@ def nf_dpf(
         proposal: a proposal replacing the learned one.
         measurement: a measurement model replacing the learned one.
         resampler: a :class:`~oldpf_td.modules.resampling.Resampler` or a scheme name.
-        ess_threshold: fraction of ``N`` below which to resample (1: every step), with a name.
+        ess_threshold: fraction of ``N`` below which to resample (1: every step, the paper's
+            setting, which the experiments' config passes), with a name; default ``0.5``.
         ensemble_size: ``E`` independent filters in one pass (see :mod:`oldpf_td.modules.nets`).
         bootstrap: propose from the dynamics (no proposal network: the bootstrap filter,
             weighted by the likelihood alone).

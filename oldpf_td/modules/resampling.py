@@ -47,6 +47,9 @@ _SCHEMES: dict[str, Scheme] = {}
 
 #: Where :class:`Resampler` writes the ancestor indices' log-probability ``(B,)``.
 ANCESTOR_LOG_PROB_KEY = "ancestor_log_prob"
+#: The library's ESS threshold (:class:`Resampler`, :func:`~oldpf_td.modules.filter.build_filter`,
+#: :func:`~oldpf_td.modules.nfdpf.nf_dpf`): resample a row once ``ESS < 0.5 N``.
+DEFAULT_ESS_THRESHOLD = 0.5
 _INDEPENDENT: set[str] = set()
 
 
@@ -176,7 +179,11 @@ class Resampler(TensorDictModuleBase):
     Args:
         scheme: a registered scheme name (see :func:`resampler_names`).
         ess_threshold: resample a row when ``ESS < ess_threshold * N``; ``>= 1``
-            resamples at every step, ``0`` never.
+            resamples at every step, ``0`` never. The default, :data:`DEFAULT_ESS_THRESHOLD`
+            (``0.5``), is the standard adaptive choice: resampling adds Monte Carlo noise, so
+            it is done only once the weights have degenerated to half the particles' worth.
+            The paper's experiments resample every step (``1.0``), set in their own config
+            (``configs/filter/nf.yaml``).
         soft_alpha: if set (in ``(0, 1]``), soft resampling with mixture weight
             ``alpha`` on the particle weights (differentiable through weights).
         in_key: the candidate particles' key.
@@ -191,15 +198,17 @@ class Resampler(TensorDictModuleBase):
     >>> from tensordict import TensorDict
     >>> td = TensorDict({"candidates": TensorDict({"x": torch.randn(2, 5, 3),
     ...     "log_weight": torch.log_softmax(torch.randn(2, 5), -1)}, [2, 5])}, [2])
-    >>> out = Resampler("systematic")(td)
+    >>> out = Resampler("systematic", ess_threshold=1.0)(td)  # every step
     >>> out["particles", "x"].shape, out["resampled"].tolist()
     (torch.Size([2, 5, 3]), [True, True])
+    >>> Resampler("systematic").ess_threshold  # the default: adaptive
+    0.5
     """
 
     def __init__(
         self,
         scheme: str = "systematic",
-        ess_threshold: float = 1.0,
+        ess_threshold: float = DEFAULT_ESS_THRESHOLD,
         soft_alpha: float | None = None,
         in_key: str = "candidates",
         out_key: str = "particles",

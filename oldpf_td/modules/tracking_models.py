@@ -33,7 +33,7 @@ from oldpf_td.modules.maps import FixedAffine, check_last_dim
 from oldpf_td.modules.measurement import expand_observation
 from oldpf_td.modules.nets import ensemble_view, member_parameter
 from oldpf_td.modules.priors import UniformBoxPrior
-from oldpf_td.modules.resampling import Resampler
+from oldpf_td.modules.resampling import DEFAULT_ESS_THRESHOLD, Resampler
 
 __all__ = [
     "BearingEncoder",
@@ -566,7 +566,7 @@ def bootstrap_tracking_filter(
     prior: nn.Module,
     noise_inflation: float = 1.0,
     resampler: Resampler | str = "systematic",
-    ess_threshold: float = 1.0,
+    ess_threshold: float = DEFAULT_ESS_THRESHOLD,
 ) -> ParticleFilter:
     """A bootstrap particle filter with the tracking model ``params``.
 
@@ -580,7 +580,8 @@ def bootstrap_tracking_filter(
         prior: initial particles (``sample(B, N)``), e.g. :func:`tracking_prior`.
         noise_inflation: see :class:`TrackingDynamics`.
         resampler: a :class:`~oldpf_td.modules.resampling.Resampler` or a scheme name.
-        ess_threshold: resample where ESS < ``ess_threshold * N`` (when ``resampler`` is a name).
+        ess_threshold: resample where ESS < ``ess_threshold * N`` (when ``resampler`` is a name;
+            the experiments' baseline passes ``1.0``, every step).
 
     >>> from tensordict import TensorDict
     >>> from oldpf_td.data.tracking import simulate_tracking, tracking_params
