@@ -370,3 +370,72 @@ def test_soft_alpha_one_is_plain_resampling() -> None:
     out = resampler(_particles(torch.randn(3, 7, 1, dtype=F64), log_weight))
     torch.testing.assert_close(out["particles", "log_weight"], torch.full((3, 7), -math.log(7), dtype=F64))
 
+
+# --- adaptive resampling inverts the CDF only where a row resamples ----------------------------
+
+
+def _adaptive_run(
+    scheme: str, log_weight: torch.Tensor, seed: int, **options
+) -> tuple[TensorDict, torch.Tensor]:
+    torch.manual_seed(seed)
+    x = torch.randn(*log_weight.shape, 2, dtype=log_weight.dtype)
+    out = Resampler(scheme, ess_threshold=0.5, **options)(_particles(x, log_weight))
+    return out.select("particles", "ess", "resampled"), torch.get_rng_state()
+
+
+@pytest.mark.parametrize("scheme", ["multinomial", "stratified", "systematic"])
+@pytest.mark.parametrize("options", [{}, {"soft_alpha": 0.5}])
+def test_adaptive_resampling_skips_the_rows_that_keep_their_particles_bit_identically(
+    scheme, options, monkeypatch
+) -> None:
+    """Against the full scheme run on every row (the split disabled): the same particles,
+    weights and flags to the bit, and the random stream left where the full scheme leaves it."""
+    from oldpf_td.modules import resampling
+
+    gen = torch.Generator().manual_seed(5)
+    concentration = torch.linspace(0.1, 4.0, 16, dtype=F64)[:, None]  # ESS from ~N down to ~1
+    log_weight = torch.log_softmax(concentration * torch.randn(16, 40, generator=gen, dtype=F64), -1)
+    inverted: list[int] = []  # the rows each inversion of the CDF had
+    invert = resampling._invert_cdf
+
+    def counting(lw: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        inverted.append(lw.shape[0])
+        return invert(lw, u)
+
+    monkeypatch.setattr(resampling, "_invert_cdf", counting)
+    split, split_state = _adaptive_run(scheme, log_weight, 11, **options)
+    rows = int(split["resampled"].sum())
+    assert 0 < rows < 16 and inverted == [rows]  # only the due rows were inverted
+    monkeypatch.setattr(resampling, "_SPLIT_SCHEMES", {})
+    full, full_state = _adaptive_run(scheme, log_weight, 11, **options)
+    assert inverted[1:] == [16]
+    assert (split == full).all() and torch.equal(split_state, full_state)
+    # A step where no row resamples draws the uniforms and inverts nothing.
+    uniform = torch.full((4, 40), -math.log(40), dtype=F64)
+    _, full_state = _adaptive_run(scheme, uniform, 11)
+    monkeypatch.undo()
+    monkeypatch.setattr(resampling, "_invert_cdf", counting)
+    inverted.clear()
+    _, state = _adaptive_run(scheme, uniform, 11)
+    assert inverted == [] and torch.equal(state, full_state)
+
+
+@pytest.mark.parametrize("fused", [None, False])
+def test_an_adaptive_filter_is_bit_identical_with_and_without_the_skip(
+    fused, monkeypatch, true_filter, lgssm, observations, window
+) -> None:
+    from oldpf_td.modules import resampling
+
+    params = lgssm(2, 2)
+    pf = true_filter(params, 64, resampler="systematic", ess_threshold=0.5)
+    pf.fused = fused
+    data = window(observations(params, 30), copies=6)
+
+    def run() -> tuple[TensorDict, TensorDict]:
+        return pf(data, generator=torch.Generator().manual_seed(2))
+
+    outputs, particles = run()
+    assert 0.0 < outputs["resampled"].float().mean() < 1.0
+    monkeypatch.setattr(resampling, "_SPLIT_SCHEMES", {})
+    full_outputs, full_particles = run()
+    assert (full_outputs == outputs).all() and (full_particles == particles).all()

@@ -154,6 +154,57 @@ def systematic(log_weight: torch.Tensor) -> torch.Tensor:
     return _invert_cdf(log_weight, (_grid(log_weight) + _uniforms(log_weight, 1)) / n)
 
 
+#: The built-in schemes that draw their uniforms before inverting the CDF: scheme ->
+#: ``(uniforms(log_weight), points(log_weight, uniforms))``, the scheme being
+#: ``_invert_cdf(log_weight, points(log_weight, uniforms(log_weight)))``.
+_SPLIT_SCHEMES: dict[Scheme, tuple[Callable, Callable]] = {
+    multinomial: (lambda lw: _uniforms(lw, lw.shape[-1]), lambda lw, u: u),
+    stratified: (lambda lw: _uniforms(lw, lw.shape[-1]), lambda lw, u: (_grid(lw) + u) / lw.shape[-1]),
+    systematic: (lambda lw: _uniforms(lw, 1), lambda lw, u: (_grid(lw) + u) / lw.shape[-1]),
+}
+
+
+def scheme_indices(scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor | None = None) -> torch.Tensor:
+    """``scheme(log_weight)``, the ancestor indices ``(B, N)``, computed only where ``due``.
+
+    Under ESS-adaptive resampling most rows of most steps keep their particles, and the
+    inverse CDF (``cumsum`` and ``searchsorted`` over ``N``) is most of a scheme's cost. For the
+    built-in ``multinomial``, ``stratified`` and ``systematic`` schemes on the CPU (eager), the
+    uniforms are drawn for every row as the scheme draws them, so the random stream is the
+    same, and the CDF is inverted only for the rows ``due`` ``(B,)`` marks (none at all in a
+    step where no row resamples): the indices of those rows equal the scheme's to the bit;
+    the other rows get their own index (``0 .. N-1``), which the resampler keeps anyway.
+    Anything else (``due=None``, another scheme, another device, a compiled step) runs
+    ``scheme`` on every row.
+
+    Args:
+        scheme: a registered scheme.
+        log_weight: the sampling log-weights ``(B, N)``.
+        due: the rows that resample, or ``None`` (all of them).
+
+    >>> log_weight = torch.log_softmax(torch.randn(3, 5), -1)
+    >>> state = torch.get_rng_state()
+    >>> full = systematic(log_weight)
+    >>> torch.set_rng_state(state)
+    >>> some = scheme_indices(systematic, log_weight, torch.tensor([True, False, True]))
+    >>> torch.equal(some[[0, 2]], full[[0, 2]]), some[1].tolist()
+    (True, [0, 1, 2, 3, 4])
+    """
+    parts = _SPLIT_SCHEMES.get(scheme)
+    if due is None or parts is None or log_weight.device.type != "cpu" or torch.compiler.is_compiling():
+        return scheme(log_weight)
+    uniforms, points = parts
+    drawn = uniforms(log_weight)
+    rows = due.nonzero().squeeze(-1)
+    if rows.numel() == due.numel():
+        return _invert_cdf(log_weight, points(log_weight, drawn))
+    index = torch.arange(log_weight.shape[-1]).expand(log_weight.shape).clone()
+    if rows.numel():
+        subset = log_weight[rows]
+        index[rows] = _invert_cdf(subset, points(subset, drawn[rows]))
+    return index
+
+
 @register_resampler("residual")
 def residual(log_weight: torch.Tensor) -> torch.Tensor:
     """``floor(N w_i)`` copies of each particle, the rest drawn multinomially."""
@@ -289,7 +340,8 @@ class Resampler(TensorDictModuleBase):
             resampled = torch.zeros_like(ess_value, dtype=torch.bool)
             return ess_value, None, log_weight, resampled, torch.zeros_like(ess_value) if record else None
         sampling_log_weight = self._sampling_log_weight(log_weight)
-        index = self.scheme(sampling_log_weight)
+        due = None if threshold >= 1.0 else ess_value < threshold * n
+        index = scheme_indices(self.scheme, sampling_log_weight, due)
         if self.soft_alpha is None:
             new_log_weight = torch.full_like(log_weight, -math.log(n))
         else:
@@ -298,7 +350,7 @@ class Resampler(TensorDictModuleBase):
         if threshold >= 1.0:
             resampled = torch.ones(log_weight.shape[:-1], dtype=torch.bool, device=log_weight.device)
         else:
-            resampled = ess_value < threshold * n
+            resampled = due
             keep = torch.arange(n, device=index.device).expand_as(index)
             index = torch.where(resampled.unsqueeze(-1), index, keep)
             new_log_weight = torch.where(resampled.unsqueeze(-1), new_log_weight, log_weight)
