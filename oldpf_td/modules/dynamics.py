@@ -73,6 +73,9 @@ class FlowDynamics(nn.Module):
     def pairwise_log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
         """``log p(x_i | x_prev_j)`` for every pair: ``(B, N, d)`` and ``(B, M, d)`` give ``(B, N, M)``.
 
+        ``out[b, i, j] = log p(x[b, i] | x_prev[b, j])``: the new particles on the middle axis,
+        the previous ones on the last (the orientation the ``marginal`` gradient checks).
+
         ``T^{-1}`` does not depend on ``x_prev``: the flow runs on the ``N`` particles and the mean
         on the ``M`` previous ones, and only the Gaussian base density is evaluated per pair
         (one matrix product), for the ``marginal`` resampling gradient's mixture.

@@ -101,8 +101,10 @@ def marginal_log_density(
     from the prior, or carried from a run in another mode) and in rows marked
     ``cloud_diagonal``, each particle's own ancestor is used: ``k(x_i | x_i^prev)``.
     ``pairwise_log_prob(x, x_prev)``, when the kernel has one (``(B, N, d)`` and ``(B, M, d)``
-    to ``(B, N, M)``, as :meth:`~oldpf_td.modules.dynamics.FlowDynamics.pairwise_log_prob`),
-    computes all pairs at once; otherwise ``log_prob`` runs on the ``N M`` expanded pairs.
+    to ``(B, N, M)`` with ``out[b, i, j] = k(x[b, i] | x_prev[b, j])``: the new particles on the
+    middle axis, the previous ones on the last, as
+    :meth:`~oldpf_td.modules.dynamics.FlowDynamics.pairwise_log_prob`), computes all pairs at
+    once; otherwise ``log_prob`` runs on the ``N M`` expanded pairs.
 
     >>> from tensordict import TensorDict
     >>> kernel = lambda x, x_prev: -0.5 * ((x - x_prev) ** 2).sum(-1)
