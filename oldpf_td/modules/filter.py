@@ -105,6 +105,14 @@ def build_filter(
         compile_step: run the fused step through ``torch.compile`` (see :class:`ParticleFilter`).
         compile_unroll: steps per compiled call (see :class:`ParticleFilter`).
 
+    Raises:
+        TypeError: a proposal with dynamics that have no ``log_prob`` (the weights need the
+            transition density), naming the dynamics.
+        ValueError: a dimension neither the dynamics nor the prior states.
+
+    A model's outputs are checked at the filter's boundary when it runs: a shape other than
+    the protocol's (``docs/model-protocol.md``) raises a ``ValueError`` naming the model.
+
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
