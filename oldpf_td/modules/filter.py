@@ -20,12 +20,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential, skip_existing
 from torch import nn
 
-from oldpf_td.checks import check_integer
+from oldpf_td.checks import check_integer, check_output, require_method
 from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.fused import FusedStep, Labels, fuse
-from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler
+from oldpf_td.modules.gradients import detaches_values
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, DEFAULT_ESS_THRESHOLD, Resampler
 
 __all__ = [
     "OPTIONAL_STEP_OUTPUT_KEYS",
@@ -78,7 +79,7 @@ def build_filter(
     num_particles: int,
     proposal: nn.Module | None = None,
     resampler: Resampler | str = "systematic",
-    ess_threshold: float = 1.0,
+    ess_threshold: float = DEFAULT_ESS_THRESHOLD,
     outputs: Sequence[str] | None = None,
     fused: bool | None = None,
     compile_step: bool = False,
@@ -94,12 +95,23 @@ def build_filter(
         num_particles: ``N >= 1``.
         proposal: ``sample(x_prev, y) -> (x, log_q)``; ``None`` is the bootstrap filter.
         resampler: a :class:`Resampler` or a scheme name.
-        ess_threshold: used when ``resampler`` is a name (see :class:`Resampler`).
+        ess_threshold: used when ``resampler`` is a name: resample a row once its ESS falls
+            below ``ess_threshold * N`` (``1.0``: every step, as the paper's experiments do in
+            their config; ``0``: never). The default ``0.5`` is the standard adaptive choice,
+            the :class:`Resampler`'s (see there for why).
         outputs: the per-step outputs to record (see :class:`ParticleFilter`); without
             ``estimate`` the step does not compute it. The losses need the default (all).
         fused: run the step fused (see :class:`ParticleFilter`).
         compile_step: run the fused step through ``torch.compile`` (see :class:`ParticleFilter`).
         compile_unroll: steps per compiled call (see :class:`ParticleFilter`).
+
+    Raises:
+        TypeError: a proposal with dynamics that have no ``log_prob`` (the weights need the
+            transition density), naming the dynamics.
+        ValueError: a dimension neither the dynamics nor the prior states.
+
+    A model's outputs are checked at the filter's boundary when it runs: a shape other than
+    the protocol's (``docs/model-protocol.md``) raises a ``ValueError`` naming the model.
 
     >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
@@ -113,6 +125,8 @@ def build_filter(
     if isinstance(resampler, str):
         resampler = Resampler(resampler, ess_threshold=ess_threshold)
     bootstrap = proposal is None
+    if not bootstrap:
+        require_method(dynamics, "log_prob", "dynamics", "a filter with a proposal (its transition density)")
     modules: dict[str, TensorDictModuleBase] = {"propose": Propose(proposal, dynamics)}
     if not bootstrap:
         modules["transition"] = TransitionDensity(dynamics)
@@ -215,6 +229,9 @@ def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
     ``generator``'s state; on exit ``generator`` takes the advanced state and the default
     generator gets its own state back. ``None`` leaves the default generator in use.
     The default generator is process-wide: threads that draw at the same time share it.
+
+    Args:
+        generator: a CPU or CUDA ``torch.Generator``, or ``None``.
 
     >>> g = torch.Generator().manual_seed(0)
     >>> with drawing_from(g):
@@ -372,9 +389,23 @@ class ParticleFilter(nn.Module):
         return torch.empty(0)
 
     def init_particles(self, batch_size: int) -> TensorDict:
-        """Fresh particles from the prior with uniform normalised log-weights, batch ``[B, N]``."""
+        """Fresh particles from the prior with uniform normalised log-weights, batch ``[B, N]``.
+
+        The draws keep their graph: a prior whose ``sample`` is computed from learned
+        parameters (a stationary prior sharing the dynamics', say) passes the gradient of the
+        first window's loss on through its reparameterised draws, in the ``values`` resampling
+        gradient. The ``stop_gradient`` and ``marginal`` gradients treat particle values as
+        constants, the prior's draws too: the prior gets no gradient from them
+        (``docs/model-protocol.md``, the prior).
+
+        Args:
+            batch_size: the streams ``B``.
+        """
         n = self.num_particles
         x = self.prior.sample(batch_size, n)
+        check_output(x, (batch_size, n, self.state_dim), self.prior, "sample(batch_size, num_particles)")
+        if detaches_values():
+            x = x.detach()
         log_weight = torch.full((batch_size, n), -math.log(n), dtype=x.dtype, device=x.device)
         return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
 

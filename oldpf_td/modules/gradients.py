@@ -60,7 +60,11 @@ _MODE: ContextVar[str] = ContextVar("resampling_gradient", default="values")
 
 @contextlib.contextmanager
 def resampling_gradient_mode(mode: str) -> Iterator[None]:
-    """Within the block every filter step differentiates its resampling as ``mode`` says."""
+    """Within the block every filter step differentiates its resampling as ``mode`` says.
+
+    Args:
+        mode: one of :data:`FILTER_MODES` (see the module docstring).
+    """
     if mode not in FILTER_MODES:
         raise ValueError(f"unknown resampling gradient mode {mode!r}; known: {list(FILTER_MODES)}")
     token = _MODE.set(mode)
@@ -97,8 +101,10 @@ def marginal_log_density(
     from the prior, or carried from a run in another mode) and in rows marked
     ``cloud_diagonal``, each particle's own ancestor is used: ``k(x_i | x_i^prev)``.
     ``pairwise_log_prob(x, x_prev)``, when the kernel has one (``(B, N, d)`` and ``(B, M, d)``
-    to ``(B, N, M)``, as :meth:`~oldpf_td.modules.dynamics.FlowDynamics.pairwise_log_prob`),
-    computes all pairs at once; otherwise ``log_prob`` runs on the ``N M`` expanded pairs.
+    to ``(B, N, M)`` with ``out[b, i, j] = k(x[b, i] | x_prev[b, j])``: the new particles on the
+    middle axis, the previous ones on the last, as
+    :meth:`~oldpf_td.modules.dynamics.FlowDynamics.pairwise_log_prob`), computes all pairs at
+    once; otherwise ``log_prob`` runs on the ``N M`` expanded pairs.
 
     >>> from tensordict import TensorDict
     >>> kernel = lambda x, x_prev: -0.5 * ((x - x_prev) ** 2).sum(-1)
