@@ -32,7 +32,7 @@ _EXPORTS = {
     "resampling_gradient_mode": f"{_MODULES}.gradients",
     # models
     **dict.fromkeys(["GaussianPrior", "UniformBoxPrior"], f"{_MODULES}.priors"),
-    "FlowDynamics": f"{_MODULES}.dynamics",
+    **dict.fromkeys(["FlowDynamics", "TranslationInvariantDynamics"], f"{_MODULES}.dynamics"),
     "FlowProposal": f"{_MODULES}.proposals",
     **dict.fromkeys(["FlowMeasurement", "GaussianMeasurement"], f"{_MODULES}.measurement"),
     **dict.fromkeys(["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"], f"{_MODULES}.nfdpf"),
