@@ -9,6 +9,10 @@ per-seed figures to ``seeds.csv`` in ``--out``, a summary to ``summary.md``, and
 
     python studies/do_no_harm.py                                   # seeds 0-9, 2 workers
     python studies/do_no_harm.py --seeds 0 1 --steps 1000 --out /tmp/harm gate.enabled=false
+    python studies/do_no_harm.py --vectorised --seeds 0 1 2 3 4 --settings noshift gate.enabled=false
+
+With ``--vectorised`` each setting's seeds run as one vectorised filter (one process a setting),
+with the ESS and the gate's promotions pooled over the seeds.
 """
 
 from __future__ import annotations
@@ -34,34 +38,40 @@ SETTINGS = {"noshift": ["pretrain.stage=online"], "shift": []}
 METHODS = ("pretrained", "ol_dpf", "oracle")
 
 
-def _task(job: tuple[str, int, list[str]]) -> list[dict[str, object]]:
-    """One run, ``(setting, seed, overrides)``: a row per method and baseline."""
-    setting, seed, overrides = job
+def _task(job: tuple[str, list[int], list[str]]) -> list[dict[str, object]]:
+    """One run, ``(setting, seeds, overrides)``: a row per seed, method and baseline. Several
+    seeds run as one vectorised filter (``seeds=[...]``); its ESS and gate promotions are
+    pooled over the seeds."""
+    setting, seeds, overrides = job
+    chosen = [f"seed={seeds[0]}"] if len(seeds) == 1 else [f"seeds=[{','.join(map(str, seeds))}]"]
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose(
             "online_tracking",
-            overrides=["logger=none", "progress=false", f"seed={seed}", *SETTINGS[setting], *overrides],
+            overrides=["logger=none", "progress=false", *chosen, *SETTINGS[setting], *overrides],
         )
     configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
-    torch.manual_seed(seed)
+    torch.manual_seed(seeds[0])
     rows = []
     for method, r in run_experiment(cfg).items():
         errors = r["errors"]
-        rows.append(
-            {
-                "setting": setting,
-                "seed": seed,
-                "row": method,
-                "rmse": per_seed_rmse(errors)[0],
-                "final": errors[:, -1000:].nanmean().item(),
-                "ess": r["ess"],
-                "elbo": r["log_evidence"],
-                "promoted": sum(m.get("gate_promoted", 0.0) for m in r["metrics"]),
-            }
-        )
-    for name, b in run_baselines(cfg, [seed]).items():
+        promoted = sum(m.get("gate_promoted", 0.0) for m in r["metrics"])
+        for i, (seed, rmse) in enumerate(zip(seeds, per_seed_rmse(errors), strict=True)):
+            rows.append(
+                {
+                    "setting": setting,
+                    "seed": seed,
+                    "row": method,
+                    "rmse": rmse,
+                    "final": errors[i, -1000:].nanmean().item(),
+                    "ess": r["ess"],
+                    "elbo": r["window_evidence"][i].nanmean().item(),
+                    "promoted": promoted,
+                }
+            )
+    for name, b in run_baselines(cfg, seeds).items():
         if name in (INVERSION, "reference_N100"):
-            rows.append({"setting": setting, "seed": seed, "row": name, "rmse": b["rmse_per_seed"][0]})
+            for seed, rmse in zip(seeds, b["rmse_per_seed"], strict=True):
+                rows.append({"setting": setting, "seed": seed, "row": name, "rmse": rmse})
     return rows
 
 
@@ -114,10 +124,14 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--out", default="docs/results/data/do_no_harm")
+    parser.add_argument(
+        "--vectorised", action="store_true", help="run each setting's seeds as one vectorised filter"
+    )
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
     overrides = [f"steps={args.steps}", "gate.enabled=true", *args.overrides]
-    jobs = [(setting, seed, overrides) for setting in args.settings for seed in args.seeds]
+    groups = [args.seeds] if args.vectorised else [[seed] for seed in args.seeds]
+    jobs = [(setting, seeds, overrides) for setting in args.settings for seeds in groups]
     rows: list[dict[str, object]] = []
     with get_context("spawn").Pool(args.workers) as pool:
         for result in pool.imap_unordered(_task, jobs):
