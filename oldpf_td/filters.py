@@ -14,7 +14,7 @@ from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
 from oldpf_td.modules.maps import FixedAffine
 from oldpf_td.modules.nfdpf import flow_dynamics, nf_dpf
-from oldpf_td.modules.resampling import Resampler, independent_schemes
+from oldpf_td.modules.resampling import TRANSPORT_SCHEMES, Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
     KinematicMean,
@@ -31,6 +31,11 @@ def resampling_gradient(filter_cfg: Any) -> str:
     """The filter config's ``resampling_gradient``; ``score``
     needs a resampler with independent ancestor draws."""
     gradient = filter_cfg.resampling_gradient
+    if gradient != "values" and filter_cfg.resampler in TRANSPORT_SCHEMES:
+        raise ValueError(
+            f"filter.resampling_gradient={gradient} needs ancestor indices; filter.resampler="
+            f"{filter_cfg.resampler} transports the cloud (use resampling_gradient=values)"
+        )
     if gradient == "score" and filter_cfg.resampler not in independent_schemes():
         raise ValueError(
             f"filter.resampling_gradient=score needs filter.resampler in {independent_schemes()} "
@@ -51,6 +56,27 @@ def elbo_options(filter_cfg: Any) -> dict[str, Any]:
         "resampling_gradient": resampling_gradient(filter_cfg),
         "score_baseline": filter_cfg.score_baseline,
         "score_horizon": filter_cfg.score_horizon,
+    }
+
+
+def transport_options(filter_cfg: Any) -> dict[str, Any]:
+    """The ``ot_*`` options of a filter config as :class:`~oldpf_td.modules.resampling.Resampler`
+    arguments, for a transport resampler (``filter.resampler=ot``); none for the others.
+
+    >>> from oldpf_td.config_schema import FilterConfig
+    >>> transport_options(FilterConfig(resampler="ot", ot_epsilon=0.5))["epsilon"]
+    0.5
+    >>> transport_options(FilterConfig())
+    {}
+    """
+    if filter_cfg.resampler not in TRANSPORT_SCHEMES:
+        return {}
+    return {
+        "epsilon": float(filter_cfg.ot_epsilon),
+        "tolerance": float(filter_cfg.ot_tolerance),
+        "max_iterations": int(filter_cfg.ot_max_iterations),
+        "scaling": filter_cfg.ot_scaling,
+        "ot_gradient": filter_cfg.ot_gradient,
     }
 
 
@@ -119,6 +145,7 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
             ess_threshold=filter_cfg.ess_threshold,
             soft_alpha=filter_cfg.soft_alpha,
             record_ancestor_log_prob=resampling_gradient(filter_cfg) == "score",
+            **transport_options(filter_cfg),
         ),
         ensemble_size=data.ensemble_size,
         bootstrap=proposal_kind(filter_cfg) == "bootstrap",

@@ -21,7 +21,7 @@ from oldpf_td.modules import gradients
 from oldpf_td.modules.gradients import CLOUD_LOG_WEIGHT, CLOUD_X, resampling_gradient_mode
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.modules.resampling import resampler_names
+from oldpf_td.modules.resampling import ancestor_schemes
 from oldpf_td.objectives import OnlineELBOLoss
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -258,7 +258,7 @@ def test_the_estimators_through_a_flow_dynamics_layer_against_a_finite_differenc
     assert _mean_error_in_standard_errors(runs["values"], exact) > 10.0
 
 
-@pytest.mark.parametrize("resampler", resampler_names())
+@pytest.mark.parametrize("resampler", ancestor_schemes())
 def test_both_estimators_are_consistent_with_every_registered_resampler(resampler):
     """Over 10 steps, each estimator's mean (16 stop_gradient filters at N = 400, 8 marginal
     filters at N = 150) lies within 4 of its own standard errors of the exact Kalman gradient

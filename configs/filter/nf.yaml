@@ -3,9 +3,14 @@ hidden: [32]
 num_blocks: 2
 dynamics_linear_init: identity  # identity | zero: the starting linear part of the generic dynamics' mean network
 proposal: flow           # flow (the learned conditional flow proposal) | bootstrap (the dynamics propose, no proposal network)
-resampler: systematic    # multinomial | systematic | stratified | residual
+resampler: systematic    # multinomial | systematic | stratified | residual | ot (entropy-regularised optimal transport: differentiable, biased, O(N^2) a Sinkhorn iteration; docs/resampling.md)
 ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step)
 soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / N, weights corrected (null: off)
+ot_epsilon: 0.1          # resampler=ot: the entropic regularisation, in units of the scaled cost (smaller: less bias, more iterations)
+ot_tolerance: 0.001      # resampler=ot: Sinkhorn stops when each row's column marginal is this close to uniform (total variation)
+ot_max_iterations: 100   # resampler=ot: the cap on Sinkhorn iterations (a warning when a row has not converged by then)
+ot_scaling: std          # resampler=ot: the cost |x_i - x_j|^2 / s^2 with s the cloud's weighted std (std) | its diameter (diameter) | 1 (none)
+ot_gradient: autograd    # resampler=ot: autograd (through the Sinkhorn iterations) | implicit (implicit differentiation at convergence, less memory)
 resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled values, the paper) | score (plus a score-function term for the ancestor draws; needs resampler=multinomial) | stop_gradient (Scibior and Wood) | marginal (Poyiadjis et al., O(N^2) a step)
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)
 score_horizon: null      # later steps in the score term's reward (null: the rest of the window)

@@ -15,7 +15,8 @@ the same gradients as the generic step (``tests/test_fused_step.py``).
 Anything else runs the generic step: a step that is not a :class:`~oldpf_td.modules.filter.FilterStep`
 of exactly those module types with their default keys, hooks on the step or its modules (or
 global module hooks), tensordict's ``skip_existing``, the ``marginal`` resampling gradient (its
-cloud leaves live in the particle TensorDict), carried particles with leaves besides ``x`` and
+cloud leaves live in the particle TensorDict), a resampler that transports the cloud (``ot``:
+the fused step gathers ancestor indices), carried particles with leaves besides ``x`` and
 ``log_weight``, and outputs that the step does not write. :func:`fuse` returns the reason then.
 """
 
@@ -288,6 +289,9 @@ def fuse(
         getattr(module, name) for module in (step, *modules) for name in _HOOKS
     ):
         return "the step or one of its modules has hooks (or global module hooks are set)"
+    if resampler.transport is not None:
+        name = resampler.scheme_name
+        return f"the {name!r} resampler transports the cloud; the fused step gathers ancestors"
     mode = current_mode()
     if mode == "marginal":
         return "the marginal resampling gradient keeps its cloud in the particle TensorDict"

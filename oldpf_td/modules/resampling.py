@@ -17,6 +17,14 @@ resampled particle values, never through the indices, as in the paper. With
 the log-probability of the drawn ancestor indices, which a score-function
 (REINFORCE) term of the loss needs to account for the indices' dependence on the
 weights (see :class:`~oldpf_td.objectives.OnlineELBOLoss`).
+
+The ``ot`` scheme is not index-based: it *transports* the cloud to an equally weighted one by
+entropy-regularised optimal transport (:mod:`~oldpf_td.modules.transport`), differentiable in
+the particles and their weights. It is listed by :func:`resampler_names` beside the index-based
+schemes (:func:`ancestor_schemes`) and takes its own options (``epsilon``, ``tolerance``,
+``max_iterations``, ``scaling``, ``ot_gradient``); what needs ancestor indices (soft resampling,
+the ancestors' log-probability, the ``stop_gradient`` and ``marginal`` gradients, the fused
+step) is refused with it, by name.
 """
 
 from __future__ import annotations
@@ -30,16 +38,20 @@ from tensordict.nn import TensorDictModuleBase
 
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.gradients import CLOUD_DIAGONAL, CLOUD_LOG_WEIGHT, CLOUD_X, current_mode
+from oldpf_td.modules.transport import OTOptions, transport_cloud
 
 __all__ = [
     "ANCESTOR_LOG_PROB_KEY",
+    "TRANSPORT_SCHEMES",
     "Resampler",
+    "ancestor_schemes",
     "effective_sample_size",
     "gather_leaf",
     "get_resampler",
     "independent_schemes",
     "register_resampler",
     "resampler_names",
+    "transport_resampler",
 ]
 
 Scheme = Callable[[torch.Tensor], torch.Tensor]
@@ -48,6 +60,8 @@ _SCHEMES: dict[str, Scheme] = {}
 #: Where :class:`Resampler` writes the ancestor indices' log-probability ``(B,)``.
 ANCESTOR_LOG_PROB_KEY = "ancestor_log_prob"
 _INDEPENDENT: set[str] = set()
+#: The schemes that transport the cloud instead of drawing ancestor indices.
+TRANSPORT_SCHEMES = ("ot",)
 
 
 def register_resampler(name: str, independent_draws: bool = False) -> Callable[[Scheme], Scheme]:
@@ -64,6 +78,9 @@ def register_resampler(name: str, independent_draws: bool = False) -> Callable[[
     True
     """
 
+    if name in TRANSPORT_SCHEMES:
+        raise ValueError(f"{name!r} is the name of a transport resampler; register the scheme under another")
+
     def decorate(fn: Scheme) -> Scheme:
         _SCHEMES[name] = fn
         if independent_draws:
@@ -76,8 +93,22 @@ def register_resampler(name: str, independent_draws: bool = False) -> Callable[[
 
 
 def resampler_names() -> list[str]:
-    """Names of the registered schemes."""
-    return sorted(_SCHEMES)
+    """Names of the schemes a :class:`Resampler` accepts: the registered index-based ones and
+    the transport ones (:data:`TRANSPORT_SCHEMES`).
+
+    >>> "ot" in resampler_names(), "ot" in ancestor_schemes()
+    (True, False)
+    """
+    return sorted({*_SCHEMES, *TRANSPORT_SCHEMES})
+
+
+def ancestor_schemes() -> list[str]:
+    """Names of the registered schemes that draw ancestor indices (all but the transport ones).
+
+    >>> "systematic" in ancestor_schemes()
+    True
+    """
+    return sorted(set(_SCHEMES) - set(TRANSPORT_SCHEMES))
 
 
 def independent_schemes() -> list[str]:
@@ -95,6 +126,11 @@ def get_resampler(name: str) -> Scheme:
     >>> get_resampler("systematic") is systematic
     True
     """
+    if name in TRANSPORT_SCHEMES:
+        raise ValueError(
+            f"the {name!r} resampler transports the cloud and draws no ancestor indices: "
+            f"use Resampler({name!r}, ...)"
+        )
     try:
         return _SCHEMES[name]
     except KeyError:
@@ -183,6 +219,17 @@ class Resampler(TensorDictModuleBase):
             log-probability ``sum_i log q(a_i)`` of the drawn ancestor indices under
             the sampling weights ``q`` (with gradient; ``0`` for a row that was not
             resampled). Needs independent draws: the ``multinomial`` scheme.
+        epsilon: ``ot`` only: the entropic regularisation (default 0.1; see
+            :class:`~oldpf_td.modules.transport.OTOptions`, which gives the defaults of the
+            next four too).
+        tolerance: ``ot`` only: the Sinkhorn iterations' tolerance on the column marginal.
+        max_iterations: ``ot`` only: the cap on Sinkhorn iterations.
+        scaling: ``ot`` only: the cost's per-row scale (``std``, ``diameter`` or ``none``).
+        ot_gradient: ``ot`` only: ``autograd`` (through the iterations) or ``implicit``.
+
+    With ``ot`` every leaf of the particle state but ``log_weight`` is transported by the plan
+    computed on ``x`` (each must be a floating-point tensor); a row that does not resample keeps
+    its particles as they are.
 
     >>> from tensordict import TensorDict
     >>> td = TensorDict({"candidates": TensorDict({"x": torch.randn(2, 5, 3),
@@ -191,6 +238,10 @@ class Resampler(TensorDictModuleBase):
     >>> out["particles", "x"].shape, out["resampled"].tolist()
     (torch.Size([2, 5, 3]), [True, True])
     """
+
+    #: The transport options (``ot``), ``None`` for an index-based scheme (a class default too,
+    #: for resamplers pickled before the attribute).
+    transport: OTOptions | None = None
 
     def __init__(
         self,
@@ -202,8 +253,21 @@ class Resampler(TensorDictModuleBase):
         ess_key: str = "ess",
         resampled_key: str = "resampled",
         record_ancestor_log_prob: bool = False,
+        epsilon: float | None = None,
+        tolerance: float | None = None,
+        max_iterations: int | None = None,
+        scaling: str | None = None,
+        ot_gradient: str | None = None,
     ) -> None:
         super().__init__()
+        ot_given = {
+            "epsilon": epsilon,
+            "tolerance": tolerance,
+            "max_iterations": max_iterations,
+            "scaling": scaling,
+            "gradient": ot_gradient,
+        }
+        self.transport = _transport_options(scheme, soft_alpha, ot_given)
         if record_ancestor_log_prob and scheme not in _INDEPENDENT:
             raise ValueError(
                 "record_ancestor_log_prob needs a scheme with independent ancestor draws "
@@ -211,7 +275,7 @@ class Resampler(TensorDictModuleBase):
             )
         self.record_ancestor_log_prob = record_ancestor_log_prob
         self.scheme_name = scheme
-        self.scheme = get_resampler(scheme)
+        self.scheme = None if self.transport is not None else get_resampler(scheme)
         if not ess_threshold >= 0.0:
             raise ValueError(f"ess_threshold must be >= 0, got {ess_threshold}")
         if soft_alpha is not None and not 0.0 < soft_alpha <= 1.0:
@@ -236,6 +300,8 @@ class Resampler(TensorDictModuleBase):
         particles = tensordict.get(self.in_key)
         log_weight = particles.get("log_weight")
         mode = current_mode()
+        if self.transport is not None:
+            return self._transport_forward(tensordict, particles, log_weight, mode)
         ess, index, new_log_weight, resampled, ancestor_log_prob = self.draw(log_weight, mode)
         set_computed(tensordict, self.ess_key, ess)
         if index is None:
@@ -268,6 +334,10 @@ class Resampler(TensorDictModuleBase):
             ``(B,)`` flag; the ancestors' log-probability ``(B,)`` with
             ``record_ancestor_log_prob``, else ``None``.
         """
+        if self.transport is not None:
+            raise ValueError(
+                f"the {self.scheme_name!r} resampler transports the cloud: it draws no ancestor indices"
+            )
         n = log_weight.shape[-1]
         threshold = self.ess_threshold
         ess_value = effective_sample_size(log_weight) if ess or threshold < 1.0 else None
@@ -299,6 +369,92 @@ class Resampler(TensorDictModuleBase):
             carried = new_log_weight.detach() + ancestor - ancestor.detach()
             new_log_weight = torch.where(resampled.unsqueeze(-1), carried, log_weight)
         return ess_value, index, new_log_weight, resampled, ancestor_log_prob
+
+    def _transport_forward(
+        self, tensordict: TensorDictBase, particles: TensorDictBase, log_weight: torch.Tensor, mode: str
+    ) -> TensorDictBase:
+        """The ``ot`` scheme's step: the rows that resample get the transported cloud."""
+        if mode != "values":
+            raise ValueError(
+                f"the resampling gradient {mode!r} needs ancestor indices; the {self.scheme_name!r} "
+                "resampler transports the cloud (differentiate it with the default 'values')"
+            )
+        n = log_weight.shape[-1]
+        ess = effective_sample_size(log_weight)
+        set_computed(tensordict, self.ess_key, ess)
+        if self.ess_threshold <= 0.0:
+            set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
+            tensordict.set(self.out_key, particles)
+            return tensordict
+        leaves = _transportable_leaves(particles)
+        moved = transport_cloud(leaves, log_weight, self.transport)
+        uniform = torch.full_like(log_weight, -math.log(n))
+        if self.ess_threshold >= 1.0:
+            resampled = torch.ones_like(ess, dtype=torch.bool)
+        else:
+            resampled = ess < self.ess_threshold * n
+            moved = {key: _where_rows(resampled, value, leaves[key]) for key, value in moved.items()}
+            uniform = torch.where(resampled.unsqueeze(-1), uniform, log_weight)
+        out = TensorDict({}, batch_size=particles.batch_size, device=particles.device)
+        for key, value in moved.items():
+            out.set(key, value)
+        out.set("log_weight", uniform)
+        tensordict.set(self.out_key, out)
+        set_computed(tensordict, self.resampled_key, resampled)
+        return tensordict
+
+
+def transport_resampler(module: torch.nn.Module) -> str | None:
+    """The scheme name of a transport :class:`Resampler` in ``module`` (a filter, a step), or ``None``.
+
+    >>> transport_resampler(Resampler("ot")), transport_resampler(Resampler("systematic"))
+    ('ot', None)
+    """
+    for part in module.modules():
+        if isinstance(part, Resampler) and part.transport is not None:
+            return part.scheme_name
+    return None
+
+
+def _transport_options(scheme: str, soft_alpha: float | None, given: dict[str, object]) -> OTOptions | None:
+    """The transport options of ``scheme`` (``None`` for an index-based one, which takes none)."""
+    named = {key: value for key, value in given.items() if value is not None}
+    if scheme not in TRANSPORT_SCHEMES:
+        if named:
+            options = ["ot_gradient" if key == "gradient" else key for key in named]
+            raise ValueError(
+                f"{options} apply to the transport resamplers {list(TRANSPORT_SCHEMES)} only, not {scheme!r}"
+            )
+        return None
+    if soft_alpha is not None:
+        raise ValueError(f"soft_alpha draws ancestor indices; the {scheme!r} resampler transports the cloud")
+    return OTOptions(**named)
+
+
+def _transportable_leaves(particles: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The particle state's leaves but ``log_weight``, by key, each checked to be a floating-point
+    tensor; ``x`` (the cost's leaf) must be among them."""
+    leaves = {}
+    for key, value in particles.items(include_nested=True, leaves_only=True):
+        if key == "log_weight":
+            continue
+        if type(value) is not torch.Tensor or not value.is_floating_point():
+            kind = value.dtype if isinstance(value, torch.Tensor) else type(value).__name__
+            raise ValueError(
+                f"ot resampling transports floating-point leaves only; the particle leaf {key!r} is {kind}"
+            )
+        leaves[key] = value
+    if "x" not in leaves:
+        raise ValueError(
+            "ot resampling computes its cost on the particle leaf 'x'; the particles have "
+            f"{sorted(map(str, leaves))}"
+        )
+    return leaves
+
+
+def _where_rows(rows: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``new`` in the rows ``rows`` ``(B,)`` of a leaf ``(B, N, ...)``, ``old`` (as it is) elsewhere."""
+    return torch.where(rows.reshape(-1, *([1] * (new.dim() - 1))), new, old)
 
 
 def _keep_cloud(

@@ -12,7 +12,7 @@ from torchrl.objectives import LossModule
 from oldpf_td.checks import check_integer
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.gradients import FILTER_MODES, resampling_gradient_mode
-from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, transport_resampler
 from oldpf_td.objectives.common import run_window, window_diagnostics
 
 __all__ = ["RESAMPLING_GRADIENTS", "SCORE_BASELINES", "OnlineELBOLoss", "score_function_term"]
@@ -156,6 +156,12 @@ class OnlineELBOLoss(LossModule):
         if resampling_gradient not in RESAMPLING_GRADIENTS:
             raise ValueError(
                 f"unknown resampling_gradient {resampling_gradient!r}; known: {list(RESAMPLING_GRADIENTS)}"
+            )
+        transport = transport_resampler(particle_filter)
+        if resampling_gradient != "values" and transport is not None:
+            raise ValueError(
+                f"resampling_gradient={resampling_gradient!r} needs ancestor indices; the filter's "
+                f"{transport!r} resampler transports the cloud (use 'values')"
             )
         if score_baseline not in SCORE_BASELINES:
             raise ValueError(f"unknown score_baseline {score_baseline!r}; known: {list(SCORE_BASELINES)}")
