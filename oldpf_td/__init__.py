@@ -30,6 +30,7 @@ _EXPORTS = {
     ),
     **dict.fromkeys(["Resampler", "register_resampler", "resampler_names"], f"{_MODULES}.resampling"),
     "resampling_gradient_mode": f"{_MODULES}.gradients",
+    **dict.fromkeys(["OTOptions", "transport_cloud"], f"{_MODULES}.transport"),
     # models
     **dict.fromkeys(["GaussianPrior", "UniformBoxPrior"], f"{_MODULES}.priors"),
     "FlowDynamics": f"{_MODULES}.dynamics",

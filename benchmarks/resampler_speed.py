@@ -1,0 +1,106 @@
+"""Time per filter step of the bootstrap LGSSM filter with each resampler (figures, not a test).
+
+Run from the repository root::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/resampler_speed.py [--particles 100 1000] [--batch 1]
+
+It builds the bootstrap filter of the known linear Gaussian model (``lgssm_params(d, "pretrain",
+"paper")``, float32, ``d = 2``) with each resampler: the four index-based schemes, soft resampling
+(systematic, ``alpha = 0.5``) and ``ot`` (default options: ``epsilon = 0.1``, tolerance 1e-3, at
+most 100 iterations, ``std`` scaling; and ``epsilon = 0.5``), resampling at every step. For each
+``N`` it prints the time per step of a 10-step window without autograd and with the backward pass
+of the summed log-evidence (autograd through the Sinkhorn iterations; ``implicit``: the implicit
+gradient). Each figure is the best, over ``--repeats`` repeats, of the median of ``--inner`` timed
+windows (``time.perf_counter``) after a warm-up. The index-based schemes run the fused step
+(the default), ``ot`` the generic one (it has no fused form).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.modules.filter import build_filter
+from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.resampling import Resampler
+
+WINDOW = 10
+RESAMPLERS: dict[str, Callable[[], Resampler]] = {
+    "multinomial": lambda: Resampler("multinomial"),
+    "systematic": lambda: Resampler("systematic"),
+    "stratified": lambda: Resampler("stratified"),
+    "residual": lambda: Resampler("residual"),
+    "soft (systematic, alpha 0.5)": lambda: Resampler("systematic", soft_alpha=0.5),
+    "ot, epsilon 0.1": lambda: Resampler("ot", epsilon=0.1),
+    "ot, epsilon 0.1, implicit": lambda: Resampler("ot", epsilon=0.1, ot_gradient="implicit"),
+    "ot, epsilon 0.5": lambda: Resampler("ot", epsilon=0.5),
+}
+
+
+def best_median(fn: Callable[[], object], repeats: int, inner: int) -> float:
+    """Best over ``repeats`` of the median of ``inner`` timed calls of ``fn`` (one warm-up), in seconds."""
+    fn()
+    medians = []
+    for _ in range(repeats):
+        samples = []
+        for _ in range(inner):
+            start = time.perf_counter()
+            fn()
+            samples.append(time.perf_counter() - start)
+        medians.append(statistics.median(samples))
+    return min(medians)
+
+
+def window_fn(resampler: Resampler, particles: int, batch: int, grad: bool) -> Callable[[], object]:
+    """One 10-step window of the bootstrap filter, without autograd or with the backward pass of
+    its log-evidence to the models' parameters (the dynamics' and measurement's linear maps)."""
+    params = lgssm_params(2, "pretrain", "paper")
+    dynamics, measurement, prior = linear_gaussian_model(params)
+    pf = build_filter(
+        dynamics=dynamics, measurement=measurement, prior=prior, num_particles=particles, resampler=resampler
+    )
+    y = simulate_lgssm(params, batch_size=batch, num_steps=WINDOW, generator=torch.Generator().manual_seed(0))
+    window = TensorDict({"observation": y["observation"]}, [batch, WINDOW])
+
+    def run() -> object:
+        if not grad:
+            with torch.no_grad():
+                return pf(window)
+        outputs, _ = pf(window)
+        outputs["log_evidence"].sum().backward()
+        return None
+
+    return run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--particles", type=int, nargs="+", default=[100, 1000], help="N values")
+    parser.add_argument("--batch", type=int, default=1, help="B, streams")
+    parser.add_argument("--repeats", type=int, default=3, help="repeats; the best median is kept")
+    parser.add_argument("--inner", type=int, default=5, help="timed windows per repeat")
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Sinkhorn rows: timed as they are
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), B = {args.batch}, ms per step")
+    print("| resampler | " + " | ".join(f"N = {n:,} no grad | N = {n:,} with backward" for n in args.particles) + " |")
+    print("| --- |" + " --- |" * (2 * len(args.particles)))
+    for name, make in RESAMPLERS.items():
+        cells = []
+        for n in args.particles:
+            for grad in (False, True):
+                inner = args.inner if n <= 100 else max(1, args.inner // 2)
+                seconds = best_median(window_fn(make(), n, args.batch, grad), args.repeats, inner)
+                cells.append(f"{1e3 * seconds / WINDOW:.2f}")
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
