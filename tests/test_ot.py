@@ -17,7 +17,8 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.config_schema import FilterConfig
-from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.data.kalman import kalman_filter
+from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.filters import resampling_gradient, transport_options
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.fused import fuse
@@ -366,3 +367,60 @@ def test_the_config_builds_the_ot_resampler_and_refuses_ancestor_gradients() -> 
     for gradient in ("score", "stop_gradient", "marginal"):
         with pytest.raises(ValueError, match=f"filter.resampling_gradient={gradient} needs ancestor"):
             resampling_gradient(FilterConfig(resampler="ot", resampling_gradient=gradient))
+
+
+# --------------------------------------------------------------------------- against the Kalman filter
+
+
+def _slow_lgssm() -> LGSSMParams:
+    """The 1-D model of the documented bias (``docs/resampling.md``): a persistent state
+    (A = 0.9, Q = 0.1) seen through unit noise (C = R = 1), where resampling errors accumulate."""
+    one = lambda value: torch.tensor([[value]], dtype=F64)  # noqa: E731
+    return LGSSMParams(
+        transition=one(0.9),
+        transition_cov=one(0.1),
+        emission=one(1.0),
+        emission_cov=one(1.0),
+        initial_mean=torch.zeros(1, dtype=F64),
+        initial_cov=one(1.0),
+    )
+
+
+def _per_step_log_likelihood_error(resampler: Resampler, streams: int) -> tuple[float, float]:
+    """The bootstrap filter's (N = 100) mean per-step log-likelihood error against the Kalman
+    filter's over ``streams`` streams of 50 steps, and its standard error."""
+    params = _slow_lgssm()
+    y = simulate_lgssm(params, batch_size=streams, num_steps=50, generator=torch.Generator().manual_seed(0))
+    observation = y["observation"]
+    exact = kalman_filter(params, observation).log_likelihood
+    dynamics, measurement, prior = linear_gaussian_model(params)
+    pf = build_filter(
+        dynamics=dynamics, measurement=measurement, prior=prior, num_particles=100, resampler=resampler
+    )
+    torch.manual_seed(1)
+    with torch.no_grad():
+        outputs, _ = pf(TensorDict({"observation": observation}, [streams, 50]))
+    error = (outputs["log_evidence"].sum(-1) - exact) / 50
+    return error.mean().item(), error.std().item() / streams**0.5
+
+
+def documented_bias(epsilon: float) -> float:
+    """``docs/resampling.md``: the OT bootstrap filter's per-step log-likelihood bias on
+    :func:`_slow_lgssm` at N = 100, ``std`` scaling: the systematic filter's -0.002 and about
+    ``-0.008 epsilon`` more (measured -0.0052, -0.0110, -0.0237 at epsilon = 0.3, 1, 3)."""
+    return -0.002 - 0.008 * epsilon
+
+
+@pytest.mark.parametrize(("epsilon", "streams", "within"), [(3.0, 64, 3.0), (1.0, 32, 4.0)])
+def test_the_ot_filter_log_likelihood_is_within_the_documented_bias_of_the_kalman_filter(
+    epsilon: float, streams: int, within: float
+) -> None:
+    """The mean per-step error lies within ``within`` standard errors (measured from the streams)
+    of the documented bias. At epsilon = 3 (64 streams, standard error 0.005) the bias, -0.026,
+    is three standard errors from the systematic filter's -0.002, so an OT step that did not
+    contract the cloud would fail; at epsilon = 1 (32 streams, about 0.004) the check bounds
+    the bias from both sides. Deterministic: fixed seeds."""
+    mean, standard_error = _per_step_log_likelihood_error(
+        Resampler("ot", epsilon=epsilon, max_iterations=1000), streams
+    )
+    assert abs(mean - documented_bias(epsilon)) < within * standard_error, (mean, standard_error)
