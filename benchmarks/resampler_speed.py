@@ -11,8 +11,9 @@ most 100 iterations, ``std`` scaling; and ``epsilon = 0.5``), resampling at ever
 ``N`` it prints the time per step of a 10-step window without autograd and with the backward pass
 of the summed log-evidence (autograd through the Sinkhorn iterations; ``implicit``: the implicit
 gradient). Each figure is the best, over ``--repeats`` repeats, of the median of ``--inner`` timed
-windows (``time.perf_counter``) after a warm-up. The index-based schemes run the fused step
-(the default), ``ot`` the generic one (it has no fused form).
+windows (``time.perf_counter``; a fifth as many at ``N > 100``) after a warm-up. The
+index-based schemes run the fused step (the default), ``ot`` the generic one (it has no fused
+form).
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ def window_fn(resampler: Resampler, particles: int, batch: int, grad: bool) -> C
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=particles, resampler=resampler
     )
+    for parameter in pf.parameters():  # the known model's maps are frozen: learn them here
+        parameter.requires_grad_(grad)
     y = simulate_lgssm(params, batch_size=batch, num_steps=WINDOW, generator=torch.Generator().manual_seed(0))
     window = TensorDict({"observation": y["observation"]}, [batch, WINDOW])
 
@@ -90,13 +93,17 @@ def main() -> None:
     torch.manual_seed(0)
     warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Sinkhorn rows: timed as they are
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), B = {args.batch}, ms per step")
-    print("| resampler | " + " | ".join(f"N = {n:,} no grad | N = {n:,} with backward" for n in args.particles) + " |")
+    print(
+        "| resampler | "
+        + " | ".join(f"N = {n:,} no grad | N = {n:,} with backward" for n in args.particles)
+        + " |"
+    )
     print("| --- |" + " --- |" * (2 * len(args.particles)))
     for name, make in RESAMPLERS.items():
         cells = []
         for n in args.particles:
             for grad in (False, True):
-                inner = args.inner if n <= 100 else max(1, args.inner // 2)
+                inner = args.inner if n <= 100 else max(1, args.inner // 5)
                 seconds = best_median(window_fn(make(), n, args.batch, grad), args.repeats, inner)
                 cells.append(f"{1e3 * seconds / WINDOW:.2f}")
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
