@@ -288,6 +288,21 @@ def test_non_finite_particles_are_refused_not_carried() -> None:
         Resampler("ot")(_root({"x": x}, torch.log_softmax(torch.randn(2, 5), -1)))
 
 
+@pytest.mark.parametrize("gradient", ["autograd", "implicit"])
+def test_dead_particles_transport_and_differentiate_finitely(gradient: str) -> None:
+    """Zero weights (log-weight -inf, as after a hard constraint) take no part in the plan's rows:
+    the new cloud, its mean and both gradients stay finite."""
+    x = torch.randn(2, 6, 2, dtype=F64, requires_grad=True)
+    logits = torch.randn(2, 6, dtype=F64)
+    logits[:, :3] = -math.inf
+    logits.requires_grad_()
+    options = OTOptions(epsilon=0.3, gradient=gradient, **TIGHT)
+    moved = transport_cloud({"x": x}, torch.log_softmax(logits, -1), options)["x"]
+    moved.square().sum().backward()
+    assert torch.isfinite(moved).all() and torch.isfinite(x.grad).all()
+    assert torch.isfinite(logits.grad[:, 3:]).all()
+
+
 def test_the_name_is_listed_and_the_index_schemes_are_apart() -> None:
     assert "ot" in resampler_names()
     assert "ot" not in ancestor_schemes()

@@ -188,16 +188,29 @@ class _ImplicitSinkhorn(torch.autograd.Function):
         with torch.enable_grad():
             log_a, cost, g = (t.detach().requires_grad_() for t in (log_a, cost, g))
             image = _sweep(g, -cost / options.epsilon, log_a, log_b, options.epsilon)
-            v = grad_g
-            for _ in range(options.max_iterations):
-                (pulled,) = torch.autograd.grad(image, g, v, retain_graph=True)
-                v_new = grad_g + pulled
-                change = (v_new - v).abs().sum(-1).amax()
-                v = v_new
-                if not bool(change > options.tolerance * grad_g.abs().sum(-1).amax()):
-                    break
+            v = _adjoint(image, g, grad_g, options)
             grad_log_a, grad_cost = torch.autograd.grad(image, (log_a, cost), v)
         return grad_log_a, grad_cost, None, None
+
+
+def _adjoint(image: torch.Tensor, g: torch.Tensor, grad_g: torch.Tensor, options: OTOptions) -> torch.Tensor:
+    """``v = grad_g + v^T d image / d g`` by fixed-point iteration, to the tolerance (relative to
+    ``grad_g``) or the cap (with a warning)."""
+    v = grad_g
+    scale = grad_g.abs().sum(-1).amax()
+    for _ in range(options.max_iterations):
+        (pulled,) = torch.autograd.grad(image, g, v, retain_graph=True)
+        v_new = grad_g + pulled
+        change, v = (v_new - v).abs().sum(-1).amax(), v_new
+        if not bool(change > options.tolerance * scale):
+            return v
+    warnings.warn(
+        f"ot resampling: the implicit gradient's adjoint iterations did not reach tolerance="
+        f"{options.tolerance} in max_iterations={options.max_iterations}",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return v
 
 
 def sinkhorn_log_plan(cost: torch.Tensor, log_weight: torch.Tensor, options: OTOptions) -> torch.Tensor:
