@@ -9,8 +9,9 @@ It builds the bootstrap filter of the known linear Gaussian model (``lgssm_param
 (systematic, ``alpha = 0.5``) and ``ot`` (default options: ``epsilon = 0.1``, tolerance 1e-3, at
 most 100 iterations, ``std`` scaling; and ``epsilon = 0.5``), resampling at every step. For each
 ``N`` it prints the time per step of a 10-step window without autograd and with the backward pass
-of the summed log-evidence (autograd through the Sinkhorn iterations; ``implicit``: the implicit
-gradient). Each figure is the best, over ``--repeats`` repeats, of the median of ``--inner`` timed
+of the summed log-evidence (a 2-step window at ``N > 100``, for memory; autograd through the
+Sinkhorn iterations, or with ``implicit`` the implicit gradient). ``--only ot`` times the ``ot``
+rows alone. Each figure is the best, over ``--repeats`` repeats, of the median of ``--inner`` timed
 windows (``time.perf_counter``; a fifth as many at ``N > 100``) after a warm-up. The
 index-based schemes run the fused step (the default), ``ot`` the generic one (it has no fused
 form).
@@ -33,6 +34,9 @@ from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.resampling import Resampler
 
 WINDOW = 10
+#: The window with the backward pass at N > 100: autograd through ``ot``'s iterations keeps
+#: two ``(B, N, N)`` tensors an iteration (about 0.8 GB a step at N = 1,000, float32).
+SHORT_WINDOW = 2
 RESAMPLERS: dict[str, Callable[[], Resampler]] = {
     "multinomial": lambda: Resampler("multinomial"),
     "systematic": lambda: Resampler("systematic"),
@@ -59,7 +63,9 @@ def best_median(fn: Callable[[], object], repeats: int, inner: int) -> float:
     return min(medians)
 
 
-def window_fn(resampler: Resampler, particles: int, batch: int, grad: bool) -> Callable[[], object]:
+def window_fn(
+    resampler: Resampler, particles: int, batch: int, grad: bool, steps: int
+) -> Callable[[], object]:
     """One 10-step window of the bootstrap filter, without autograd or with the backward pass of
     its log-evidence to the models' parameters (the dynamics' and measurement's linear maps)."""
     params = lgssm_params(2, "pretrain", "paper")
@@ -69,8 +75,8 @@ def window_fn(resampler: Resampler, particles: int, batch: int, grad: bool) -> C
     )
     for parameter in pf.parameters():  # the known model's maps are frozen: learn them here
         parameter.requires_grad_(grad)
-    y = simulate_lgssm(params, batch_size=batch, num_steps=WINDOW, generator=torch.Generator().manual_seed(0))
-    window = TensorDict({"observation": y["observation"]}, [batch, WINDOW])
+    y = simulate_lgssm(params, batch_size=batch, num_steps=steps, generator=torch.Generator().manual_seed(0))
+    window = TensorDict({"observation": y["observation"]}, [batch, steps])
 
     def run() -> object:
         if not grad:
@@ -89,6 +95,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1, help="B, streams")
     parser.add_argument("--repeats", type=int, default=3, help="repeats; the best median is kept")
     parser.add_argument("--inner", type=int, default=5, help="timed windows per repeat")
+    parser.add_argument("--only", default="", help="time only the resamplers whose name contains this")
     args = parser.parse_args()
     torch.manual_seed(0)
     warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Sinkhorn rows: timed as they are
@@ -100,12 +107,15 @@ def main() -> None:
     )
     print("| --- |" + " --- |" * (2 * len(args.particles)))
     for name, make in RESAMPLERS.items():
+        if args.only not in name:
+            continue
         cells = []
         for n in args.particles:
             for grad in (False, True):
                 inner = args.inner if n <= 100 else max(1, args.inner // 5)
-                seconds = best_median(window_fn(make(), n, args.batch, grad), args.repeats, inner)
-                cells.append(f"{1e3 * seconds / WINDOW:.2f}")
+                steps = SHORT_WINDOW if grad and n > 100 else WINDOW
+                seconds = best_median(window_fn(make(), n, args.batch, grad, steps), args.repeats, inner)
+                cells.append(f"{1e3 * seconds / steps:.2f}")
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
 
