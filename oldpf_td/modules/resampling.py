@@ -382,17 +382,16 @@ class Resampler(TensorDictModuleBase):
         n = log_weight.shape[-1]
         ess = effective_sample_size(log_weight)
         set_computed(tensordict, self.ess_key, ess)
-        if self.ess_threshold <= 0.0:
-            set_computed(tensordict, self.resampled_key, torch.zeros_like(ess, dtype=torch.bool))
+        every = self.ess_threshold >= 1.0
+        resampled = torch.full_like(ess, every, dtype=torch.bool) if every else ess < self.ess_threshold * n
+        set_computed(tensordict, self.resampled_key, resampled)
+        if not every and not bool(resampled.any()):  # no row resamples: no transport to pay for
             tensordict.set(self.out_key, particles)
             return tensordict
         leaves = _transportable_leaves(particles)
         moved = transport_cloud(leaves, log_weight, self.transport)
         uniform = torch.full_like(log_weight, -math.log(n))
-        if self.ess_threshold >= 1.0:
-            resampled = torch.ones_like(ess, dtype=torch.bool)
-        else:
-            resampled = ess < self.ess_threshold * n
+        if not every:
             moved = {key: _where_rows(resampled, value, leaves[key]) for key, value in moved.items()}
             uniform = torch.where(resampled.unsqueeze(-1), uniform, log_weight)
         out = TensorDict({}, batch_size=particles.batch_size, device=particles.device)
@@ -400,7 +399,6 @@ class Resampler(TensorDictModuleBase):
             out.set(key, value)
         out.set("log_weight", uniform)
         tensordict.set(self.out_key, out)
-        set_computed(tensordict, self.resampled_key, resampled)
         return tensordict
 
 
