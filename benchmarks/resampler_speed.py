@@ -11,7 +11,8 @@ most 100 iterations, ``std`` scaling; and ``epsilon = 0.5``), resampling at ever
 ``N`` it prints the time per step of a 10-step window without autograd and with the backward pass
 of the summed log-evidence (a 2-step window at ``N > 100``, for memory; autograd through the
 Sinkhorn iterations, or with ``implicit`` the implicit gradient). ``--only ot`` times the ``ot``
-rows alone. Each figure is the best, over ``--repeats`` repeats, of the median of ``--inner`` timed
+rows alone (``--only multinomial systematic stratified residual`` the others). Each figure is
+the best, over ``--repeats`` repeats, of the median of ``--inner`` timed
 windows (``time.perf_counter``; a fifth as many at ``N > 100``) after a warm-up. The
 index-based schemes run the fused step (the default), ``ot`` the generic one (it has no fused
 form).
@@ -95,7 +96,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1, help="B, streams")
     parser.add_argument("--repeats", type=int, default=3, help="repeats; the best median is kept")
     parser.add_argument("--inner", type=int, default=5, help="timed windows per repeat")
-    parser.add_argument("--only", default="", help="time only the resamplers whose name contains this")
+    parser.add_argument(
+        "--only", nargs="*", default=[""], help="time only the rows whose name contains one of these"
+    )
     args = parser.parse_args()
     torch.manual_seed(0)
     warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Sinkhorn rows: timed as they are
@@ -107,7 +110,7 @@ def main() -> None:
     )
     print("| --- |" + " --- |" * (2 * len(args.particles)))
     for name, make in RESAMPLERS.items():
-        if args.only not in name:
+        if not any(part in name for part in args.only):
             continue
         cells = []
         for n in args.particles:
