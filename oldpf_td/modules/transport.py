@@ -146,8 +146,8 @@ def _iterate(
     active = torch.ones(g.shape[0], dtype=torch.bool, device=g.device)
     for _ in range(options.max_iterations):
         g_new = _sweep(g, log_kernel, log_a, log_b, epsilon)
-        # The plan of (f(g), g) has columns b_j exp((g_j - g_new_j) / epsilon).
-        error = (log_b.exp() * torch.expm1((g - g_new) / epsilon).abs()).sum(-1)
+        with torch.no_grad():  # the plan of (f(g), g) has columns b_j exp((g_j - g_new_j) / epsilon)
+            error = (log_b.exp() * torch.expm1((g - g_new) / epsilon).abs()).sum(-1)
         g = torch.where(active.unsqueeze(-1), g_new, g)
         active = active & ~(error < options.tolerance)
         running, broken = torch.stack([active.any(), ~torch.isfinite(error).all()]).tolist()
