@@ -6,8 +6,8 @@ Run from the repository root::
 
 It builds the bootstrap filter of the known linear Gaussian model (``lgssm_params(d, "pretrain",
 "paper")``, float32, ``d = 2``) with each resampler: the four index-based schemes, soft resampling
-(systematic, ``alpha = 0.5``) and ``ot`` (default options: ``epsilon = 0.1``, tolerance 1e-3, at
-most 100 iterations, ``std`` scaling; and ``epsilon = 0.5``), resampling at every step. For each
+(systematic, ``alpha = 0.5``) and ``ot`` (``epsilon = 0.5``, the default, and ``0.1``; tolerance
+1e-3, at most 100 iterations, ``std`` scaling: the defaults), resampling at every step. For each
 ``N`` it prints the time per step of a 10-step window without autograd and with the backward pass
 of the summed log-evidence (a 2-step window at ``N > 100``, for memory; autograd through the
 Sinkhorn iterations, or with ``implicit`` the implicit gradient). ``--only ot`` times the ``ot``

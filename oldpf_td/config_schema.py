@@ -64,7 +64,7 @@ class FilterConfig:
     resampler: str = "systematic"
     ess_threshold: float = 1.0
     soft_alpha: float | None = None
-    ot_epsilon: float = 0.1
+    ot_epsilon: float = 0.5
     ot_tolerance: float = 0.001
     ot_max_iterations: int = 100
     ot_scaling: str = "std"

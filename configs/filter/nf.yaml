@@ -6,7 +6,7 @@ proposal: flow           # flow (the learned conditional flow proposal) | bootst
 resampler: systematic    # multinomial | systematic | stratified | residual | ot (entropy-regularised optimal transport: differentiable, biased, O(N^2) a Sinkhorn iteration; docs/resampling.md)
 ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step)
 soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / N, weights corrected (null: off)
-ot_epsilon: 0.1          # resampler=ot: the entropic regularisation, in units of the scaled cost (smaller: less bias, more iterations)
+ot_epsilon: 0.5          # resampler=ot: the entropic regularisation, in units of the scaled cost (smaller: less bias, more iterations; docs/resampling.md)
 ot_tolerance: 0.001      # resampler=ot: Sinkhorn stops when each row's column marginal is this close to uniform (total variation)
 ot_max_iterations: 100   # resampler=ot: the cap on Sinkhorn iterations (a warning when a row has not converged by then)
 ot_scaling: std          # resampler=ot: the cost |x_i - x_j|^2 / s^2 with s the cloud's weighted std (std) | its diameter (diameter) | 1 (none)

@@ -219,7 +219,7 @@ class Resampler(TensorDictModuleBase):
             log-probability ``sum_i log q(a_i)`` of the drawn ancestor indices under
             the sampling weights ``q`` (with gradient; ``0`` for a row that was not
             resampled). Needs independent draws: the ``multinomial`` scheme.
-        epsilon: ``ot`` only: the entropic regularisation (default 0.1; see
+        epsilon: ``ot`` only: the entropic regularisation (default 0.5; see
             :class:`~oldpf_td.modules.transport.OTOptions`, which gives the defaults of the
             next four too).
         tolerance: ``ot`` only: the Sinkhorn iterations' tolerance on the column marginal.

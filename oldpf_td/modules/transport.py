@@ -80,7 +80,7 @@ class OTOptions:
     ValueError: ot epsilon must be a float > 0, got 0.0
     """
 
-    epsilon: float = 0.1
+    epsilon: float = 0.5
     tolerance: float = 1e-3
     max_iterations: int = 100
     scaling: str = "std"
