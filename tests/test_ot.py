@@ -116,6 +116,7 @@ def test_the_plan_converges_to_the_quantile_coupling_in_one_dimension(seed: int)
     assert errors[-1] < 0.05
 
 
+@pytest.mark.filterwarnings("ignore:ot resampling. Sinkhorn did not reach:RuntimeWarning")  # capped at 20
 @pytest.mark.parametrize("scaling", ["std", "diameter", "none"])
 @pytest.mark.parametrize("epsilon", [0.01, 0.1, 1.0])
 def test_the_new_cloud_has_the_weighted_mean_of_every_leaf(scaling: str, epsilon: float) -> None:

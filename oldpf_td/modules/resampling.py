@@ -237,6 +237,9 @@ class Resampler(TensorDictModuleBase):
     >>> out = Resampler("systematic")(td)
     >>> out["particles", "x"].shape, out["resampled"].tolist()
     (torch.Size([2, 5, 3]), [True, True])
+    >>> moved = Resampler("ot", epsilon=0.5)(td)["particles"]  # transported, equally weighted
+    >>> torch.allclose(moved["log_weight"], torch.full((2, 5), -math.log(5))), moved["x"].shape
+    (True, torch.Size([2, 5, 3]))
     """
 
     #: The transport options (``ot``), ``None`` for an index-based scheme (a class default too,
