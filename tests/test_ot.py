@@ -423,7 +423,8 @@ def _per_step_log_likelihood_error(resampler: Resampler, streams: int) -> tuple[
 def documented_bias(epsilon: float) -> float:
     """``docs/resampling.md``: the OT bootstrap filter's per-step log-likelihood bias on
     :func:`_slow_lgssm` at N = 100, ``std`` scaling: the systematic filter's -0.002 and about
-    ``-0.008 epsilon`` more (measured -0.0052, -0.0110, -0.0237 at epsilon = 0.3, 1, 3)."""
+    ``-0.008 epsilon`` more (measured by ``studies/ot_bias.py``: -0.0052, -0.0110, -0.0237 at
+    epsilon = 0.3, 1, 3)."""
     return -0.002 - 0.008 * epsilon
 
 
