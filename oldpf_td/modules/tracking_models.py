@@ -371,7 +371,9 @@ class SensorInversionProposal(nn.Module):
     ) -> None:
         super().__init__()
         if not isinstance(measurement, TrackingMeasurement):
-            raise ValueError(f"measurement: expected a TrackingMeasurement, got {type(measurement).__name__}")
+            raise ValueError(
+                f"measurement: expected a TrackingMeasurement, got {type(measurement).__name__}"
+            )
         self._measurement = (measurement,)  # a reference: its constants are not this proposal's
         self.state_dim, self.obs_dim = STATE_DIM, OBS_DIM
         self.inflation = _check_float("inflation", inflation, "positive")
