@@ -35,18 +35,19 @@ from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.resampling import Resampler
 
 WINDOW = 10
+EVERY_STEP = 1.0  # the ESS threshold: resample at every step
 #: The window with the backward pass at N > 100: autograd through ``ot``'s iterations keeps
 #: two ``(B, N, N)`` tensors an iteration (about 0.8 GB a step at N = 1,000, float32).
 SHORT_WINDOW = 2
 RESAMPLERS: dict[str, Callable[[], Resampler]] = {
-    "multinomial": lambda: Resampler("multinomial"),
-    "systematic": lambda: Resampler("systematic"),
-    "stratified": lambda: Resampler("stratified"),
-    "residual": lambda: Resampler("residual"),
-    "soft (systematic, alpha 0.5)": lambda: Resampler("systematic", soft_alpha=0.5),
-    "ot, epsilon 0.1": lambda: Resampler("ot", epsilon=0.1),
-    "ot, epsilon 0.1, implicit": lambda: Resampler("ot", epsilon=0.1, ot_gradient="implicit"),
-    "ot, epsilon 0.5": lambda: Resampler("ot", epsilon=0.5),
+    "multinomial": lambda: Resampler("multinomial", EVERY_STEP),
+    "systematic": lambda: Resampler("systematic", EVERY_STEP),
+    "stratified": lambda: Resampler("stratified", EVERY_STEP),
+    "residual": lambda: Resampler("residual", EVERY_STEP),
+    "soft (systematic, alpha 0.5)": lambda: Resampler("systematic", EVERY_STEP, soft_alpha=0.5),
+    "ot, epsilon 0.1": lambda: Resampler("ot", EVERY_STEP, epsilon=0.1),
+    "ot, epsilon 0.1, implicit": lambda: Resampler("ot", EVERY_STEP, epsilon=0.1, ot_gradient="implicit"),
+    "ot, epsilon 0.5": lambda: Resampler("ot", EVERY_STEP, epsilon=0.5),
 }
 
 

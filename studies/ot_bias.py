@@ -30,6 +30,7 @@ from oldpf_td.modules.resampling import Resampler
 
 F64 = torch.float64
 STREAMS, STEPS, PARTICLES = 64, 50, 100
+EVERY_STEP = 1.0  # the ESS threshold: resample at every step
 
 
 def persistent_model() -> LGSSMParams:
@@ -77,9 +78,9 @@ def main() -> None:
     print("| resampler | per-step log-likelihood error (standard error) | RMSE to the Kalman mean |")
     print("| --- | --- | --- |")
     for name in ("systematic", "multinomial"):
-        print(row(name, Resampler(name), params, observation, kalman), flush=True)
+        print(row(name, Resampler(name, EVERY_STEP), params, observation, kalman), flush=True)
     for epsilon in args.epsilons:
-        resampler = Resampler("ot", epsilon=epsilon, max_iterations=1000)
+        resampler = Resampler("ot", EVERY_STEP, epsilon=epsilon, max_iterations=1000)
         print(row(f"ot, epsilon {epsilon:g}", resampler, params, observation, kalman), flush=True)
 
 

@@ -39,12 +39,13 @@ from oldpf_td.modules.resampling import Resampler
 
 F64 = torch.float64
 PARTICLES = 100
+EVERY_STEP = 1.0  # the ESS threshold: resample at every step
 RESAMPLERS = {
-    "multinomial": lambda: Resampler("multinomial"),
-    "systematic": lambda: Resampler("systematic"),
-    "soft (systematic, alpha 0.5)": lambda: Resampler("systematic", soft_alpha=0.5),
-    "ot, epsilon 0.3": lambda: Resampler("ot", epsilon=0.3, max_iterations=1000),
-    "ot, epsilon 1": lambda: Resampler("ot", epsilon=1.0, max_iterations=1000),
+    "multinomial": lambda: Resampler("multinomial", EVERY_STEP),
+    "systematic": lambda: Resampler("systematic", EVERY_STEP),
+    "soft (systematic, alpha 0.5)": lambda: Resampler("systematic", EVERY_STEP, soft_alpha=0.5),
+    "ot, epsilon 0.3": lambda: Resampler("ot", EVERY_STEP, epsilon=0.3, max_iterations=1000),
+    "ot, epsilon 1": lambda: Resampler("ot", EVERY_STEP, epsilon=1.0, max_iterations=1000),
 }
 
 

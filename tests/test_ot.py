@@ -126,7 +126,7 @@ def test_the_new_cloud_has_the_weighted_mean_of_every_leaf(scaling: str, epsilon
     b, n = 4, 50
     leaves = {"x": torch.randn(b, n, 3, dtype=F64), "h": torch.randn(b, n, 2, 2, dtype=F64)}
     log_weight = torch.log_softmax(2.0 * torch.randn(b, n, dtype=F64), -1)
-    out = Resampler("ot", epsilon=epsilon, scaling=scaling, max_iterations=20)(_root(leaves, log_weight))
+    out = Resampler("ot", 1.0, epsilon=epsilon, scaling=scaling, max_iterations=20)(_root(leaves, log_weight))
     weight = log_weight.exp()
     for key, value in leaves.items():
         expected = torch.einsum("bn,bn...->b...", weight, value)
@@ -241,7 +241,7 @@ def test_every_leaf_is_transported_nested_ones_included() -> None:
     x, h = torch.randn(b, n, 2), torch.randn(b, n, 4)
     log_weight = torch.log_softmax(torch.randn(b, n), -1)
     inner = TensorDict({"x": x, "memory": TensorDict({"h": h}, [b, n]), "log_weight": log_weight}, [b, n])
-    out = Resampler("ot")(TensorDict({"candidates": inner}, [b]))
+    out = Resampler("ot", 1.0)(TensorDict({"candidates": inner}, [b]))
     expected = transport_cloud({"x": x, "h": h}, log_weight, OTOptions())
     torch.testing.assert_close(out["particles", "memory", "h"], expected["h"])
     torch.testing.assert_close(out["particles", "x"], expected["x"])
@@ -286,7 +286,7 @@ def test_non_finite_particles_are_refused_not_carried() -> None:
     x = torch.randn(2, 5, 1)
     x[1, 3, 0] = math.nan
     with pytest.raises(ValueError, match=r"non-finite Sinkhorn potentials in rows \[1\]"):
-        Resampler("ot")(_root({"x": x}, torch.log_softmax(torch.randn(2, 5), -1)))
+        Resampler("ot", 1.0)(_root({"x": x}, torch.log_softmax(torch.randn(2, 5), -1)))
 
 
 @pytest.mark.parametrize("gradient", ["autograd", "implicit"])
@@ -328,7 +328,7 @@ def _lgssm_filter(resampler: Resampler, num_particles: int = 50, **kwargs):
 
 
 def test_the_fused_step_declines_ot_and_the_generic_step_runs_it() -> None:
-    pf = _lgssm_filter(Resampler("ot"))
+    pf = _lgssm_filter(Resampler("ot", 1.0))
     reason = fuse(
         pf.step,
         pf.observation_key,
@@ -365,7 +365,7 @@ def test_an_ensemble_filter_with_ot_trains() -> None:
     from oldpf_td.modules.nfdpf import nf_dpf
 
     prior = GaussianPrior(torch.zeros(2), torch.eye(2))
-    pf = nf_dpf(2, 2, prior, num_particles=10, hidden=(8,), ensemble_size=2, resampler=Resampler("ot"))
+    pf = nf_dpf(2, 2, prior, num_particles=10, hidden=(8,), ensemble_size=2, resampler=Resampler("ot", 1.0))
     loss = OnlineELBOLoss(pf, ensemble_size=2)(TensorDict({"observation": torch.randn(4, 3, 2)}, [4, 3]))
     loss["loss_elbo"].backward()
     grads = [p.grad for p in pf.parameters() if p.grad is not None]
@@ -438,6 +438,6 @@ def test_the_ot_filter_log_likelihood_is_within_the_documented_bias_of_the_kalma
     contract the cloud would fail; at epsilon = 1 (32 streams, about 0.004) the check bounds
     the bias from both sides. Deterministic: fixed seeds."""
     mean, standard_error = _per_step_log_likelihood_error(
-        Resampler("ot", epsilon=epsilon, max_iterations=1000), streams
+        Resampler("ot", 1.0, epsilon=epsilon, max_iterations=1000), streams
     )
     assert abs(mean - documented_bias(epsilon)) < within * standard_error, (mean, standard_error)

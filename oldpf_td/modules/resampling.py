@@ -237,7 +237,7 @@ class Resampler(TensorDictModuleBase):
     >>> out = Resampler("systematic")(td)
     >>> out["particles", "x"].shape, out["resampled"].tolist()
     (torch.Size([2, 5, 3]), [True, True])
-    >>> moved = Resampler("ot", epsilon=0.5)(td)["particles"]  # transported, equally weighted
+    >>> moved = Resampler("ot", ess_threshold=1.0, epsilon=0.5)(td)["particles"]  # transported
     >>> torch.allclose(moved["log_weight"], torch.full((2, 5), -math.log(5))), moved["x"].shape
     (True, torch.Size([2, 5, 3]))
     """
@@ -385,13 +385,13 @@ class Resampler(TensorDictModuleBase):
         n = log_weight.shape[-1]
         ess = effective_sample_size(log_weight)
         set_computed(tensordict, self.ess_key, ess)
+        leaves = _transportable_leaves(particles)  # refused whether or not a row resamples
         every = self.ess_threshold >= 1.0
         resampled = torch.full_like(ess, every, dtype=torch.bool) if every else ess < self.ess_threshold * n
         set_computed(tensordict, self.resampled_key, resampled)
         if not every and not bool(resampled.any()):  # no row resamples: no transport to pay for
             tensordict.set(self.out_key, particles)
             return tensordict
-        leaves = _transportable_leaves(particles)
         moved = transport_cloud(leaves, log_weight, self.transport)
         uniform = torch.full_like(log_weight, -math.log(n))
         if not every:
