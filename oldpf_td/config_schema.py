@@ -162,6 +162,8 @@ class PaperPretrainConfig:
     learn: list[str] | None = None
     chunk_size: int | None = None
     objective: str = "filter"
+    calibrate_inflation: bool = False
+    inflation_factors: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0])
 
 
 @dataclass

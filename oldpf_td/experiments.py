@@ -324,6 +324,14 @@ def _plan_starts(
     )
 
 
+def _pretrain_summary(pre: Any) -> str | None:
+    """The pre-training report's summary (``None`` without validation), and the inflation's."""
+    lines = [pre.report.summary()] if pre.report.validation else []
+    if pre.inflation is not None:
+        lines.append(pre.inflation.summary())
+    return "\n".join(lines) or None
+
+
 def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, dict[str, Any]]:
     """Pre-train once, then run each method of ``cfg.methods`` online from the same
     pre-trained filter, optimiser state and random seed.
@@ -361,7 +369,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     pretraining = {
         "pretrain_losses": losses,
         "pretrain_member_losses": pre.member_losses,
-        "pretrain_summary": pre.report.summary() if pre.report.validation else None,
+        "pretrain_summary": _pretrain_summary(pre),
         "pretrain_wall_time": pre.wall_time,
         "pretrain_loaded_from": None if pre.loaded_from is None else str(pre.loaded_from),
     }

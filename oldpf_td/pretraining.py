@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from oldpf_td.addons.inflation import InflationChoice, calibrate_inflation
 from oldpf_td.checkpoints import (
     SetupMismatchError,
     module_structure,
@@ -44,6 +45,7 @@ class Pretrained:
     report: PretrainReport = dataclasses.field(default_factory=PretrainReport)
     wall_time: float = 0.0
     loaded_from: Path | None = None
+    inflation: InflationChoice | None = None
 
 
 def _untrained(cfg: Any) -> tuple[list[int], ExperimentData, ParticleFilter, torch.optim.Optimizer]:
@@ -100,8 +102,19 @@ def pretrained_filter(cfg: Any) -> Pretrained:
             report=report,
             objective=cfg.pretrain.objective,
         )
+    inflation = None
+    if cfg.pretrain.calibrate_inflation:
+        if validation is None:
+            raise ValueError(
+                "pretrain.calibrate_inflation=true needs held-out trajectories: pretrain.profile=converged"
+            )
+        inflation = calibrate_inflation(
+            particle_filter, validation.to(device), list(cfg.pretrain.inflation_factors), ensemble, seeds[0]
+        )
     wall_time = time.perf_counter() - started
-    return Pretrained(data, particle_filter, optimizer, losses, member_losses, report, wall_time)
+    return Pretrained(
+        data, particle_filter, optimizer, losses, member_losses, report, wall_time, inflation=inflation
+    )
 
 
 #: The file in ``checkpoint_dir`` holding the pre-trained filter the methods start from.

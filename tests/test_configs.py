@@ -724,3 +724,29 @@ def test_invariant_dynamics_move_with_the_state_and_start_where_the_target_is() 
     torch.testing.assert_close(mean, hidden, rtol=1e-3, atol=1e-3)
     with pytest.raises(ValueError, match=r"position_dims must lie in \[1, 4\] for a 5-d state, got 5"):
         TranslationInvariantDynamics(dynamics.inner, 5)
+
+
+def test_pretraining_calibrates_the_dynamics_inflation_on_held_out_trajectories() -> None:
+    """``pretrain.calibrate_inflation=true``: after pre-training each seed's dynamics noise is
+    widened by the candidate of highest evidence on the validation trajectories (the choice
+    is the argmax of the recorded table, and the noise holds it); the paper's profile, which
+    holds nothing out, is refused by name."""
+    from oldpf_td.addons.inflation import dynamics_noises
+    from oldpf_td.pretraining import pretrained_filter
+
+    overrides = [
+        *TINY,
+        "logger=none",
+        "pretrain.calibrate_inflation=true",
+        "pretrain.inflation_factors=[1.0,8.0]",
+    ]
+    pre = pretrained_filter(_compose("online_tracking", [*overrides, "seeds=[0,1]"]))
+    choice = pre.inflation
+    assert choice.evidence.shape == (2, 2)
+    torch.testing.assert_close(choice.chosen, choice.factors[choice.evidence.argmax(0)])
+    for noise in dynamics_noises(pre.particle_filter):
+        torch.testing.assert_close(
+            noise.log_inflation.flatten(), choice.chosen.log().to(noise.log_inflation.dtype)
+        )
+    with pytest.raises(ValueError, match=r"pretrain\.calibrate_inflation=true needs held-out trajectories"):
+        pretrained_filter(_compose("online_tracking", [*overrides, "pretrain=paper"]))

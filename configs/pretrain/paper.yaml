@@ -12,3 +12,5 @@ stage: pretrain      # which model simulates the pre-training set: pretrain (the
 learn: null          # components pre-training updates (null: dynamics, proposal, measurement)
 chunk_size: null     # trajectories per member per backward pass (memory: many seeds at once)
 objective: filter    # filter: the filtering error of the weighted mean (the paper) | likelihood: each component's teacher-forced likelihood
+calibrate_inflation: false   # true: after pre-training, widen the dynamics' noise by the factor of highest held-out evidence (needs pretrain=converged's validation set; oldpf_td.addons.inflation)
+inflation_factors: [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]   # the candidates calibrate_inflation tries

@@ -54,7 +54,9 @@ class DiagonalGaussianNoise(nn.Module):
     """Zero-mean Gaussian noise with diagonal covariance ``diag(scale**2)``.
 
     The log-scale is ``lo + (hi - lo) * sigmoid(raw)``: smooth, bounded, and
-    initialised exactly at ``scale``.
+    initialised exactly at ``scale``. A fixed inflation (:meth:`set_inflation`, a buffer, 1 by
+    default) multiplies the scale on top: a filter can widen a learned noise that is too sharp
+    for its particles without changing what was learned.
 
     Args:
         dim: event dimension.
@@ -96,6 +98,27 @@ class DiagonalGaussianNoise(nn.Module):
         else:
             self.register_buffer("raw", raw)
             self.ensemble_size = None
+        members = () if self.ensemble_size is None else (self.ensemble_size,)
+        self.register_buffer("log_inflation", torch.zeros(*members, 1, dtype=dtype))
+
+    def set_inflation(self, factor: float | torch.Tensor) -> None:
+        """Multiply the scale by ``factor > 0``: one number, or one a member ``(E,)``.
+
+        >>> noise = DiagonalGaussianNoise(2, scale=0.5)
+        >>> noise.set_inflation(4.0)
+        >>> [round(v, 4) for v in noise.scale(torch.zeros(1, 2)).tolist()]
+        [2.0, 2.0]
+        """
+        factor = torch.as_tensor(factor, dtype=self.log_inflation.dtype, device=self.log_inflation.device)
+        if not bool((factor > 0).all()) or not bool(torch.isfinite(factor).all()):
+            raise ValueError(f"inflation factor must be finite and positive, got {factor.tolist()}")
+        if factor.dim() > 0 and factor.numel() not in (1, self.log_inflation.numel()):
+            raise ValueError(
+                f"inflation factor: expected one value or one a member ({self.log_inflation.numel()}), "
+                f"got shape {tuple(factor.shape)}"
+            )
+        log_factor = factor.log().reshape(-1)
+        self.log_inflation.copy_(log_factor.reshape(-1, 1) if self.ensemble_size else log_factor)
 
     def member_log_scale(self) -> torch.Tensor:
         """The log-scale of each member, ``(E, dim)`` (``(1, dim)`` when shared).
@@ -110,7 +133,7 @@ class DiagonalGaussianNoise(nn.Module):
         return ensemble_view(self._log_scale_value(), self.ensemble_size, like, 1)
 
     def _log_scale_value(self) -> torch.Tensor:
-        return self.lo + (self.hi - self.lo) * torch.sigmoid(self.raw)
+        return self.lo + (self.hi - self.lo) * torch.sigmoid(self.raw) + self.log_inflation
 
     def scale(self, like: torch.Tensor) -> torch.Tensor:
         """Scale broadcastable against ``like``."""
