@@ -179,6 +179,7 @@ class ConvergedPretrainConfig(PaperPretrainConfig):
     min_lr_ratio: float = 0.05
     clip_factor: float | None = 3.0
     guard_factor: float | None = 4.0
+    calibrate_inflation: bool = True
 
 
 # --- the keys of the `@package _global_` groups online/, study/ and runtime/ --------------------

@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from oldpf_td.addons.inflation import InflationChoice, calibrate_inflation
+from oldpf_td.addons.inflation import InflationChoice, calibrate_inflation, dynamics_noises
 from oldpf_td.checkpoints import (
     SetupMismatchError,
     module_structure,
@@ -103,7 +103,8 @@ def pretrained_filter(cfg: Any) -> Pretrained:
             objective=cfg.pretrain.objective,
         )
     inflation = None
-    if cfg.pretrain.calibrate_inflation:
+    # A filter whose dynamics have no learned diagonal noise (filter.dynamics=known) has none to widen.
+    if cfg.pretrain.calibrate_inflation and dynamics_noises(particle_filter):
         if validation is None:
             raise ValueError(
                 "pretrain.calibrate_inflation=true needs held-out trajectories: pretrain.profile=converged"
