@@ -21,12 +21,11 @@ form).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 import warnings
 from collections.abc import Callable
 
 import torch
+from step_speed import best_median
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
@@ -49,20 +48,6 @@ RESAMPLERS: dict[str, Callable[[], Resampler]] = {
     "ot, epsilon 0.1, implicit": lambda: Resampler("ot", EVERY_STEP, epsilon=0.1, ot_gradient="implicit"),
     "ot, epsilon 0.5": lambda: Resampler("ot", EVERY_STEP, epsilon=0.5),
 }
-
-
-def best_median(fn: Callable[[], object], repeats: int, inner: int) -> float:
-    """Best over ``repeats`` of the median of ``inner`` timed calls of ``fn`` (one warm-up), in seconds."""
-    fn()
-    medians = []
-    for _ in range(repeats):
-        samples = []
-        for _ in range(inner):
-            start = time.perf_counter()
-            fn()
-            samples.append(time.perf_counter() - start)
-        medians.append(statistics.median(samples))
-    return min(medians)
 
 
 def window_fn(
@@ -118,7 +103,7 @@ def main() -> None:
             for grad in (False, True):
                 inner = args.inner if n <= 100 else max(1, args.inner // 5)
                 steps = SHORT_WINDOW if grad and n > 100 else WINDOW
-                seconds = best_median(window_fn(make(), n, args.batch, grad, steps), args.repeats, inner)
+                seconds = best_median(window_fn(make(), n, args.batch, grad, steps), args.repeats, inner, 1)
                 cells.append(f"{1e3 * seconds / steps:.2f}")
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
