@@ -1,0 +1,145 @@
+"""Would dynamics that carry the turn rate follow the shift, without learning anything?
+
+The main job's streams (seeds 0-9, the a = +5 -> -5 shift), filtered with no network and no
+learning: the coordinated-turn kinematics (the position moves along the velocity, the velocity
+turns at the state's own turn rate, the turn rate is carried), a fixed diagonal Gaussian noise,
+the sensor's true constants, N = 100, a bootstrap proposal. The turn rate is part of the state,
+so nothing about the turn constant needs learning: whatever turn the target makes, the particles
+can carry it. Each row changes one thing: the start (the true initial state, or the main job's
+box of pre-training states), the main job's defensive share (10% of the particles from the
+inverted observation, a 1% jump to the broad birth density), the noise. Beside them, the
+inverted observation and the true-model filter (N = 100, noise inflated 100 times).
+
+For each row: the pooled RMSE per seed (the mean per-step error), the mean ESS, and the first
+step at which the error over the last 100 steps exceeds 200 (the filter lost the target;
+"-" where it never does).
+
+    python studies/turn_state.py                 # seeds 0-9, 5,000 steps
+    python studies/turn_state.py --seeds 0 1 2 --steps 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from torch import nn
+
+import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
+from oldpf_td.baselines import INVERSION, inversion_errors, optimal_reference_errors
+from oldpf_td.data.tracking import initial_state
+from oldpf_td.data.windows import RollingWindows
+from oldpf_td.modules.defensive import defend
+from oldpf_td.modules.dynamics import FlowDynamics
+from oldpf_td.modules.filter import build_filter
+from oldpf_td.modules.noise import DiagonalGaussianNoise
+from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.modules.tracking_models import (
+    KinematicMean,
+    SensorInversionProposal,
+    TrackingMeasurement,
+    tracking_birth,
+)
+from oldpf_td.online import step_errors
+from oldpf_td.tasks import experiment_data
+
+CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
+#: The noise of the kinematic model (position m, velocity m/s, turn rate rad/s), per step.
+SHARP = (3.0, 1.0, 3e-4)
+WIDE = (12.0, 5.0, 3e-3)
+#: (label, start, defensive share, noise)
+ROWS = [
+    ("true start, no defensive share", "true", False, SHARP),
+    ("true start, no defensive share, wider noise", "true", False, WIDE),
+    ("true start, the defensive share", "true", True, SHARP),
+    ("true start, the defensive share, wider noise", "true", True, WIDE),
+    ("the box start, no defensive share", "box", False, SHARP),
+    ("the box start, the defensive share (the main job's)", "box", True, SHARP),
+]
+LOST = 200.0
+
+
+def _noise(scales: tuple[float, float, float]) -> DiagonalGaussianNoise:
+    position, velocity, turn = scales
+    scale = torch.tensor([position, position, velocity, velocity, turn])
+    return DiagonalGaussianNoise(5, scale, learnable=False)
+
+
+def _filter(data, start: str, defensive: bool, scales: tuple[float, float, float], particles: int):
+    params = data.params["pretrain"]  # the sensor is the same in both stages; only the turn differs
+    dynamics = FlowDynamics(5, KinematicMean(nn.Identity(), params.sampling_period), _noise(scales), None)
+    measurement = TrackingMeasurement(params)
+    proposal = None
+    if defensive:
+        dynamics, proposal = defend(
+            dynamics, None, SensorInversionProposal(measurement), tracking_birth(params), 0.1, 0.01
+        )
+    prior = data.prior
+    if start == "true":
+        x0 = initial_state(data.params["online"], 1)[0]
+        prior = GaussianPrior(x0, torch.diag(torch.tensor([10.0, 10.0, 1.0, 1.0, 1e-3]) ** 2))
+    return build_filter(
+        dynamics=dynamics,
+        proposal=proposal,
+        measurement=measurement,
+        prior=prior,
+        num_particles=particles,
+        ess_threshold=1.0,
+    )
+
+
+def _run(pf, stream, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    torch.manual_seed(1)
+    errors, ess, state = [], [], None
+    with torch.no_grad():
+        for chunk in RollingWindows(stream, window):
+            outputs, state = pf(chunk, state)
+            errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
+            ess.append(outputs.get("ess"))
+    return torch.cat(errors, 1), torch.cat(ess, 1)
+
+
+def _first_loss(errors: torch.Tensor) -> str:
+    rolling = errors.unfold(0, 100, 1).mean(-1)
+    lost = (rolling > LOST).nonzero()
+    return "-" if lost.numel() == 0 else str(int(lost[0, 0]) + 100)
+
+
+def _line(label: str, errors: torch.Tensor, ess: torch.Tensor | None = None) -> str:
+    pooled = errors.mean(1).tolist()
+    cells = [f"{statistics.median(pooled):.1f}", f"{min(pooled):.1f}", f"{max(pooled):.1f}"]
+    cells.append(" / ".join(f"{v:.0f}" for v in pooled))
+    cells.append("" if ess is None else f"{ess.mean().item():.0f}")
+    cells.append("" if ess is None else " / ".join(_first_loss(e) for e in errors))
+    return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        cfg = compose("online_tracking", overrides=["logger=none", f"steps={args.steps}"])
+    data = experiment_data(cfg, args.seeds)
+    print("| row | median | min | max | per seed | mean ESS | lost at step |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print(_line("the inverted observation", inversion_errors(data)[INVERSION]))
+    variant, window = cfg.experiment.variant, cfg.window_length
+    reference = optimal_reference_errors(data, variant, cfg.num_particles, 100.0, window)
+    print(_line("the true model, N = 100, noise x100", reference), flush=True)
+    for label, start, defensive, scales in ROWS:
+        pf = _filter(data, start, defensive, scales, cfg.num_particles)
+        errors, ess = _run(pf, data.stream, cfg.window_length)
+        print(_line(f"{label}, noise {scales}", errors, ess), flush=True)
+
+
+if __name__ == "__main__":
+    main()
