@@ -15,6 +15,8 @@ exactly, so that each particle's incremental weight is ``p(y_t | x_{t-1})``.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 from torch import nn
 
@@ -24,7 +26,7 @@ from oldpf_td.modules.maps import LinearMap, check_last_dim
 from oldpf_td.modules.measurement import GaussianMeasurement, expand_observation
 from oldpf_td.modules.noise import DiagonalGaussianNoise, standard_normal_log_prob
 
-__all__ = ["LinearGaussianProposal", "linear_gaussian_models"]
+__all__ = ["LEARNABLE", "LinearGaussianProposal", "linear_gaussian_models", "linear_gaussian_values"]
 
 
 def _diagonal_scale(cov: torch.Tensor, name: str) -> torch.Tensor:
@@ -34,40 +36,139 @@ def _diagonal_scale(cov: torch.Tensor, name: str) -> torch.Tensor:
     return cov.diagonal().sqrt()
 
 
+#: What :func:`linear_gaussian_models` can learn, by name: ``A``, ``C``, and the diagonal noise
+#: covariances ``Q`` (the process noise, of the dynamics) and ``R`` (the observation noise).
+LEARNABLE = ("transition", "emission", "process_noise", "observation_noise")
+
+
+def _learned(learn: Iterable[str] | None, learn_noise: bool) -> frozenset[str]:
+    """The names to learn: ``learn``, or the default (``A`` and ``C``, the noises with ``learn_noise``)."""
+    if learn is None:
+        noise = ("process_noise", "observation_noise") if learn_noise else ()
+        return frozenset(("transition", "emission", *noise))
+    if learn_noise:
+        raise ValueError(
+            "learn_noise=True is the shorthand for learn=('transition', 'emission', 'process_noise', "
+            "'observation_noise'): give learn or learn_noise, not both"
+        )
+    if isinstance(learn, str):
+        learn = (learn,)
+    names = list(learn)
+    unknown = [name for name in names if name not in LEARNABLE]
+    if unknown:
+        raise ValueError(
+            f"learn: unknown {', '.join(map(repr, unknown))}; the accepted names are "
+            f"{', '.join(map(repr, LEARNABLE))}"
+        )
+    return frozenset(names)
+
+
 def linear_gaussian_models(
-    params: LGSSMParams, ensemble_size: int | None = None, learn_noise: bool = False
+    params: LGSSMParams,
+    ensemble_size: int | None = None,
+    learn_noise: bool = False,
+    *,
+    learn: Iterable[str] | None = None,
+    noise_parameterisation: str = "bounded",
 ) -> tuple[FlowDynamics, GaussianMeasurement]:
     """Dynamics and measurement of the linear Gaussian form, started at ``params``.
 
-    ``A`` and ``C`` are learned (one copy per member of an ensemble); the noise
-    scales are fixed at ``params``' unless ``learn_noise``. Fixing the process noise
-    pins the scale of the latent state, which the observations alone cannot.
+    By default ``A`` and ``C`` are learned (one copy per member of an ensemble) and the noise
+    scales are fixed at ``params``' unless ``learn_noise``. Fixing the process noise pins the
+    scale of the latent state, which the observations alone cannot. ``learn`` chooses instead,
+    from :data:`LEARNABLE`: ``"transition"`` (``A``), ``"emission"`` (``C``),
+    ``"process_noise"`` (the standard deviations of ``Q``) and ``"observation_noise"`` (those of
+    ``R``). What is not learned is fixed: a matrix keeps its parameter with
+    ``requires_grad=False``, a noise holds its scale in a buffer (shared by the members).
+    :func:`linear_gaussian_values` reads the values back.
 
     Args:
         params: the initial model (its covariances must be diagonal).
         ensemble_size: independent copies ``E`` (``None``: one model).
-        learn_noise: learn the log-scales of both noises too.
+        learn_noise: learn the log-scales of both noises too; the shorthand for
+            ``learn=LEARNABLE``, and refused beside ``learn``.
+        learn: the names of what learns (any of :data:`LEARNABLE`; ``()``: nothing), in place
+            of the default.
+        noise_parameterisation: the noises' log-scale parameterisation (see
+            :class:`~oldpf_td.modules.noise.DiagonalGaussianNoise`): ``"bounded"`` (the
+            default, inside ``[-9, 8]``) or ``"log"`` (unbounded).
+
+    Raises:
+        ValueError: an unknown name in ``learn`` (the message names the accepted ones), or
+            ``learn`` beside ``learn_noise=True``.
 
     >>> from oldpf_td.data.lgssm import lgssm_params
     >>> dynamics, measurement = linear_gaussian_models(lgssm_params(2, "pretrain", "paper"), 3)
     >>> dynamics.mean_map.layer.weight.shape, measurement.mean_map.layer.weight.shape
     (torch.Size([3, 2, 2]), torch.Size([3, 2, 2]))
+    >>> dynamics, measurement = linear_gaussian_models(
+    ...     lgssm_params(2), learn=("transition", "process_noise"), noise_parameterisation="log")
+    >>> [n for n, p in [*dynamics.named_parameters(), *measurement.named_parameters()] if p.requires_grad]
+    ['mean_map.layer.weight', 'noise.raw']
     """
+    learned = _learned(learn, learn_noise)
     q = _diagonal_scale(params.transition_cov, "transition_cov")
     r = _diagonal_scale(params.emission_cov, "emission_cov")
     dx, dy = q.shape[0], r.shape[0]
+
+    def noise(dim: int, scale: torch.Tensor, name: str) -> DiagonalGaussianNoise:
+        return DiagonalGaussianNoise(
+            dim,
+            scale,
+            learnable=name in learned,
+            ensemble_size=ensemble_size,
+            parameterisation=noise_parameterisation,
+        )
+
     dynamics = FlowDynamics(
         dx,
-        LinearMap(dx, dx, params.transition, ensemble_size=ensemble_size),
-        DiagonalGaussianNoise(dx, q, learnable=learn_noise, ensemble_size=ensemble_size),
+        LinearMap(dx, dx, params.transition, learnable="transition" in learned, ensemble_size=ensemble_size),
+        noise(dx, q, "process_noise"),
     )
     measurement = GaussianMeasurement(
         dx,
         dy,
-        LinearMap(dx, dy, params.emission, ensemble_size=ensemble_size),
-        DiagonalGaussianNoise(dy, r, learnable=learn_noise, ensemble_size=ensemble_size),
+        LinearMap(dx, dy, params.emission, learnable="emission" in learned, ensemble_size=ensemble_size),
+        noise(dy, r, "observation_noise"),
     )
     return dynamics, measurement
+
+
+def linear_gaussian_values(
+    dynamics: FlowDynamics, measurement: GaussianMeasurement
+) -> dict[str, torch.Tensor]:
+    """The current values of a linear Gaussian form, as plain detached tensors, by the names of
+    :data:`LEARNABLE`: ``"transition"`` ``A`` ``(dx, dx)``, ``"emission"`` ``C`` ``(dy, dx)``,
+    ``"process_noise"`` the covariance ``Q`` ``(dx, dx)`` and ``"observation_noise"`` ``R``
+    ``(dy, dy)`` (covariances, not scales; the noises' inflation included). With an ensemble
+    every value has a leading member dimension ``E`` (a shared value repeated).
+
+    Args:
+        dynamics: the dynamics of :func:`linear_gaussian_models` (a linear map, diagonal noise).
+        measurement: its measurement.
+
+    >>> from oldpf_td.data.lgssm import lgssm_params
+    >>> params = lgssm_params(2)
+    >>> values = linear_gaussian_values(*linear_gaussian_models(params))
+    >>> torch.equal(values["transition"], params.transition)
+    True
+    >>> torch.allclose(values["process_noise"], params.transition_cov)
+    True
+    """
+    transition_map, transition_noise = _parts(dynamics, "dynamics")
+    emission_map, emission_noise = _parts(measurement, "measurement")
+    values = {
+        "transition": _member_linear(transition_map)[0],
+        "emission": _member_linear(emission_map)[0],
+        "process_noise": torch.diag_embed(transition_noise.variance.reshape(-1, transition_noise.dim)),
+        "observation_noise": torch.diag_embed(emission_noise.variance.reshape(-1, emission_noise.dim)),
+    }
+    sizes = (transition_map.layer, emission_map.layer, transition_noise, emission_noise)
+    members = max(value.shape[0] for value in values.values())
+    with torch.no_grad():
+        if all(part.ensemble_size is None for part in sizes):
+            return {name: value[0].clone() for name, value in values.items()}
+        return {name: value.expand(members, *value.shape[1:]).clone() for name, value in values.items()}
 
 
 def _member_linear(linear: LinearMap) -> tuple[torch.Tensor, torch.Tensor]:
