@@ -67,6 +67,13 @@ class OnlineResult:
         metrics: per-window scalar metrics, one dict per window.
         particles: the final particle state.
         wall_time: seconds spent in the run (this process only).
+        pass_errors: every pass's ``errors``, ``(P, B, T)`` for ``P`` passes
+            (:meth:`OnlineLearner.run`'s ``passes``; ``(P, 0)`` without ground truth).
+        pass_evidence: every pass's ``evidence``, ``(P, B, K)``.
+
+    With several passes, ``errors``, ``evidence`` and ``particles`` are the last pass's,
+    ``metrics`` holds every pass's windows in order (each with its ``"pass"``, from 0), and
+    ``wall_time`` is their total.
     """
 
     errors: torch.Tensor
@@ -74,6 +81,8 @@ class OnlineResult:
     metrics: list[dict[str, float]] = field(default_factory=list)
     particles: TensorDictBase | None = None
     wall_time: float = 0.0
+    pass_errors: torch.Tensor = field(default_factory=lambda: torch.empty(0))
+    pass_evidence: torch.Tensor = field(default_factory=lambda: torch.empty(0))
 
 
 class OnlineLearner:
@@ -110,6 +119,12 @@ class OnlineLearner:
             ``particles``, as the library's losses do.
         hooks: callables ``hook(learner, window_index)`` run after every optimiser step (for
             example a projection of the parameters, or a custom metric).
+        lr_scheduler: a torch learning-rate scheduler of ``optimizer`` (``step()`` without
+            arguments: not ``ReduceLROnPlateau``), stepped as ``scheduler_interval`` says; its
+            state is in the checkpoints.
+        scheduler_interval: ``"step"``: after every optimiser step (``steps_per_window`` a
+            window); ``"pass"``: once at the end of each pass over the stream (of each
+            :meth:`run`, and of each of its ``passes``).
         plugins: add-ons to the loop, called in this order (a plug-in object serves one
             learner). A plug-in is any object with any of these methods:
 
@@ -196,8 +211,11 @@ class OnlineLearner:
         loss_module: torch.nn.Module | None = None,
         hooks: Sequence[Callable[[OnlineLearner, int], None]] = (),
         plugins: Sequence[Any] = (),
+        lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
+        scheduler_interval: str = "step",
     ) -> None:
         spec = _method_spec(method, loss_module)
+        _check_scheduler(lr_scheduler, optimizer, scheduler_interval)
         if spec.learns and optimizer is None:
             raise ValueError(f"method {spec.name!r} needs an optimizer")
         plugins = list(plugins)
@@ -237,6 +255,7 @@ class OnlineLearner:
             [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
         )
         self.plugins = plugins
+        self.lr_scheduler, self.scheduler_interval = lr_scheduler, scheduler_interval
         for plugin in self._plugins_with("attach"):
             plugin.attach(self)
 
@@ -252,8 +271,9 @@ class OnlineLearner:
         progress: bool = False,
         stop_after: int | None = None,
         generator: torch.Generator | None = None,
+        passes: int = 1,
     ) -> OnlineResult:
-        """Filter and learn over ``stream`` (batch ``[B, T]``).
+        """Filter and learn over ``stream`` (batch ``[B, T]``), ``passes`` times.
 
         Args:
             stream: observations, and ``state`` for evaluation and the oracle.
@@ -272,13 +292,87 @@ class OnlineLearner:
                 generator. Two runs from the same parameters with equally seeded generators
                 are identical to the bit. A checkpoint saves the state of the stream the run
                 draws from, and ``resume`` puts it back there (into ``generator`` where given).
+            passes: how many times to go over ``stream`` (a short recorded series learned
+                from several times). Each pass restarts the particle cloud: it starts from
+                ``particles`` (the prior where ``None``), as the first pass did, at the first
+                window. Everything else carries on from the pass before: the parameters, the
+                optimiser's state (its moments), the scheduler, the plug-ins' state, the
+                observation norm's statistics and ``generator``'s stream (not re-seeded). So
+                ``passes=K`` is ``K`` calls of ``run`` in a row, to the bit; the plug-ins and
+                ``hooks`` see each pass's window indices from 0, and the logger's step goes
+                on counting windows over the passes. Checkpoints are single-pass:
+                ``passes > 1`` refuses a ``checkpoint_path``, ``resume`` and ``stop_after``.
+                See :class:`OnlineResult` for what a run of several passes returns.
 
         Raises:
             oldpf_td.checkpoints.CheckpointError: the checkpoint is unreadable, corrupted
                 or of another format version.
             oldpf_td.checkpoints.SetupMismatchError: it is of another set-up or stream;
                 the message lists each differing value, and nothing was loaded.
+            ValueError: ``passes < 1``, or ``passes > 1`` with a checkpoint, ``resume`` or
+                ``stop_after``.
+
+        Three passes over a short series with Adam and a learning rate halved each pass:
+
+        >>> from oldpf_td.modules.nfdpf import nf_dpf
+        >>> from oldpf_td.modules.priors import GaussianPrior
+        >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
+        >>> optimizer = torch.optim.Adam(pf.parameters(), lr=1e-3)
+        >>> halve = torch.optim.lr_scheduler.StepLR(optimizer, step_size=1, gamma=0.5)
+        >>> learner = OnlineLearner(pf, "ol_dpf", optimizer, lr_scheduler=halve, scheduler_interval="pass")
+        >>> stream = TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30])
+        >>> run = learner.run(stream, passes=3, generator=torch.Generator().manual_seed(0))
+        >>> run.pass_evidence.shape, [m["pass"] for m in run.metrics], optimizer.param_groups[0]["lr"]
+        (torch.Size([3, 2, 3]), [0, 0, 0, 1, 1, 1, 2, 2, 2], 0.000125)
         """
+        check_integer("passes", passes, 1)
+        if passes > 1:
+            refused = [
+                name
+                for name, given in (
+                    ("checkpoint_path", self.checkpoint_path is not None),
+                    ("resume", resume),
+                    ("stop_after", stop_after is not None),
+                )
+                if given
+            ]
+            if refused:
+                raise ValueError(
+                    f"passes={passes}: a run of several passes writes and resumes no checkpoint, and "
+                    f"is not stopped early; drop {', '.join(refused)} (or run the passes one call at a time)"
+                )
+        results = []
+        for index in range(passes):
+            windows_before = index * len(RollingWindows(stream, self.window_length)) if passes > 1 else 0
+            result = self._run_pass(
+                stream, particles, resume, progress, stop_after, generator, windows_before
+            )
+            if passes > 1:
+                for metrics in result.metrics:
+                    metrics["pass"] = index
+            if self.lr_scheduler is not None and self.scheduler_interval == "pass":
+                self.lr_scheduler.step()
+            results.append(result)
+        last = results[-1]
+        last.pass_errors = torch.stack([r.errors for r in results])
+        last.pass_evidence = torch.stack([r.evidence for r in results])
+        if passes > 1:
+            last.metrics = [metrics for r in results for metrics in r.metrics]
+            last.wall_time = sum(r.wall_time for r in results)
+        return last
+
+    def _run_pass(
+        self,
+        stream: TensorDictBase,
+        particles: TensorDictBase | None,
+        resume: bool,
+        progress: bool,
+        stop_after: int | None,
+        generator: torch.Generator | None,
+        windows_before: int,
+    ) -> OnlineResult:
+        """One pass of :meth:`run` over ``stream``; ``windows_before`` counts the windows of the
+        passes before (for the logger's step)."""
         if stream.batch_dims != 2:
             raise ValueError(f"stream: expected batch size [B, T], got {list(stream.batch_size)}")
         if stream.batch_size[1] < self.window_length:
@@ -310,7 +404,7 @@ class OnlineLearner:
                 if self.observation_norm is not None:
                     self.observation_norm.update(window)
                 fingerprint.update(window.get(self._observation_key))
-                self._log(metrics, index)
+                self._log(metrics, windows_before + index)
                 result.metrics.append(metrics)
                 done = index + 1
                 last = done == len(windows) + start_window
@@ -368,6 +462,9 @@ class OnlineLearner:
             "filter structure": module_structure(self.particle_filter),
             "plugins": [type(plugin).__name__ for plugin in self.plugins],
         }
+        if self.lr_scheduler is not None:  # absent otherwise: the checkpoints of before still match
+            setup["lr_scheduler"] = type(self.lr_scheduler).__name__
+            setup["scheduler_interval"] = self.scheduler_interval
         for plugin in self._plugins_with("setup"):
             for key, value in plugin.setup().items():
                 if key in setup:
@@ -437,6 +534,8 @@ class OnlineLearner:
             grad_norm = clip_gradients(self.parameters, self.grad_clip, self.ensemble_size)
             guard_finite(grad_norm, "gradient norm", where)
             self.optimizer.step()
+            if self.lr_scheduler is not None and self.scheduler_interval == "step":
+                self.lr_scheduler.step()
             for plugin in acting:
                 plugin.after_step(self, index)
             for hook in self.hooks:
@@ -493,6 +592,8 @@ class OnlineLearner:
                 for plugin in self.plugins
             ],
         }
+        if self.lr_scheduler is not None:
+            state["lr_scheduler"] = self.lr_scheduler.state_dict()
         write_checkpoint(self.checkpoint_path, state)
 
     def _resume(
@@ -543,6 +644,8 @@ class OnlineLearner:
         self.particle_filter.load_state_dict(state["model"])
         if self.optimizer is not None:
             self.optimizer.load_state_dict(state["optimizer"])
+        if self.lr_scheduler is not None:  # the set-up names it, so the checkpoint has its state
+            self.lr_scheduler.load_state_dict(state["lr_scheduler"])
         torch.set_rng_state(state["rng"])
         if state.get("cuda_rng") is not None:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
@@ -567,6 +670,31 @@ def _method_spec(method: str | Method, loss_module: torch.nn.Module | None) -> M
     if isinstance(method, Method):
         raise ValueError("give a Method or a loss_module, not both")
     return Method(str(method), make_loss=lambda *_: loss_module)
+
+
+#: When :class:`OnlineLearner`'s ``lr_scheduler`` steps.
+SCHEDULER_INTERVALS = ("step", "pass")
+
+
+def _check_scheduler(
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None,
+    optimizer: torch.optim.Optimizer | None,
+    interval: str,
+) -> None:
+    """Refuse an unknown interval, and a scheduler of another optimiser or one that needs a metric."""
+    if interval not in SCHEDULER_INTERVALS:
+        raise ValueError(
+            f"scheduler_interval: expected one of {', '.join(map(repr, SCHEDULER_INTERVALS))}, "
+            f"got {interval!r}"
+        )
+    if scheduler is None:
+        return
+    if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
+        raise ValueError(
+            "lr_scheduler: ReduceLROnPlateau steps on a metric; give a scheduler whose step() takes none"
+        )
+    if optimizer is None or getattr(scheduler, "optimizer", None) is not optimizer:
+        raise ValueError("lr_scheduler: expected a scheduler of the learner's optimizer")
 
 
 def _plain(value: Any) -> Any:
