@@ -8,7 +8,8 @@ so nothing about the turn constant needs learning: whatever turn the target make
 can carry it. Each row changes one thing: the start (the true initial state, or the main job's
 box of pre-training states), the main job's defensive share (10% of the particles from the
 inverted observation, a 1% jump to the broad birth density), the noise. Beside them, the
-inverted observation and the true-model filter (N = 100, noise inflated 100 times).
+inverted observation, the true-model filter (N = 100, noise inflated 100 times) and the constant
+guesses.
 
 For each row: the pooled RMSE per seed (the mean per-step error), the mean ESS, and the first
 step at which the error over the last 100 steps exceeds 200 (the filter lost the target;
@@ -29,7 +30,7 @@ from hydra import compose, initialize_config_dir
 from torch import nn
 
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
-from oldpf_td.baselines import INVERSION, inversion_errors, optimal_reference_errors
+from oldpf_td.baselines import INVERSION, constant_errors, inversion_errors, optimal_reference_errors
 from oldpf_td.data.tracking import initial_state
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.defensive import defend
@@ -68,14 +69,19 @@ def _noise(scales: tuple[float, float, float]) -> DiagonalGaussianNoise:
     return DiagonalGaussianNoise(5, scale, learnable=False)
 
 
-def _filter(data, start: str, defensive: bool, scales: tuple[float, float, float], particles: int):
+def _filter(data, start: str, defensive: bool, scales: tuple[float, float, float], cfg):
     params = data.params["pretrain"]  # the sensor is the same in both stages; only the turn differs
     dynamics = FlowDynamics(5, KinematicMean(nn.Identity(), params.sampling_period), _noise(scales), None)
     measurement = TrackingMeasurement(params)
     proposal = None
     if defensive:
         dynamics, proposal = defend(
-            dynamics, None, SensorInversionProposal(measurement), tracking_birth(params), 0.1, 0.01
+            dynamics,
+            None,
+            SensorInversionProposal(measurement),
+            tracking_birth(params),
+            cfg.filter.defensive_fraction,
+            cfg.filter.jump,
         )
     prior = data.prior
     if start == "true":
@@ -86,7 +92,7 @@ def _filter(data, start: str, defensive: bool, scales: tuple[float, float, float
         proposal=proposal,
         measurement=measurement,
         prior=prior,
-        num_particles=particles,
+        num_particles=cfg.num_particles,
         ess_threshold=1.0,
     )
 
@@ -133,10 +139,13 @@ def main() -> None:
     print("| --- | --- | --- | --- | --- | --- | --- |")
     print(_line("the inverted observation", inversion_errors(data)[INVERSION]))
     variant, window = cfg.experiment.variant, cfg.window_length
+    torch.manual_seed(1)  # the reference filter draws from the global generator
     reference = optimal_reference_errors(data, variant, cfg.num_particles, 100.0, window)
-    print(_line("the true model, N = 100, noise x100", reference), flush=True)
+    print(_line("the true model, N = 100, noise x100", reference))
+    for name, errors in constant_errors(data).items():
+        print(_line(f"constant: {name}", errors), flush=True)
     for label, start, defensive, scales in ROWS:
-        pf = _filter(data, start, defensive, scales, cfg.num_particles)
+        pf = _filter(data, start, defensive, scales, cfg)
         errors, ess = _run(pf, data.stream, cfg.window_length)
         print(_line(f"{label}, noise {scales}", errors, ess), flush=True)
 
