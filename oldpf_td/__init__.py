@@ -35,6 +35,7 @@ _EXPORTS = {
     **dict.fromkeys(["GaussianPrior", "UniformBoxPrior"], f"{_MODULES}.priors"),
     **dict.fromkeys(["FlowDynamics", "TranslationInvariantDynamics"], f"{_MODULES}.dynamics"),
     "FlowProposal": f"{_MODULES}.proposals",
+    "LinearisedGaussianProposal": f"{_MODULES}.linearised",
     **dict.fromkeys(["FlowMeasurement", "GaussianMeasurement"], f"{_MODULES}.measurement"),
     **dict.fromkeys(["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"], f"{_MODULES}.nfdpf"),
     **dict.fromkeys(

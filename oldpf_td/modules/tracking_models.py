@@ -281,6 +281,18 @@ class TrackingMeasurement(nn.Module):
         bearing = torch.atan2(diff2, diff1)
         return torch.stack([rss, bearing], dim=-1)
 
+    @property
+    def noise_std(self) -> float:
+        """The standard deviation of each coordinate of the measurement noise, ``noise_scale``
+        included (the mixture's overall one for the ``paper`` variant): the spread a Gaussian
+        proposal such as :class:`~oldpf_td.modules.linearised.LinearisedGaussianProposal` uses.
+
+        >>> from oldpf_td.data.tracking import TrackingParams
+        >>> round(TrackingMeasurement(TrackingParams(), noise_scale=2.0).noise_std, 4)
+        0.5797
+        """
+        return self.params.measurement_noise_std * self.noise_scale
+
     def constants(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(sensor, gain_db, beta)`` broadcasting against ``like`` ``(B, ...)`` (per member).
 
@@ -379,7 +391,7 @@ class SensorInversionProposal(nn.Module):
         self.inflation = _check_float("inflation", inflation, "positive")
         self.velocity_std = _check_float("velocity_std", velocity_std, "positive")
         self.turn_std = _check_float("turn_std", turn_std, "positive")
-        self.noise_std = measurement.params.measurement_noise_std * measurement.noise_scale
+        self.noise_std = measurement.noise_std
         self.period = measurement.params.sampling_period
 
     def _polar(self, x_prev: torch.Tensor, y: torch.Tensor):
