@@ -9,6 +9,7 @@ messages that name the problem.
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -374,6 +375,20 @@ def test_as_stream_converts_float64_arrays_to_the_models_dtype_and_the_filter_ta
     assert bool(torch.isfinite(outputs["log_evidence"]).all())
     assert as_stream(torch.as_tensor(y), dtype=torch.float64)["observation"].dtype == torch.float64
     assert as_stream(np.arange(6).reshape(2, 3, 1))["observation"].shape == (2, 3, 1)
+
+
+def test_as_stream_copies_its_input_and_takes_a_read_only_array_without_a_warning() -> None:
+    from oldpf_td import as_stream
+
+    recording = np.arange(5.0)
+    recording.flags.writeable = False  # as a pandas column's to_numpy() can be
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stream = as_stream(recording, dtype=torch.float64)
+    writable = np.arange(5.0)
+    copied = as_stream(writable, dtype=torch.float64)
+    writable[0] = 99.0
+    assert copied["observation"][0, 0, 0].item() == 0.0 and stream["observation"][0, 4, 0].item() == 4.0
 
 
 @pytest.mark.parametrize(

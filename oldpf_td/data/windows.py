@@ -146,7 +146,8 @@ def as_stream(
     (a float64 numpy array against a float32 model, say); this converts them. A 1-d series
     ``(T,)`` is one stream of scalar observations, a 2-d array ``(T, d_y)`` one stream, a
     3-d one ``(B, T, d_y)`` ``B`` streams. NaN rows stay missing measurements (a ``state``
-    may label only some steps the same way); integers become floating point.
+    may label only some steps the same way); integers become floating point. The stream holds
+    copies: changing the input afterwards leaves it as it was.
 
     Args:
         observations: the observations, a numpy array, a (nested) list or a tensor.
@@ -202,7 +203,9 @@ def _floating_reference(like: torch.nn.Module | None) -> torch.Tensor | None:
 
 def _stream_entry(key: str, value: object, dtype: torch.dtype) -> torch.Tensor:
     """One entry of :func:`as_stream`: converted to ``dtype`` and laid out as ``(B, T, d)``."""
-    wide = _numbers("as_stream", key, value, torch.float64)
+    if isinstance(value, np.ndarray):  # a copy: no alias of the caller's array, and no warning
+        value = np.array(value)  # from torch on a read-only one (a pandas column's values)
+    wide = _numbers("as_stream", key, value, torch.float64).clone()
     if wide.dim() not in (1, 2, 3):
         shape = tuple(wide.shape)
         raise ValueError(f"as_stream: {key!r} must have shape (T,), (T, d) or (B, T, d), got {shape}")
