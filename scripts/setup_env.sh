@@ -11,6 +11,6 @@ stamp=.venv/.oldpf_td-installed
 want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
-  .venv/bin/python -m pip install --quiet -c constraints.txt -e ".[dev,docs,sweeps]"
+  .venv/bin/python -m pip install --quiet -c constraints.txt -e ".[dev,docs,sweeps,examples]"
   echo "$want" > "$stamp"
 fi
