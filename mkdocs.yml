@@ -75,6 +75,7 @@ nav:
   - API reference: api.md
   - How-tos:
       - A custom DPF: custom-dpf.md
+      - A real series, learned online: howto-real-data.md
       - Which resampler: resampling.md
       - Your own stream, checkpoints and resume: live-streams.md
       - Many streams: many-streams.md
