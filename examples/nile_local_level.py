@@ -114,12 +114,6 @@ def local_level_filter(q: float, r: float, num_particles: int) -> ParticleFilter
     )
 
 
-def current_values(pf: ParticleFilter) -> tuple[float, float]:
-    """The filter's current ``(q, r)`` (its only parameters: ``log q``, then ``log r``)."""
-    log_q, log_r = pf.parameters()
-    return log_q.exp().item(), log_r.exp().item()
-
-
 # ---- the exact references ----------------------------------------------------------------
 
 
@@ -339,10 +333,27 @@ def print_row(row: Row, seconds: float) -> None:
     )
 
 
+def statsmodels_log_likelihood(flow: np.ndarray, q: float, r: float) -> float:
+    """statsmodels' exact log-likelihood of the same model, its conventions matched to ours.
+
+    Its initial state is that of the first reading, so it takes the prior of ``x_0`` pushed one
+    step (variance ``P0 + q``); and it leaves the first reading out of the likelihood unless
+    ``loglikelihood_burn`` is 0.
+    """
+    from statsmodels.tsa.statespace.structural import UnobservedComponents
+
+    model = UnobservedComponents(flow, "llevel")
+    model.initialize_known(np.array([PRIOR_MEAN]), np.array([[PRIOR_VARIANCE + q]]))
+    model.ssm.loglikelihood_burn = 0
+    return float(model.loglike(np.array([r, q])))  # its order: (irregular, level)
+
+
 def references(flow: np.ndarray) -> Results:
     """The MLE and the particle filter's log-likelihood there, printed; the table still empty."""
     q_mle, r_mle, best = maximum_likelihood(flow)
     print(f"offline MLE: q = {q_mle:.0f}, r = {r_mle:.0f}, exact log-likelihood {best:.3f}")
+    peer = statsmodels_log_likelihood(flow, q_mle, r_mle)
+    print(f"statsmodels' Kalman filter on the same model there: {peer:.3f} (ours {best - peer:+.1e} from it)")
     estimates = particle_log_likelihoods(flow, q_mle, r_mle, num_particles=1000, runs=20, seed=0)
     spread = estimates.std().item()
     print(

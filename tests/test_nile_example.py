@@ -9,7 +9,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -39,20 +38,10 @@ def short_run() -> nile.Results:
     return nile.main(quick=True)
 
 
-def _statsmodels_log_likelihood(flow: np.ndarray, q: float, r: float) -> float:
-    """statsmodels' exact log-likelihood of the same model: its initial state is that of the first
-    reading, so the prior of ``x_0`` is pushed one step (variance ``P0 + q``), and its default of
-    leaving the first reading out of the likelihood (``loglikelihood_burn = 1``) is turned off."""
-    model = UnobservedComponents(flow, "llevel")
-    model.initialize_known(np.array([nile.PRIOR_MEAN]), np.array([[nile.PRIOR_VARIANCE + q]]))
-    model.ssm.loglikelihood_burn = 0
-    return float(model.loglike(np.array([r, q])))  # statsmodels orders them (irregular, level)
-
-
 @pytest.mark.parametrize(("q", "r"), [(1448.0, 15128.0), (150.0, 1500.0), (14000.0, 150000.0)])
 def test_the_exact_log_likelihood_is_statsmodels(q: float, r: float) -> None:
     flow = nile.load_nile()
-    peer = _statsmodels_log_likelihood(flow, q, r)
+    peer = nile.statsmodels_log_likelihood(flow, q, r)
     assert nile.exact_log_likelihood(flow, q, r) == pytest.approx(peer, abs=1e-8)
 
 
