@@ -374,6 +374,37 @@ class ParticleFilter(nn.Module):
         self.compile_unroll = compile_unroll
 
     @property
+    def dynamics(self) -> nn.Module:
+        """The step's dynamic model (the first component holding one), to read learned values.
+
+        >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+        >>> from oldpf_td.modules.priors import GaussianPrior
+        >>> dyn, meas = random_walk_dynamics(2), identity_measurement(2)
+        >>> pf = build_filter(dynamics=dyn, measurement=meas,
+        ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=4)
+        >>> pf.dynamics is dyn, pf.measurement is meas, pf.proposal is None
+        (True, True, True)
+        """
+        return self._model("dynamics")
+
+    @property
+    def proposal(self) -> nn.Module | None:
+        """The step's proposal (``None`` for the bootstrap filter)."""
+        return self._model("proposal", required=False)
+
+    @property
+    def measurement(self) -> nn.Module:
+        """The step's measurement model."""
+        return self._model("measurement")
+
+    def _model(self, name: str, required: bool = True) -> nn.Module | None:
+        holders = [m for m in self.step.modules() if m is not self.step and hasattr(m, name)]
+        found = next((getattr(m, name) for m in holders if getattr(m, name) is not None), None)
+        if found is None and required:
+            raise AttributeError(f"the filter's step has no component holding a {name!r} model")
+        return found
+
+    @property
     def compile_unroll(self) -> int:
         """Steps a compiled call runs (see the class); checked when set."""
         return self._compile_unroll
