@@ -7,7 +7,9 @@ the sensor's true constants, N = 100, a bootstrap proposal. The turn rate is par
 so nothing about the turn constant needs learning: whatever turn the target makes, the particles
 can carry it. Each row changes one thing: the start (the true initial state, or the main job's
 box of pre-training states), the main job's defensive share (10% of the particles from the
-inverted observation, a 1% jump to the broad birth density), the noise. Beside them, the
+inverted observation, a 1% jump to the broad birth density), the noise, the main proposal (the
+dynamics, or the linearised locally optimal proposal: one extended-Kalman update a particle),
+the number of particles (100, the main job's, or 1,000). Beside them, the
 inverted observation, the true-model filter (N = 100, noise inflated 100 times) and the constant
 guesses.
 
@@ -36,6 +38,7 @@ from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.defensive import defend
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import build_filter
+from oldpf_td.modules.linearised import LinearisedGaussianProposal
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.tracking_models import (
@@ -51,14 +54,18 @@ CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 #: The noise of the kinematic model (position m, velocity m/s, turn rate rad/s), per step.
 SHARP = (3.0, 1.0, 3e-4)
 WIDE = (12.0, 5.0, 3e-3)
-#: (label, start, defensive share, noise)
+#: (label, start, defensive share, noise, main proposal, particles)
 ROWS = [
-    ("true start, no defensive share", "true", False, SHARP),
-    ("true start, no defensive share, wider noise", "true", False, WIDE),
-    ("true start, the defensive share", "true", True, SHARP),
-    ("true start, the defensive share, wider noise", "true", True, WIDE),
-    ("the box start, no defensive share", "box", False, SHARP),
-    ("the box start, the defensive share (the main job's)", "box", True, SHARP),
+    ("true start, no defensive share", "true", False, SHARP, "bootstrap", 100),
+    ("true start, no defensive share, wider noise", "true", False, WIDE, "bootstrap", 100),
+    ("true start, the defensive share", "true", True, SHARP, "bootstrap", 100),
+    ("true start, the defensive share, wider noise", "true", True, WIDE, "bootstrap", 100),
+    ("the box start, no defensive share", "box", False, SHARP, "bootstrap", 100),
+    ("the box start, the defensive share (the main job's)", "box", True, SHARP, "bootstrap", 100),
+    ("true start, no defensive share, linearised proposal", "true", False, SHARP, "linearised", 100),
+    ("the box start, the defensive share, linearised proposal", "box", True, SHARP, "linearised", 100),
+    ("the box start, the defensive share, N = 1,000", "box", True, SHARP, "bootstrap", 1000),
+    ("the box start, the share, linearised proposal, N = 1,000", "box", True, SHARP, "linearised", 1000),
 ]
 LOST = 200.0
 
@@ -69,15 +76,16 @@ def _noise(scales: tuple[float, float, float]) -> DiagonalGaussianNoise:
     return DiagonalGaussianNoise(5, scale, learnable=False)
 
 
-def _filter(data, start: str, defensive: bool, scales: tuple[float, float, float], cfg):
+def _filter(data, row: tuple, cfg):
+    _, start, defensive, scales, main_proposal, particles = row
     params = data.params["pretrain"]  # the sensor is the same in both stages; only the turn differs
     dynamics = FlowDynamics(5, KinematicMean(nn.Identity(), params.sampling_period), _noise(scales), None)
     measurement = TrackingMeasurement(params)
-    proposal = None
+    proposal = LinearisedGaussianProposal(dynamics, measurement) if main_proposal == "linearised" else None
     if defensive:
         dynamics, proposal = defend(
             dynamics,
-            None,
+            proposal,
             SensorInversionProposal(measurement),
             tracking_birth(params),
             cfg.filter.defensive_fraction,
@@ -92,7 +100,7 @@ def _filter(data, start: str, defensive: bool, scales: tuple[float, float, float
         proposal=proposal,
         measurement=measurement,
         prior=prior,
-        num_particles=cfg.num_particles,
+        num_particles=particles,
         ess_threshold=1.0,
     )
 
@@ -142,12 +150,14 @@ def main() -> None:
     torch.manual_seed(1)  # the reference filter draws from the global generator
     reference = optimal_reference_errors(data, variant, cfg.num_particles, 100.0, window)
     print(_line("the true model, N = 100, noise x100", reference))
+    reference = optimal_reference_errors(data, variant, 1000, 100.0, window)
+    print(_line("the true model, N = 1,000, noise x100", reference))
     for name, errors in constant_errors(data).items():
         print(_line(f"constant: {name}", errors), flush=True)
-    for label, start, defensive, scales in ROWS:
-        pf = _filter(data, start, defensive, scales, cfg)
+    for row in ROWS:
+        pf = _filter(data, row, cfg)
         errors, ess = _run(pf, data.stream, cfg.window_length)
-        print(_line(f"{label}, noise {scales}", errors, ess), flush=True)
+        print(_line(f"{row[0]}, noise {row[3]}", errors, ess), flush=True)
 
 
 if __name__ == "__main__":
