@@ -13,8 +13,10 @@ from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.modules.dynamics import FlowDynamics, TranslationInvariantDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
+from oldpf_td.modules.linearised import LinearisedGaussianProposal
 from oldpf_td.modules.maps import FixedAffine
 from oldpf_td.modules.nfdpf import flow_dynamics, nf_dpf
+from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.resampling import TRANSPORT_SCHEMES, Resampler, independent_schemes
 from oldpf_td.modules.tracking_models import (
     BearingEncoder,
@@ -81,7 +83,7 @@ def transport_options(filter_cfg: Any) -> dict[str, Any]:
     }
 
 
-PROPOSALS = ("flow", "bootstrap")
+PROPOSALS = ("flow", "bootstrap", "linearised")
 LINEAR_INITS = ("identity", "zero")
 
 
@@ -114,7 +116,9 @@ def dynamics_linear_weight(filter_cfg: Any, state_dim: int) -> torch.Tensor | No
 
 
 def proposal_kind(filter_cfg: Any) -> str:
-    """``filter.proposal``: ``flow`` (the learned conditional flow, the default) or ``bootstrap``.
+    """``filter.proposal``: ``flow`` (the learned conditional flow, the default), ``bootstrap``, or
+    ``linearised`` (tracking, with ``filter.dynamics=turn_state``: one extended-Kalman update a
+    particle).
 
     >>> from oldpf_td.config_schema import FilterConfig
     >>> proposal_kind(FilterConfig()), proposal_kind(FilterConfig(proposal="bootstrap"))
@@ -170,8 +174,9 @@ def _tracking_task_filter(
 
 
 #: ``filter.dynamics`` on tracking: the generic flow, the same translation-invariant, the
-#: grey-box kinematic mean, the true form.
-TRACKING_DYNAMICS = ("flow", "invariant", "kinematic", "known")
+#: grey-box kinematic mean, the kinematics with the turn rate carried and only the noise learned,
+#: the true form.
+TRACKING_DYNAMICS = ("flow", "invariant", "kinematic", "turn_state", "known")
 
 
 def _check_dynamics(filter_cfg: Any, known: Sequence[str], task: str) -> None:
@@ -186,6 +191,8 @@ def _lgssm_task_filter(
     if "known" in (filter_cfg.dynamics, filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
     _check_dynamics(filter_cfg, ("flow", "known"), "lgssm")
+    if proposal_kind(filter_cfg) == "linearised":
+        raise ValueError("filter.proposal=linearised is for the tracking task (filter.dynamics=turn_state)")
     states, observations = data.pretrain.get("state"), data.pretrain.get("observation")
     return nf_dpf(
         states.shape[-1],
@@ -222,6 +229,10 @@ def _tracking_filter(data: ExperimentData, filter_cfg: Any, common: dict[str, An
     )
     if filter_cfg.dynamics == "kinematic":
         networks["dynamics"] = _kinematic_dynamics(data, state_normaliser, common)
+    if filter_cfg.dynamics == "turn_state":
+        networks["dynamics"] = _turn_state_dynamics(data, common)
+    if proposal_kind(filter_cfg) == "linearised":
+        networks["proposal"] = _linearised_proposal(networks, measurement, filter_cfg)
     if filter_cfg.dynamics == "invariant":
         generic = _generic_dynamics(data, state_normaliser, common)
         networks["dynamics"] = TranslationInvariantDynamics(generic, position_dims=2)
@@ -258,6 +269,39 @@ def _kinematic_dynamics(data: ExperimentData, state_normaliser: FixedAffine, com
     dynamics = _generic_dynamics(data, state_normaliser, common)
     dynamics.mean_map = KinematicMean(dynamics.mean_map, data.params["pretrain"].sampling_period)
     return dynamics
+
+
+#: The turn-rate-carrying dynamics' noise before pre-training fits it (position m, velocity m/s,
+#: turn rate rad/s, a step): about the spread of the pre-training states' one-step residuals.
+TURN_STATE_NOISE = (1.0, 0.1, 1e-4)
+
+
+def _turn_state_dynamics(data: ExperimentData, common: dict[str, Any]) -> FlowDynamics:
+    """``filter.dynamics=turn_state``: the coordinated-turn kinematics with the turn rate carried
+    as part of the state (:class:`KinematicMean` around the identity: no network) and a learned
+    diagonal Gaussian noise, one scale per coordinate (unbounded log-scales). The shift of the
+    turn is then a change of the state, not of a parameter: what learns is the noise."""
+    position, velocity, turn = TURN_STATE_NOISE
+    noise = DiagonalGaussianNoise(
+        5,
+        torch.tensor([position, position, velocity, velocity, turn]),
+        ensemble_size=common["ensemble_size"],
+        parameterisation="log",
+    )
+    return FlowDynamics(5, KinematicMean(nn.Identity(), data.params["pretrain"].sampling_period), noise)
+
+
+def _linearised_proposal(networks: dict[str, Any], measurement: nn.Module | None, filter_cfg: Any):
+    """``filter.proposal=linearised``: one extended-Kalman update a particle
+    (:class:`~oldpf_td.modules.linearised.LinearisedGaussianProposal`); it needs the sensor's
+    form and a Gaussian transition."""
+    if measurement is None or filter_cfg.dynamics != "turn_state":
+        raise ValueError(
+            "filter.proposal=linearised needs filter.measurement=known and filter.dynamics=turn_state "
+            f"(a Gaussian transition), got measurement={filter_cfg.measurement!r}, "
+            f"dynamics={filter_cfg.dynamics!r}"
+        )
+    return LinearisedGaussianProposal(networks["dynamics"], measurement)
 
 
 def _known_tracking_filter(

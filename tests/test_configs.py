@@ -690,6 +690,36 @@ def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
         make_filter(experiments.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)
 
 
+def test_turn_state_setup_moves_like_the_simulator_and_learns_only_its_noise() -> None:
+    """``setup=turn_state``: the coordinated-turn kinematics with the turn rate carried, no
+    network. The density is exactly the diagonal Gaussian around the simulator's noise-free move
+    (``turn_move``, the turn rate kept); the only learned dynamics parameter is the noise's
+    log-scale; ``filter.proposal=linearised`` puts the extended-Kalman proposal in the defensive
+    mixture, and is refused by name without the Gaussian transition."""
+    from oldpf_td.data.tracking import turn_move
+    from oldpf_td.modules.defensive import MixtureProposal
+    from oldpf_td.modules.linearised import LinearisedGaussianProposal
+
+    assert _compose("online_tracking", ["setup=turn_state"]).num_particles == 1000
+    cfg = _compose("online_tracking", [*TINY, "logger=none", "setup=turn_state"])
+    data = experiments.experiment_data(cfg, [0])
+    pf = make_filter(data, cfg.filter, 7)
+    inner = pf.dynamics.dynamics  # the robust transition's own model
+    assert [name for name, p in inner.named_parameters() if p.requires_grad] == ["noise.raw"]
+    states = data.stream.get("state")[:, :20]
+    x_prev, x = states[:, :-1], states[:, 1:]
+    moved = torch.cat([turn_move(x_prev[..., 4], x_prev[..., :4], 5.0), x_prev[..., 4:]], -1)
+    std = inner.noise.std
+    expected = torch.distributions.Normal(moved, std).log_prob(x).sum(-1)
+    torch.testing.assert_close(inner.log_prob(x, x_prev), expected, rtol=1e-4, atol=1e-2)
+    cfg.filter.proposal = "linearised"
+    mixture = make_filter(data, cfg.filter, 7).proposal
+    assert isinstance(mixture, MixtureProposal) and isinstance(mixture.main, LinearisedGaussianProposal)
+    cfg.filter.dynamics = "flow"
+    with pytest.raises(ValueError, match=r"filter\.proposal=linearised needs"):
+        make_filter(data, cfg.filter, 7)
+
+
 def test_invariant_dynamics_move_with_the_state_and_start_where_the_target_is() -> None:
     """``filter.dynamics=invariant``: the generic flow dynamics made translation-invariant.
     Moving the previous state by a displacement moves every draw by it under the same random

@@ -2,7 +2,7 @@
 hidden: [32]
 num_blocks: 2
 dynamics_linear_init: identity  # identity | zero: the starting linear part of the generic dynamics' mean network
-proposal: flow           # flow (the learned conditional flow proposal) | bootstrap (the dynamics propose, no proposal network)
+proposal: flow           # flow (the learned conditional flow proposal) | bootstrap (the dynamics propose, no proposal network) | linearised (tracking, with dynamics=turn_state: one extended-Kalman update a particle)
 resampler: systematic    # multinomial | systematic | stratified | residual | ot (entropy-regularised optimal transport: differentiable, biased, O(N^2) a Sinkhorn iteration; docs/resampling.md)
 ess_threshold: 1.0       # resample when ESS < threshold * N (1.0: every step, the paper's setting; the library's default is 0.5)
 soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / N, weights corrected (null: off)
@@ -15,7 +15,7 @@ resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)
 score_horizon: null      # later steps in the score term's reward (null: the rest of the window)
 measurement: flow        # flow (generic) | known (tracking: true form, sensor and gain learned; lgssm: needs dynamics=known)
-dynamics: flow           # flow (generic) | invariant (tracking: the generic flow, translation-invariant: the networks see the velocity and turn rate, the position moves by the learned increment) | kinematic (tracking: the generic flow around the coordinated-turn kinematics, the learned mean a correction) | known, with measurement=known (tracking: the true models, only the turn constant learned, bootstrap; lgssm: the linear Gaussian form, A and C learned, locally optimal proposal)
+dynamics: flow           # flow (generic) | invariant (tracking: the generic flow, translation-invariant: the networks see the velocity and turn rate, the position moves by the learned increment) | kinematic (tracking: the generic flow around the coordinated-turn kinematics, the learned mean a correction) | turn_state (tracking: the coordinated-turn kinematics with the turn rate in the state, no network, a learned diagonal noise) | known, with measurement=known (tracking: the true models, only the turn constant learned, bootstrap; lgssm: the linear Gaussian form, A and C learned, locally optimal proposal)
 noise_inflation: 100.0   # dynamics=known: factor on the process noise the filter assumes (about 100 with N = 100)
 defensive_fraction: null # tracking: share of particles from a defensive proposal (the sensor inverted with measurement=known, else a broad density), weighted by the mixture (null: off)
 jump: 0.01               # with defensive_fraction: per-step probability of a re-draw from the broad birth density in the model the filter targets
