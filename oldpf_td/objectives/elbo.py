@@ -13,16 +13,21 @@ from oldpf_td.checks import check_integer, require_method
 from oldpf_td.modules.components import Propose
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.gradients import FILTER_MODES, resampling_gradient_mode
-from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, transport_resampler
+from oldpf_td.modules.recursive_score import ParameterLayout, attach_score, inject_score
+from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, transport_resampler
 from oldpf_td.objectives.common import run_window, window_diagnostics
 
 __all__ = ["RESAMPLING_GRADIENTS", "SCORE_BASELINES", "OnlineELBOLoss", "score_function_term"]
 
 #: How the gradient treats resampling: ``values`` (through the resampled particle values
 #: only, as in the paper), ``score`` (plus a score-function term for the ancestor draws),
-#: ``stop_gradient`` (Scibior and Wood's estimator) or ``marginal`` (Poyiadjis, Doucet and
-#: Singh's O(N^2) estimator); see :mod:`oldpf_td.modules.gradients`.
-RESAMPLING_GRADIENTS = ("values", "score", "stop_gradient", "marginal")
+#: ``stop_gradient`` (Scibior and Wood's estimator), ``marginal`` (Poyiadjis, Doucet and
+#: Singh's O(N^2) estimator, truncated at the window) or ``recursive`` (the same with the score
+#: carried across windows); see :mod:`oldpf_td.modules.gradients` and
+#: :mod:`oldpf_td.modules.recursive_score`.
+RESAMPLING_GRADIENTS = ("values", "score", "stop_gradient", "marginal", "recursive")
+#: The gradients that run the filter in the ``marginal`` mode.
+_MARGINAL_GRADIENTS = ("marginal", "recursive")
 #: Baselines of the score-function term.
 SCORE_BASELINES = ("none", "leave_one_out")
 
@@ -108,22 +113,29 @@ class OnlineELBOLoss(LossModule):
     run the window in that mode of :mod:`oldpf_td.modules.gradients`: the Fisher identity's
     estimate of the log-evidence's gradient (through the ancestral paths, or through the
     marginal mixture at O(N^2) a step), consistent for the model's parameters; the proposal
-    gets no gradient from them, since the likelihood does not depend on it. Same forward
-    values, same random draws, for every choice.
+    gets no gradient from them, since the likelihood does not depend on it. ``"recursive"``
+    is ``"marginal"`` with the score carried across windows (recursive maximum likelihood, see
+    :mod:`oldpf_td.modules.recursive_score`): the carried particles hold ``d log W / d theta``
+    ``(B, N, P)`` (leaves ``score_log_weight`` and ``score_cloud_log_weight``, checkpointed with
+    them), given back to their log-weights as a gradient at the window's start, so the summed
+    window gradients estimate the score of the whole history, not of the window given the
+    cloud. It costs a Jacobian of the final log-weights in the ``P`` learnable parameters (per
+    member) each window. Same forward values, same random draws, for every choice.
 
     Args:
         particle_filter: the filter whose parameters are learned.
         ensemble_size: number of independent members ``E`` (``None``: one).
         resampling_gradient: one of :data:`RESAMPLING_GRADIENTS` (``values``, ``score``,
-            ``stop_gradient``, ``marginal``; see above). ``stop_gradient`` and ``marginal`` need
-            the dynamics' ``log_prob`` (and ``marginal`` with a proposal the proposal's): a model
-            without it is refused here, by name.
+            ``stop_gradient``, ``marginal``, ``recursive``; see above). ``stop_gradient``,
+            ``marginal`` and ``recursive`` need the dynamics' ``log_prob`` (and ``marginal`` and
+            ``recursive`` with a proposal the proposal's): a model without it is refused here, by
+            name, as are soft resampling and transport resamplers (no ancestor indices).
         score_baseline: the score term's baseline (``none`` or ``leave_one_out``).
         score_horizon: later steps in the score term's reward (``None``: the window).
 
     Raises:
-        ValueError: an unknown ``resampling_gradient`` or ``score_baseline``, or a bad
-            ``score_horizon``.
+        ValueError: an unknown ``resampling_gradient`` or ``score_baseline``, a bad
+            ``score_horizon``, or a resampler the gradient cannot differentiate.
         TypeError: a gradient whose densities a model of the filter lacks.
 
     Returns (from ``forward``):
@@ -142,6 +154,14 @@ class OnlineELBOLoss(LossModule):
     >>> out = loss(TensorDict({"observation": torch.randn(3, 5, 2)}, [3, 5]))
     >>> out["loss_elbo"].shape, out["particles"].batch_size
     (torch.Size([]), torch.Size([3, 10]))
+
+    The recursive score carries ``d log W / d theta`` with the particles (here ``P = 0``: the
+    random walk learns nothing):
+
+    >>> recursive = OnlineELBOLoss(pf, resampling_gradient="recursive")
+    >>> out = recursive(TensorDict({"observation": torch.randn(3, 5, 2)}, [3, 5]))
+    >>> out["particles", "score_log_weight"].shape
+    torch.Size([3, 10, 0])
     """
 
     @dataclass
@@ -177,6 +197,7 @@ class OnlineELBOLoss(LossModule):
         if score_horizon is not None:
             check_integer("score_horizon", score_horizon, 1)
         _check_densities(particle_filter, resampling_gradient)
+        _check_soft_resampling(particle_filter, resampling_gradient)
         self.particle_filter = particle_filter
         self.ensemble_size = ensemble_size
         self.resampling_gradient = resampling_gradient
@@ -202,7 +223,11 @@ class OnlineELBOLoss(LossModule):
                 default generator). Two calls with equally seeded generators give the same
                 loss and gradient, to the bit.
         """
-        mode = self.resampling_gradient if self.resampling_gradient in FILTER_MODES else "values"
+        gradient = self.resampling_gradient
+        mode = "marginal" if gradient == "recursive" else gradient if gradient in FILTER_MODES else "values"
+        layout = self._parameter_layout() if gradient == "recursive" else None
+        if layout is not None and particles is not None:
+            particles = inject_score(particles, layout)
         with resampling_gradient_mode(mode):
             outputs, final = run_window(
                 self.particle_filter,
@@ -219,6 +244,7 @@ class OnlineELBOLoss(LossModule):
         if self.resampling_gradient == "score":
             objective = per_stream + self._score_term(outputs, members)
         loss = -objective.sum() / (per_stream.shape[0] / members)
+        carried = final.detach() if layout is None else attach_score(final.detach(), final, layout)
         return TensorDict(
             {
                 "loss_elbo": loss,
@@ -227,10 +253,14 @@ class OnlineELBOLoss(LossModule):
                 **window_diagnostics(outputs),
                 "estimate": outputs.get("estimate").detach(),
                 "log_evidence": log_evidence.detach(),
-                "particles": final.detach(),
+                "particles": carried,
             },
             batch_size=[],
         )
+
+    def _parameter_layout(self) -> ParameterLayout:
+        """The filter's learnable parameters, one ``P``-vector per member (``recursive``)."""
+        return ParameterLayout(list(self.particle_filter.parameters()), self.ensemble_size)
 
     def _conditioning_labels(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """Labels the filter's cloud is conditioned on (none here; see
@@ -261,7 +291,7 @@ class OnlineELBOLoss(LossModule):
 
 def _check_densities(particle_filter: ParticleFilter, resampling_gradient: str) -> None:
     """A ``TypeError`` naming the model when ``resampling_gradient`` needs a density it lacks."""
-    if resampling_gradient not in ("stop_gradient", "marginal"):
+    if resampling_gradient not in ("stop_gradient", *_MARGINAL_GRADIENTS):
         return
     step = getattr(particle_filter, "step", None)
     propose = next((m for m in step.modules() if isinstance(m, Propose)), None) if step is not None else None
@@ -269,5 +299,18 @@ def _check_densities(particle_filter: ParticleFilter, resampling_gradient: str) 
         return
     why = f"resampling_gradient={resampling_gradient!r}"
     require_method(propose.dynamics, "log_prob", "dynamics", why)
-    if resampling_gradient == "marginal" and propose.proposal is not None:
+    if resampling_gradient in _MARGINAL_GRADIENTS and propose.proposal is not None:
         require_method(propose.proposal, "log_prob", "proposal", why)
+
+
+def _check_soft_resampling(particle_filter: ParticleFilter, resampling_gradient: str) -> None:
+    """A ``ValueError`` when a marginal gradient meets soft resampling (its mixture needs the
+    cloud's exact weights)."""
+    if resampling_gradient not in _MARGINAL_GRADIENTS:
+        return
+    for part in particle_filter.modules():
+        if isinstance(part, Resampler) and part.soft_alpha is not None:
+            raise ValueError(
+                f"resampling_gradient={resampling_gradient!r} does not support soft resampling "
+                f"(the filter's resampler has soft_alpha={part.soft_alpha}); use soft_alpha=None"
+            )

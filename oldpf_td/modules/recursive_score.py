@@ -1,0 +1,246 @@
+"""The ``recursive`` resampling gradient: the score carried from window to window.
+
+Within a window the ``marginal`` mode (:mod:`oldpf_td.modules.gradients`) differentiates the
+log-evidence through the O(N^2) mixture ``g(y_t | x_t^i) sum_j W_{t-1}^j f(x_t^i | x_{t-1}^j) /
+stop_grad(q-mixture)``, the weights ``W_{t-1}^j`` carrying their own gradient. Started from a
+cloud whose weights have no gradient, that is the score of the window's log-evidence given the
+cloud: truncated at the window. The recursive score of Poyiadjis, Doucet and Singh (2011) keeps,
+per particle, ``J^j = d log W^j / d theta`` (a ``P``-vector over the flattened learnable
+parameters; its ``W``-weighted mean is zero). Given back to the carried normalised log-weights
+at the start of the next window, with their values unchanged,
+
+    log W^j + sum_p (theta_p - stop_grad(theta_p)) J^j_p,
+
+it makes the window's ``marginal`` gradient the full increment ``grad log p(y_window | y_past)``
+of the score, and the increments over the windows add up to ``grad log p(y_{1:t})`` (the
+Fisher identity through the marginal recursion), up to the parameters moving between windows
+as online learning moves them (recursive maximum likelihood). Particles from the prior start
+with ``J = 0``: the score of a learnable prior is not included.
+
+At the end of each window :func:`log_weight_jacobian` computes the new ``J`` of the final
+normalised log-weights (and of the ``cloud_log_weight`` of the cloud before the last
+resampling, which the next mixture reads), the injected ones' dependence included. It is the
+Jacobian of ``2 B N`` outputs in ``P`` parameters, computed as ``P`` Jacobian-vector products
+by the double-backward trick: one reverse pass with symbolic output weights ``u``
+(``g(u) = J^T u``, ``create_graph``), then ``d g / d u`` along each parameter direction,
+batched (``is_grads_batched``) in chunks. Its cost grows with ``P``, not with ``B N``.
+
+With an ensemble (:mod:`oldpf_td.modules.nets`), rows of member ``k`` depend on member ``k``'s
+parameters only, so ``J`` holds each row's own member's parameters: ``P`` is the size of one
+member, and one direction gives the derivatives of every member at once.
+
+``J`` is stored in the carried particle TensorDict, under :data:`SCORE_LOG_WEIGHT` and
+:data:`SCORE_CLOUD_LOG_WEIGHT` ``(B, N, P)`` each, so it is checkpointed with the particles:
+``2 B N P`` floats carried from step to step, beside the ``B N (d_x + 1)`` of the particles.
+
+>>> import torch
+>>> from tensordict import TensorDict
+>>> theta = torch.nn.Parameter(torch.tensor([2.0]))
+>>> layout = ParameterLayout([theta])
+>>> particles = TensorDict({"x": torch.zeros(1, 2, 1), "log_weight": torch.log(torch.tensor([[0.5, 0.5]])),
+...     SCORE_LOG_WEIGHT: torch.tensor([[[1.0], [-1.0]]])}, [1, 2])
+>>> scored = inject_score(particles, layout)
+>>> SCORE_LOG_WEIGHT in scored.keys(), scored["log_weight"].exp().tolist()
+(False, [[0.5, 0.5]])
+>>> torch.autograd.grad(scored["log_weight"][0, 0], theta)[0].tolist()
+[1.0]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from oldpf_td.modules.gradients import CLOUD_LOG_WEIGHT
+
+__all__ = [
+    "SCORE_CLOUD_LOG_WEIGHT",
+    "SCORE_LOG_WEIGHT",
+    "ParameterLayout",
+    "attach_score",
+    "inject_score",
+    "log_weight_jacobian",
+]
+
+#: The carried ``d log W / d theta`` ``(B, N, P)`` of the particles' normalised ``log_weight``.
+SCORE_LOG_WEIGHT = "score_log_weight"
+#: The same of the ``cloud_log_weight`` (the cloud before the last resampling).
+SCORE_CLOUD_LOG_WEIGHT = "score_cloud_log_weight"
+#: Each scored log-weight leaf and the leaf of its score.
+SCORED_LEAVES = {"log_weight": SCORE_LOG_WEIGHT, CLOUD_LOG_WEIGHT: SCORE_CLOUD_LOG_WEIGHT}
+#: Parameter directions per batched double-backward pass.
+DIRECTIONS_PER_PASS = 64
+
+
+class ParameterLayout:
+    """The learnable parameters flattened into one ``P``-vector per ensemble member.
+
+    Args:
+        parameters: the learnable parameters (those with ``requires_grad``, in a fixed order).
+        ensemble_size: ``E`` members, each parameter stacked ``(E, ...)`` (``None``: shared).
+
+    Raises:
+        ValueError: with ``ensemble_size``, a parameter whose leading dimension is not ``E``.
+
+    >>> layout = ParameterLayout([torch.nn.Parameter(torch.zeros(3, 2, 2))], ensemble_size=3)
+    >>> layout.size, layout.members
+    (4, 3)
+    """
+
+    def __init__(self, parameters: Sequence[torch.Tensor], ensemble_size: int | None = None) -> None:
+        self.parameters = [p for p in parameters if p.requires_grad]
+        self.members = ensemble_size or 1
+        self.ensemble = ensemble_size is not None
+        for index, p in enumerate(self.parameters):
+            if self.ensemble and (p.dim() == 0 or p.shape[0] != self.members):
+                raise ValueError(
+                    f"resampling_gradient='recursive' with ensemble_size={ensemble_size}: learnable "
+                    f"parameter {index} has shape {tuple(p.shape)}, expected a leading dimension "
+                    f"{ensemble_size} (one copy per member)"
+                )
+        self.sizes = [p.numel() // self.members for p in self.parameters]
+        self.size = sum(self.sizes)
+
+    def flat(self) -> torch.Tensor:
+        """The parameters as ``(E, P)``, with their graph."""
+        if not self.parameters:
+            return torch.zeros(self.members, 0)
+        return torch.cat([p.reshape(self.members, -1) for p in self.parameters], -1)
+
+    def directions(self, start: int, stop: int) -> list[torch.Tensor]:
+        """Unit tangents along the flat indices ``[start, stop)``, every member at once: per
+        parameter ``(stop - start, *p.shape)``."""
+        p_total = self.size
+        dtype, device = self.parameters[0].dtype, self.parameters[0].device
+        eye = torch.eye(p_total, dtype=dtype, device=device)[start:stop]
+        tangents, offset = [], 0
+        for p, size in zip(self.parameters, self.sizes, strict=True):
+            block = eye[:, offset : offset + size]
+            offset += size
+            if self.ensemble:
+                block = block.unsqueeze(1).expand(stop - start, self.members, size)
+            tangents.append(block.reshape(stop - start, *p.shape))
+        return tangents
+
+
+def inject_score(particles: TensorDictBase, layout: ParameterLayout) -> TensorDictBase:
+    """The carried particles with their scores given back as gradients of their log-weights.
+
+    Each log-weight leaf with a score leaf (see :data:`SCORED_LEAVES`) becomes
+    ``log W + sum_p (theta_p - stop_grad(theta_p)) J_p`` (same values), and the score leaves
+    are dropped (the filter never sees them). Particles without score leaves are returned as
+    they are (``J = 0``: fresh from the prior, or carried from another mode).
+
+    Args:
+        particles: the carried particle state, batch ``[B, N]``.
+        layout: the learnable parameters (``P`` of them per member).
+
+    Raises:
+        ValueError: a score leaf of another shape than ``(B, N, P)``, or not finite.
+    """
+    present = [key for key in SCORED_LEAVES.values() if key in particles.keys()]
+    if not present:
+        return particles
+    batch, n = particles.batch_size
+    if batch % layout.members:
+        raise ValueError(
+            f"particles: {batch} streams is not a multiple of the ensemble size {layout.members}"
+        )
+    theta = layout.flat()
+    rows = (theta - theta.detach()).repeat_interleave(batch // layout.members, 0)
+    out = particles.exclude(*present)
+    for weight_key, score_key in SCORED_LEAVES.items():
+        if score_key not in present:
+            continue
+        score = _checked_score(particles.get(score_key), score_key, (batch, n, layout.size))
+        out.set(weight_key, particles.get(weight_key) + (score @ rows.unsqueeze(-1)).squeeze(-1))
+    return out
+
+
+def _checked_score(score: torch.Tensor, key: str, expected: tuple[int, int, int]) -> torch.Tensor:
+    """``score``, or a ``ValueError`` naming ``key`` when its shape is not ``expected`` or a value
+    is not finite."""
+    if tuple(score.shape) != expected:
+        raise ValueError(
+            f"particles {key!r}: expected shape {expected} (B, N, P learnable parameters per member), "
+            f"got {tuple(score.shape)}"
+        )
+    if not bool(torch.isfinite(score).all()):
+        raise ValueError(f"particles {key!r}: non-finite value in the carried score")
+    return score
+
+
+def log_weight_jacobian(outputs: Sequence[torch.Tensor], layout: ParameterLayout) -> list[torch.Tensor]:
+    """``d outputs / d theta`` of each ``(B, N)`` output, as ``(B, N, P)``, by forward-over-reverse.
+
+    The graph is kept (the loss's backward pass runs after). An output without a graph, or
+    without a path to a parameter, has a zero Jacobian there.
+
+    Args:
+        outputs: tensors of shape ``(B, N)`` computed from ``layout.parameters``.
+        layout: the learnable parameters; with an ensemble, rows of member ``k`` must depend
+            on member ``k``'s parameters only, whose derivatives are returned.
+
+    Raises:
+        ValueError: a non-finite Jacobian (a log-weight whose gradient is not defined).
+
+    >>> theta = torch.nn.Parameter(torch.tensor([1.0, 2.0]))
+    >>> out = torch.stack([theta[0] * theta[1], theta[1] ** 2]).reshape(1, 2)
+    >>> log_weight_jacobian([out], ParameterLayout([theta]))[0].tolist()
+    [[[2.0, 1.0], [0.0, 4.0]]]
+    """
+    jacobians = [o.new_zeros(*o.shape, layout.size) for o in outputs]
+    live = [i for i, o in enumerate(outputs) if o.requires_grad]
+    if not live or layout.size == 0:
+        return jacobians
+    weights = [torch.zeros_like(outputs[i], requires_grad=True) for i in live]
+    vjp = torch.autograd.grad(
+        [outputs[i] for i in live], layout.parameters, weights, create_graph=True, allow_unused=True
+    )
+    used = [k for k, g in enumerate(vjp) if g is not None and g.requires_grad]
+    if not used:
+        return jacobians
+    for start in range(0, layout.size, DIRECTIONS_PER_PASS):
+        stop = min(start + DIRECTIONS_PER_PASS, layout.size)
+        tangents = layout.directions(start, stop)
+        columns = torch.autograd.grad(
+            [vjp[k] for k in used],
+            weights,
+            [tangents[k] for k in used],
+            retain_graph=True,
+            is_grads_batched=True,
+            allow_unused=True,
+        )
+        for i, column in zip(live, columns, strict=True):
+            if column is not None:
+                jacobians[i][..., start:stop] = column.movedim(0, -1)
+    for jacobian in jacobians:
+        if not bool(torch.isfinite(jacobian).all()):
+            raise ValueError(
+                "resampling_gradient='recursive': non-finite d log_weight / d theta at the window end"
+            )
+    return jacobians
+
+
+def attach_score(particles: TensorDictBase, final: TensorDictBase, layout: ParameterLayout) -> TensorDictBase:
+    """``particles`` (the detached final state) with the scores of ``final``'s log-weight leaves.
+
+    Args:
+        particles: the carried state to return (detached), batch ``[B, N]``.
+        final: the same state with its graph (the window's last particles).
+        layout: the learnable parameters.
+
+    Without a graph (``torch.no_grad``) the scores are zero: parameters that do not learn
+    carry no score.
+    """
+    keys = [key for key in SCORED_LEAVES if key in final.keys()]
+    leaves = [final.get(key) for key in keys]
+    if torch.is_grad_enabled():
+        jacobians = log_weight_jacobian(leaves, layout)
+    else:
+        jacobians = [leaf.new_zeros(*leaf.shape, layout.size) for leaf in leaves]
+    for key, jacobian in zip(keys, jacobians, strict=True):
+        particles.set(SCORED_LEAVES[key], jacobian.detach())
+    return particles
