@@ -19,8 +19,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from oldpf_td.config_schema import FilterConfig
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
+from oldpf_td.filters import elbo_options, resampling_gradient
 from oldpf_td.modules.defensive import IndependentGaussian, MixtureProposal, TransitionProposal
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.gradients import resampling_gradient_mode
@@ -300,3 +302,9 @@ def test_what_the_recursive_score_cannot_differentiate_is_refused_by_name(lgssm)
     particles[SCORE_LOG_WEIGHT] = particles[SCORE_LOG_WEIGHT][..., :3]
     with pytest.raises(ValueError, match=r"'score_log_weight': expected shape \(2, 8, 8\)"):
         loss(window, particles)
+
+
+def test_the_filter_config_selects_the_recursive_score() -> None:
+    assert elbo_options(FilterConfig(resampling_gradient="recursive"))["resampling_gradient"] == "recursive"
+    with pytest.raises(ValueError, match=r"filter\.resampling_gradient=recursive needs ancestor indices"):
+        resampling_gradient(FilterConfig(resampler="ot", resampling_gradient="recursive"))

@@ -23,6 +23,13 @@ depend on it. Across windows the carried particles are detached (values and weig
 gradient is that of the window's log-evidence given the carried cloud: a truncation that ignores
 how the parameters moved the cloud before the window (as truncated back-propagation does).
 
+A fourth estimator, ``recursive`` (:class:`~oldpf_td.objectives.OnlineELBOLoss`'s
+``resampling_gradient``; the filter runs in the ``marginal`` mode), removes the truncation: the
+carried particles keep ``d log W / d theta`` per particle and give it back to their log-weights
+as a gradient at the next window's start, so the windows' gradients add up to the O(N^2)
+estimate of the score of the whole history (recursive maximum likelihood; see
+:mod:`oldpf_td.modules.recursive_score`).
+
 >>> with resampling_gradient_mode("stop_gradient"):
 ...     current_mode()
 'stop_gradient'
