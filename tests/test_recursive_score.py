@@ -296,6 +296,10 @@ def test_what_the_recursive_score_cannot_differentiate_is_refused_by_name(lgssm)
         TypeError, match="dynamics NoDensity has no log_prob method, which resampling_gradient='recursive'"
     ):
         OnlineELBOLoss(no_density, resampling_gradient="recursive")
+    shared = torch.nn.Parameter(torch.zeros(3))
+    expected = r"learnable parameter 0 has shape \(3,\), expected a leading dimension 2"
+    with pytest.raises(ValueError, match=expected):
+        ParameterLayout([shared], ensemble_size=2)
     loss = OnlineELBOLoss(pf, resampling_gradient="recursive")
     window = TensorDict({"observation": torch.zeros(2, 3, 2, dtype=F64)}, [2, 3])
     particles = loss(window)["particles"]

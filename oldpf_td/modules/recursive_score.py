@@ -139,6 +139,14 @@ def inject_score(particles: TensorDictBase, layout: ParameterLayout) -> TensorDi
 
     Raises:
         ValueError: a score leaf of another shape than ``(B, N, P)``, or not finite.
+
+    >>> from tensordict import TensorDict
+    >>> theta = torch.nn.Parameter(torch.tensor([0.5, 1.0]))
+    >>> particles = TensorDict({"x": torch.zeros(1, 2, 1), "log_weight": torch.zeros(1, 2),
+    ...     SCORE_LOG_WEIGHT: torch.tensor([[[1.0, 0.0], [0.0, 2.0]]])}, [1, 2])
+    >>> scored = inject_score(particles, ParameterLayout([theta]))
+    >>> torch.autograd.grad(scored["log_weight"].sum(), theta)[0].tolist()
+    [1.0, 2.0]
     """
     present = [key for key in SCORED_LEAVES.values() if key in particles.keys()]
     if not present:
@@ -234,6 +242,14 @@ def attach_score(particles: TensorDictBase, final: TensorDictBase, layout: Param
 
     Without a graph (``torch.no_grad``) the scores are zero: parameters that do not learn
     carry no score.
+
+    >>> from tensordict import TensorDict
+    >>> theta = torch.nn.Parameter(torch.tensor([3.0]))
+    >>> final = TensorDict({"x": torch.zeros(1, 2, 1),
+    ...     "log_weight": torch.log_softmax(torch.stack([theta, -theta], -1), -1)}, [1, 2])
+    >>> carried = attach_score(final.detach(), final, ParameterLayout([theta]))
+    >>> [round(v, 4) for v in carried[SCORE_LOG_WEIGHT][0, :, 0].tolist()]
+    [0.0049, -1.9951]
     """
     keys = [key for key in SCORED_LEAVES if key in final.keys()]
     leaves = [final.get(key) for key in keys]

@@ -120,7 +120,9 @@ class OnlineELBOLoss(LossModule):
     them), given back to their log-weights as a gradient at the window's start, so the summed
     window gradients estimate the score of the whole history, not of the window given the
     cloud. It costs a Jacobian of the final log-weights in the ``P`` learnable parameters (per
-    member) each window. Same forward values, same random draws, for every choice.
+    member) each window, and carries ``2 B N P`` floats beside the particles; a learnable
+    prior's own score is not included (the particles from the prior start with a zero score).
+    Same forward values, same random draws, for every choice.
 
     Args:
         particle_filter: the filter whose parameters are learned.
