@@ -180,7 +180,8 @@ def test_the_recursive_score_approaches_the_kalman_score_and_the_truncated_one_d
     assert _errors(truncated[3], exact[1])[1] >= 0.22
 
 
-def test_the_jacobian_is_that_of_a_loop_of_reverse_passes_member_by_member(lgssm) -> None:
+@pytest.mark.parametrize("method", ["forward", "reverse"])
+def test_the_jacobian_is_that_of_a_loop_of_reverse_passes_member_by_member(lgssm, method) -> None:
     params = _params(lgssm)
     pf = _filter(params, 6, 0.5, ensemble_size=2)
     y = simulate_lgssm(params, 2, 4, generator=torch.Generator().manual_seed(2))["observation"]
@@ -192,7 +193,7 @@ def test_the_jacobian_is_that_of_a_loop_of_reverse_passes_member_by_member(lgssm
     layout = ParameterLayout(_learned(pf), 2)
     outputs = [final["log_weight"], final["cloud_log_weight"]]
     assert all(output.requires_grad for output in outputs)
-    for output, jacobian in zip(outputs, log_weight_jacobian(outputs, layout), strict=True):
+    for output, jacobian in zip(outputs, log_weight_jacobian(outputs, layout, method), strict=True):
         for b, i in itertools.product(range(2), range(6)):
             rows = torch.autograd.grad(output[b, i], layout.parameters, retain_graph=True, allow_unused=True)
             rows = [torch.zeros_like(p) if g is None else g for p, g in zip(layout.parameters, rows)]

@@ -20,10 +20,12 @@ with ``J = 0``: the score of a learnable prior is not included.
 At the end of each window :func:`log_weight_jacobian` computes the new ``J`` of the final
 normalised log-weights (and of the ``cloud_log_weight`` of the cloud before the last
 resampling, which the next mixture reads), the injected ones' dependence included. It is the
-Jacobian of ``2 B N`` outputs in ``P`` parameters, computed as ``P`` Jacobian-vector products
-by the double-backward trick: one reverse pass with symbolic output weights ``u``
-(``g(u) = J^T u``, ``create_graph``), then ``d g / d u`` along each parameter direction,
-batched (``is_grads_batched``) in chunks. Its cost grows with ``P``, not with ``B N``.
+Jacobian of ``2 B N`` outputs in ``P`` parameters. Where ``P <= 2 B N`` (small models) it is
+computed as ``P`` Jacobian-vector products by the double-backward trick: one reverse pass with
+symbolic output weights ``u`` (``g(u) = J^T u``, ``create_graph``), then ``d g / d u`` along
+each parameter direction, batched (``is_grads_batched``) in chunks: a cost that grows with
+``P``, not with ``B N``. Where ``P > 2 B N`` (large networks) it is one reverse pass per
+output element instead, batched the same way.
 
 With an ensemble (:mod:`oldpf_td.modules.nets`), rows of member ``k`` depend on member ``k``'s
 parameters only, so ``J`` holds each row's own member's parameters: ``P`` is the size of one
@@ -56,6 +58,7 @@ from tensordict import TensorDictBase
 from oldpf_td.modules.gradients import CLOUD_LOG_WEIGHT
 
 __all__ = [
+    "JACOBIAN_METHODS",
     "SCORE_CLOUD_LOG_WEIGHT",
     "SCORE_LOG_WEIGHT",
     "ParameterLayout",
@@ -70,8 +73,10 @@ SCORE_LOG_WEIGHT = "score_log_weight"
 SCORE_CLOUD_LOG_WEIGHT = "score_cloud_log_weight"
 #: Each scored log-weight leaf and the leaf of its score.
 SCORED_LEAVES = {"log_weight": SCORE_LOG_WEIGHT, CLOUD_LOG_WEIGHT: SCORE_CLOUD_LOG_WEIGHT}
-#: Parameter directions per batched double-backward pass.
+#: Directions (parameters, or output elements) per batched pass of :func:`log_weight_jacobian`.
 DIRECTIONS_PER_PASS = 64
+#: The ways :func:`log_weight_jacobian` computes the Jacobian.
+JACOBIAN_METHODS = ("auto", "forward", "reverse")
 
 
 class ParameterLayout:
@@ -180,8 +185,10 @@ def _checked_score(score: torch.Tensor, key: str, expected: tuple[int, int, int]
     return score
 
 
-def log_weight_jacobian(outputs: Sequence[torch.Tensor], layout: ParameterLayout) -> list[torch.Tensor]:
-    """``d outputs / d theta`` of each ``(B, N)`` output, as ``(B, N, P)``, by forward-over-reverse.
+def log_weight_jacobian(
+    outputs: Sequence[torch.Tensor], layout: ParameterLayout, method: str = "auto"
+) -> list[torch.Tensor]:
+    """``d outputs / d theta`` of each ``(B, N)`` output, as ``(B, N, P)``.
 
     The graph is kept (the loss's backward pass runs after). An output without a graph, or
     without a path to a parameter, has a zero Jacobian there.
@@ -190,23 +197,47 @@ def log_weight_jacobian(outputs: Sequence[torch.Tensor], layout: ParameterLayout
         outputs: tensors of shape ``(B, N)`` computed from ``layout.parameters``.
         layout: the learnable parameters; with an ensemble, rows of member ``k`` must depend
             on member ``k``'s parameters only, whose derivatives are returned.
+        method: ``"forward"``: ``P`` Jacobian-vector products by double backward (the cost
+            grows with ``P``); ``"reverse"``: one vector-Jacobian product per output element
+            (the cost grows with the ``K`` elements, ``2 B N`` at a window's end); both batched
+            (``is_grads_batched``, :data:`DIRECTIONS_PER_PASS` a pass). ``"auto"``: ``reverse``
+            where ``K < P``, else ``forward``.
 
     Raises:
-        ValueError: a non-finite Jacobian (a log-weight whose gradient is not defined).
+        ValueError: an unknown ``method``, or a non-finite Jacobian (a log-weight whose
+            gradient is not defined).
 
     >>> theta = torch.nn.Parameter(torch.tensor([1.0, 2.0]))
     >>> out = torch.stack([theta[0] * theta[1], theta[1] ** 2]).reshape(1, 2)
     >>> log_weight_jacobian([out], ParameterLayout([theta]))[0].tolist()
     [[[2.0, 1.0], [0.0, 4.0]]]
+    >>> log_weight_jacobian([out], ParameterLayout([theta]), "reverse")[0].tolist()
+    [[[2.0, 1.0], [0.0, 4.0]]]
     """
+    if method not in JACOBIAN_METHODS:
+        raise ValueError(f"method: expected one of {list(JACOBIAN_METHODS)}, got {method!r}")
     jacobians = [o.new_zeros(*o.shape, layout.size) for o in outputs]
     live = [i for i, o in enumerate(outputs) if o.requires_grad]
     if not live or layout.size == 0:
         return jacobians
-    weights = [torch.zeros_like(outputs[i], requires_grad=True) for i in live]
-    vjp = torch.autograd.grad(
-        [outputs[i] for i in live], layout.parameters, weights, create_graph=True, allow_unused=True
-    )
+    elements = sum(outputs[i].numel() for i in live)
+    reverse = method == "reverse" or (method == "auto" and elements < layout.size)
+    compute = _reverse_jacobian if reverse else _forward_jacobian
+    for i, jacobian in zip(live, compute([outputs[i] for i in live], layout), strict=True):
+        if not bool(torch.isfinite(jacobian).all()):
+            raise ValueError(
+                "resampling_gradient='recursive': non-finite d log_weight / d theta at the window end"
+            )
+        jacobians[i] = jacobian
+    return jacobians
+
+
+def _forward_jacobian(outputs: list[torch.Tensor], layout: ParameterLayout) -> list[torch.Tensor]:
+    """Forward over reverse: ``g(u) = J^T u`` with ``create_graph``, then ``d g / d u`` along each
+    parameter direction (every member's at once)."""
+    jacobians = [o.new_zeros(*o.shape, layout.size) for o in outputs]
+    weights = [torch.zeros_like(o, requires_grad=True) for o in outputs]
+    vjp = torch.autograd.grad(outputs, layout.parameters, weights, create_graph=True, allow_unused=True)
     used = [k for k, g in enumerate(vjp) if g is not None and g.requires_grad]
     if not used:
         return jacobians
@@ -221,15 +252,51 @@ def log_weight_jacobian(outputs: Sequence[torch.Tensor], layout: ParameterLayout
             is_grads_batched=True,
             allow_unused=True,
         )
-        for i, column in zip(live, columns, strict=True):
+        for jacobian, column in zip(jacobians, columns, strict=True):
             if column is not None:
-                jacobians[i][..., start:stop] = column.movedim(0, -1)
-    for jacobian in jacobians:
-        if not bool(torch.isfinite(jacobian).all()):
-            raise ValueError(
-                "resampling_gradient='recursive': non-finite d log_weight / d theta at the window end"
-            )
+                jacobian[..., start:stop] = column.movedim(0, -1)
     return jacobians
+
+
+def _reverse_jacobian(outputs: list[torch.Tensor], layout: ParameterLayout) -> list[torch.Tensor]:
+    """One gradient per output element (batched), of its own member's parameters."""
+    flat = torch.cat([o.reshape(-1) for o in outputs])
+    members = torch.cat([_member_of_elements(o, layout.members) for o in outputs])
+    out = flat.new_zeros(flat.numel(), layout.size)
+    eye = torch.eye(flat.numel(), dtype=flat.dtype, device=flat.device)
+    for start in range(0, flat.numel(), DIRECTIONS_PER_PASS):
+        stop = min(start + DIRECTIONS_PER_PASS, flat.numel())
+        grads = torch.autograd.grad(
+            flat,
+            layout.parameters,
+            eye[start:stop],
+            retain_graph=True,
+            is_grads_batched=True,
+            allow_unused=True,
+        )
+        out[start:stop] = _own_member(grads, layout, members[start:stop])
+    parts = out.split([o.numel() for o in outputs])
+    return [part.reshape(*o.shape, layout.size) for part, o in zip(parts, outputs, strict=True)]
+
+
+def _own_member(
+    grads: Sequence[torch.Tensor | None], layout: ParameterLayout, members: torch.Tensor
+) -> torch.Tensor:
+    """Batched gradients ``(K, *p.shape)`` (``None``: no path) cut to each row's member: ``(K, P)``."""
+    rows = torch.arange(members.numel(), device=members.device)
+    pieces = []
+    for p, g in zip(layout.parameters, grads, strict=True):
+        if g is None:
+            g = p.new_zeros(members.numel(), *p.shape)
+        pieces.append(g.reshape(members.numel(), layout.members, -1)[rows, members])
+    return torch.cat(pieces, -1)
+
+
+def _member_of_elements(output: torch.Tensor, members: int) -> torch.Tensor:
+    """The ensemble member of each element of a ``(B, N)`` output, flattened: ``(B N,)``."""
+    batch, n = output.shape
+    member = torch.arange(batch, device=output.device) // (batch // members)
+    return member.repeat_interleave(n)
 
 
 def attach_score(particles: TensorDictBase, final: TensorDictBase, layout: ParameterLayout) -> TensorDictBase:
