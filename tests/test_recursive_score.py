@@ -298,9 +298,13 @@ def test_what_the_recursive_score_cannot_differentiate_is_refused_by_name(lgssm)
     ):
         OnlineELBOLoss(no_density, resampling_gradient="recursive")
     shared = torch.nn.Parameter(torch.zeros(3))
-    expected = r"learnable parameter 0 has shape \(3,\), expected a leading dimension 2"
-    with pytest.raises(ValueError, match=expected):
+    expected = r"parameter '{}' has shape \(3,\), expected a leading dimension 2"
+    with pytest.raises(ValueError, match=expected.format(0)):
         ParameterLayout([shared], ensemble_size=2)
+    ensemble = _filter(params, 8, ensemble_size=2)
+    ensemble.register_parameter("shared", shared)
+    with pytest.raises(ValueError, match=expected.format("shared")):
+        OnlineELBOLoss(ensemble, 2, resampling_gradient="recursive")
     loss = OnlineELBOLoss(pf, resampling_gradient="recursive")
     window = TensorDict({"observation": torch.zeros(2, 3, 2, dtype=F64)}, [2, 3])
     particles = loss(window)["particles"]

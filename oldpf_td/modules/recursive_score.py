@@ -50,7 +50,7 @@ member, and one direction gives the derivatives of every member at once.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -83,7 +83,8 @@ class ParameterLayout:
     """The learnable parameters flattened into one ``P``-vector per ensemble member.
 
     Args:
-        parameters: the learnable parameters (those with ``requires_grad``, in a fixed order).
+        parameters: the parameters, in a fixed order (those without ``requires_grad`` are left
+            out), or ``(name, parameter)`` pairs (``named_parameters()``), the names for errors.
         ensemble_size: ``E`` members, each parameter stacked ``(E, ...)`` (``None``: shared).
 
     Raises:
@@ -94,15 +95,21 @@ class ParameterLayout:
     (4, 3)
     """
 
-    def __init__(self, parameters: Sequence[torch.Tensor], ensemble_size: int | None = None) -> None:
-        self.parameters = [p for p in parameters if p.requires_grad]
+    def __init__(
+        self,
+        parameters: Iterable[torch.Tensor] | Iterable[tuple[str, torch.Tensor]],
+        ensemble_size: int | None = None,
+    ) -> None:
+        named = [item if isinstance(item, tuple) else (str(i), item) for i, item in enumerate(parameters)]
+        named = [(name, p) for name, p in named if p.requires_grad]
+        self.parameters = [p for _, p in named]
         self.members = ensemble_size or 1
         self.ensemble = ensemble_size is not None
-        for index, p in enumerate(self.parameters):
+        for name, p in named:
             if self.ensemble and (p.dim() == 0 or p.shape[0] != self.members):
                 raise ValueError(
                     f"resampling_gradient='recursive' with ensemble_size={ensemble_size}: learnable "
-                    f"parameter {index} has shape {tuple(p.shape)}, expected a leading dimension "
+                    f"parameter {name!r} has shape {tuple(p.shape)}, expected a leading dimension "
                     f"{ensemble_size} (one copy per member)"
                 )
         self.sizes = [p.numel() // self.members for p in self.parameters]

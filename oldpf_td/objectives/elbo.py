@@ -137,7 +137,8 @@ class OnlineELBOLoss(LossModule):
 
     Raises:
         ValueError: an unknown ``resampling_gradient`` or ``score_baseline``, a bad
-            ``score_horizon``, or a resampler the gradient cannot differentiate.
+            ``score_horizon``, a resampler the gradient cannot differentiate, or (``recursive``
+            with ``ensemble_size``) a learnable parameter not stacked per member.
         TypeError: a gradient whose densities a model of the filter lacks.
 
     Returns (from ``forward``):
@@ -204,6 +205,8 @@ class OnlineELBOLoss(LossModule):
         self.ensemble_size = ensemble_size
         self.resampling_gradient = resampling_gradient
         self.score_baseline, self.score_horizon = score_baseline, score_horizon
+        if resampling_gradient == "recursive":
+            self._parameter_layout()  # refuses, by name, a parameter shared by ensemble members
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -262,7 +265,7 @@ class OnlineELBOLoss(LossModule):
 
     def _parameter_layout(self) -> ParameterLayout:
         """The filter's learnable parameters, one ``P``-vector per member (``recursive``)."""
-        return ParameterLayout(list(self.particle_filter.parameters()), self.ensemble_size)
+        return ParameterLayout(self.particle_filter.named_parameters(), self.ensemble_size)
 
     def _conditioning_labels(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """Labels the filter's cloud is conditioned on (none here; see
