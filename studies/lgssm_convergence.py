@@ -35,7 +35,6 @@ import argparse
 import dataclasses
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -230,9 +229,7 @@ def run_particle(
 ) -> list[Values]:
     """The values after every window of ``OnlineLearner`` with ``estimator`` (float32 filter)."""
     members = y.shape[0]
-    dynamics, measurement = linear_gaussian_models(
-        start, members, learn=GROUPS, noise_parameterisation="log"
-    )
+    dynamics, measurement = linear_gaussian_models(start, members, learn=GROUPS, noise_parameterisation="log")
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,
@@ -306,7 +303,7 @@ def main() -> None:
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--lr", type=float, default=0.02, help="Adam's first step")
-    parser.add_argument("--k0", type=float, default=50.0, help="windows before the step has fallen to 2**-0.6")
+    parser.add_argument("--k0", type=float, default=50.0, help="the schedule's scale, in windows")
     parser.add_argument("--mle-iterations", type=int, default=200)
     parser.add_argument(
         "--check-members", type=int, default=2, help="members whose MLE log-likelihood kalman_filter checks"
@@ -342,12 +339,10 @@ def main() -> None:
         for factor in args.starts:
             start = _start(truth, factor)
             tic = time.perf_counter()
-            runner: Callable[[], list[Values]] = (
-                (lambda: run_kalman_window(start, y, args))
-                if estimator == "kalman_window"
-                else (lambda: run_particle(estimator, start, y, args))
-            )
-            record = runner()
+            if estimator == "kalman_window":
+                record = run_kalman_window(start, y, args)
+            else:
+                record = run_particle(estimator, start, y, args)
             wall = time.perf_counter() - tic
             for iterate, values in (("last", record[-1]), ("Polyak", polyak(record))):
                 errors = relative_errors(values, mle)
