@@ -287,6 +287,10 @@ def polyak(record: list[Values]) -> Values:
     return {group: torch.stack([v[group].to(F64) for v in half]).mean(0) for group in GROUPS}
 
 
+def _trace(x: torch.Tensor) -> torch.Tensor:
+    return x.diagonal(dim1=-2, dim2=-1).sum(-1)
+
+
 def _median_worst(x: torch.Tensor, fmt: str) -> str:
     return f"{format(x.median().item(), fmt)} / {format(x.max().item(), fmt)}"
 
@@ -330,8 +334,8 @@ def main() -> None:
     print(header, flush=True)
     rows = [
         "| estimator | start | iterate | A: median / worst | Q: median / worst | R: median / worst "
-        "| log-lik gap per step: median / worst | wall (s) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| Q, R over the MLE's (trace ratio, median) | log-lik gap per step: median / worst | wall (s) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     per_seed: dict[str, dict] = {}
     print("\n".join(rows), flush=True)
@@ -347,15 +351,18 @@ def main() -> None:
             for iterate, values in (("last", record[-1]), ("Polyak", polyak(record))):
                 errors = relative_errors(values, mle)
                 gap = (mle_log_lik - exact_log_likelihood(truth, values, y)) / args.steps
+                ratios = {g: _trace(values[g].to(F64)) / _trace(mle[g]) for g in GROUPS}
                 row = (
                     f"| `{estimator}` | {factor:g}x | {iterate} | "
                     + " | ".join(_median_worst(errors[g], ".3f") for g in GROUPS)
+                    + f" | {ratios['process_noise'].median():.2f}, {ratios['observation_noise'].median():.2f}"
                     + f" | {_median_worst(gap, '.4f')} | {wall:.0f} |"
                 )
                 rows.append(row)
                 print(row, flush=True)
                 per_seed[f"{estimator} {factor:g}x {iterate}"] = {
                     **{g: errors[g].tolist() for g in GROUPS},
+                    **{f"{g}_trace_ratio": ratios[g].tolist() for g in GROUPS},
                     "log_lik_gap_per_step": gap.tolist(),
                     "wall_s": wall,
                 }
