@@ -76,6 +76,7 @@ nav:
   - How-tos:
       - A custom DPF: custom-dpf.md
       - A real series, learned online: howto-real-data.md
+      - Learning parameters online: howto-learn-parameters.md
       - Which resampler: resampling.md
       - Your own stream, checkpoints and resume: live-streams.md
       - Many streams: many-streams.md
