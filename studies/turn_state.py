@@ -19,6 +19,7 @@ step at which the error over the last 100 steps exceeds 200 (the filter lost the
 
     python studies/turn_state.py                 # seeds 0-9, 5,000 steps
     python studies/turn_state.py --seeds 0 1 2 --steps 2000
+    python studies/turn_state.py --near-sensor   # the ESS where the target passes its sensor
 """
 
 from __future__ import annotations
@@ -68,6 +69,8 @@ ROWS = [
     ("the box start, the share, linearised proposal, N = 1,000", "box", True, SHARP, "linearised", 1000),
 ]
 LOST = 200.0
+#: Within this distance of its sensor (m) the target's range reading is sharper than the transition.
+NEAR = 100.0
 
 
 def _noise(scales: tuple[float, float, float]) -> DiagonalGaussianNoise:
@@ -131,6 +134,20 @@ def _line(label: str, errors: torch.Tensor, ess: torch.Tensor | None = None) -> 
     return f"| {label} | " + " | ".join(cells) + " |"
 
 
+def _near_sensor(data, cfg) -> None:
+    """The median ESS at the steps where the target is within ``NEAR`` m of its sensor, and at the
+    others, for the rows from the true start without a share (bootstrap and linearised)."""
+    states = data.stream.get("state")
+    near = (states[..., :2] - torch.tensor(data.params["online"].sensor)).norm(dim=-1) < NEAR
+    print(f"steps within {NEAR:.0f} m of the sensor: {near.float().mean().item():.1%}")
+    print("| row | median ESS near the sensor | elsewhere | median RMSE |")
+    print("| --- | --- | --- | --- |")
+    for row in (r for r in ROWS if r[1] == "true" and not r[2] and r[3] == SHARP):
+        errors, ess = _run(_filter(data, row, cfg), data.stream, cfg.window_length)
+        cells = [ess[near].median(), ess[~near].median(), errors.mean(1).median()]
+        print(f"| {row[0]} | " + " | ".join(f"{c.item():.1f}" for c in cells) + " |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -138,11 +155,17 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--near-sensor", action="store_true", help="only the ESS where the target passes its sensor"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose("online_tracking", overrides=["logger=none", f"steps={args.steps}"])
     data = experiment_data(cfg, args.seeds)
+    if args.near_sensor:
+        _near_sensor(data, cfg)
+        return
     print("| row | median | min | max | per seed | mean ESS | lost at step |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     print(_line("the inverted observation", inversion_errors(data)[INVERSION]))
