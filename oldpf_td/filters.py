@@ -271,8 +271,8 @@ def _kinematic_dynamics(data: ExperimentData, state_normaliser: FixedAffine, com
     return dynamics
 
 
-#: The turn-rate-carrying dynamics' noise before pre-training fits it (position m, velocity m/s,
-#: turn rate rad/s, a step): about the spread of the pre-training states' one-step residuals.
+#: The turn-rate-carrying dynamics' starting noise, which pre-training fits (position m, velocity m/s,
+#: turn rate rad/s, a step).
 TURN_STATE_NOISE = (1.0, 0.1, 1e-4)
 
 
