@@ -248,6 +248,7 @@ class _RunKeys:
     flush_denormal: bool = True
     network_kernels: str = "reference"
     progress: bool = True
+    draw_seed: int | None = None
     record_nonfinite: bool = False
     checkpoint_dir: str | None = None
     checkpoint_every: int = 50

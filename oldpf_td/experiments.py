@@ -126,6 +126,22 @@ def set_online_hyperparameters(
             group["betas"] = (group["betas"][0], beta2)
 
 
+def online_draw_seed(cfg: Any, seeds: list[int]) -> int:
+    """The seed of the online filters' random draws: ``cfg.draw_seed``, or the first seed + 1.
+
+    Every method of a run starts from it, so the methods share their draws (common random
+    numbers); another ``draw_seed`` on the same data measures the filter's own Monte Carlo
+    spread.
+
+    >>> from types import SimpleNamespace
+    >>> online_draw_seed(SimpleNamespace(draw_seed=None), [3, 4])
+    4
+    >>> online_draw_seed(SimpleNamespace(draw_seed=7), [3])
+    7
+    """
+    return seeds[0] + 1 if cfg.draw_seed is None else int(cfg.draw_seed)
+
+
 def _set_online(optimizer: torch.optim.Optimizer, cfg: Any) -> None:
     set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
 
@@ -388,7 +404,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             # steps would then update in place for the methods after it.
             optimizer.load_state_dict(copy.deepcopy(optimizer_state))
         _set_online(optimizer, cfg)
-        torch.manual_seed(seeds[0] + 1)
+        torch.manual_seed(online_draw_seed(cfg, seeds))
         plan, loss_options = _OnlinePlan(particle_filter, optimizer, stream, ensemble, method), None
         if method == "semi":
             plan.stream, loss_options = semi_supervised(cfg, data, stream, seeds[0])

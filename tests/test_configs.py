@@ -159,6 +159,19 @@ def test_run_experiment_is_reproducible() -> None:
     assert not torch.equal(first, run_experiment(other)["ol_dpf"]["errors"])
 
 
+def test_draw_seed_changes_the_filters_draws_and_not_the_data() -> None:
+    """``draw_seed`` seeds the online filters' draws alone: its default is the seed + 1 (the
+    same run to the bit); another value keeps the stream and pre-training and changes the
+    errors."""
+    base = [*TINY, "experiment.d=2", "logger=none", "methods=[pretrained]", "steps=20"]
+    first = run_experiment(_compose("online_lgssm", base))
+    same = run_experiment(_compose("online_lgssm", [*base, "draw_seed=1"]))
+    other = run_experiment(_compose("online_lgssm", [*base, "draw_seed=5"]))
+    assert torch.equal(first["pretrained"]["errors"], same["pretrained"]["errors"])
+    assert first["pretrained"]["pretrain_losses"] == other["pretrained"]["pretrain_losses"]
+    assert not torch.equal(first["pretrained"]["errors"], other["pretrained"]["errors"])
+
+
 def test_a_non_finite_method_is_recorded_when_asked(monkeypatch) -> None:
     original = experiments.OnlineLearner.run
 
