@@ -13,7 +13,7 @@ defaults:
   - baselines: default
   - logger: wandb
   - _self_
-  - setup: sensor        # what the filter knows of the task: sensor (the default) | generic (the paper's NF-DPF) | turn_state (the kinematics known, the turn in the state, N = 1,000); after _self_, so it sets its keys
+  - setup: turn_state    # what the filter knows of the task: turn_state (the default: the sensor's form and the kinematics known, the turn in the state, N = 1,000) | sensor (the sensor's form, generic flow dynamics) | generic (the paper's NF-DPF); after _self_, so it sets its keys
 
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass

@@ -1,7 +1,8 @@
 """How far a pre-trained filter drifts from the true state once its cloud is set to it.
 
     python studies/restart_drift.py setup=generic        # the paper's NF-DPF
-    python studies/restart_drift.py                      # the main job's default (sensor)
+    python studies/restart_drift.py setup=sensor         # generic flow dynamics, N = 100
+    python studies/restart_drift.py                      # the main job's default (turn_state)
 
 Pre-trains the filter of the main job's configuration (arguments are hydra overrides), then,
 frozen, restarts it on the online stream every ``STRIDE`` steps with every particle at the

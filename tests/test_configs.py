@@ -74,15 +74,20 @@ def test_tracking_config_defaults() -> None:
     cfg = _compose("online_tracking")
     assert cfg.experiment.name == "tracking"
     assert list(cfg.methods) == list(PAPER_METHODS)
-    assert cfg.window_length == 10 and cfg.num_particles == 100 and cfg.steps == 5000
+    assert cfg.window_length == 10 and cfg.num_particles == 1000 and cfg.steps == 5000
     assert cfg.optimizer.name == "adamw"
     assert cfg.optimizer.lr == cfg.experiment.lr == 0.005  # interpolated from the experiment
     assert cfg.logger.kind in LOGGER_KINDS
     assert cfg.filter.resampler == "systematic"
-    # The default knows the sensor's form, defends against a lost cloud and learns the dynamics.
+    # The default knows the sensor's form and the kinematics with the turn in the state, defends
+    # against a lost cloud and learns the dynamics' noise.
     assert cfg.filter.measurement == "known" and cfg.filter.proposal == "bootstrap"
+    assert cfg.filter.dynamics == "turn_state"
     assert cfg.filter.defensive_fraction == 0.1 and list(cfg.online_learn) == ["dynamics"]
     assert cfg.pretrain.profile == "converged" and cfg.pretrain.objective == "likelihood"
+    sensor = _compose("online_tracking", ["setup=sensor"])  # generic flow dynamics, 100 particles
+    assert sensor.filter.dynamics == "flow" and sensor.num_particles == 100
+    assert sensor.filter.measurement == "known" and list(sensor.online_learn) == ["dynamics"]
     generic = _compose("online_tracking", ["setup=generic"])  # the paper's NF-DPF, one override away
     assert generic.filter.measurement == "flow" and generic.filter.proposal == "flow"
     assert generic.filter.defensive_fraction is None and generic.pretrain.profile == "paper"
@@ -662,7 +667,8 @@ def test_turn_constants_are_config_keys() -> None:
 
 def _beside_generic_dynamics(overrides: list[str], dynamics: str):
     """``(cfg, data, filter, generic)``: the tracking filter with ``filter.dynamics=dynamics`` and
-    the generic one, each built from the same seed."""
+    the generic one (``setup=sensor``'s), each built from the same seed."""
+    overrides = ["setup=sensor", *overrides]
     cfg = _compose("online_tracking", [*overrides, f"filter.dynamics={dynamics}"])
     data = experiments.experiment_data(cfg, [0])
     torch.manual_seed(0)

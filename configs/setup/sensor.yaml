@@ -1,5 +1,5 @@
 # @package _global_
-# The main job's default: what it knows of the task is the sensor's physical form
+# What the filter knows of the task is the sensor's physical form
 # (RSS and bearing from a sensor at an unknown position with unknown gain; those constants are
 # fitted in pre-training and kept online: the sensor does not change). The dynamics are a
 # generic flow on fixed physical scales, proposing (bootstrap) with a 10% defensive share drawn from the sensor's
