@@ -24,7 +24,9 @@ __version__ = "0.1.0"
 _MODULES = "oldpf_td.modules"
 _EXPORTS = {
     # the filter and its step's parts
-    **dict.fromkeys(["ParticleFilter", "build_filter", "drawing_from"], f"{_MODULES}.filter"),
+    **dict.fromkeys(
+        ["GenericStepWarning", "ParticleFilter", "build_filter", "drawing_from"], f"{_MODULES}.filter"
+    ),
     **dict.fromkeys(
         ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"], f"{_MODULES}.components"
     ),

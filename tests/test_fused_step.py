@@ -19,7 +19,7 @@ from tensordict.nn import TensorDictSequential, set_skip_existing
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules import components as c
 from oldpf_td.modules.defensive import IndependentGaussian, defend
-from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.filter import GenericStepWarning, ParticleFilter, build_filter
 from oldpf_td.modules.gradients import resampling_gradient_mode
 from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.nfdpf import nf_dpf
@@ -209,12 +209,54 @@ def _falls_back(
     assert pf._fused_step(particles) is None
 
 
-def test_custom_step_runs_generic() -> None:
+def _readme_filter(container: type[TensorDictSequential] = TensorDictSequential) -> ParticleFilter:
+    """The README's composition: the library's modules in a sequential of ``container``."""
     dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
-    step = TensorDictSequential(
+    dynamics.mean_map.layer.weight.requires_grad_(True)
+    step = container(
         c.Propose(None, dynamics), c.Likelihood(measurement), c.Weigh(True), c.Estimate(), Resampler()
     )
-    _falls_back(ParticleFilter(step, prior, N), _observations(), "not a FilterStep")
+    return ParticleFilter(step, prior, N)
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["no_grad", "grad"])
+def test_a_plain_sequential_of_library_modules_runs_fused(grad: bool) -> None:
+    pf = _readme_filter()
+    assert pf._fused_step(None) is not None
+    _assert_equivalent(pf, _observations(missing=True), grad)
+
+
+def test_a_sequential_subclass_runs_generic() -> None:
+    class Logged(TensorDictSequential):
+        pass
+
+    _falls_back(_readme_filter(Logged), _observations(), "not a TensorDictSequential or a FilterStep")
+
+
+def test_the_generic_step_is_warned_about_once_per_filter_and_reason() -> None:
+    pf, window = _lgssm_filter(), TensorDict({"observation": _observations()}, [B, L])
+    pf.step.module["weigh"].register_forward_pre_hook(lambda module, args: None)
+    with pytest.warns(GenericStepWarning, match="has hooks") as caught:
+        pf(window)
+        pf(window)
+    assert len([w for w in caught if issubclass(w.category, GenericStepWarning)]) == 1
+    other = _lgssm_filter()
+    other.step.module["weigh"].register_forward_pre_hook(lambda module, args: None)
+    with pytest.warns(GenericStepWarning):  # another filter is told again
+        other(window)
+
+
+@pytest.mark.parametrize("case", ["fused_false", "marginal", "fused"])
+def test_no_warning_where_the_generic_step_is_chosen_or_the_step_fuses(case: str) -> None:
+    import warnings
+
+    pf, window = _lgssm_filter(), TensorDict({"observation": _observations()}, [B, L])
+    pf.fused = False if case == "fused_false" else None
+    mode = "marginal" if case == "marginal" else "values"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", GenericStepWarning)
+        with resampling_gradient_mode(mode):
+            pf(window)
 
 
 def test_unknown_module_runs_generic() -> None:

@@ -11,6 +11,7 @@ caller decides whether to detach the particles it carries to the next window.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -25,13 +26,14 @@ from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.fused import FusedStep, Labels, fuse
-from oldpf_td.modules.gradients import detaches_values
+from oldpf_td.modules.gradients import current_mode, detaches_values
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, DEFAULT_ESS_THRESHOLD, Resampler
 
 __all__ = [
     "OPTIONAL_STEP_OUTPUT_KEYS",
     "STEP_OUTPUT_KEYS",
     "FilterStep",
+    "GenericStepWarning",
     "ParticleFilter",
     "build_filter",
     "drawing_from",
@@ -149,6 +151,10 @@ def build_filter(
     )
 
 
+class GenericStepWarning(UserWarning):
+    """A filter whose step cannot run fused runs the generic step (once per filter and reason)."""
+
+
 class FilterStep(TensorDictSequential):
     """The filter step: a ``TensorDictSequential`` with a lean plain call.
 
@@ -159,6 +165,9 @@ class FilterStep(TensorDictSequential):
     few tens of microseconds a step). Every other call goes through
     ``TensorDictSequential.forward``.
     """
+
+    #: Its calls are ``TensorDictSequential``'s, so the fused step may stand for it.
+    calls_as_sequential = True
 
     def forward(self, tensordict: TensorDictBase = None, *args, **kwargs) -> TensorDictBase:
         if (
@@ -533,8 +542,22 @@ class ParticleFilter(nn.Module):
             for name in ("fused", "compile_step"):
                 if getattr(self, name):
                     raise ValueError(f"{name}=True: the step cannot run fused: {fused}")
+            self._warn_generic_once(fused)
             return None
         return fused
+
+    def _warn_generic_once(self, reason: str) -> None:
+        """Say once per filter and reason why it runs the generic (slower) step."""
+        warned = self.__dict__.setdefault("_generic_step_reasons", set())
+        if reason in warned or current_mode() == "marginal":  # marginal: generic by design
+            return
+        warned.add(reason)
+        warnings.warn(
+            f"ParticleFilter runs the generic step, not the fused one (slower a step): {reason}. "
+            "Pass fused=False to choose the generic step without this warning.",
+            GenericStepWarning,
+            stacklevel=2,
+        )
 
     def _run_fused(
         self,

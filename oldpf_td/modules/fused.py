@@ -12,12 +12,16 @@ call (the models' ``sample`` and ``log_prob``, :func:`~oldpf_td.modules.componen
 tensors, with no TensorDict inside the loop: the same random draws, outputs equal to the bit and
 the same gradients as the generic step (``tests/test_fused_step.py``).
 
-Anything else runs the generic step: a step that is not a :class:`~oldpf_td.modules.filter.FilterStep`
+A plain ``TensorDictSequential`` of the library's modules (the README's composition) runs
+fused as :func:`~oldpf_td.modules.filter.build_filter`'s ``FilterStep`` does. Anything else
+runs the generic step, and :class:`~oldpf_td.modules.filter.ParticleFilter` warns once why: a
+step that is not a ``TensorDictSequential`` (or a ``FilterStep``)
 of exactly those module types with their default keys, hooks on the step or its modules (or
 global module hooks), tensordict's ``skip_existing``, the ``marginal`` resampling gradient (its
 cloud leaves live in the particle TensorDict), a resampler that transports the cloud (``ot``:
 the fused step gathers ancestor indices), carried particles with leaves besides ``x`` and
-``log_weight``, and outputs that the step does not write. :func:`fuse` returns the reason then.
+``log_weight``, and outputs that the step does not write. :func:`fuse` returns the reason then. The
+``marginal`` gradient runs the generic step by design and is not warned about.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import skip_existing
+from tensordict.nn import TensorDictSequential, skip_existing
 from torch import nn
 from torch.nn.modules import module as torch_module
 
@@ -263,10 +267,8 @@ def fuse(
         all_outputs: the outputs a step always writes.
         particles: the carried particle state (``None``: fresh particles from the prior).
     """
-    from oldpf_td.modules.filter import FilterStep  # the filter module imports this one
-
-    if type(step) is not FilterStep:
-        return f"the step is a {type(step).__name__}, not a FilterStep"
+    if type(step) is not TensorDictSequential and not getattr(type(step), "calls_as_sequential", False):
+        return f"the step is a {type(step).__name__}, not a TensorDictSequential or a FilterStep"
     if step.inplace is not None or step.partial_tolerant or step._select_before_return or skip_existing():
         return "the step is not called in its default configuration"
     container = step.module
