@@ -38,7 +38,7 @@ from oldpf_td.filters import (
     proposal_kind,
     resampling_gradient,
 )
-from oldpf_td.methods import get_method
+from oldpf_td.methods import get_method, method_names
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
@@ -60,11 +60,9 @@ from oldpf_td.tasks import (
     make_data,
     standardiser,
 )
-from oldpf_td.training import METHODS
 
 __all__ = [
     "COMPONENTS",
-    "EXPERIMENT_METHODS",
     "LABEL_SCALES",
     "LINEAR_INITS",
     "PRETRAINED_FILE",
@@ -80,6 +78,7 @@ __all__ = [
     "dynamics_linear_weight",
     "elbo_options",
     "experiment_data",
+    "experiment_methods",
     "label_scale",
     "learned_components",
     "make_data",
@@ -99,8 +98,17 @@ __all__ = [
 
 #: ``ol_dpf`` and the oracle from several starts of the turn constant (see :func:`run_experiment`).
 STARTS_METHODS = ("ol_dpf_starts", "oracle_starts")
-#: The learner's methods and :data:`STARTS_METHODS`.
-EXPERIMENT_METHODS = (*METHODS, *STARTS_METHODS)
+
+
+def experiment_methods() -> tuple[str, ...]:
+    """The methods a config may name: the registry's (:func:`~oldpf_td.methods.method_names`,
+    read at the call, so a method added with :func:`~oldpf_td.methods.register_method` runs
+    from a config) and :data:`STARTS_METHODS`.
+
+    >>> {"pretrained", "ol_dpf", "oracle", "ol_dpf_starts"} <= set(experiment_methods())
+    True
+    """
+    return (*method_names(), *STARTS_METHODS)
 
 
 def set_online_hyperparameters(
@@ -374,9 +382,10 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         ``"pretrain_member_losses"``, per step a list of each seed's loss; the same
         for all methods).
     """
+    known = experiment_methods()
     for method in cfg.methods:
-        if method not in EXPERIMENT_METHODS:
-            raise ValueError(f"unknown method {method!r}; known: {list(EXPERIMENT_METHODS)}")
+        if method not in known:
+            raise ValueError(f"unknown method {method!r}; known: {list(known)}")
     seeds = list(cfg.seeds or [cfg.seed])
     pre = saved_pretraining(cfg)
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses

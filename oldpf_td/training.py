@@ -40,7 +40,6 @@ from oldpf_td.pretrain_guard import (
 )
 
 __all__ = [
-    "METHODS",
     "PAPER_METHODS",
     "PRETRAIN_OBJECTIVES",
     "NonFiniteError",
@@ -55,8 +54,6 @@ __all__ = [
 PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
 #: Pre-training objectives: the filtering error (the paper's) or each component's likelihood.
 PRETRAIN_OBJECTIVES = ("filter", "likelihood")
-#: The built-in methods of :mod:`oldpf_td.methods`.
-METHODS = (*PAPER_METHODS, "replay", "semi", "oracle_likelihood")
 
 
 def _member_batches(

@@ -86,7 +86,6 @@ def _run(job: tuple[str, int, list[str]]) -> list[str]:
         register_method(
             Method("oracle_memory", lambda pf, e, o: MemoryLikelihoodLoss(pf, e, memory), needs=("state",))
         )
-        experiments.EXPERIMENT_METHODS = (*experiments.EXPERIMENT_METHODS, "oracle_memory")
     records: list[tuple[torch.Tensor, torch.Tensor]] = []
     plain_errors = online.step_errors
 

@@ -28,6 +28,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.experiments import elbo_options, make_filter, observation_norm, run_experiment
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
+from oldpf_td.methods import method_names
 from oldpf_td.training import PAPER_METHODS, NonFiniteError, OnlineLearner
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -200,6 +201,20 @@ def test_known_tracking_measurement_runs_several_seeds_in_one_pass() -> None:
     results = run_experiment(_compose("online_tracking", overrides))
     assert results["ol_dpf"]["errors"].shape == (2, 40)
     assert torch.isfinite(results["ol_dpf"]["errors"]).all()
+
+
+def test_a_method_registered_from_outside_runs_from_a_config() -> None:
+    """A method added with ``register_method`` (the oracle's loss under a new name) runs from
+    ``methods=[...]`` and, from the same start and draws, gives the oracle's errors exactly."""
+    from oldpf_td.methods import Method, get_method, register_method
+
+    if "toy_supervised" not in method_names():
+        register_method(Method("toy_supervised", get_method("oracle").make_loss, needs=("state",)))
+    overrides = [*TINY, "experiment.d=2", "logger=none", "steps=20", "methods=[oracle,toy_supervised]"]
+    results = run_experiment(_compose("online_lgssm", overrides))
+    assert torch.equal(results["toy_supervised"]["errors"], results["oracle"]["errors"])
+    with pytest.raises(ValueError, match="unknown method 'no_such_method'"):
+        run_experiment(_compose("online_lgssm", [*overrides[:-1], "methods=[no_such_method]"]))
 
 
 def test_online_lr_changes_online_learning_only() -> None:

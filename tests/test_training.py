@@ -26,6 +26,7 @@ from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
+from oldpf_td.methods import method_names
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import LinearMap
@@ -34,7 +35,7 @@ from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
-from oldpf_td.training import METHODS, NonFiniteError, OnlineLearner, make_optimizer, pretrain
+from oldpf_td.training import NonFiniteError, OnlineLearner, make_optimizer, pretrain
 
 D = 2
 
@@ -134,7 +135,7 @@ def _state(pf: ParticleFilter) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in pf.state_dict().items()}
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", method_names())  # the built-in ones at collection
 def test_methods_run_end_to_end(method: str) -> None:
     stream = _short_stream()
     pf = _nf_filter()
