@@ -52,8 +52,11 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params
-from oldpf_td.experiments import make_data, make_filter
-from oldpf_td.training import OnlineLearner, make_optimizer, pretrain, step_errors
+from oldpf_td.filters import make_filter
+from oldpf_td.online import OnlineLearner, step_errors
+from oldpf_td.optim import make_optimizer
+from oldpf_td.tasks import make_data
+from oldpf_td.training import pretrain
 
 MIB = 2**20
 FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "filter" / "nf.yaml"

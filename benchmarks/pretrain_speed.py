@@ -48,10 +48,12 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.filters import make_filter
 from oldpf_td.modules.mlp_kernels import KERNELS, network_kernels
+from oldpf_td.optim import make_optimizer
 from oldpf_td.runtime import configure_cpu
-from oldpf_td.training import make_optimizer, pretrain
+from oldpf_td.tasks import make_data
+from oldpf_td.training import pretrain
 
 BATCH = 10
 

@@ -41,7 +41,7 @@ from step_speed import best_median, build
 
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.objectives import OnlineELBOLoss
-from oldpf_td.training import make_optimizer
+from oldpf_td.optim import make_optimizer
 
 
 def _sync(device: torch.device) -> None:

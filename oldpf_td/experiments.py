@@ -27,70 +27,33 @@ from oldpf_td.addons.selection import followed_windows, select_by_evidence, wind
 from oldpf_td.data.labels import LABEL_KEY, label_mask, with_labels
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.filters import (
-    COMPONENTS,
-    LINEAR_INITS,
-    PROPOSALS,
-    dynamics_linear_weight,
     elbo_options,
     frozen_components,
     learned_components,
     make_filter,
-    proposal_kind,
-    resampling_gradient,
 )
 from oldpf_td.methods import get_method, method_names
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
 from oldpf_td.pretraining import (
-    PRETRAIN_CONFIG_KEYS,
-    PRETRAIN_PROFILES,
-    PRETRAINED_FILE,
-    Pretrained,
-    converged_profile,
-    pretrain_config,
-    pretrained_filter,
     saved_pretraining,
 )
 from oldpf_td.tasks import (
-    PRETRAIN_STAGES,
     ExperimentData,
-    experiment_data,
     increment_scale,
-    make_data,
     standardiser,
 )
 
 __all__ = [
-    "COMPONENTS",
     "LABEL_SCALES",
-    "LINEAR_INITS",
-    "PRETRAINED_FILE",
-    "PRETRAIN_CONFIG_KEYS",
-    "PRETRAIN_PROFILES",
-    "PRETRAIN_STAGES",
-    "PROPOSALS",
     "STARTS_METHODS",
-    "ExperimentData",
-    "Pretrained",
     "check_obs_norm_supported",
-    "converged_profile",
-    "dynamics_linear_weight",
-    "elbo_options",
-    "experiment_data",
     "experiment_methods",
     "label_scale",
-    "learned_components",
-    "make_data",
-    "make_filter",
     "observation_norm",
-    "pretrain_config",
     "pretrain_replay",
-    "pretrained_filter",
-    "proposal_kind",
-    "resampling_gradient",
     "run_experiment",
-    "saved_pretraining",
     "set_online_hyperparameters",
     "summarise",
 ]
@@ -174,6 +137,7 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     Gaussian experiment only: the tracking bearing is an angle.
 
     >>> from types import SimpleNamespace
+    >>> from oldpf_td.tasks import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="paper"), [0], 30, 4, 5)
     >>> observation_norm(data, True).reference_std.shape, observation_norm(data, False)
     (torch.Size([2]), None)
@@ -212,6 +176,7 @@ def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> P
     >>> from omegaconf import OmegaConf
     >>> from types import SimpleNamespace
     >>> cfg = OmegaConf.create({"replay": {"weight": 0.5, "batch_size": 1, "length": None}, "device": "cpu"})
+    >>> from oldpf_td.tasks import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> pretrain_replay(cfg, data, "ol_dpf", 0).sample().batch_size
     torch.Size([2, 5])
@@ -366,7 +331,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     (``cfg.start_forget`` per window; :func:`~oldpf_td.addons.selection.select_by_evidence`);
     ``oracle_starts`` does the same with the oracle, following the lowest discounted error.
 
-    A :class:`~oldpf_td.training.NonFiniteError` in one method stops the run,
+    A :class:`~oldpf_td.optim.NonFiniteError` in one method stops the run,
     unless ``cfg.record_nonfinite`` is true: then that method's entry is
     ``{"stopped": message}`` and the other methods still run.
 

@@ -1,6 +1,6 @@
 """Online methods as a registry: each names the loss it minimises and whether it learns.
 
-:class:`~oldpf_td.training.OnlineLearner` takes a method by name or as a :class:`Method`, or
+:class:`~oldpf_td.online.OnlineLearner` takes a method by name or as a :class:`Method`, or
 any torchrl ``LossModule`` through ``loss_module=``; it never compares method names. The
 built-in methods:
 

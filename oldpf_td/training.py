@@ -2,8 +2,8 @@
 
 :func:`pretrain` fits a filter on labelled trajectories, by its filtering error (the paper's
 objective) or by each component's likelihood (``objective="likelihood"``, the converged profile
-of :mod:`oldpf_td.pretrain_guard`). Online learning is in :mod:`oldpf_td.online`; the names it
-exports are re-exported here, where earlier code imports them.
+of :mod:`oldpf_td.pretrain_guard`). Online learning is in :mod:`oldpf_td.online`, the optimiser
+helpers in :mod:`oldpf_td.optim`.
 """
 
 from __future__ import annotations
@@ -20,13 +20,10 @@ from oldpf_td.addons.replay import member_orders
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.fused import recompile_limit
 from oldpf_td.objectives import ComponentLikelihoodLoss, SupervisedLoss
-from oldpf_td.online import OnlineLearner, OnlineResult, step_errors
 from oldpf_td.optim import (
-    NonFiniteError,
     check_grad_clip,
     clip_gradients,
     guard_finite,
-    make_optimizer,
     member_norms,
     total_norm,
 )
@@ -42,12 +39,7 @@ from oldpf_td.pretrain_guard import (
 __all__ = [
     "PAPER_METHODS",
     "PRETRAIN_OBJECTIVES",
-    "NonFiniteError",
-    "OnlineLearner",
-    "OnlineResult",
-    "make_optimizer",
     "pretrain",
-    "step_errors",
 ]
 
 #: The paper's three methods (the default of every run config).

@@ -43,17 +43,12 @@ from tensordict import TensorDictBase
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.experiments import (
-    Pretrained,
-    elbo_options,
-    frozen_components,
-    learned_components,
-    pretrained_filter,
-    set_online_hyperparameters,
-)
+from oldpf_td.experiments import frozen_components, set_online_hyperparameters
+from oldpf_td.filters import elbo_options, learned_components
 from oldpf_td.modules.nfdpf import MEAN_BOUND
+from oldpf_td.online import OnlineLearner
+from oldpf_td.pretraining import Pretrained, pretrained_filter
 from oldpf_td.reproduction import setting_config
-from oldpf_td.training import OnlineLearner
 
 TAIL = 1000
 

@@ -34,8 +34,10 @@ from hydra import compose, initialize_config_dir
 
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import COMPONENTS, elbo_options, observation_norm, pretrained_filter
+from oldpf_td.experiments import observation_norm
+from oldpf_td.filters import COMPONENTS, elbo_options
 from oldpf_td.objectives.elbo import OnlineELBOLoss
+from oldpf_td.pretraining import pretrained_filter
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

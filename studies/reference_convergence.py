@@ -14,8 +14,8 @@ from types import SimpleNamespace
 
 import torch
 
-from oldpf_td.experiments import make_data
 from oldpf_td.reproduction import optimal_reference_errors, seed_statistics
+from oldpf_td.tasks import make_data
 
 
 def main() -> None:

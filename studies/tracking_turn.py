@@ -36,8 +36,9 @@ from hydra import compose, initialize_config_dir
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.addons.multistart import replicate_streams
 from oldpf_td.addons.selection import select_by_evidence
-from oldpf_td.experiments import make_data, make_filter
-from oldpf_td.training import OnlineLearner, OnlineResult
+from oldpf_td.filters import make_filter
+from oldpf_td.online import OnlineLearner, OnlineResult
+from oldpf_td.tasks import make_data
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

@@ -23,13 +23,10 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
-from oldpf_td.experiments import (
-    frozen_components,
-    learned_components,
-    pretrained_filter,
-    set_online_hyperparameters,
-)
-from oldpf_td.training import OnlineLearner
+from oldpf_td.experiments import frozen_components, set_online_hyperparameters
+from oldpf_td.filters import learned_components
+from oldpf_td.online import OnlineLearner
+from oldpf_td.pretraining import pretrained_filter
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 TERMS = ("log_likelihood", "log_transition", "log_proposal")

@@ -26,7 +26,8 @@ from oldpf_td.data.windows import load_stream, save_stream
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.training import OnlineLearner, OnlineResult, make_optimizer
+from oldpf_td.online import OnlineLearner, OnlineResult
+from oldpf_td.optim import make_optimizer
 
 D = 2
 

@@ -18,7 +18,8 @@ from oldpf_td.data.tracking import initial_state, tracking_params
 from oldpf_td.modules.tracking_models import TrackingDynamics
 from oldpf_td.objectives import ComponentLikelihoodLoss, likelihood
 from oldpf_td.objectives.likelihood import component_log_density, filter_components, has_density
-from oldpf_td.training import make_optimizer, pretrain
+from oldpf_td.optim import make_optimizer
+from oldpf_td.training import pretrain
 
 
 def _trajectories(count: int = 6):

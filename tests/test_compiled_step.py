@@ -22,13 +22,14 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.filters import make_filter
 from oldpf_td.modules import fused as fused_module
 from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, build_filter
 from oldpf_td.modules.fused import FusedStep, fuse
 from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.tasks import make_data
 
 D, B, L, N = 2, 3, 6, 16
 

@@ -22,14 +22,17 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from run_scripts import run_together
 
-from oldpf_td import experiments, pretraining
+from oldpf_td import experiments, filters, pretraining, tasks
 from oldpf_td.checkpoints import SetupMismatchError
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.experiments import elbo_options, make_filter, observation_norm, run_experiment
+from oldpf_td.experiments import observation_norm, run_experiment
+from oldpf_td.filters import elbo_options, make_filter
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
 from oldpf_td.methods import method_names
-from oldpf_td.training import PAPER_METHODS, NonFiniteError, OnlineLearner
+from oldpf_td.online import OnlineLearner
+from oldpf_td.optim import NonFiniteError
+from oldpf_td.training import PAPER_METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -276,7 +279,7 @@ def test_replay_weight_reaches_the_learning_methods_only() -> None:
     with pytest.raises(ValueError, match="method 'replay' needs replay trajectories"):
         run_experiment(_compose("online_lgssm", [*overrides, "methods=[replay]"]))
     cfg = _compose("online_lgssm", [*overrides, "replay.weight=1.0"])
-    data = experiments.experiment_data(cfg, [0, 1])
+    data = tasks.experiment_data(cfg, [0, 1])
     with pytest.raises(ValueError, match="not supported with method 'ol_dpf_starts'"):
         experiments.pretrain_replay(cfg, data, "ol_dpf_starts", 0)
 
@@ -307,7 +310,7 @@ def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
             "online_lgssm", [*overrides, "online_learn=[measurement]", "oracle_learn=[dynamics,proposal]"]
         )
     )
-    everything = list(experiments.COMPONENTS)  # pre-training learns them all
+    everything = list(filters.COMPONENTS)  # pre-training learns them all
     first = [everything, ["measurement"], ["measurement"]]
     assert seen == [*first, everything, ["measurement"], ["dynamics", "proposal"]]
     with pytest.raises(ValueError, match=r"unknown components \['turn'\]"):
@@ -316,17 +319,17 @@ def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
 
 def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "pretrain.learn=[proposal]"])
-    trained = experiments.pretrained_filter(cfg).particle_filter
+    trained = pretraining.pretrained_filter(cfg).particle_filter
     torch.manual_seed(cfg.seed)  # the draws pretrained_filter makes before pre-training
-    data = experiments.experiment_data(cfg, [cfg.seed])
+    data = tasks.experiment_data(cfg, [cfg.seed])
     initial = make_filter(data, cfg.filter, cfg.num_particles)
-    for name, (module, attribute) in experiments.COMPONENTS.items():
+    for name, (module, attribute) in filters.COMPONENTS.items():
         before = getattr(initial.step.module[module], attribute).parameters()
         after = getattr(trained.step.module[module], attribute).parameters()
         same = all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
         assert same == (name != "proposal"), name
     with pytest.raises(ValueError, match=r"unknown components \['flow'\]"):
-        experiments.pretrained_filter(
+        pretraining.pretrained_filter(
             _compose("online_lgssm", [*TINY, "experiment.d=2", "pretrain.learn=[flow]"])
         )
 
@@ -335,8 +338,8 @@ def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() ->
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
 def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(name: str, variant: str) -> None:
     overrides = [*TINY, *EXPERIMENTS[name], f"experiment.variant={variant}", "seeds=[0,1]"]
-    protocol = experiments.experiment_data(_compose(name, overrides), [0, 1])
-    control = experiments.experiment_data(_compose(name, [*overrides, "pretrain.stage=online"]), [0, 1])
+    protocol = tasks.experiment_data(_compose(name, overrides), [0, 1])
+    control = tasks.experiment_data(_compose(name, [*overrides, "pretrain.stage=online"]), [0, 1])
     assert torch.equal(protocol.stream.get("observation"), control.stream.get("observation"))
     assert torch.equal(protocol.stream.get("state"), control.stream.get("state"))
     # Member 1's pre-training set is the online model's, drawn first from seed 1's generator.
@@ -354,12 +357,12 @@ def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(nam
     with pytest.raises(
         ValueError, match=r"pretrain_stage \(pretrain.stage\) must be one of \['pretrain', 'online'\]"
     ):
-        experiments.experiment_data(_compose(name, [*overrides, "pretrain.stage=shifted"]), [0])
+        tasks.experiment_data(_compose(name, [*overrides, "pretrain.stage=shifted"]), [0])
 
 
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]"])
-    data = experiments.experiment_data(cfg, cfg.seeds)
+    data = tasks.experiment_data(cfg, cfg.seeds)
     norm = observation_norm(data, True)
     normaliser = (
         make_filter(data, cfg.filter, cfg.num_particles).step.module["likelihood"].measurement.normaliser
@@ -375,7 +378,7 @@ def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() 
 def test_filter_soft_alpha_reaches_the_resampler() -> None:
     for override, expected in (([], None), (["filter.soft_alpha=0.5"], 0.5)):
         cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *override])
-        data = experiments.experiment_data(cfg, cfg.seed)
+        data = tasks.experiment_data(cfg, cfg.seed)
         resampler = make_filter(data, cfg.filter, cfg.num_particles).step.module["resample"]
         assert resampler.soft_alpha == expected and resampler.ess_threshold == cfg.filter.ess_threshold
 
@@ -384,7 +387,7 @@ def test_filter_soft_alpha_reaches_the_resampler() -> None:
 def test_filter_proposal_bootstrap_drops_the_proposal_network(name: str) -> None:
     for kind, bootstrap in (("flow", False), ("bootstrap", True)):
         cfg = _compose(name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.proposal={kind}"])
-        data = experiments.experiment_data(cfg, cfg.seed)
+        data = tasks.experiment_data(cfg, cfg.seed)
         modules = make_filter(data, cfg.filter, cfg.num_particles).step.module
         assert ("transition" in modules) is not bootstrap
         assert (modules["propose"].proposal is None) is bootstrap
@@ -400,7 +403,7 @@ def test_dynamics_linear_init_sets_only_the_dynamics_linear_part(name: str) -> N
         cfg = _compose(
             name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.dynamics_linear_init={kind}"]
         )
-        data = experiments.experiment_data(cfg, cfg.seed)
+        data = tasks.experiment_data(cfg, cfg.seed)
         torch.manual_seed(0)
         filters[kind] = make_filter(data, cfg.filter, cfg.num_particles)
     key = "step.module.propose.dynamics.mean_map.inner.linear.layer.weight"
@@ -518,7 +521,7 @@ def _check_run_folder(folder: Path) -> dict:
     ]
     # The constants and the inversion's position error against computations of their own on
     # the run's stream (the inversion's position: the sensor plus the RSS's range along the bearing).
-    data = experiments.experiment_data(config, [config.seed])
+    data = tasks.experiment_data(config, [config.seed])
     state, observation = data.stream.get("state")[0], data.stream.get("observation")[0]
     box_centre = (data.prior.low + data.prior.high) / 2
     params = data.params["online"]
@@ -569,7 +572,7 @@ def test_example_script_multirun(example_runs) -> None:
 def test_filter_score_gradient_reaches_the_resampler_and_the_loss() -> None:
     score = ["filter.resampler=multinomial", "filter.resampling_gradient=score", "filter.score_horizon=3"]
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *score])
-    data = experiments.experiment_data(cfg, cfg.seed)
+    data = tasks.experiment_data(cfg, cfg.seed)
     pf = make_filter(data, cfg.filter, cfg.num_particles)
     assert pf.step.module["resample"].record_ancestor_log_prob
     learner = OnlineLearner(
@@ -643,7 +646,7 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
     resumed = run_experiment(_compose("online_lgssm", [*job, "resume=true"]))
     assert list(resumed) == ["pretrained", "ol_dpf", "oracle"]
     for method, result in resumed.items():
-        assert result["pretrain_loaded_from"] == str(folder / experiments.PRETRAINED_FILE)
+        assert result["pretrain_loaded_from"] == str(folder / pretraining.PRETRAINED_FILE)
         assert torch.equal(result["errors"], reference[method]["errors"]), method
         assert torch.equal(result["window_evidence"], reference[method]["window_evidence"]), method
         assert _comparable(result) == _comparable(reference[method]), method
@@ -651,10 +654,10 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
 
 def test_a_saved_pre_training_of_another_config_is_refused_by_name(tmp_path) -> None:
     job = [*TINY, "experiment.d=2", "logger=none", f"checkpoint_dir={tmp_path}", "resume=true"]
-    experiments.saved_pretraining(_compose("online_lgssm", job))  # nothing saved yet: trains, saves
+    pretraining.saved_pretraining(_compose("online_lgssm", job))  # nothing saved yet: trains, saves
     other = _compose("online_lgssm", [*job, "pretrain.epochs=2", "num_particles=30", "steps=80"])
     with pytest.raises(SetupMismatchError) as info:
-        experiments.saved_pretraining(other)
+        pretraining.saved_pretraining(other)
     lines = str(info.value).splitlines()
     assert lines[0].startswith(f"pre-trained filter {tmp_path / 'pretraining.pt'} was saved with another")
     differences = [line.strip() for line in lines[1:]]
@@ -666,15 +669,15 @@ def test_turn_constants_are_config_keys() -> None:
     value the no-shift control's pre-training set is the shifted run's (the same draws under
     the same law); elsewhere the stream, the true-model reference and the inversion follow it."""
     overrides = [*TINY, "logger=none"]
-    shifted = experiments.experiment_data(_compose("online_tracking", overrides), [0])
-    same_law = experiments.experiment_data(
+    shifted = tasks.experiment_data(_compose("online_tracking", overrides), [0])
+    same_law = tasks.experiment_data(
         _compose("online_tracking", [*overrides, "experiment.online_turn=5.0", "pretrain.stage=online"]), [0]
     )
     assert shifted.params["online"].a == -5.0 and same_law.params["online"].a == 5.0
     assert torch.equal(same_law.pretrain.get("state"), shifted.pretrain.get("state"))
     assert not torch.equal(same_law.stream.get("state"), shifted.stream.get("state"))
     moved_cfg = _compose("online_tracking", [*overrides, "experiment.pretrain_turn=2.0"])
-    moved = experiments.experiment_data(moved_cfg, [0])
+    moved = tasks.experiment_data(moved_cfg, [0])
     assert moved.params["pretrain"].a == 2.0
     assert not torch.equal(moved.pretrain.get("state"), shifted.pretrain.get("state"))
     assert torch.equal(moved.stream.get("state"), shifted.stream.get("state"))
@@ -685,7 +688,7 @@ def _beside_generic_dynamics(overrides: list[str], dynamics: str):
     the generic one (``setup=sensor``'s), each built from the same seed."""
     overrides = ["setup=sensor", *overrides]
     cfg = _compose("online_tracking", [*overrides, f"filter.dynamics={dynamics}"])
-    data = experiments.experiment_data(cfg, [0])
+    data = tasks.experiment_data(cfg, [0])
     torch.manual_seed(0)
     built = make_filter(data, cfg.filter, cfg.num_particles)
     torch.manual_seed(0)
@@ -721,7 +724,7 @@ def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
         make_filter(data, cfg.filter, cfg.num_particles)
     lgssm = _compose("online_lgssm", [*overrides, "experiment.d=2", "filter.dynamics=kinematic"])
     with pytest.raises(ValueError, match=r"filter.dynamics must be one of \['flow', 'known'\] on lgssm"):
-        make_filter(experiments.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)
+        make_filter(tasks.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)
 
 
 def test_turn_state_setup_moves_like_the_simulator_and_learns_only_its_noise() -> None:
@@ -736,7 +739,7 @@ def test_turn_state_setup_moves_like_the_simulator_and_learns_only_its_noise() -
 
     assert _compose("online_tracking", ["setup=turn_state"]).num_particles == 1000
     cfg = _compose("online_tracking", [*TINY, "logger=none", "setup=turn_state"])
-    data = experiments.experiment_data(cfg, [0])
+    data = tasks.experiment_data(cfg, [0])
     pf = make_filter(data, cfg.filter, 7)
     inner = pf.dynamics.dynamics  # the robust transition's own model
     assert [name for name, p in inner.named_parameters() if p.requires_grad] == ["noise.raw"]

@@ -33,7 +33,7 @@ from oldpf_td.modules.tracking_models import (
     tracking_birth,
     tracking_prior,
 )
-from oldpf_td.training import step_errors
+from oldpf_td.online import step_errors
 
 F64 = torch.float64
 

@@ -9,8 +9,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from oldpf_td.addons.multistart import widen_to_starts
-from oldpf_td.experiments import experiment_data, make_filter, run_experiment
+from oldpf_td.experiments import run_experiment
+from oldpf_td.filters import make_filter
 from oldpf_td.modules.tracking_models import TrackingDynamics
+from oldpf_td.tasks import experiment_data
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SMALL = [

@@ -40,13 +40,16 @@ from oldpf_td.config_schema import FilterConfig
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import initial_state, measurement_function, simulate_tracking, tracking_params
-from oldpf_td.experiments import make_data, make_filter
+from oldpf_td.filters import make_filter
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.tracking_models import TrackingMeasurement, bootstrap_tracking_filter
-from oldpf_td.training import NonFiniteError, OnlineLearner, make_optimizer, pretrain
+from oldpf_td.online import OnlineLearner
+from oldpf_td.optim import NonFiniteError, make_optimizer
+from oldpf_td.tasks import make_data
+from oldpf_td.training import pretrain
 
 F64 = torch.float64
 

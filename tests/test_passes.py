@@ -19,7 +19,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.training import OnlineLearner
+from oldpf_td.online import OnlineLearner
 
 D, WINDOW, STEPS = 2, 10, 40
 WINDOWS = STEPS // WINDOW

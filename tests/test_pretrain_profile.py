@@ -11,8 +11,9 @@ from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.objectives import ComponentLikelihoodLoss
+from oldpf_td.optim import make_optimizer
 from oldpf_td.pretrain_guard import ConvergedOptions, MemberStepScale, PretrainReport
-from oldpf_td.training import make_optimizer, pretrain
+from oldpf_td.training import pretrain
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 

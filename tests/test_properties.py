@@ -35,7 +35,8 @@ from oldpf_td.modules.known import linear_gaussian_model
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.resampling import Resampler, resampler_names
-from oldpf_td.training import OnlineLearner, make_optimizer
+from oldpf_td.online import OnlineLearner
+from oldpf_td.optim import make_optimizer
 
 SCHEMES = ("multinomial", "residual", "stratified", "systematic")
 STATE_DIMS = (1, 2, 3, 5)

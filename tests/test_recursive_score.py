@@ -36,7 +36,8 @@ from oldpf_td.modules.recursive_score import (
 )
 from oldpf_td.modules.resampling import Resampler
 from oldpf_td.objectives import OnlineELBOLoss
-from oldpf_td.training import OnlineLearner, make_optimizer
+from oldpf_td.online import OnlineLearner
+from oldpf_td.optim import make_optimizer
 
 F64 = torch.float64
 LEARN = ("transition", "process_noise", "observation_noise")

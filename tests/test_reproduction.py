@@ -16,7 +16,6 @@ from tensordict import TensorDict
 
 from oldpf_td.config_schema import LoggerConfig
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.experiments import experiment_data
 from oldpf_td.modules.nets import load_into_ensemble
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
@@ -32,6 +31,7 @@ from oldpf_td.reproduction import (
     t_quantile_975,
     write_tables,
 )
+from oldpf_td.tasks import experiment_data
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -189,8 +189,8 @@ def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> Non
 def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
     # run_setting seeds the reference's draws, so recomputing it alone (as a re-tabulation
     # from saved errors does) gives the run's figures exactly.
-    from oldpf_td.experiments import experiment_data
     from oldpf_td.reproduction import optimal_reference_errors, reference_inflation, setting_config
+    from oldpf_td.tasks import experiment_data
 
     base, results = small_runs
     cfg = setting_config(base, "tracking")

@@ -35,7 +35,9 @@ from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
-from oldpf_td.training import NonFiniteError, OnlineLearner, make_optimizer, pretrain
+from oldpf_td.online import OnlineLearner
+from oldpf_td.optim import NonFiniteError, make_optimizer
+from oldpf_td.training import pretrain
 
 D = 2
 

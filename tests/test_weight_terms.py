@@ -45,7 +45,7 @@ def test_record_terms_sees_every_step_of_a_run() -> None:
     from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
     from oldpf_td.modules.nfdpf import nf_dpf
     from oldpf_td.modules.priors import GaussianPrior
-    from oldpf_td.training import OnlineLearner
+    from oldpf_td.online import OnlineLearner
 
     weight_terms = _module()
     torch.manual_seed(0)
