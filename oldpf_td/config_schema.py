@@ -72,6 +72,7 @@ class FilterConfig:
     resampling_gradient: str = "values"
     score_baseline: str = "none"
     score_horizon: int | None = None
+    backward_draws: int | None = None  # resampling_gradient=paris: K backward draws (None: the loss's 2)
     measurement: str = "flow"
     dynamics: str = "flow"
     noise_inflation: float = 100.0

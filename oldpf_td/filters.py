@@ -54,12 +54,18 @@ def elbo_options(filter_cfg: Any) -> dict[str, Any]:
     >>> cfg = FilterConfig(resampler="multinomial", resampling_gradient="score", score_horizon=3)
     >>> elbo_options(cfg)
     {'resampling_gradient': 'score', 'score_baseline': 'none', 'score_horizon': 3}
+    >>> elbo_options(FilterConfig(resampling_gradient="paris", backward_draws=4))["backward_draws"]
+    4
     """
-    return {
+    options = {
         "resampling_gradient": resampling_gradient(filter_cfg),
         "score_baseline": filter_cfg.score_baseline,
         "score_horizon": filter_cfg.score_horizon,
     }
+    draws = getattr(filter_cfg, "backward_draws", None)
+    if draws is not None:  # an option of resampling_gradient=paris, refused by the loss otherwise
+        options["backward_draws"] = draws
+    return options
 
 
 def transport_options(filter_cfg: Any) -> dict[str, Any]:

@@ -110,7 +110,7 @@ class OnlineLearner:
             is mapped with the statistics of the windows before it, then added to them.
         elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
             for the ELBO methods (``ol_dpf``, ``semi``: ``resampling_gradient``,
-            ``score_baseline``, ``score_horizon``).
+            ``score_baseline``, ``score_horizon``, ``backward_draws``).
         loss_options: further options of the method's loss (``semi``: ``label_scale``,
             ``weight``, ``label_key``).
         loss_module: learn from this torchrl ``LossModule`` instead of the method's: it takes

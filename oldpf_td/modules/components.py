@@ -30,7 +30,7 @@ from torch import nn
 
 from oldpf_td.checks import check_output, require_method
 from oldpf_td.modules.fastpath import new_particles, set_computed
-from oldpf_td.modules.gradients import current_mode, marginal_log_density
+from oldpf_td.modules.gradients import current_mode, marginal_log_density, pairwise_log_density
 
 __all__ = [
     "Estimate",
@@ -40,6 +40,7 @@ __all__ = [
     "Weigh",
     "check_pairwise_orientation",
     "condition_on_label",
+    "pairwise_transition_log_prob",
     "transition_log_prob",
     "weigh",
     "weighted_mean",
@@ -188,11 +189,31 @@ _FALLBACK_WARNED: set[type] = set()
 
 def _marginal_transition(dynamics: nn.Module, x: torch.Tensor, particles: TensorDictBase) -> torch.Tensor:
     """The ``marginal`` mode's transition density, all pairs at once where the dynamics can."""
+    log_prob, pairs = _transition_kernels(dynamics, x, particles.get("x"))
+    return marginal_log_density(log_prob, x, particles, pairs)
+
+
+def pairwise_transition_log_prob(dynamics: nn.Module, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+    """``out[b, i, j] = log p(x[b, i] | x_prev[b, j])`` ``(B, N, M)``: the dynamics'
+    ``pairwise_log_prob`` where it has one (its orientation checked once per model), else
+    ``log_prob`` on the expanded pairs (with a warning, once per class).
+
+    >>> from oldpf_td.modules.known import linear_gaussian_dynamics
+    >>> dynamics = linear_gaussian_dynamics(torch.eye(1), torch.eye(1))
+    >>> pairwise_transition_log_prob(dynamics, torch.zeros(2, 3, 1), torch.zeros(2, 4, 1)).shape
+    torch.Size([2, 3, 4])
+    """
+    log_prob, pairs = _transition_kernels(dynamics, x, x_prev)
+    return pairwise_log_density(log_prob, pairs, x, x_prev)
+
+
+def _transition_kernels(dynamics: nn.Module, x: torch.Tensor, x_prev: torch.Tensor):
+    """The dynamics' checked ``log_prob`` and (``None`` where it has none) ``pairwise_log_prob``."""
     pairwise = getattr(dynamics, "pairwise_log_prob", None)
     if pairwise is None:
         _warn_broadcast_fallback(dynamics)
     elif dynamics not in _PAIRWISE_CHECKED:
-        check_pairwise_orientation(dynamics, x, particles.get("x"))
+        check_pairwise_orientation(dynamics, x, x_prev)
         _PAIRWISE_CHECKED.add(dynamics)
 
     def log_prob(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -203,7 +224,7 @@ def _marginal_transition(dynamics: nn.Module, x: torch.Tensor, particles: Tensor
         expected = (*a.shape[:2], b.shape[1])
         return check_output(out, expected, dynamics, "pairwise_log_prob(x, x_prev)")
 
-    return marginal_log_density(log_prob, x, particles, None if pairwise is None else pairs)
+    return log_prob, None if pairwise is None else pairs
 
 
 def _warn_broadcast_fallback(dynamics: nn.Module) -> None:
@@ -213,10 +234,10 @@ def _warn_broadcast_fallback(dynamics: nn.Module) -> None:
         return
     _FALLBACK_WARNED.add(kind)
     warnings.warn(
-        f"dynamics {kind.__name__} has no pairwise_log_prob(x, x_prev): the marginal resampling "
-        "gradient evaluates log_prob on all N x M expanded pairs instead, several times slower; "
+        f"dynamics {kind.__name__} has no pairwise_log_prob(x, x_prev): the marginal (and paris) "
+        "resampling gradient evaluates log_prob on all N x M expanded pairs instead, several times slower; "
         "see docs/model-protocol.md",
-        stacklevel=3,
+        stacklevel=4,
     )
 
 

@@ -43,7 +43,7 @@ from oldpf_td.modules.components import (
     weigh,
     weighted_mean,
 )
-from oldpf_td.modules.gradients import current_mode
+from oldpf_td.modules.gradients import CLOUD_KEEPING_MODES, current_mode
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, gather_leaf
 
 __all__ = ["RECOMPILE_LIMIT", "FusedStep", "Labels", "compiled_steps", "fuse", "recompile_limit"]
@@ -293,8 +293,8 @@ def fuse(
         name = resampler.scheme_name
         return f"the {name!r} resampler transports the cloud; the fused step gathers ancestors"
     mode = current_mode()
-    if mode == "marginal":
-        return "the marginal resampling gradient keeps its cloud in the particle TensorDict"
+    if mode in CLOUD_KEEPING_MODES:
+        return f"the {mode} resampling gradient keeps its cloud in the particle TensorDict"
     if particles is not None and (
         type(particles) is not TensorDict
         or set(particles.keys()) != {"x", "log_weight"}

@@ -30,6 +30,12 @@ as a gradient at the next window's start, so the windows' gradients add up to th
 estimate of the score of the whole history (recursive maximum likelihood; see
 :mod:`oldpf_td.modules.recursive_score`).
 
+A fifth, ``paris`` (Olsson and Westerborn, 2017), estimates the same score by online smoothing:
+the filter runs in the ``paris`` mode (particle values are constants, as in ``stop_gradient``)
+and a step module carries, per particle, a statistic whose gradient is the smoothed score given
+that particle, updated from ``K`` draws of the backward kernel (see
+:mod:`oldpf_td.modules.paris`).
+
 >>> with resampling_gradient_mode("stop_gradient"):
 ...     current_mode()
 'stop_gradient'
@@ -49,18 +55,22 @@ from torch.utils.checkpoint import checkpoint
 
 __all__ = [
     "CLOUD_DIAGONAL",
+    "CLOUD_KEEPING_MODES",
     "CLOUD_LOG_WEIGHT",
+    "CLOUD_PARIS_STATISTIC",
     "CLOUD_X",
     "FILTER_MODES",
+    "PARIS_STATISTIC",
     "current_mode",
     "detaches_values",
     "marginal_log_density",
+    "pairwise_log_density",
     "resampling_gradient_mode",
 ]
 
 #: The modes the filter itself implements (``score`` is a term the loss adds; see
 #: :class:`~oldpf_td.objectives.OnlineELBOLoss`).
-FILTER_MODES = ("values", "stop_gradient", "marginal")
+FILTER_MODES = ("values", "stop_gradient", "marginal", "paris")
 
 _MODE: ContextVar[str] = ContextVar("resampling_gradient", default="values")
 
@@ -96,6 +106,12 @@ def detaches_values() -> bool:
 #: particle, whether the row kept its particles (no resampling: each particle is its own
 #: ancestor and its weight carries the gradient instead).
 CLOUD_X, CLOUD_LOG_WEIGHT, CLOUD_DIAGONAL = "cloud_x", "cloud_log_weight", "cloud_diagonal"
+#: The ``paris`` mode's per-particle statistic (its gradient is the particle's smoothed score;
+#: see :mod:`oldpf_td.modules.paris`) and the same of the cloud before the last resampling,
+#: which the ``paris`` mode keeps beside :data:`CLOUD_X` and :data:`CLOUD_LOG_WEIGHT`.
+PARIS_STATISTIC, CLOUD_PARIS_STATISTIC = "paris_statistic", "cloud_paris_statistic"
+#: The modes that keep the cloud before resampling in the particle state.
+CLOUD_KEEPING_MODES = ("marginal", "paris")
 
 
 def marginal_log_density(
@@ -141,13 +157,24 @@ def _mixture(
     log_prob, pairwise_log_prob, x: torch.Tensor, prev_x: torch.Tensor, prev_log_weight: torch.Tensor
 ) -> torch.Tensor:
     """``log sum_j exp(prev_log_weight_j) k(x_i | prev_x_j)`` over all N x M pairs: ``(B, N)``."""
-    if pairwise_log_prob is not None:
-        pairs = pairwise_log_prob(x, prev_x)
-    else:
-        batch, n, d = x.shape
-        m = prev_x.shape[1]
-        pairs = log_prob(
-            x.unsqueeze(2).expand(batch, n, m, d).reshape(batch, n * m, d),
-            prev_x.unsqueeze(1).expand(batch, n, m, d).reshape(batch, n * m, d),
-        ).reshape(batch, n, m)
+    pairs = pairwise_log_density(log_prob, pairwise_log_prob, x, prev_x)
     return torch.logsumexp(pairs + prev_log_weight.unsqueeze(1), -1)
+
+
+def pairwise_log_density(log_prob, pairwise_log_prob, x: torch.Tensor, prev_x: torch.Tensor) -> torch.Tensor:
+    """``out[b, i, j] = log k(x[b, i] | prev_x[b, j])`` ``(B, N, M)`` for ``x`` ``(B, N, d)`` and
+    ``prev_x`` ``(B, M, d)``: by ``pairwise_log_prob(x, prev_x)`` where given (not ``None``),
+    else ``log_prob`` on the ``N M`` expanded pairs.
+
+    >>> kernel = lambda x, x_prev: -0.5 * ((x - x_prev) ** 2).sum(-1)
+    >>> pairwise_log_density(kernel, None, torch.tensor([[[0.0], [3.0]]]), torch.tensor([[[1.0]]])).tolist()
+    [[[-0.5], [-2.0]]]
+    """
+    if pairwise_log_prob is not None:
+        return pairwise_log_prob(x, prev_x)
+    batch, n, d = x.shape
+    m = prev_x.shape[1]
+    return log_prob(
+        x.unsqueeze(2).expand(batch, n, m, d).reshape(batch, n * m, d),
+        prev_x.unsqueeze(1).expand(batch, n, m, d).reshape(batch, n * m, d),
+    ).reshape(batch, n, m)

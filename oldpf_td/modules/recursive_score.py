@@ -50,7 +50,7 @@ member, and one direction gives the derivatives of every member at once.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -108,8 +108,8 @@ class ParameterLayout:
         for name, p in named:
             if self.ensemble and (p.dim() == 0 or p.shape[0] != self.members):
                 raise ValueError(
-                    f"resampling_gradient='recursive' with ensemble_size={ensemble_size}: learnable "
-                    f"parameter {name!r} has shape {tuple(p.shape)}, expected a leading dimension "
+                    f"resampling_gradient 'recursive' or 'paris' with ensemble_size={ensemble_size}: "
+                    f"learnable parameter {name!r} has shape {tuple(p.shape)}, expected a leading dimension "
                     f"{ensemble_size} (one copy per member)"
                 )
         self.sizes = [p.numel() // self.members for p in self.parameters]
@@ -137,10 +137,13 @@ class ParameterLayout:
         return tangents
 
 
-def inject_score(particles: TensorDictBase, layout: ParameterLayout) -> TensorDictBase:
+def inject_score(
+    particles: TensorDictBase, layout: ParameterLayout, leaves: Mapping[str, str] = SCORED_LEAVES
+) -> TensorDictBase:
     """The carried particles with their scores given back as gradients of their log-weights.
 
-    Each log-weight leaf with a score leaf (see :data:`SCORED_LEAVES`) becomes
+    Each log-weight leaf with a score leaf (see :data:`SCORED_LEAVES`; ``leaves`` maps other
+    leaves to their scores, as the ``paris`` statistics: :mod:`oldpf_td.modules.paris`) becomes
     ``log W + sum_p (theta_p - stop_grad(theta_p)) J_p`` (same values), and the score leaves
     are dropped (the filter never sees them). Particles without score leaves are returned as
     they are (``J = 0``: fresh from the prior, or carried from another mode).
@@ -160,7 +163,7 @@ def inject_score(particles: TensorDictBase, layout: ParameterLayout) -> TensorDi
     >>> torch.autograd.grad(scored["log_weight"].sum(), theta)[0].tolist()
     [1.0, 2.0]
     """
-    present = [key for key in SCORED_LEAVES.values() if key in particles.keys()]
+    present = [key for key in leaves.values() if key in particles.keys()]
     if not present:
         return particles
     batch, n = particles.batch_size
@@ -171,7 +174,7 @@ def inject_score(particles: TensorDictBase, layout: ParameterLayout) -> TensorDi
     theta = layout.flat()
     rows = (theta - theta.detach()).repeat_interleave(batch // layout.members, 0)
     out = particles.exclude(*present)
-    for weight_key, score_key in SCORED_LEAVES.items():
+    for weight_key, score_key in leaves.items():
         if score_key not in present:
             continue
         score = _checked_score(particles.get(score_key), score_key, (batch, n, layout.size))
@@ -233,7 +236,8 @@ def log_weight_jacobian(
     for i, jacobian in zip(live, compute([outputs[i] for i in live], layout), strict=True):
         if not bool(torch.isfinite(jacobian).all()):
             raise ValueError(
-                "resampling_gradient='recursive': non-finite d log_weight / d theta at the window end"
+                "non-finite Jacobian d output / d theta of a carried leaf at the window end "
+                "(resampling_gradient 'recursive': of a log_weight; 'paris': of a statistic)"
             )
         jacobians[i] = jacobian
     return jacobians
@@ -306,13 +310,20 @@ def _member_of_elements(output: torch.Tensor, members: int) -> torch.Tensor:
     return member.repeat_interleave(n)
 
 
-def attach_score(particles: TensorDictBase, final: TensorDictBase, layout: ParameterLayout) -> TensorDictBase:
+def attach_score(
+    particles: TensorDictBase,
+    final: TensorDictBase,
+    layout: ParameterLayout,
+    leaves: Mapping[str, str] = SCORED_LEAVES,
+) -> TensorDictBase:
     """``particles`` (the detached final state) with the scores of ``final``'s log-weight leaves.
 
     Args:
         particles: the carried state to return (detached), batch ``[B, N]``.
         final: the same state with its graph (the window's last particles).
         layout: the learnable parameters.
+        leaves: each leaf to differentiate and the key of its score (default
+            :data:`SCORED_LEAVES`).
 
     Without a graph (``torch.no_grad``) the scores are zero: parameters that do not learn
     carry no score.
@@ -325,12 +336,12 @@ def attach_score(particles: TensorDictBase, final: TensorDictBase, layout: Param
     >>> [round(v, 4) for v in carried[SCORE_LOG_WEIGHT][0, :, 0].tolist()]
     [0.0049, -1.9951]
     """
-    keys = [key for key in SCORED_LEAVES if key in final.keys()]
-    leaves = [final.get(key) for key in keys]
+    keys = [key for key in leaves if key in final.keys()]
+    outputs = [final.get(key) for key in keys]
     if torch.is_grad_enabled():
-        jacobians = log_weight_jacobian(leaves, layout)
+        jacobians = log_weight_jacobian(outputs, layout)
     else:
-        jacobians = [leaf.new_zeros(*leaf.shape, layout.size) for leaf in leaves]
+        jacobians = [output.new_zeros(*output.shape, layout.size) for output in outputs]
     for key, jacobian in zip(keys, jacobians, strict=True):
-        particles.set(SCORED_LEAVES[key], jacobian.detach())
+        particles.set(leaves[key], jacobian.detach())
     return particles

@@ -37,7 +37,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from oldpf_td.modules.fastpath import new_particles, set_computed
-from oldpf_td.modules.gradients import CLOUD_DIAGONAL, CLOUD_LOG_WEIGHT, CLOUD_X, current_mode
+from oldpf_td.modules.gradients import (
+    CLOUD_DIAGONAL,
+    CLOUD_KEEPING_MODES,
+    CLOUD_LOG_WEIGHT,
+    CLOUD_PARIS_STATISTIC,
+    CLOUD_X,
+    PARIS_STATISTIC,
+    current_mode,
+)
 from oldpf_td.modules.transport import OTOptions, transport_cloud
 
 __all__ = [
@@ -375,7 +383,7 @@ class Resampler(TensorDictModuleBase):
             tensordict.set(self.out_key, particles)
         else:
             resampled_particles = _gather_particles(particles, index, new_log_weight)
-            if mode == "marginal":
+            if mode in CLOUD_KEEPING_MODES:
                 _keep_cloud(resampled_particles, particles, resampled, self.soft_alpha)
             tensordict.set(self.out_key, resampled_particles)
         set_computed(tensordict, self.resampled_key, resampled)
@@ -526,14 +534,17 @@ def _where_rows(rows: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> tor
 def _keep_cloud(
     resampled: TensorDictBase, cloud: TensorDictBase, rows: torch.Tensor, soft_alpha: float | None
 ) -> None:
-    """The ``marginal`` mode's record of the cloud before resampling (its weights with their
-    gradient) in the resampled particle state; rows not resampled use their own ancestors."""
+    """The ``marginal`` and ``paris`` modes' record of the cloud before resampling (its weights
+    with their gradient, and the ``paris`` statistic where the cloud has one) in the resampled
+    particle state; rows not resampled use their own ancestors."""
     if soft_alpha is not None:
         raise ValueError("the marginal resampling gradient does not support soft resampling (soft_alpha)")
     x = cloud.get("x")
     resampled.set(CLOUD_X, x)
     resampled.set(CLOUD_LOG_WEIGHT, cloud.get("log_weight"))
     resampled.set(CLOUD_DIAGONAL, (~rows).unsqueeze(-1).expand(x.shape[:2]))
+    if PARIS_STATISTIC in cloud.keys():
+        resampled.set(CLOUD_PARIS_STATISTIC, cloud.get(PARIS_STATISTIC))
 
 
 def gather_leaf(value: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

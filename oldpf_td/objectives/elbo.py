@@ -13,7 +13,13 @@ from oldpf_td.checks import check_integer, require_method
 from oldpf_td.modules.components import Propose
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.gradients import FILTER_MODES, resampling_gradient_mode
-from oldpf_td.modules.recursive_score import ParameterLayout, attach_score, inject_score
+from oldpf_td.modules.paris import (
+    DEFAULT_BACKWARD_DRAWS,
+    PARIS_SCORED_LEAVES,
+    smoothed_score_surrogate,
+    with_backward_smoothing,
+)
+from oldpf_td.modules.recursive_score import SCORED_LEAVES, ParameterLayout, attach_score, inject_score
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, transport_resampler
 from oldpf_td.objectives.common import run_window, window_diagnostics
 
@@ -22,12 +28,15 @@ __all__ = ["RESAMPLING_GRADIENTS", "SCORE_BASELINES", "OnlineELBOLoss", "score_f
 #: How the gradient treats resampling: ``values`` (through the resampled particle values
 #: only, as in the paper), ``score`` (plus a score-function term for the ancestor draws),
 #: ``stop_gradient`` (Scibior and Wood's estimator), ``marginal`` (Poyiadjis, Doucet and
-#: Singh's O(N^2) estimator, truncated at the window) or ``recursive`` (the same with the score
-#: carried across windows); see :mod:`oldpf_td.modules.gradients` and
-#: :mod:`oldpf_td.modules.recursive_score`.
-RESAMPLING_GRADIENTS = ("values", "score", "stop_gradient", "marginal", "recursive")
-#: The gradients that run the filter in the ``marginal`` mode.
-_MARGINAL_GRADIENTS = ("marginal", "recursive")
+#: Singh's O(N^2) estimator, truncated at the window), ``recursive`` (the same with the score
+#: carried across windows) or ``paris`` (the score by PaRIS online smoothing, carried across
+#: windows); see :mod:`oldpf_td.modules.gradients`, :mod:`oldpf_td.modules.recursive_score` and
+#: :mod:`oldpf_td.modules.paris`.
+RESAMPLING_GRADIENTS = ("values", "score", "stop_gradient", "marginal", "recursive", "paris")
+#: The gradients that read the cloud's exact weights (no soft resampling).
+_MARGINAL_GRADIENTS = ("marginal", "recursive", "paris")
+#: The gradients that carry a score across windows.
+_CARRIED_GRADIENTS = ("recursive", "paris")
 #: Baselines of the score-function term.
 SCORE_BASELINES = ("none", "leave_one_out")
 
@@ -122,22 +131,31 @@ class OnlineELBOLoss(LossModule):
     cloud. It costs a Jacobian of the final log-weights in the ``P`` learnable parameters (per
     member) each window, and carries ``2 B N P`` floats beside the particles; a learnable
     prior's own score is not included (the particles from the prior start with a zero score).
-    Same forward values, same random draws, for every choice.
+    ``"paris"`` estimates the same score by online smoothing (Olsson and Westerborn, 2017; see
+    :mod:`oldpf_td.modules.paris`): per particle, a statistic updated from ``backward_draws``
+    draws of the backward kernel, whose gradient is the particle's smoothed score; its Jacobian
+    is carried as ``score_paris_statistic`` and ``score_cloud_paris_statistic`` ``(B, N, P)``.
+    Same forward values for every choice; the same random draws for every choice but
+    ``paris``, which draws the backward indices too.
 
     Args:
         particle_filter: the filter whose parameters are learned.
         ensemble_size: number of independent members ``E`` (``None``: one).
         resampling_gradient: one of :data:`RESAMPLING_GRADIENTS` (``values``, ``score``,
-            ``stop_gradient``, ``marginal``, ``recursive``; see above). ``stop_gradient``,
-            ``marginal`` and ``recursive`` need the dynamics' ``log_prob`` (and ``marginal`` and
-            ``recursive`` with a proposal the proposal's): a model without it is refused here, by
-            name, as are soft resampling and transport resamplers (no ancestor indices).
+            ``stop_gradient``, ``marginal``, ``recursive``, ``paris``; see above).
+            ``stop_gradient``, ``marginal``, ``recursive`` and ``paris`` need the dynamics'
+            ``log_prob`` (and ``marginal`` and ``recursive`` with a proposal the proposal's): a
+            model without it is refused here, by name, as are soft resampling and transport
+            resamplers (no ancestor indices).
         score_baseline: the score term's baseline (``none`` or ``leave_one_out``).
         score_horizon: later steps in the score term's reward (``None``: the window).
+        backward_draws: ``paris`` only: ``K >= 1`` backward draws per particle and step
+            (``None``: :data:`~oldpf_td.modules.paris.DEFAULT_BACKWARD_DRAWS`).
 
     Raises:
         ValueError: an unknown ``resampling_gradient`` or ``score_baseline``, a bad
-            ``score_horizon``, a resampler the gradient cannot differentiate, or (``recursive``
+            ``score_horizon``, ``backward_draws`` with another gradient than ``paris`` or below
+            1, a resampler the gradient cannot differentiate, or (``recursive`` and ``paris``
             with ``ensemble_size``) a learnable parameter not stacked per member.
         TypeError: a gradient whose densities a model of the filter lacks.
 
@@ -165,6 +183,13 @@ class OnlineELBOLoss(LossModule):
     >>> out = recursive(TensorDict({"observation": torch.randn(3, 5, 2)}, [3, 5]))
     >>> out["particles", "score_log_weight"].shape
     torch.Size([3, 10, 0])
+
+    ``paris`` carries the score of each particle's statistic instead:
+
+    >>> paris = OnlineELBOLoss(pf, resampling_gradient="paris", backward_draws=3)
+    >>> out = paris(TensorDict({"observation": torch.randn(3, 5, 2)}, [3, 5]))
+    >>> out["particles", "score_paris_statistic"].shape
+    torch.Size([3, 10, 0])
     """
 
     @dataclass
@@ -183,6 +208,7 @@ class OnlineELBOLoss(LossModule):
         resampling_gradient: str = "values",
         score_baseline: str = "none",
         score_horizon: int | None = None,
+        backward_draws: int | None = None,
     ) -> None:
         super().__init__()
         if resampling_gradient not in RESAMPLING_GRADIENTS:
@@ -199,13 +225,21 @@ class OnlineELBOLoss(LossModule):
             raise ValueError(f"unknown score_baseline {score_baseline!r}; known: {list(SCORE_BASELINES)}")
         if score_horizon is not None:
             check_integer("score_horizon", score_horizon, 1)
+        if backward_draws is not None:
+            if resampling_gradient != "paris":
+                raise ValueError(
+                    f"backward_draws={backward_draws} is an option of resampling_gradient='paris', "
+                    f"not {resampling_gradient!r}"
+                )
+            check_integer("backward_draws", backward_draws, 1)
+        self.backward_draws = DEFAULT_BACKWARD_DRAWS if backward_draws is None else backward_draws
         _check_densities(particle_filter, resampling_gradient)
         _check_soft_resampling(particle_filter, resampling_gradient)
         self.particle_filter = particle_filter
         self.ensemble_size = ensemble_size
         self.resampling_gradient = resampling_gradient
         self.score_baseline, self.score_horizon = score_baseline, score_horizon
-        if resampling_gradient == "recursive":
+        if resampling_gradient in _CARRIED_GRADIENTS:
             self._parameter_layout()  # refuses, by name, a parameter shared by ensemble members
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -230,12 +264,16 @@ class OnlineELBOLoss(LossModule):
         """
         gradient = self.resampling_gradient
         mode = "marginal" if gradient == "recursive" else gradient if gradient in FILTER_MODES else "values"
-        layout = self._parameter_layout() if gradient == "recursive" else None
+        layout = self._parameter_layout() if gradient in _CARRIED_GRADIENTS else None
+        leaves = PARIS_SCORED_LEAVES if gradient == "paris" else SCORED_LEAVES
         if layout is not None and particles is not None:
-            particles = inject_score(particles, layout)
+            particles = inject_score(particles, layout, leaves)
+        particle_filter = self.particle_filter
+        if gradient == "paris":
+            particle_filter = with_backward_smoothing(particle_filter, self.backward_draws)
         with resampling_gradient_mode(mode):
             outputs, final = run_window(
-                self.particle_filter,
+                particle_filter,
                 tensordict,
                 self.tensor_keys.observation,
                 particles,
@@ -248,8 +286,18 @@ class OnlineELBOLoss(LossModule):
         objective = per_stream
         if self.resampling_gradient == "score":
             objective = per_stream + self._score_term(outputs, members)
+        if self.resampling_gradient == "paris":
+            start = 0.0 if particles is None else smoothed_score_surrogate(particles)
+            increment = smoothed_score_surrogate(final) - start
+            objective = per_stream.detach() + increment - increment.detach()
         loss = -objective.sum() / (per_stream.shape[0] / members)
-        carried = final.detach() if layout is None else attach_score(final.detach(), final, layout)
+        carried = final.detach()
+        if layout is not None:
+            carried = attach_score(carried, final, layout, leaves)
+        if gradient == "paris":  # the statistic's value is never read, only its carried score
+            for key in PARIS_SCORED_LEAVES:
+                if key in carried.keys():
+                    carried.set(key, torch.zeros_like(carried.get(key)))
         return TensorDict(
             {
                 "loss_elbo": loss,
@@ -264,7 +312,7 @@ class OnlineELBOLoss(LossModule):
         )
 
     def _parameter_layout(self) -> ParameterLayout:
-        """The filter's learnable parameters, one ``P``-vector per member (``recursive``)."""
+        """The filter's learnable parameters, one ``P``-vector per member (``recursive``, ``paris``)."""
         return ParameterLayout(self.particle_filter.named_parameters(), self.ensemble_size)
 
     def _conditioning_labels(self, tensordict: TensorDictBase) -> torch.Tensor | None:
@@ -304,7 +352,7 @@ def _check_densities(particle_filter: ParticleFilter, resampling_gradient: str) 
         return
     why = f"resampling_gradient={resampling_gradient!r}"
     require_method(propose.dynamics, "log_prob", "dynamics", why)
-    if resampling_gradient in _MARGINAL_GRADIENTS and propose.proposal is not None:
+    if resampling_gradient in ("marginal", "recursive") and propose.proposal is not None:
         require_method(propose.proposal, "log_prob", "proposal", why)
 
 
