@@ -1,4 +1,4 @@
-"""Cost of the ``recursive`` resampling gradient against ``values`` and ``marginal``, side by side.
+"""Cost of the ``recursive`` and ``paris`` resampling gradients against ``values`` and ``marginal``.
 
 The LGSSM of the paper (``lgssm_params(d, "online", "paper")``, float32) in its known linear
 Gaussian form with ``A`` and both noise scales learned (``P = d^2 + 2 d`` parameters), a
@@ -8,10 +8,12 @@ online learner's work per window, without the optimiser step) and prints, per wi
 milliseconds (median over the windows), the bytes autograd saved for the backward pass (summed
 over the saved tensors, an upper bound of the graph's memory), and the bytes of the carried
 particle state (for ``recursive``, ``2 B N P`` floats of ``d log W / d theta`` beside the
-``B N (d + 1)`` of the particles and the ``B N (d + 2)`` of ``marginal``'s cloud).
+``B N (d + 1)`` of the particles and the ``B N (d + 2)`` of ``marginal``'s cloud; for ``paris``
+the same ``2 B N P`` of ``d T / d theta`` of its statistics, and the statistics themselves).
+``paris`` draws ``--backward-draws`` indices per particle and step.
 
     OMP_NUM_THREADS=1 python benchmarks/recursive_score.py              # d = 2 and 5, N = 100, L = 10
-    OMP_NUM_THREADS=1 python benchmarks/recursive_score.py --dims 5 --particles 200 --windows 10
+    OMP_NUM_THREADS=1 python benchmarks/recursive_score.py --dims 5 --particles 1000 --windows 3
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from oldpf_td.modules.linear_gaussian import linear_gaussian_models
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss
 
-ESTIMATORS = ("values", "marginal", "recursive")
+ESTIMATORS = ("values", "marginal", "recursive", "paris")
 LEARN = ("transition", "process_noise", "observation_noise")
 
 
@@ -61,11 +63,14 @@ def _bytes(particles: TensorDictBase) -> int:
     return sum(leaf.numel() * leaf.element_size() for leaf in leaves)
 
 
-def _measure(estimator: str, d: int, particles: int, length: int, windows: int) -> tuple[float, int, int]:
+def _measure(
+    estimator: str, d: int, particles: int, length: int, windows: int, draws: int
+) -> tuple[float, int, int]:
     """(median ms per window, saved bytes per window, carried bytes) of one estimator."""
     torch.manual_seed(0)
     pf = _filter(d, particles)
-    loss = OnlineELBOLoss(pf, resampling_gradient=estimator)
+    options = {"backward_draws": draws} if estimator == "paris" else {}
+    loss = OnlineELBOLoss(pf, resampling_gradient=estimator, **options)
     y = simulate_lgssm(
         lgssm_params(d, "online", "paper"),
         1,
@@ -96,19 +101,30 @@ def main() -> None:
     parser.add_argument("--length", type=int, default=10)
     parser.add_argument("--windows", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--backward-draws", type=int, default=2, help="paris: K backward draws")
+    parser.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), choices=ESTIMATORS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"threads {args.threads}; N = {args.particles}, windows of {args.length}, one stream, float32")
-    print("| d | P | estimator | ms per window (x values) | saved for backward (KiB) | carried state (KiB) |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print(
+        f"threads {args.threads}; N = {args.particles}, windows of {args.length}, one stream, float32, "
+        f"paris K = {args.backward_draws}"
+    )
+    print(
+        "| d | P | estimator | ms per window (x values) | ms per step | saved for backward (KiB) "
+        "| saved per step (KiB) | carried state (KiB) |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for d in args.dims:
         base = None
-        for estimator in ESTIMATORS:
-            ms, saved, carried = _measure(estimator, d, args.particles, args.length, args.windows)
+        for estimator in args.estimators:
+            ms, saved, carried = _measure(
+                estimator, d, args.particles, args.length, args.windows, args.backward_draws
+            )
             base = base or ms
+            per_step = ms / args.length
             print(
-                f"| {d} | {d * d + 2 * d} | {estimator} | {ms:.1f} ({ms / base:.1f}x) | "
-                f"{saved / 1024:.0f} | {carried / 1024:.1f} |"
+                f"| {d} | {d * d + 2 * d} | {estimator} | {ms:.1f} ({ms / base:.1f}x) | {per_step:.1f} | "
+                f"{saved / 1024:,.0f} | {saved / 1024 / args.length:,.0f} | {carried / 1024:.1f} |"
             )
 
 

@@ -20,7 +20,6 @@ from oldpf_td.config_schema import FilterConfig
 from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.filters import elbo_options
 from oldpf_td.modules.components import pairwise_transition_log_prob
-from oldpf_td.modules.gradients import resampling_gradient_mode
 from oldpf_td.modules.paris import BackwardSmoothing
 from oldpf_td.objectives import OnlineELBOLoss
 
@@ -28,9 +27,10 @@ from oldpf_td.objectives import OnlineELBOLoss
 def test_the_paris_score_approaches_the_kalman_score_as_the_recursive_one_does(lgssm) -> None:
     """16 filters (N = 100, K = 2, resampling every step) on one series of 60 steps, windows of 10.
 
-    Measured over seeds 0-7: ``paris`` at t = 20 has cosine >= 0.979 and relative error
-    0.14 +- 0.04 (max 0.20), at t = 40 0.086 +- 0.02 (max 0.12) and at t = 60 0.11 +- 0.02
-    (max 0.15), cosine >= 0.99; ``recursive`` on the same draws of the filter 0.13 +- 0.06,
+    Measured over seeds 0-7 with the accept-reject backward draws (the default here):
+    ``paris`` at t = 20 has cosine >= 0.986 and relative error 0.14 +- 0.03 (max 0.17), at
+    t = 40 0.09 +- 0.02 (max 0.12) and at t = 60 0.13 +- 0.01 (max 0.15), cosine >= 0.99 (with
+    the exact draws: 0.14 +- 0.04, 0.09 +- 0.02, 0.11 +- 0.02); ``recursive`` 0.13 +- 0.06,
     0.08 +- 0.03, 0.11 +- 0.02. The bounds are the recursive test's: about four standard
     deviations above the ``paris`` means. The two estimators of one score differ by their joint
     Monte Carlo error: relative to the exact score's norm, 0.04-0.16 over the seeds at t = 40 and
@@ -53,19 +53,22 @@ def test_the_paris_score_approaches_the_kalman_score_as_the_recursive_one_does(l
         assert difference <= 0.25, (end, difference)
 
 
-def test_the_backward_draws_follow_the_backward_kernel(lgssm) -> None:
+@pytest.mark.parametrize("sampler", ["exact", "rejection"])
+def test_the_backward_draws_follow_the_backward_kernel(lgssm, sampler) -> None:
     """4 previous particles with unequal weights, 3 new ones, K = 20,000 draws each: every
-    frequency within 5 binomial standard errors (at most 0.018) of ``W^j f(x^i | x^j) / Z^i``."""
+    frequency within 5 binomial standard errors (at most 0.018) of ``W^j f(x^i | x^j) / Z^i``.
+    The accept-reject sampler leaves some draws to its exact fallback here (a proposal is
+    accepted with probability 0.17-0.28 a round, so 4-15% of the draws are pending after its 10
+    rounds): both paths are in the count."""
     params = params_of(lgssm)
     dynamics = lgssm_filter(params, 4).step.module["propose"].dynamics
     generator = torch.Generator().manual_seed(0)
     prev_x = torch.randn(1, 4, 2, generator=generator, dtype=torch.float64)
     x = torch.randn(1, 3, 2, generator=generator, dtype=torch.float64)
     prev_log_weight = torch.log_softmax(torch.tensor([[0.0, 1.0, -1.0, 0.5]], dtype=torch.float64), -1)
-    smoothing = BackwardSmoothing(dynamics, draws=20_000)
+    smoothing = BackwardSmoothing(dynamics, draws=20_000, sampler=sampler)
     torch.manual_seed(3)
-    with resampling_gradient_mode("paris"):
-        index = smoothing._backward_indices(x, prev_x, prev_log_weight)
+    index = smoothing.backward_indices(x, prev_x, prev_log_weight)
     frequency = torch.nn.functional.one_hot(index, 4).double().mean(2)
     with torch.no_grad():
         expected = torch.softmax(
@@ -84,6 +87,12 @@ def test_backward_draws_are_an_option_of_paris_only(lgssm) -> None:
         OnlineELBOLoss(pf, resampling_gradient="recursive", backward_draws=3)
     with pytest.raises(ValueError, match="backward_draws"):
         OnlineELBOLoss(pf, resampling_gradient="paris", backward_draws=0)
+    with pytest.raises(
+        ValueError, match="backward_sampler='exact' is an option of resampling_gradient='paris'"
+    ):
+        OnlineELBOLoss(pf, resampling_gradient="values", backward_sampler="exact")
+    with pytest.raises(ValueError, match="backward_sampler: expected one of"):
+        OnlineELBOLoss(pf, resampling_gradient="paris", backward_sampler="metropolis")
 
 
 def test_the_filter_config_selects_paris_with_its_draws(lgssm) -> None:

@@ -103,6 +103,25 @@ class FlowDynamics(nn.Module):
         base, log_det_inverse = self.flow.inverse(x)
         return self.noise.log_prob(base - self.mean_map(x_prev)) + log_det_inverse
 
+    def max_log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """``sup over x_prev of log p(x | x_prev)`` ``(B, N)`` for ``x`` ``(B, N, d)``: the base noise's
+        log-density at a zero residual (its maximum: the noise is a zero-mean Gaussian), plus the
+        flow's ``log |det d T^{-1} / dx|`` at ``x``. The bound of the ``paris`` gradient's
+        accept-reject backward draws (:mod:`oldpf_td.modules.paris`).
+
+        >>> from oldpf_td.modules.maps import LinearMap
+        >>> from oldpf_td.modules.noise import DiagonalGaussianNoise
+        >>> dyn = FlowDynamics(2, LinearMap(2, 2), DiagonalGaussianNoise(2))
+        >>> x, x_prev = torch.randn(1, 3, 2), torch.randn(1, 3, 2)
+        >>> bool((dyn.log_prob(x, x_prev) <= dyn.max_log_prob(x)).all())
+        True
+        """
+        check_last_dim(x, self.state_dim, "state")
+        if self.flow is None:
+            return self.noise.log_prob(torch.zeros_like(x))
+        base, log_det_inverse = self.flow.inverse(x)
+        return self.noise.log_prob(torch.zeros_like(base)) + log_det_inverse
+
 
 class TranslationInvariantDynamics(nn.Module):
     """A dynamic model that does not depend on where the state is: the first ``position_dims``

@@ -21,12 +21,22 @@ statistic of value zero. The window's objective adds
 windows' gradients add up to the PaRIS estimate of the whole history's score. The statistic's
 value is never read (only its gradient): the carried value is zero.
 
-Backward draws are exact: the ``N x M`` backward kernel is formed (the dynamics'
-``pairwise_log_prob``, without a graph) and ``K`` indices per particle are drawn from it by
-inverse CDF. That costs O(N^2 d) a step, like ``marginal``, but the graph kept for the backward
-pass is O(N K) a step (the ``K`` drawn transition densities per particle), not the mixture's.
-The accept-reject sampler of Olsson and Westerborn (O(N K) expected, given a bound on the
-transition density) is not built.
+The backward draws are exact draws from the backward kernel, by one of two samplers
+(``sampler``, see :data:`BACKWARD_SAMPLERS`):
+
+- ``rejection`` (Olsson and Westerborn's accept-reject, O(N K) expected a step): propose
+  ``j ~ W_{t-1}`` and accept with probability ``f(x_t^i | x_{t-1}^j) / max_j' f(x_t^i | .)``, the
+  bound from the dynamics' ``max_log_prob(x)`` (:meth:`~oldpf_td.modules.dynamics.FlowDynamics.
+  max_log_prob`); after :data:`REJECTION_ROUNDS` rounds the draws still pending are drawn exactly
+  (below), for their particles only. Each accepted draw follows the kernel whatever its round,
+  so the hybrid is exact.
+- ``exact``: the ``N x M`` backward kernel is formed (the dynamics' ``pairwise_log_prob``,
+  without a graph) and ``K`` indices per particle are drawn from it by inverse CDF: O(N^2 d) a
+  step, like ``marginal``.
+
+``auto`` (the default) takes ``rejection`` where the dynamics have ``max_log_prob``, else
+``exact``. Either way the graph kept for the backward pass is O(N K) a step (the ``K`` drawn
+transition densities per particle), not the mixture's.
 
 Cost and memory of the carried state: ``2 B N P`` floats (the scores of the statistic of the
 particles and of the cloud before the last resampling), as ``recursive``; see
@@ -53,7 +63,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from oldpf_td.checks import check_integer
+from oldpf_td.checks import check_integer, check_output, require_method
 from oldpf_td.modules.components import Propose, pairwise_transition_log_prob, transition_log_prob
 from oldpf_td.modules.filter import FilterStep, ParticleFilter
 from oldpf_td.modules.gradients import (
@@ -66,6 +76,7 @@ from oldpf_td.modules.gradients import (
 from oldpf_td.modules.resampling import Resampler, gather_leaf
 
 __all__ = [
+    "BACKWARD_SAMPLERS",
     "DEFAULT_BACKWARD_DRAWS",
     "PARIS_SCORED_LEAVES",
     "SCORE_CLOUD_PARIS_STATISTIC",
@@ -78,6 +89,13 @@ __all__ = [
 
 #: ``K``: Olsson and Westerborn show the PaRIS estimator stable in time for any fixed ``K >= 2``.
 DEFAULT_BACKWARD_DRAWS = 2
+#: How the backward indices are drawn (see the module docstring).
+BACKWARD_SAMPLERS = ("auto", "rejection", "exact")
+#: Accept-reject rounds before the pending draws are drawn exactly.
+REJECTION_ROUNDS = 10
+#: How far (in log-density) a transition density may exceed the dynamics' ``max_log_prob`` by
+#: rounding before the bound is refused as wrong.
+BOUND_ROUNDING = 1e-4
 #: The carried ``d T / d theta`` ``(B, N, P)`` of the particles' statistic.
 SCORE_PARIS_STATISTIC = "score_paris_statistic"
 #: The same of the cloud before the last resampling.
@@ -103,18 +121,30 @@ class BackwardSmoothing(TensorDictModuleBase):
 
     Args:
         dynamics: the dynamic model (``log_prob(x, x_prev)``; ``pairwise_log_prob`` where it
-            has one, for the backward kernel).
+            has one, for the exact backward kernel; ``max_log_prob(x)`` for the accept-reject
+            sampler).
         draws: ``K >= 1`` backward draws per particle.
+        sampler: one of :data:`BACKWARD_SAMPLERS` (see the module docstring).
 
     Raises:
-        ValueError: a particle whose backward kernel has no mass (every transition density to
-            the previous cloud is zero), naming the row.
+        ValueError: an unknown ``sampler``; a particle whose backward kernel has no mass (every
+            transition density to the previous cloud is zero), naming the row; a transition
+            density above the dynamics' ``max_log_prob`` (a wrong bound), naming the dynamics.
+        TypeError: ``sampler="rejection"`` with dynamics without ``max_log_prob``.
     """
 
-    def __init__(self, dynamics: nn.Module, draws: int = DEFAULT_BACKWARD_DRAWS) -> None:
+    def __init__(
+        self, dynamics: nn.Module, draws: int = DEFAULT_BACKWARD_DRAWS, sampler: str = "auto"
+    ) -> None:
         super().__init__()
         check_integer("backward_draws", draws, 1)
+        if sampler not in BACKWARD_SAMPLERS:
+            raise ValueError(f"backward_sampler: expected one of {list(BACKWARD_SAMPLERS)}, got {sampler!r}")
+        bounded = callable(getattr(dynamics, "max_log_prob", None))
+        if sampler == "rejection":
+            require_method(dynamics, "max_log_prob", "dynamics", "backward_sampler='rejection' (its bound)")
         self.dynamics, self.draws = dynamics, draws
+        self.sampler = sampler if sampler != "auto" else "rejection" if bounded else "exact"
         self.in_keys = [("particles", "x"), ("candidates", "x"), "log_likelihood"]
         self.out_keys = [("candidates", PARIS_STATISTIC)]
 
@@ -124,7 +154,7 @@ class BackwardSmoothing(TensorDictModuleBase):
         prev_x, prev_log_weight, prev_statistic = cloud_of(tensordict.get("particles"))
         candidates = tensordict.get("candidates")
         x = candidates.get("x").detach()
-        index = self._backward_indices(x, prev_x.detach(), prev_log_weight.detach())
+        index = self.backward_indices(x, prev_x.detach(), prev_log_weight.detach())
         batch, n, k = index.shape
         flat_index = index.reshape(batch, n * k)
         drawn_prev = gather_leaf(prev_x.detach(), flat_index)
@@ -140,24 +170,107 @@ class BackwardSmoothing(TensorDictModuleBase):
         candidates.set(PARIS_STATISTIC, statistic + log_g)
         return tensordict
 
-    def _backward_indices(
+    def backward_indices(
         self, x: torch.Tensor, prev_x: torch.Tensor, prev_log_weight: torch.Tensor
     ) -> torch.Tensor:
-        """``K`` draws ``(B, N, K)`` from ``P(J = j | i) ∝ W^j f(x^i | x_prev^j)``, by inverse CDF."""
+        """``K`` draws ``(B, N, K)`` from ``P(J = j | i) ∝ W^j f(x^i | x_prev^j)`` (no graph).
+
+        Args:
+            x: the new particles ``(B, N, d)``.
+            prev_x: the previous cloud ``(B, M, d)``.
+            prev_log_weight: its normalised log-weights ``(B, M)``.
+        """
         with torch.no_grad():
-            logits = pairwise_transition_log_prob(self.dynamics, x, prev_x) + prev_log_weight.unsqueeze(1)
-            normaliser = torch.logsumexp(logits, -1, keepdim=True)
-            empty = torch.isneginf(normaliser) | torch.isnan(normaliser)
-            if bool(empty.any()):
-                b, i, _ = empty.nonzero()[0].tolist()
+            if self.sampler == "exact":
+                return self._exact(x, prev_x, prev_log_weight)
+            return self._rejection(x, prev_x, prev_log_weight)
+
+    def _exact(
+        self,
+        x: torch.Tensor,
+        prev_x: torch.Tensor,
+        prev_log_weight: torch.Tensor,
+        uniforms: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Inverse-CDF draws from the formed ``(B, N, M)`` kernel (``uniforms``: ``(B, N, K)``;
+        ``None``: drawn here)."""
+        logits = pairwise_transition_log_prob(self.dynamics, x, prev_x) + prev_log_weight.unsqueeze(1)
+        normaliser = torch.logsumexp(logits, -1, keepdim=True)
+        empty = torch.isneginf(normaliser) | torch.isnan(normaliser)
+        if bool(empty.any()):
+            b, i, _ = empty.nonzero()[0].tolist()
+            raise ValueError(
+                f"resampling_gradient='paris': particle {i} of row {b} has a backward kernel without "
+                "mass (its transition density from every particle of the previous cloud is zero)"
+            )
+        cdf = (logits - normaliser).exp().cumsum(-1)
+        return _inverse_cdf(cdf, (*x.shape[:2], self.draws), uniforms)
+
+    def _rejection(
+        self, x: torch.Tensor, prev_x: torch.Tensor, prev_log_weight: torch.Tensor
+    ) -> torch.Tensor:
+        """Accept-reject rounds (proposals from the weights), then exact draws for what is pending.
+
+        Every round runs, and the fallback's uniforms are drawn whether or not a draw is pending:
+        how many numbers the generator gives does not depend on the values, so a row's draws do
+        not depend on the other rows (an ensemble's members are their single runs)."""
+        batch, n, _ = x.shape
+        k = self.draws
+        bound = check_output(self.dynamics.max_log_prob(x), (batch, n), self.dynamics, "max_log_prob(x)")
+        bound = bound.repeat_interleave(k, 1)
+        repeated = x.repeat_interleave(k, 1)
+        weight_cdf = prev_log_weight.exp().cumsum(-1)
+        index = torch.zeros(batch, n * k, dtype=torch.long, device=x.device)
+        pending = torch.ones(batch, n * k, dtype=torch.bool, device=x.device)
+        fallback = torch.rand(batch, n, k, dtype=x.dtype, device=x.device)
+        for _ in range(REJECTION_ROUNDS):
+            proposal = _inverse_cdf(weight_cdf, (batch, n * k))
+            log_f = transition_log_prob(self.dynamics, repeated, gather_leaf(prev_x, proposal))
+            excess = (log_f - bound).max()
+            if excess > BOUND_ROUNDING:
                 raise ValueError(
-                    f"resampling_gradient='paris': particle {i} of row {b} has a backward kernel without "
-                    "mass (its transition density from every particle of the previous cloud is zero)"
+                    f"dynamics {type(self.dynamics).__name__}: log_prob(x, x_prev) exceeds "
+                    f"max_log_prob(x) by {excess.item():.3g}; the accept-reject backward draws need a bound"
                 )
-            cdf = (logits - normaliser).exp().cumsum(-1)
-            u = torch.rand(*x.shape[:2], self.draws, dtype=cdf.dtype, device=cdf.device) * cdf[..., -1:]
-            index = torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True)
-        return index.clamp_(max=prev_x.shape[1] - 1)  # u * total below total: rounding only
+            accepted = pending & (torch.rand_like(log_f).log() < log_f - bound)
+            index = torch.where(accepted, proposal, index)
+            pending = pending & ~accepted
+        index, pending = index.reshape(batch, n, k), pending.reshape(batch, n, k)
+        if not bool(pending.any()):
+            return index
+        return self._exact_for_pending(x, prev_x, prev_log_weight, index, pending, fallback)
+
+    def _exact_for_pending(
+        self,
+        x: torch.Tensor,
+        prev_x: torch.Tensor,
+        prev_log_weight: torch.Tensor,
+        index: torch.Tensor,
+        pending: torch.Tensor,
+        uniforms: torch.Tensor,
+    ) -> torch.Tensor:
+        """``index`` with its pending draws drawn exactly (by ``uniforms`` ``(B, N, K)``), the
+        kernel formed for their particles only (the rows padded to the row with the most)."""
+        particle_pending = pending.any(-1)  # (B, N)
+        most = int(particle_pending.sum(-1).max())
+        pending_first = torch.argsort((~particle_pending).to(torch.int8), dim=1, stable=True)
+        order = pending_first[:, :most]
+        rows = order.unsqueeze(-1).expand(-1, -1, self.draws)
+        exact = self._exact(gather_leaf(x, order), prev_x, prev_log_weight, uniforms.gather(1, rows))
+        chosen = torch.where(pending.gather(1, rows), exact, index.gather(1, rows))
+        return index.scatter(1, rows, chosen)
+
+
+def _inverse_cdf(
+    cdf: torch.Tensor, shape: tuple[int, ...], uniforms: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Indices ``shape`` (``(B, ...)``) drawn from the unnormalised CDF ``cdf`` ``(B, M)`` or
+    ``(B, N, M)`` (one per leading row of ``shape``'s first ``cdf.dim() - 1`` dimensions), by
+    ``uniforms`` of that shape (``None``: drawn here)."""
+    if uniforms is None:
+        uniforms = torch.rand(*shape, dtype=cdf.dtype, device=cdf.device)
+    index = torch.searchsorted(cdf.contiguous(), (uniforms * cdf[..., -1:]).contiguous(), right=True)
+    return index.clamp_(max=cdf.shape[-1] - 1)  # u below the total: the clamp catches rounding only
 
 
 def cloud_of(particles: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -196,7 +309,9 @@ def smoothed_score_surrogate(particles: TensorDictBase) -> torch.Tensor:
     return (log_weight.detach().exp() * statistic).sum(-1)
 
 
-def with_backward_smoothing(particle_filter: ParticleFilter, draws: int) -> ParticleFilter:
+def with_backward_smoothing(
+    particle_filter: ParticleFilter, draws: int = DEFAULT_BACKWARD_DRAWS, sampler: str = "auto"
+) -> ParticleFilter:
     """A filter that runs ``particle_filter``'s step with a :class:`BackwardSmoothing` module before
     its resampler, sharing its models (and parameters), unfused.
 
@@ -222,7 +337,7 @@ def with_backward_smoothing(particle_filter: ParticleFilter, draws: int) -> Part
             "and a Resampler, as build_filter composes it"
         )
     items = [(str(name), module) for name, module in named]
-    items.insert(position, ("backward_smoothing", BackwardSmoothing(propose.dynamics, draws)))
+    items.insert(position, ("backward_smoothing", BackwardSmoothing(propose.dynamics, draws, sampler)))
     return ParticleFilter(
         FilterStep(dict(items)),
         particle_filter.prior,

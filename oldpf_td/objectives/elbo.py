@@ -14,6 +14,7 @@ from oldpf_td.modules.components import Propose
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.gradients import FILTER_MODES, resampling_gradient_mode
 from oldpf_td.modules.paris import (
+    BACKWARD_SAMPLERS,
     DEFAULT_BACKWARD_DRAWS,
     PARIS_SCORED_LEAVES,
     smoothed_score_surrogate,
@@ -151,12 +152,17 @@ class OnlineELBOLoss(LossModule):
         score_horizon: later steps in the score term's reward (``None``: the window).
         backward_draws: ``paris`` only: ``K >= 1`` backward draws per particle and step
             (``None``: :data:`~oldpf_td.modules.paris.DEFAULT_BACKWARD_DRAWS`).
+        backward_sampler: ``paris`` only: how they are drawn, one of
+            :data:`~oldpf_td.modules.paris.BACKWARD_SAMPLERS` (``None``: ``auto``, the
+            accept-reject sampler where the dynamics have ``max_log_prob``, else the exact
+            O(N^2) kernel).
 
     Raises:
         ValueError: an unknown ``resampling_gradient`` or ``score_baseline``, a bad
-            ``score_horizon``, ``backward_draws`` with another gradient than ``paris`` or below
-            1, a resampler the gradient cannot differentiate, or (``recursive`` and ``paris``
-            with ``ensemble_size``) a learnable parameter not stacked per member.
+            ``score_horizon``, ``backward_draws`` or ``backward_sampler`` with another gradient
+            than ``paris``, ``backward_draws`` below 1, an unknown ``backward_sampler``, a
+            resampler the gradient cannot differentiate, or (``recursive`` and ``paris`` with
+            ``ensemble_size``) a learnable parameter not stacked per member.
         TypeError: a gradient whose densities a model of the filter lacks.
 
     Returns (from ``forward``):
@@ -209,6 +215,7 @@ class OnlineELBOLoss(LossModule):
         score_baseline: str = "none",
         score_horizon: int | None = None,
         backward_draws: int | None = None,
+        backward_sampler: str | None = None,
     ) -> None:
         super().__init__()
         if resampling_gradient not in RESAMPLING_GRADIENTS:
@@ -225,14 +232,20 @@ class OnlineELBOLoss(LossModule):
             raise ValueError(f"unknown score_baseline {score_baseline!r}; known: {list(SCORE_BASELINES)}")
         if score_horizon is not None:
             check_integer("score_horizon", score_horizon, 1)
-        if backward_draws is not None:
-            if resampling_gradient != "paris":
+        for name, value in (("backward_draws", backward_draws), ("backward_sampler", backward_sampler)):
+            if value is not None and resampling_gradient != "paris":
                 raise ValueError(
-                    f"backward_draws={backward_draws} is an option of resampling_gradient='paris', "
+                    f"{name}={value!r} is an option of resampling_gradient='paris', "
                     f"not {resampling_gradient!r}"
                 )
+        if backward_draws is not None:
             check_integer("backward_draws", backward_draws, 1)
+        if backward_sampler is not None and backward_sampler not in BACKWARD_SAMPLERS:
+            raise ValueError(
+                f"backward_sampler: expected one of {list(BACKWARD_SAMPLERS)}, got {backward_sampler!r}"
+            )
         self.backward_draws = DEFAULT_BACKWARD_DRAWS if backward_draws is None else backward_draws
+        self.backward_sampler = backward_sampler or "auto"
         _check_densities(particle_filter, resampling_gradient)
         _check_soft_resampling(particle_filter, resampling_gradient)
         self.particle_filter = particle_filter
@@ -270,7 +283,9 @@ class OnlineELBOLoss(LossModule):
             particles = inject_score(particles, layout, leaves)
         particle_filter = self.particle_filter
         if gradient == "paris":
-            particle_filter = with_backward_smoothing(particle_filter, self.backward_draws)
+            particle_filter = with_backward_smoothing(
+                particle_filter, self.backward_draws, self.backward_sampler
+            )
         with resampling_gradient_mode(mode):
             outputs, final = run_window(
                 particle_filter,
