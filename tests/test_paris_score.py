@@ -27,15 +27,16 @@ from oldpf_td.objectives import OnlineELBOLoss
 def test_the_paris_score_approaches_the_kalman_score_as_the_recursive_one_does(lgssm) -> None:
     """16 filters (N = 100, K = 2, resampling every step) on one series of 60 steps, windows of 10.
 
-    Measured over seeds 0-7 with the accept-reject backward draws (the default here):
-    ``paris`` at t = 20 has cosine >= 0.986 and relative error 0.14 +- 0.03 (max 0.17), at
-    t = 40 0.09 +- 0.02 (max 0.12) and at t = 60 0.13 +- 0.01 (max 0.15), cosine >= 0.99 (with
+    Measured over seeds 0-7 of ``windowed``'s generator with the accept-reject backward draws
+    (the default here; measured twice, the same figures):
+    ``paris`` at t = 20 has cosine >= 0.959 and relative error 0.19 +- 0.05 (max 0.28), at
+    t = 40 0.11 +- 0.03 (max 0.16) and at t = 60 0.145 +- 0.03 (max 0.18), cosine >= 0.98 (with
     the exact draws: 0.14 +- 0.04, 0.09 +- 0.02, 0.11 +- 0.02); ``recursive`` 0.13 +- 0.06,
-    0.08 +- 0.03, 0.11 +- 0.02. The bounds are the recursive test's: about four standard
-    deviations above the ``paris`` means. The two estimators of one score differ by their joint
-    Monte Carlo error: relative to the exact score's norm, 0.04-0.16 over the seeds at t = 40 and
-    60 (0.10 +- 0.035); the bound 0.25 sits four standard deviations above (the truncated
-    ``marginal`` is 0.22-0.53 away from the exact score there: ``test_recursive_score.py``).
+    0.08 +- 0.03, 0.11 +- 0.02. The bounds sit about four standard deviations above the
+    ``paris`` means (0.40, 0.25, 0.27); the truncated ``marginal`` is at 0.53 and 0.30 at
+    t = 20 and 40 (``test_recursive_score.py``). The two estimators of one score differ by
+    their joint Monte Carlo error: relative to the exact score's norm, 0.05-0.18 over the seeds
+    at t = 40 and 60 (0.12 +- 0.03); the bound 0.25 sits four standard deviations above.
     """
     params = params_of(lgssm)
     pf = lgssm_filter(params, 100)
@@ -44,7 +45,7 @@ def test_the_paris_score_approaches_the_kalman_score_as_the_recursive_one_does(l
     exact = kalman_scores(pf, params, y[:1], (20, 40, 60))
     paris = windowed(OnlineELBOLoss(pf, resampling_gradient="paris", backward_draws=2), y, 10, seed=0)
     recursive = windowed(OnlineELBOLoss(pf, resampling_gradient="recursive"), y, 10, seed=0)
-    bounds = {20: (0.95, 0.32), 40: (0.97, 0.2), 60: (0.97, 0.2)}
+    bounds = {20: (0.93, 0.40), 40: (0.97, 0.25), 60: (0.97, 0.27)}
     for (end, (min_cosine, max_error)), reference in zip(bounds.items(), exact, strict=True):
         cosine, error = errors(paris[end // 10 - 1], reference)
         assert cosine >= min_cosine and error <= max_error, (end, cosine, error)
