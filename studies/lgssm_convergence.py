@@ -14,7 +14,8 @@ Learned, in the known linear Gaussian form (``linear_gaussian_models``, log-scal
 transition ``A``, the process noise and the observation noise (diagonal); ``C`` and the prior
 are fixed at the truth. Each run starts from ``A``, and both noises' standard deviations, at
 ``--starts`` times the truth (0.5x and 2x). Adam (``--lr``) with the decreasing step
-``lr (1 + k / k0) ** -0.6`` (``k`` the window, ``--k0``) through ``OnlineLearner``'s
+``lr (1 + k / k0) ** -decay`` (``k`` the window, ``--k0``, ``--decay`` 0.6; 0: a constant
+step) through ``OnlineLearner``'s
 ``lr_scheduler``; the parameter values after every window are recorded, and the table gives
 both the last iterate and the Polyak average of the iterates of the second half of the stream.
 
@@ -24,7 +25,8 @@ deviations). Per estimator, start and iterate the table gives, over seeds, the m
 worst relative error ``||X - X_MLE||_F / ||X_MLE||_F`` of ``A``, ``Q`` and ``R`` (covariances),
 the gap of exact log-likelihood per step on the whole stream (``(l(MLE) - l(online)) / T``,
 in nats), and the wall time. Estimators: the particle filter's ``values``, ``stop_gradient``,
-``marginal`` and ``recursive`` resampling gradients, and ``kalman_window``: the exact gradient of
+``marginal``, ``recursive`` and ``paris`` (``--backward-draws`` K, accept-reject backward draws)
+resampling gradients, and ``kalman_window``: the exact gradient of
 each window's Kalman log-likelihood given the window-start filtering distribution held fixed
 (the truncation alone, with no Monte Carlo error), with the same optimiser and schedule.
 """
@@ -50,7 +52,9 @@ from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import make_optimizer
 
 GROUPS = ("transition", "process_noise", "observation_noise")
-ESTIMATORS = ("values", "stop_gradient", "marginal", "recursive", "kalman_window")
+ESTIMATORS = ("values", "stop_gradient", "marginal", "recursive", "paris", "kalman_window")
+#: The issue's targets: each group within this relative error of the MLE, and the gap per step.
+TARGET_ERROR, TARGET_GAP = 0.10, 0.001
 LOG_2PI = 1.8378770664093453
 F64 = torch.float64
 #: Relative change of the filtering covariance below which it is taken as converged.
@@ -220,8 +224,8 @@ def exact_log_likelihood(truth: LGSSMParams, values: Values, y: torch.Tensor) ->
         return model(y, *model.initial())[0]
 
 
-def _schedule(optimizer: torch.optim.Optimizer, k0: float) -> torch.optim.lr_scheduler.LambdaLR:
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: (1.0 + k / k0) ** -0.6)
+def _schedule(optimizer: torch.optim.Optimizer, k0: float, decay: float) -> torch.optim.lr_scheduler.LambdaLR:
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: (1.0 + k / k0) ** -decay)
 
 
 def run_particle(
@@ -245,8 +249,9 @@ def run_particle(
         optimizer,
         window_length=args.window,
         ensemble_size=members,
-        elbo_options={"resampling_gradient": estimator},
-        lr_scheduler=_schedule(optimizer, args.k0),
+        elbo_options={"resampling_gradient": estimator}
+        | ({"backward_draws": args.backward_draws} if estimator == "paris" else {}),
+        lr_scheduler=_schedule(optimizer, args.k0, args.decay),
         hooks=[lambda _learner, _k: record.append(linear_gaussian_values(dynamics, measurement))],
     )
     stream = TensorDict({"observation": y.float()}, [members, y.shape[1]])
@@ -258,7 +263,7 @@ def run_kalman_window(start: LGSSMParams, y: torch.Tensor, args: argparse.Namesp
     """The values after every window of the exact windowed gradient (float64)."""
     model = BatchedLinearGaussian(start, y.shape[0])
     optimizer = make_optimizer(model.parameters(), "adam", lr=args.lr)
-    scheduler = _schedule(optimizer, args.k0)
+    scheduler = _schedule(optimizer, args.k0, args.decay)
     mean, cov = model.initial()
     record: list[Values] = []
     for begin in range(0, y.shape[1], args.window):
@@ -308,6 +313,8 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--lr", type=float, default=0.02, help="Adam's first step")
     parser.add_argument("--k0", type=float, default=50.0, help="the schedule's scale, in windows")
+    parser.add_argument("--decay", type=float, default=0.6, help="the step's decay exponent (0: constant)")
+    parser.add_argument("--backward-draws", type=int, default=2, help="paris: K backward draws")
     parser.add_argument("--mle-iterations", type=int, default=200)
     parser.add_argument(
         "--check-members", type=int, default=2, help="members whose MLE log-likelihood kalman_filter checks"
@@ -327,15 +334,17 @@ def main() -> None:
     truth_error = relative_errors({g: v.unsqueeze(0) for g, v in _truth_values(truth).items()}, mle)
     header = (
         f"d = {args.d}, seeds {args.seeds}, {args.steps} steps, N = {args.particles}, windows of "
-        f"{args.window}, Adam lr {args.lr} (1 + k / {args.k0}) ** -0.6; offline MLE in "
+        f"{args.window}, Adam lr {args.lr} (1 + k / {args.k0}) ** -{args.decay}, paris K = "
+        f"{args.backward_draws}; offline MLE in "
         f"{time.perf_counter() - tic:.0f} s (largest gradient entry left {left:.1e}); truth vs MLE: "
         + ", ".join(f"{g} {_median_worst(e, '.3f')}" for g, e in truth_error.items())
     )
     print(header, flush=True)
     rows = [
         "| estimator | start | iterate | A: median / worst | Q: median / worst | R: median / worst "
-        "| Q, R over the MLE's (trace ratio, median) | log-lik gap per step: median / worst | wall (s) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| Q, R over the MLE's (trace ratio, median) | log-lik gap per step: median / worst "
+        "| seeds within 10%: A, Q, R | seeds gap <= 0.001 | seeds on every target | wall (s) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     per_seed: dict[str, dict] = {}
     print("\n".join(rows), flush=True)
@@ -352,11 +361,16 @@ def main() -> None:
                 errors = relative_errors(values, mle)
                 gap = (mle_log_lik - exact_log_likelihood(truth, values, y)) / args.steps
                 ratios = {g: _trace(values[g].to(F64)) / _trace(mle[g]) for g in GROUPS}
+                within = {g: errors[g] <= TARGET_ERROR for g in GROUPS}
+                close = gap <= TARGET_GAP
+                every = close & torch.stack(list(within.values())).all(0)
                 row = (
                     f"| `{estimator}` | {factor:g}x | {iterate} | "
                     + " | ".join(_median_worst(errors[g], ".3f") for g in GROUPS)
                     + f" | {ratios['process_noise'].median():.2f}, {ratios['observation_noise'].median():.2f}"
-                    + f" | {_median_worst(gap, '.4f')} | {wall:.0f} |"
+                    + f" | {_median_worst(gap, '.4f')} | "
+                    + ", ".join(str(int(within[g].sum())) for g in GROUPS)
+                    + f" | {int(close.sum())} | {int(every.sum())} | {wall:.0f} |"
                 )
                 rows.append(row)
                 print(row, flush=True)
@@ -364,11 +378,12 @@ def main() -> None:
                     **{g: errors[g].tolist() for g in GROUPS},
                     **{f"{g}_trace_ratio": ratios[g].tolist() for g in GROUPS},
                     "log_lik_gap_per_step": gap.tolist(),
+                    "on_every_target": every.tolist(),
                     "wall_s": wall,
                 }
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        name = f"d{args.d}_T{args.steps}"
+        name = f"d{args.d}_T{args.steps}" + (f"_N{args.particles}" if args.particles != 100 else "")
         (args.out / f"{name}.md").write_text(header + "\n\n" + "\n".join(rows) + "\n")
         (args.out / f"{name}.json").write_text(
             json.dumps({"setup": vars(args) | {"out": str(args.out)}, "per_seed": per_seed}, indent=1)
