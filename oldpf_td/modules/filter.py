@@ -26,7 +26,7 @@ from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fastpath import new_particles, set_computed
 from oldpf_td.modules.fused import FusedStep, Labels, fuse
-from oldpf_td.modules.gradients import current_mode, detaches_values
+from oldpf_td.modules.gradients import CLOUD_KEEPING_MODES, current_mode, detaches_values
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, DEFAULT_ESS_THRESHOLD, Resampler
 
 __all__ = [
@@ -549,7 +549,7 @@ class ParticleFilter(nn.Module):
     def _warn_generic_once(self, reason: str) -> None:
         """Say once per filter and reason why it runs the generic (slower) step."""
         warned = self.__dict__.setdefault("_generic_step_reasons", set())
-        if reason in warned or current_mode() == "marginal":  # marginal: generic by design
+        if reason in warned or current_mode() in CLOUD_KEEPING_MODES:  # generic by design
             return
         warned.add(reason)
         warnings.warn(
