@@ -253,3 +253,68 @@ def test_particles_with_other_leaves_run_generic() -> None:
 
 def test_outputs_the_step_does_not_write_run_generic() -> None:
     _falls_back(_lgssm_filter(outputs=["ancestor_log_prob"]), _observations(), "does not write")
+
+
+class _Volatility(torch.nn.Module):
+    """A user's own dynamics: plain ``sample`` and ``log_prob``, no library part."""
+
+    state_dim = 1
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.log_sigma = torch.nn.Parameter(torch.tensor(-1.2))
+
+    def sample(self, x_prev: torch.Tensor) -> torch.Tensor:
+        return -1.0 + 0.95 * (x_prev + 1.0) + self.log_sigma.exp() * torch.randn_like(x_prev)
+
+    def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
+        z = (x - (-1.0 + 0.95 * (x_prev + 1.0))) / self.log_sigma.exp()
+        return (-0.5 * z.square() - self.log_sigma - 0.9189385332046727).squeeze(-1)
+
+
+class _Returns(torch.nn.Module):
+    """A user's own measurement: ``y ~ N(0, exp(x))``."""
+
+    state_dim, obs_dim = 1, 1
+
+    def log_prob(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return (-0.5 * (y.unsqueeze(1) ** 2 * torch.exp(-x) + x + 1.8378770664093453)).squeeze(-1)
+
+
+class _Stationary(torch.nn.Module):
+    state_dim = 1
+
+    def sample(self, batch_size: int, num_particles: int) -> torch.Tensor:
+        return -1.0 + torch.randn(batch_size, num_particles, 1)
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["no_grad", "grad"])
+def test_a_users_own_model_runs_fused_over_a_long_window(grad: bool) -> None:
+    """A bootstrap filter of a model written to the protocol runs on the fused step; over 150
+    steps (the no-gradient record copies its rows 64 steps at a time) fused and generic agree."""
+    dynamics = _Volatility()
+    pf = build_filter(
+        dynamics=dynamics,
+        measurement=_Returns(),
+        prior=_Stationary(),
+        num_particles=N,
+        resampler="systematic",
+    )
+    assert pf._fused_step(None) is not None
+    length = 150
+    y = torch.randn(B, length, 1, generator=torch.Generator().manual_seed(3))
+    results = []
+    for fused in (True, False):
+        pf.fused = fused
+        with torch.set_grad_enabled(grad):
+            outputs, state = pf(
+                TensorDict({"observation": y}, [B, length]), generator=torch.Generator().manual_seed(4)
+            )
+        grads = torch.autograd.grad(outputs["log_evidence"].sum(), [dynamics.log_sigma]) if grad else ()
+        results.append((outputs, state, grads))
+    (fused_out, fused_state, fused_grads), (generic_out, generic_state, generic_grads) = results
+    _assert_same(fused_out.detach(), generic_out.detach())
+    _assert_same(fused_state.detach(), generic_state.detach())
+    assert 0.0 < fused_out["resampled"].float().mean() < 1.0
+    for a, b in zip(fused_grads, generic_grads):
+        torch.testing.assert_close(a, b)

@@ -439,3 +439,77 @@ def test_an_adaptive_filter_is_bit_identical_with_and_without_the_skip(
     monkeypatch.setattr(resampling, "_SPLIT_SCHEMES", {})
     full_outputs, full_particles = run()
     assert (full_outputs == outputs).all() and (full_particles == particles).all()
+
+
+@pytest.mark.parametrize("mode", ["values", "stop_gradient"])
+@pytest.mark.parametrize("record", [False, True])
+def test_a_step_where_no_row_is_due_keeps_the_candidates_without_indices(mode, record) -> None:
+    """No row below the threshold: no indices (no gather), the weights as they are, no flag,
+    zero ancestor log-probabilities; the uniforms still drawn, as the full scheme draws them."""
+    scheme = "multinomial" if record else "systematic"
+    resampler = Resampler(scheme, ess_threshold=0.5, record_ancestor_log_prob=record)
+    log_weight = torch.log_softmax(0.1 * torch.randn(3, 40, dtype=F64), -1)  # ESS near N
+    state = torch.get_rng_state()
+    ess, index, new_log_weight, resampled, ancestor_log_prob = resampler.draw(log_weight, mode)
+    assert index is None and new_log_weight is log_weight and not resampled.any()
+    assert torch.equal(ess, effective_sample_size(log_weight))
+    assert (ancestor_log_prob is not None) == record
+    if record:
+        assert torch.equal(ancestor_log_prob, torch.zeros(3, dtype=F64))
+    torch.set_rng_state(state)
+    get_resampler(scheme)(log_weight)
+    assert torch.equal(torch.get_rng_state(), _state_after(resampler, log_weight, mode, state))
+
+
+def _state_after(
+    resampler: Resampler, log_weight: torch.Tensor, mode: str, state: torch.Tensor
+) -> torch.Tensor:
+    """The generator's state after ``resampler.draw`` from ``state``."""
+    torch.set_rng_state(state)
+    resampler.draw(log_weight, mode)
+    return torch.get_rng_state()
+
+
+@pytest.mark.parametrize("mode", ["values", "stop_gradient"])
+def test_skipping_the_steps_that_keep_their_particles_keeps_outputs_and_gradients(
+    mode, monkeypatch, true_filter, lgssm, observations, window
+) -> None:
+    """One stream (a step either resamples or skips the gather): the outputs to the bit and the
+    gradients of the summed log-evidence exactly as with every step's indices gathered (the skip
+    disabled)."""
+    from oldpf_td.modules import resampling
+    from oldpf_td.modules.gradients import resampling_gradient_mode
+
+    params = lgssm(2, 2)
+    pf = true_filter(params, 64, resampler="systematic", ess_threshold=0.5)
+    parameters = [p for p in pf.parameters() if p.is_floating_point()]
+    for parameter in parameters:
+        parameter.requires_grad_(True)
+    data = window(observations(params, 30), copies=1)
+
+    def run() -> tuple[TensorDict, list[torch.Tensor]]:
+        with resampling_gradient_mode(mode):
+            outputs, _ = pf(data, generator=torch.Generator().manual_seed(2))
+        grads = torch.autograd.grad(outputs["log_evidence"].sum(), parameters, allow_unused=True)
+        return outputs.detach(), [g for g in grads if g is not None]
+
+    scheme_indices = resampling.scheme_indices
+    skipped = []
+
+    def counting(scheme, log_weight, due=None, none_when_kept=False):
+        index = scheme_indices(scheme, log_weight, due, none_when_kept)
+        skipped.append(index is None)
+        return index
+
+    monkeypatch.setattr(resampling, "scheme_indices", counting)
+    outputs, grads = run()
+    assert 0.0 < outputs["resampled"].float().mean() < 1.0 and grads
+    assert sum(skipped) == int((~outputs["resampled"]).sum())  # every step without a due row
+    monkeypatch.setattr(
+        resampling,
+        "scheme_indices",
+        lambda scheme, log_weight, due=None, none_when_kept=False: scheme_indices(scheme, log_weight, due),
+    )
+    full_outputs, full_grads = run()
+    assert (full_outputs == outputs).all()
+    assert all(torch.equal(a, b) for a, b in zip(grads, full_grads))

@@ -483,7 +483,10 @@ def weighted_mean(log_weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     >>> weighted_mean(torch.log(torch.tensor([[0.25, 0.75]])), torch.tensor([[[0.0], [4.0]]])).tolist()
     [[3.0]]
     """
-    return (log_weight.exp().unsqueeze(-2) @ x).squeeze(-2)
+    weight = log_weight.exp().unsqueeze(-2)
+    if x.dim() == 3:  # the product ``@`` reaches, without its reshaping dispatch around it
+        return torch.bmm(weight, x).squeeze(-2)
+    return (weight @ x).squeeze(-2)
 
 
 def condition_on_label(

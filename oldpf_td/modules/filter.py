@@ -41,6 +41,9 @@ STEP_OUTPUT_KEYS = ("estimate", "ess", "log_evidence", "resampled", "degenerate"
 #: Per-step outputs collected when the step writes them (a resampler recording its
 #: ancestors' log-probability).
 OPTIONAL_STEP_OUTPUT_KEYS = (ANCESTOR_LOG_PROB_KEY,)
+#: Steps of per-step outputs the fused step's no-gradient record holds before copying them into
+#: the window's tensors (``_StepOutputs``' ``buffer_steps``).
+_FUSED_BUFFER_STEPS = 64
 
 
 def split_missing(
@@ -191,12 +194,22 @@ class _StepOutputs:
     graph anyway). Without one (``torch.no_grad``), they are copied into tensors allocated
     at the first step, so a long window keeps ``L`` rows of numbers rather than ``L`` small
     tensors a key, whose allocator and object overhead came to 4-6 KiB a step
-    (``docs/reliability.md``, one filter call over a long stream).
+    (``docs/reliability.md``, one filter call over a long stream). With ``buffer_steps > 1``
+    those copies are made ``buffer_steps`` rows at a time (one ``stack`` and one copy a key per
+    block instead of a copy a key per step: at one stream a copy costs about as much as an
+    arithmetic operation of the step), the block's rows held until then; the recorded values
+    are the same. Only for a step whose outputs are new tensors each step (the fused step's):
+    a step that updated an output in place would see its earlier rows change before the copy.
     """
 
-    def __init__(self, length: int, preallocate: bool, keys: Sequence[str] | None = None) -> None:
+    def __init__(
+        self, length: int, preallocate: bool, keys: Sequence[str] | None = None, buffer_steps: int = 1
+    ) -> None:
         self.length, self.preallocate, self.keys = length, preallocate, keys
+        self.buffer_steps = buffer_steps if preallocate else 1
         self.values: dict[str, Any] = {}  # a (B, L, ...) tensor, or a list of (B, ...) ones
+        self.pending: dict[str, list[torch.Tensor]] = {}  # the block's rows not yet copied
+        self.pending_from = 0  # the step of the block's first row
 
     def record(self, t: int, root: TensorDictBase | Mapping[str, torch.Tensor]) -> None:
         """Keep step ``t``'s outputs, read from the root TensorDict (or a mapping of them)."""
@@ -208,13 +221,32 @@ class _StepOutputs:
                 value = root.get(key)
                 shape = (value.shape[0], self.length, *value.shape[1:])
                 self.values[key] = value.new_empty(shape) if self.preallocate else []
+            self.pending = {key: [] for key in self.values}
+        if self.buffer_steps > 1:
+            for key, rows in self.pending.items():
+                rows.append(root.get(key))
+            if t + 1 - self.pending_from == self.buffer_steps:
+                self._copy_pending()
+            return
         for key, kept in self.values.items():
             if self.preallocate:
                 kept[:, t] = root.get(key)
             else:
                 kept.append(root.get(key))
 
+    def _copy_pending(self) -> None:
+        """Copy the block's held rows into the preallocated tensors."""
+        held = 0
+        for key, rows in self.pending.items():
+            held = len(rows)
+            if held:
+                self.values[key][:, self.pending_from : self.pending_from + held] = torch.stack(rows, 1)
+                rows.clear()
+        self.pending_from += held
+
     def tensordict(self, batch: int, device: torch.device | None) -> TensorDict:
+        if self.buffer_steps > 1:
+            self._copy_pending()
         stacked = {k: v if self.preallocate else torch.stack(v, 1) for k, v in self.values.items()}
         return TensorDict(stacked, batch_size=[batch, self.length], device=device)
 
@@ -552,7 +584,12 @@ class ParticleFilter(nn.Module):
         if device is not None and observation.device != device:  # as the generic step's rows move
             observation = observation.to(device)
             observed = None if observed is None else observed.to(device)
-        outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled(), keys=self.outputs)
+        outputs = _StepOutputs(
+            length,
+            preallocate=not torch.is_grad_enabled(),
+            keys=self.outputs,
+            buffer_steps=_FUSED_BUFFER_STEPS,
+        )
         x, log_weight = fused.run(
             particles.get("x"),
             particles.get("log_weight"),

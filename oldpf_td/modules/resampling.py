@@ -200,7 +200,9 @@ _SPLIT_SCHEMES: dict[Scheme, tuple[Callable, Callable]] = {
 }
 
 
-def scheme_indices(scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor | None = None) -> torch.Tensor:
+def scheme_indices(
+    scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor | None = None, none_when_kept: bool = False
+) -> torch.Tensor | None:
     """``scheme(log_weight)``, the ancestor indices ``(B, N)``, computed only where ``due``.
 
     Under ESS-adaptive resampling most rows of most steps keep their particles, and the
@@ -217,6 +219,9 @@ def scheme_indices(scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor |
         scheme: a registered scheme.
         log_weight: the sampling log-weights ``(B, N)``.
         due: the rows that resample, or ``None`` (all of them).
+        none_when_kept: return ``None`` instead of the identity indices in a step where no row
+            is due (where the rows are split as above; the uniforms are drawn all the same), so
+            that the caller skips the gather and keeps the candidates as they are.
 
     >>> log_weight = torch.log_softmax(torch.randn(3, 5), -1)
     >>> state = torch.get_rng_state()
@@ -225,6 +230,8 @@ def scheme_indices(scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor |
     >>> some = scheme_indices(systematic, log_weight, torch.tensor([True, False, True]))
     >>> torch.equal(some[[0, 2]], full[[0, 2]]), some[1].tolist()
     (True, [0, 1, 2, 3, 4])
+    >>> print(scheme_indices(systematic, log_weight, torch.zeros(3, dtype=torch.bool), none_when_kept=True))
+    None
     """
     parts = _SPLIT_SCHEMES.get(scheme)
     if due is None or parts is None or log_weight.device.type != "cpu" or torch.compiler.is_compiling():
@@ -234,6 +241,8 @@ def scheme_indices(scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor |
     rows = due.nonzero().squeeze(-1)
     if rows.numel() == due.numel():
         return _invert_cdf(log_weight, points(log_weight, drawn))
+    if none_when_kept and not rows.numel():
+        return None
     index = torch.arange(log_weight.shape[-1]).expand(log_weight.shape).clone()
     if rows.numel():
         subset = log_weight[rows]
@@ -397,7 +406,9 @@ class Resampler(TensorDictModuleBase):
         Returns:
             ``(ess, index, log_weight, resampled, ancestor_log_prob)``: the ESS ``(B,)``; the
             ancestor indices ``(B, N)``, or ``None`` where nothing is resampled (``ess_threshold
-            <= 0``: the candidates are the new particles as they are); the new log-weights; the
+            <= 0``, or an ESS-adaptive step on the CPU where no row is due, outside the
+            ``marginal`` gradient: the candidates are the new particles as they are, which is
+            what the gather of the identity indices would give); the new log-weights; the
             ``(B,)`` flag; the ancestors' log-probability ``(B,)`` with
             ``record_ancestor_log_prob``, else ``None``.
         """
@@ -414,7 +425,11 @@ class Resampler(TensorDictModuleBase):
             return ess_value, None, log_weight, resampled, torch.zeros_like(ess_value) if record else None
         sampling_log_weight = self._sampling_log_weight(log_weight)
         due = None if threshold >= 1.0 else ess_value < threshold * n
-        index = scheme_indices(self.scheme, sampling_log_weight, due)
+        # A step where no row resamples keeps its candidates without a gather (the marginal
+        # gradient's cloud record is written by the resampled branch, so it takes that).
+        index = scheme_indices(self.scheme, sampling_log_weight, due, none_when_kept=mode != "marginal")
+        if index is None:
+            return ess_value, None, log_weight, due, torch.zeros_like(ess_value) if record else None
         if self.soft_alpha is None:
             new_log_weight = torch.full_like(log_weight, -math.log(n))
         else:
