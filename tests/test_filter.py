@@ -413,6 +413,30 @@ def test_degenerate_step_is_flagged_and_recovered(lgssm) -> None:
     assert bool(torch.isfinite(particles["log_weight"]).all())
 
 
+@pytest.mark.parametrize("mode", ["values", "stop_gradient"])
+def test_weigh_without_a_degenerate_row_skips_the_guard_bit_identically(mode, monkeypatch) -> None:
+    """On the CPU a step with no degenerate row skips the ``-inf`` guard: the same weights,
+    log-evidence and gradients as the guarded expression (forced by refusing host reads)."""
+    from oldpf_td.modules import components
+
+    gen = torch.Generator().manual_seed(3)
+    prev = torch.log_softmax(torch.randn(3, 7, generator=gen, dtype=F64), -1)
+    log_likelihood = torch.randn(3, 7, generator=gen, dtype=F64).requires_grad_(True)
+    log_transition = torch.randn(3, 7, generator=gen, dtype=F64).requires_grad_(True)
+    densities = (log_transition, log_transition.detach()) if mode != "values" else (None, None)
+
+    def weighed() -> tuple[torch.Tensor, ...]:
+        log_weight, log_evidence, degenerate = components.weigh(prev, log_likelihood, *densities, None, mode)
+        inputs = [log_likelihood] + ([log_transition] if mode != "values" else [])
+        grads = torch.autograd.grad((log_weight.sin().sum() + log_evidence.sum()), inputs)
+        return (log_weight.detach(), log_evidence.detach(), degenerate, *grads)
+
+    skipped = weighed()
+    monkeypatch.setattr(components, "host_reads_are_cheap", lambda tensor: False)
+    guarded = weighed()
+    assert all(torch.equal(a, b) for a, b in zip(skipped, guarded)) and not skipped[2].any()
+
+
 # --------------------------------------------------------------------------- bad input
 
 

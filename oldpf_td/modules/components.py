@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from oldpf_td.checks import check_output, require_method
-from oldpf_td.modules.fastpath import new_particles, set_computed
+from oldpf_td.modules.fastpath import host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density
 
 __all__ = [
@@ -446,9 +446,12 @@ def weigh(
     # so the values are those of two separate calls).
     total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
     degenerate = torch.isneginf(total)
-    log_weight = torch.where(
-        degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
-    )
+    if host_reads_are_cheap(total) and not bool(degenerate.any()):
+        log_weight = unnormalised - total  # the guarded expression's value where no row is degenerate
+    else:
+        log_weight = torch.where(
+            degenerate, -math.log(prev.shape[-1]), unnormalised - total.masked_fill(degenerate, 0.0)
+        )
     if unobserved is not None:
         # Gradient modes: the previous weights' normaliser is a constant, so the summed
         # increments' gradient is exactly the weighted sum over the ancestral paths.

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["new_particles", "set_computed"]
+__all__ = ["host_reads_are_cheap", "new_particles", "set_computed"]
 
 NestedKey = str | tuple[str, ...]
 
@@ -51,3 +51,16 @@ def new_particles(source: dict[str, torch.Tensor], like: torch.Tensor, device) -
     ):
         return TensorDict._new_unsafe(source, batch_size=batch_size, device=device)
     return TensorDict(source, batch_size=batch_size, device=device)
+
+
+def host_reads_are_cheap(tensor: torch.Tensor) -> bool:
+    """Whether a step may read a value of ``tensor`` on the host to skip work (``bool(t.any())``).
+
+    On the CPU, eager, such a read costs about one small operation; on another device it waits
+    for the queued work (a synchronisation), and a compiled graph would break there, so a step
+    then does the work it could have skipped.
+
+    >>> host_reads_are_cheap(torch.zeros(2))
+    True
+    """
+    return tensor.device.type == "cpu" and not torch.compiler.is_compiling()

@@ -36,7 +36,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from oldpf_td.modules.fastpath import new_particles, set_computed
+from oldpf_td.modules.fastpath import host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import CLOUD_DIAGONAL, CLOUD_LOG_WEIGHT, CLOUD_X, current_mode
 from oldpf_td.modules.transport import OTOptions, transport_cloud
 
@@ -234,15 +234,15 @@ def scheme_indices(
     None
     """
     parts = _SPLIT_SCHEMES.get(scheme)
-    if due is None or parts is None or log_weight.device.type != "cpu" or torch.compiler.is_compiling():
+    if due is None or parts is None or not host_reads_are_cheap(log_weight):
         return scheme(log_weight)
     uniforms, points = parts
     drawn = uniforms(log_weight)
+    if none_when_kept and not bool(due.any()):
+        return None
     rows = due.nonzero().squeeze(-1)
     if rows.numel() == due.numel():
         return _invert_cdf(log_weight, points(log_weight, drawn))
-    if none_when_kept and not rows.numel():
-        return None
     index = torch.arange(log_weight.shape[-1]).expand(log_weight.shape).clone()
     if rows.numel():
         subset = log_weight[rows]
