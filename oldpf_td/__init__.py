@@ -60,7 +60,7 @@ _EXPORTS = {
     "kalman_filter": "oldpf_td.data.kalman",
     **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),
     # online learning and its surroundings
-    **dict.fromkeys(["OnlineLearner", "OnlineResult"], "oldpf_td.online"),
+    **dict.fromkeys(["OnlineLearner", "OnlineResult", "scheduler_steps"], "oldpf_td.online"),
     "make_optimizer": "oldpf_td.optim",
     "pretrain": "oldpf_td.training",
     **dict.fromkeys(["ParticleFilterPolicy", "StreamEnv"], "oldpf_td.envs"),

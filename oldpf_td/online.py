@@ -43,7 +43,7 @@ from oldpf_td.methods import Method, get_method, total_loss
 from oldpf_td.modules.filter import ParticleFilter, drawing_from
 from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
 
-__all__ = ["OnlineLearner", "OnlineResult", "step_errors"]
+__all__ = ["OnlineLearner", "OnlineResult", "scheduler_steps", "step_errors"]
 
 
 def step_errors(estimate: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -70,10 +70,14 @@ class OnlineResult:
         pass_errors: every pass's ``errors``, ``(P, B, T)`` for ``P`` passes
             (:meth:`OnlineLearner.run`'s ``passes``; ``(P, 0)`` without ground truth).
         pass_evidence: every pass's ``evidence``, ``(P, B, K)``.
+        parameters: with :class:`OnlineLearner`'s ``record_parameters``, one dict a window
+            (aligned with ``metrics``): the recorded values after the window's optimiser steps,
+            the values the next window filters with (detached copies on the CPU);
+            :meth:`parameter_history` stacks one of them over the windows.
 
     With several passes, ``errors``, ``evidence`` and ``particles`` are the last pass's,
-    ``metrics`` holds every pass's windows in order (each with its ``"pass"``, from 0), and
-    ``wall_time`` is their total.
+    ``metrics`` and ``parameters`` hold every pass's windows in order (each metrics dict with
+    its ``"pass"``, from 0), and ``wall_time`` is their total.
     """
 
     errors: torch.Tensor
@@ -83,6 +87,65 @@ class OnlineResult:
     wall_time: float = 0.0
     pass_errors: torch.Tensor = field(default_factory=lambda: torch.empty(0))
     pass_evidence: torch.Tensor = field(default_factory=lambda: torch.empty(0))
+    parameters: list[dict[str, torch.Tensor]] = field(default_factory=list)
+
+    def parameter_history(self, name: str) -> torch.Tensor:
+        """The recorded parameter ``name`` over the windows, ``(W, *shape)`` (see ``parameters``).
+
+        Raises:
+            KeyError: ``name`` was not recorded (the message lists what was).
+
+        >>> result = OnlineResult(torch.empty(0), parameters=[{"a": torch.zeros(2)}, {"a": torch.ones(2)}])
+        >>> result.parameter_history("a").tolist()
+        [[0.0, 0.0], [1.0, 1.0]]
+        """
+        recorded = sorted(self.parameters[0]) if self.parameters else []
+        if name not in recorded:
+            raise KeyError(
+                f"parameter {name!r} was not recorded; recorded: {recorded} "
+                "(OnlineLearner's record_parameters)"
+            )
+        return torch.stack([values[name] for values in self.parameters])
+
+
+def scheduler_steps(
+    stream: TensorDictBase | int,
+    window_length: int,
+    steps_per_window: int = 1,
+    passes: int = 1,
+    interval: str = "step",
+) -> int:
+    """How many times :class:`OnlineLearner` steps its ``lr_scheduler`` over a run.
+
+    A schedule defined by its length (``OneCycleLR``'s ``total_steps``, a decay to a tenth by
+    the end) needs this number before the learner exists. With ``interval="step"`` (the
+    learner's ``scheduler_interval``) it is one step per optimiser step: ``steps_per_window``
+    per window, the last shorter window included, times ``passes``; with ``"pass"``, ``passes``.
+
+    Args:
+        stream: the stream the run goes over (batch ``[B, T]``), or its length ``T``.
+        window_length: the learner's ``window_length``.
+        steps_per_window: the learner's ``steps_per_window``.
+        passes: :meth:`OnlineLearner.run`'s ``passes``.
+        interval: the learner's ``scheduler_interval``.
+
+    Raises:
+        ValueError: a length, count or interval out of range, naming it.
+
+    >>> scheduler_steps(100, window_length=30, passes=2)  # 4 windows (the last of 10 steps) a pass
+    8
+    >>> optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=0.1)
+    >>> cycle = torch.optim.lr_scheduler.OneCycleLR(optimizer, 0.1, total_steps=scheduler_steps(100, 10))
+    """
+    length = stream.batch_size[1] if isinstance(stream, TensorDictBase) else stream
+    check_integer("stream length", length, 1)
+    check_integer("window_length", window_length, 1)
+    check_integer("steps_per_window", steps_per_window, 1)
+    check_integer("passes", passes, 1)
+    _check_interval(interval)
+    if interval == "pass":
+        return passes
+    return math.ceil(length / window_length) * steps_per_window * passes
 
 
 class OnlineLearner:
@@ -124,7 +187,15 @@ class OnlineLearner:
             state is in the checkpoints.
         scheduler_interval: ``"step"``: after every optimiser step (``steps_per_window`` a
             window); ``"pass"``: once at the end of each pass over the stream (of each
-            :meth:`run`, and of each of its ``passes``).
+            :meth:`run`, and of each of its ``passes``). :func:`scheduler_steps` counts the
+            scheduler's steps over a run, for a schedule defined by its length.
+        record_parameters: what to record after each window's optimiser steps, into
+            :attr:`OnlineResult.parameters`: names of the filter's parameters (as
+            ``particle_filter.named_parameters()`` names them; an unknown name is refused,
+            listing the known ones), or a callable ``record(learner) -> {name: tensor}`` (a
+            transform of them, such as a variance from its log). ``None``: nothing. The values
+            are detached copies on the CPU; a checkpoint keeps them, so a resumed run's
+            record is the uninterrupted run's.
         plugins: add-ons to the loop, called in this order (a plug-in object serves one
             learner). A plug-in is any object with any of these methods:
 
@@ -213,6 +284,9 @@ class OnlineLearner:
         plugins: Sequence[Any] = (),
         lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
         scheduler_interval: str = "step",
+        record_parameters: Sequence[str]
+        | Callable[[OnlineLearner], Mapping[str, torch.Tensor]]
+        | None = None,
     ) -> None:
         spec = _method_spec(method, loss_module)
         _check_scheduler(lr_scheduler, optimizer, scheduler_interval)
@@ -256,6 +330,7 @@ class OnlineLearner:
         )
         self.plugins = plugins
         self.lr_scheduler, self.scheduler_interval = lr_scheduler, scheduler_interval
+        self.record_parameters = _parameter_recorder(particle_filter, record_parameters)
         for plugin in self._plugins_with("attach"):
             plugin.attach(self)
 
@@ -358,6 +433,7 @@ class OnlineLearner:
         last.pass_evidence = torch.stack([r.evidence for r in results])
         if passes > 1:
             last.metrics = [metrics for r in results for metrics in r.metrics]
+            last.parameters = [values for r in results for values in r.parameters]
             last.wall_time = sum(r.wall_time for r in results)
         return last
 
@@ -406,6 +482,8 @@ class OnlineLearner:
                 fingerprint.update(window.get(self._observation_key))
                 self._log(metrics, windows_before + index)
                 result.metrics.append(metrics)
+                if self.record_parameters is not None:
+                    result.parameters.append(self.record_parameters(self))
                 done = index + 1
                 last = done == len(windows) + start_window
                 if self.checkpoint_path is not None and (done % self.checkpoint_every == 0 or last):
@@ -586,6 +664,7 @@ class OnlineLearner:
             "errors": errors,  # the steps done only: a longer stream continues them
             "evidence": result.evidence[:, :windows_done].clone(),
             "metrics": result.metrics,
+            "parameters": result.parameters,
             "observation_norm": None if self.observation_norm is None else self.observation_norm.state_dict(),
             "plugins": [
                 plugin.state_dict() if callable(getattr(plugin, "state_dict", None)) else None
@@ -659,6 +738,8 @@ class OnlineLearner:
             result.errors[:, :steps].copy_(state["errors"])
         result.evidence[:, :done].copy_(state["evidence"])
         result.metrics.extend(state["metrics"])
+        if self.record_parameters is not None:
+            result.parameters.extend(state.get("parameters", []))  # none in a checkpoint of before
         particles = state["particles"]
         return done, TensorDict(particles, batch_size=particles["x"].shape[:2])
 
@@ -682,11 +763,7 @@ def _check_scheduler(
     interval: str,
 ) -> None:
     """Refuse an unknown interval, and a scheduler of another optimiser or one that needs a metric."""
-    if interval not in SCHEDULER_INTERVALS:
-        raise ValueError(
-            f"scheduler_interval: expected one of {', '.join(map(repr, SCHEDULER_INTERVALS))}, "
-            f"got {interval!r}"
-        )
+    _check_interval(interval)
     if scheduler is None:
         return
     if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
@@ -695,6 +772,53 @@ def _check_scheduler(
         )
     if optimizer is None or getattr(scheduler, "optimizer", None) is not optimizer:
         raise ValueError("lr_scheduler: expected a scheduler of the learner's optimizer")
+
+
+def _check_interval(interval: str) -> None:
+    """Refuse a ``scheduler_interval`` other than :data:`SCHEDULER_INTERVALS`."""
+    if interval not in SCHEDULER_INTERVALS:
+        raise ValueError(
+            f"scheduler_interval: expected one of {', '.join(map(repr, SCHEDULER_INTERVALS))}, "
+            f"got {interval!r}"
+        )
+
+
+def _parameter_recorder(
+    particle_filter: ParticleFilter,
+    record: Sequence[str] | Callable[[OnlineLearner], Mapping[str, torch.Tensor]] | None,
+) -> Callable[[OnlineLearner], dict[str, torch.Tensor]] | None:
+    """``record_parameters`` as a function of the learner returning detached CPU copies."""
+    if record is None:
+        return None
+    if callable(record):
+        chosen = record
+    else:
+        if isinstance(record, str):
+            raise ValueError(
+                f"record_parameters: expected a list of parameter names, got the string {record!r}"
+            )
+        named = dict(particle_filter.named_parameters())
+        unknown = [name for name in record if name not in named]
+        if unknown or not record:
+            raise ValueError(
+                f"record_parameters: {'unknown names ' + str(unknown) if unknown else 'no names given'}; "
+                f"the filter's parameters: {sorted(named)}"
+            )
+        names = list(record)
+
+        def chosen(learner: OnlineLearner) -> dict[str, torch.Tensor]:
+            return {name: named[name] for name in names}
+
+    def copies(learner: OnlineLearner) -> dict[str, torch.Tensor]:
+        values = chosen(learner)
+        for name, value in values.items():
+            if not isinstance(value, torch.Tensor):
+                raise ValueError(
+                    f"record_parameters: {name!r} recorded a {type(value).__name__}, not a tensor"
+                )
+        return {name: value.detach().to("cpu", copy=True) for name, value in values.items()}
+
+    return copies
 
 
 def _plain(value: Any) -> Any:

@@ -139,6 +139,7 @@ def as_stream(
     dtype: torch.dtype | None = None,
     like: torch.nn.Module | None = None,
     device: torch.device | str | None = None,
+    copies: int = 1,
 ) -> TensorDict:
     """A stream TensorDict of batch ``[B, T]`` from arrays, lists or tensors, in the model's dtype.
 
@@ -159,11 +160,17 @@ def as_stream(
         like: a filter or model whose dtype (unless ``dtype`` is given) and device (unless
             ``device`` is given) the stream takes.
         device: the stream's device (``None``: ``like``'s, else the CPU).
+        copies: the given streams repeated ``copies`` times as rows: ``B copies`` streams, row
+            ``k B + b`` a copy of stream ``b``. The filter gives each row its own cloud and its
+            own draws, so ``C`` copies of one series are ``C`` independent particle runs over it
+            in one call (a log-likelihood's Monte Carlo spread, or ``C`` gradients averaged at
+            each online step).
 
     Raises:
         ValueError: values that are not real numbers, a shape that is not ``(T,)``,
             ``(T, d)`` or ``(B, T, d)``, states whose ``(B, T)`` differ from the observations',
-            an infinite value, a finite one that overflows ``dtype``, or a partly NaN row.
+            an infinite value, a finite one that overflows ``dtype``, a partly NaN row, or
+            ``copies < 1``.
 
     >>> import numpy as np
     >>> stream = as_stream(np.linspace(0.0, 1.0, 5), states=np.zeros(5))
@@ -171,7 +178,10 @@ def as_stream(
     (torch.Size([1, 5]), torch.Size([1, 5, 1]), torch.float32)
     >>> as_stream([[0.5, 1.0], [1.5, 2.0]], dtype=torch.float64)["observation"].dtype
     torch.float64
+    >>> as_stream(np.linspace(0.0, 1.0, 5), copies=4).batch_size  # four runs over one series
+    torch.Size([4, 5])
     """
+    check_integer("as_stream: copies", copies, 1)
     reference = _floating_reference(like)
     if dtype is None:
         dtype = torch.get_default_dtype() if reference is None else reference.dtype
@@ -188,6 +198,9 @@ def as_stream(
             given, expected = tuple(tensor.shape[:2]), tuple(batch)
             raise ValueError(f"as_stream: {key!r} has (B, T) {given}, the observations {expected}")
         labelled_rows(tensor, key=f"as_stream: {key!r}")  # NaN rows or finite rows only
+    if copies > 1:
+        entries = {key: tensor.repeat(copies, 1, 1) for key, tensor in entries.items()}
+        batch = (batch[0] * copies, batch[1])
     return TensorDict(entries, batch_size=batch, device=device)
 
 
