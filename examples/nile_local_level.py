@@ -36,6 +36,7 @@ from oldpf_td import (
     as_stream,
     build_filter,
     kalman_filter,
+    scheduler_steps,
 )
 
 F64 = torch.float64
@@ -204,7 +205,7 @@ def particle_log_likelihoods(
 ) -> torch.Tensor:
     """``runs`` independent particle estimates of ``log p(y_1:T)`` at ``(q, r)`` (one seeded call)."""
     pf = local_level_filter(q, r, num_particles)
-    stream = as_stream(np.tile(flow, (runs, 1))[..., None], like=pf)  # (runs, T, 1): independent clouds
+    stream = as_stream(flow, like=pf, copies=runs)  # (runs, T, 1): independent clouds
     with torch.no_grad():
         outputs, _ = pf(stream, generator=torch.Generator().manual_seed(seed))
     return outputs["log_evidence"].sum(-1)
@@ -246,9 +247,9 @@ def learn_online(
     """
     pf = local_level_filter(q, r, setting.num_particles)
     optimizer = torch.optim.Adam(pf.parameters(), lr=setting.learning_rate)
-    steps = setting.passes * math.ceil(len(flow) / setting.window_length)
+    steps = scheduler_steps(len(flow), setting.window_length, passes=setting.passes)
     decay = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.1 ** (1 / steps))
-    trace: list[torch.Tensor] = []
+    learned = [name for name, _ in pf.named_parameters()]  # log q, log r
     learner = OnlineLearner(
         pf,
         "ol_dpf",
@@ -256,11 +257,12 @@ def learn_online(
         window_length=setting.window_length,
         elbo_options={"resampling_gradient": setting.resampling_gradient},
         lr_scheduler=decay,
-        hooks=[lambda learner, window: trace.append(torch.stack([p.detach() for p in pf.parameters()]))],
+        record_parameters=learned,
     )
-    stream = as_stream(np.tile(flow, (setting.streams, 1))[..., None], like=pf)
-    learner.run(stream, passes=setting.passes, generator=torch.Generator().manual_seed(seed))
-    q_end, r_end = torch.stack(trace[len(trace) // 2 :]).mean(0).exp().tolist()
+    stream = as_stream(flow, like=pf, copies=setting.streams)
+    result = learner.run(stream, passes=setting.passes, generator=torch.Generator().manual_seed(seed))
+    history = torch.stack([result.parameter_history(name) for name in learned], -1)  # (steps, 2)
+    q_end, r_end = history[steps // 2 :].mean(0).exp().tolist()
     return q_end, r_end
 
 
