@@ -21,12 +21,12 @@ untimed; its seconds are printed below the table.
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 from collections.abc import Callable
 
 import torch
+from peers.lgssm_floor import lgssm_floor
 from tensordict import TensorDict
 
 from oldpf_td import build_filter, lgssm_params, linear_gaussian_model, simulate_lgssm
@@ -36,35 +36,16 @@ DIM = 5
 
 
 def _floor(params, num_particles: int) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
-    """A plain torch bootstrap filter returning the summed log-evidence per stream ``(B,)``."""
-    a = params.transition.clone().requires_grad_(True)
-    c = params.emission.clone().requires_grad_(True)
-    q_factor = torch.linalg.cholesky(params.transition_cov)
-    r_factor = torch.linalg.cholesky(params.emission_cov)
-    r_whitener = torch.linalg.inv(r_factor)
-    r_log_norm = r_factor.diagonal().log().sum() + 0.5 * params.obs_dim * math.log(2 * math.pi)
-    p0_factor = torch.linalg.cholesky(params.initial_cov)
-
-    def run(y: torch.Tensor) -> torch.Tensor:
-        batch, steps, _ = y.shape
-        n = num_particles
-        x = params.initial_mean + torch.randn(batch, n, DIM) @ p0_factor.T
-        log_weight = torch.full((batch, n), -math.log(n))
-        evidence = []
-        for t in range(steps):
-            x = x @ a.T + torch.randn(batch, n, DIM) @ q_factor.T
-            z = (y[:, t].unsqueeze(1) - x @ c.T) @ r_whitener.T
-            log_weight = log_weight - 0.5 * z.square().sum(-1) - r_log_norm
-            total = torch.logsumexp(log_weight, -1)
-            evidence.append(total)
-            weights = torch.exp(log_weight - total.unsqueeze(-1))
-            _estimate = (weights.unsqueeze(-1) * x).sum(1)
-            index = torch.multinomial(weights.detach(), n, replacement=True)
-            x = x.gather(1, index.unsqueeze(-1).expand(-1, -1, DIM))
-            log_weight = torch.full((batch, n), -math.log(n))
-        return torch.stack(evidence, 1).sum(1)
-
-    return run, [a, c]
+    """The plain torch bootstrap filter (:func:`peers.lgssm_floor.lgssm_floor`) of ``params``."""
+    return lgssm_floor(
+        params.transition,
+        params.emission,
+        params.transition_cov,
+        params.emission_cov,
+        params.initial_mean,
+        params.initial_cov,
+        num_particles,
+    )
 
 
 def _library(
