@@ -127,7 +127,7 @@ def inversion_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
     :data:`INVERSION`; empty for a task without an inversion.
 
     >>> from types import SimpleNamespace
-    >>> from oldpf_td.experiments import make_data
+    >>> from oldpf_td.tasks import make_data
     >>> data = make_data(SimpleNamespace(name="tracking", variant="code"), [0, 1], 200, 4, 5)
     >>> errors = inversion_errors(data)[INVERSION]
     >>> errors.shape, 50 < errors.mean().item() < 400
@@ -159,7 +159,7 @@ def baseline_errors(
     the list holds, as long as it is not empty.
 
     >>> from types import SimpleNamespace
-    >>> from oldpf_td.experiments import make_data
+    >>> from oldpf_td.tasks import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> sorted(baseline_errors(data, "code", [{"particles": 100, "noise_inflation": 1.0}]))
     ['constant_prior_mean', 'constant_stream_mean*', 'observation_inversion', 'reference_kalman']

@@ -13,7 +13,7 @@ from torch.distributions import MultivariateNormal
 
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams
-from oldpf_td.experiments import frozen_components
+from oldpf_td.filters import frozen_components
 from oldpf_td.filters import make_filter
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.flows import realnvp
