@@ -13,8 +13,7 @@ from torch.distributions import MultivariateNormal
 
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams
-from oldpf_td.filters import frozen_components
-from oldpf_td.filters import make_filter
+from oldpf_td.filters import frozen_components, make_filter
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.flows import realnvp
 from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
