@@ -29,7 +29,6 @@ from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.experiments import observation_norm, run_experiment
 from oldpf_td.filters import elbo_options, make_filter
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
-from oldpf_td.methods import method_names
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError
 from oldpf_td.training import PAPER_METHODS
@@ -206,13 +205,14 @@ def test_known_tracking_measurement_runs_several_seeds_in_one_pass() -> None:
     assert torch.isfinite(results["ol_dpf"]["errors"]).all()
 
 
-def test_a_method_registered_from_outside_runs_from_a_config() -> None:
+def test_a_method_registered_from_outside_runs_from_a_config(monkeypatch) -> None:
     """A method added with ``register_method`` (the oracle's loss under a new name) runs from
     ``methods=[...]`` and, from the same start and draws, gives the oracle's errors exactly."""
-    from oldpf_td.methods import Method, get_method, register_method
+    from oldpf_td import methods
 
-    if "toy_supervised" not in method_names():
-        register_method(Method("toy_supervised", get_method("oracle").make_loss, needs=("state",)))
+    monkeypatch.setattr(methods, "_REGISTRY", dict(methods._REGISTRY))  # registered for this test only
+    oracle_loss = methods.get_method("oracle").make_loss
+    methods.register_method(methods.Method("toy_supervised", oracle_loss, needs=("state",)))
     overrides = [*TINY, "experiment.d=2", "logger=none", "steps=20", "methods=[oracle,toy_supervised]"]
     results = run_experiment(_compose("online_lgssm", overrides))
     assert torch.equal(results["toy_supervised"]["errors"], results["oracle"]["errors"])

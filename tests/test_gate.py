@@ -128,7 +128,8 @@ def test_a_reset_gives_back_the_optimiser_moments() -> None:
     assert torch.equal(state["exp_avg"], torch.zeros(1)) and torch.equal(state["exp_avg_sq"], torch.zeros(1))
 
 
-def test_a_challenger_that_never_earns_its_place_leaves_the_frozen_filter() -> None:
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_challenger_that_never_earns_its_place_leaves_the_frozen_filter(seed: int) -> None:
     """A real filter learning at an absurd rate: every challenger loses on its next window and
     is reset, so the recorded evidence is the frozen filter's on every window, to the bit (the
     gate's passes restore the random state)."""
@@ -137,7 +138,8 @@ def test_a_challenger_that_never_earns_its_place_leaves_the_frozen_filter() -> N
         torch.manual_seed(0)
         return nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=32, hidden=(8,))
 
-    stream = TensorDict({"observation": torch.randn(2, 60, 2).cumsum(1) * 0.3}, [2, 60])
+    walk = torch.randn(2, 60, 2, generator=torch.Generator().manual_seed(seed)).cumsum(1) * 0.3
+    stream = TensorDict({"observation": walk}, [2, 60])  # seeded: not the global state other tests leave
     pf = make()
     torch.manual_seed(1)
     gate = EvidenceGate(threshold=1.0, discount=0.0, min_windows=1)
