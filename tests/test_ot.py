@@ -117,7 +117,7 @@ def test_the_plan_converges_to_the_quantile_coupling_in_one_dimension(seed: int)
 
 
 @pytest.mark.filterwarnings("ignore:ot resampling. Sinkhorn did not reach:RuntimeWarning")  # capped at 20
-@pytest.mark.parametrize("scaling", ["std", "diameter", "none"])
+@pytest.mark.parametrize("scaling", ["std", "diameter", "none", "per_coordinate"])
 @pytest.mark.parametrize("epsilon", [0.01, 0.1, 1.0])
 def test_the_new_cloud_has_the_weighted_mean_of_every_leaf(scaling: str, epsilon: float) -> None:
     """The barycentric projection keeps the weighted mean of every leaf, to float64 rounding
@@ -132,6 +132,68 @@ def test_the_new_cloud_has_the_weighted_mean_of_every_leaf(scaling: str, epsilon
         expected = torch.einsum("bn,bn...->b...", weight, value)
         torch.testing.assert_close(out["particles", key].mean(1), expected, rtol=0, atol=1e-12)
     assert torch.equal(out["particles", "log_weight"], torch.full((b, n), -math.log(n), dtype=F64))
+
+
+def test_per_coordinate_scaling_is_the_plain_cost_of_the_standardised_cloud() -> None:
+    """Reference: ``per_coordinate`` is the unscaled cost on the cloud with each coordinate divided
+    by ``sqrt(d)`` times its unweighted (population) standard deviation, computed here by hand; the
+    plan moves the original cloud."""
+    b, n, d = 3, 40, 4
+    x = torch.randn(b, n, d, dtype=F64) * torch.tensor([1e3, 10.0, 1.0, 1e-2], dtype=F64)
+    log_weight = torch.log_softmax(2.0 * torch.randn(b, n, dtype=F64), -1)
+    centred = x - x.sum(1, keepdim=True) / n
+    z = x / (d * centred.square().sum(1, keepdim=True) / n).sqrt()
+    options = dict(epsilon=0.3, **TIGHT)
+    reference = transport_cloud({"x": z, "moved": x}, log_weight, OTOptions(scaling="none", **options))
+    out = transport_cloud({"x": x}, log_weight, OTOptions(scaling="per_coordinate", **options))
+    torch.testing.assert_close(out["x"], reference["moved"], rtol=1e-10, atol=1e-10)
+
+
+def test_per_coordinate_scaling_is_equivariant_to_each_coordinates_units() -> None:
+    """A coordinate rescaled and shifted (new units) leaves the ``per_coordinate`` plan as it was:
+    the new cloud is the old one in the new units; a constant coordinate (zero spread) stays
+    constant, to the tolerance. With
+    uniform weights in one dimension it is the ``std`` scaling."""
+    b, n = 2, 30
+    x = torch.randn(b, n, 3, dtype=F64)
+    x[..., 2] = 7.0
+    log_weight = torch.log_softmax(torch.randn(b, n, dtype=F64), -1)
+    options = OTOptions(epsilon=0.3, scaling="per_coordinate", **TIGHT)
+    units = torch.tensor([1e4, 1e-3, 1.0], dtype=F64)
+    shift = torch.tensor([-5e3, 2.0, 0.0], dtype=F64)
+    out = transport_cloud({"x": x}, log_weight, options)["x"]
+    moved = transport_cloud({"x": x * units + shift}, log_weight, options)["x"]
+    torch.testing.assert_close(moved, out * units + shift, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(out[..., 2], torch.full((b, n), 7.0, dtype=F64), rtol=0, atol=1e-9)
+    line = x[..., :1]
+    uniform = torch.full((b, n), -math.log(n), dtype=F64)
+    per_coordinate = transport_cloud({"x": line}, uniform, options)["x"]
+    std = transport_cloud({"x": line}, uniform, OTOptions(epsilon=0.3, scaling="std", **TIGHT))["x"]
+    torch.testing.assert_close(per_coordinate, std, rtol=1e-10, atol=1e-10)
+
+
+def test_per_coordinate_scaling_converges_where_the_weighted_std_collapses() -> None:
+    """Degenerate weights (ESS 1.0007) on a cloud in mixed units (positions in the thousands, a
+    rate in hundredths, as the tracking state): the weighted spread of ``std`` is near zero, its
+    cost reaches 1e7 / epsilon, Sinkhorn stops at the cap unconverged and the projection leaves the
+    cloud's hull (the column masses off 1 / N: particles scaled towards 0 or beyond the cloud; the
+    tracking filter's speed 0 and its NaN turn rate). ``per_coordinate`` converges, within it."""
+    n = 100
+    scales = torch.tensor([1e3, 1e3, 10.0, 10.0, 1e-2], dtype=F64)
+    x = torch.randn(1, n, 5, dtype=F64) * scales
+    logits = torch.full((1, n), -30.0, dtype=F64)
+    logits[0, 0], logits[0, 1] = 0.0, -8.0
+    log_weight = torch.log_softmax(logits, -1)
+    low, high = x.amin(1, keepdim=True), x.amax(1, keepdim=True)
+    low, high = low - 0.01 * (high - low), high + 0.01 * (high - low)  # the hull, 1% wider
+    with pytest.warns(RuntimeWarning, match="did not reach"):
+        std = transport_cloud({"x": x}, log_weight, OTOptions(0.3, max_iterations=1000, scaling="std"))
+    assert not ((std["x"] >= low) & (std["x"] <= high)).all()
+    options = OTOptions(0.3, max_iterations=1000, scaling="per_coordinate")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        out = transport_cloud({"x": x}, log_weight, options)
+    assert ((out["x"] >= low) & (out["x"] <= high)).all()
 
 
 def test_a_large_epsilon_collapses_the_cloud_to_its_weighted_mean() -> None:

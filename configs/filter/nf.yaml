@@ -9,7 +9,7 @@ soft_alpha: null         # soft resampling: draw from alpha * w + (1 - alpha) / 
 ot_epsilon: 0.5          # resampler=ot: the entropic regularisation, in units of the scaled cost (smaller: less bias, more iterations; docs/resampling.md)
 ot_tolerance: 0.001      # resampler=ot: Sinkhorn stops when each row's column marginal is this close to uniform (total variation)
 ot_max_iterations: 100   # resampler=ot: the cap on Sinkhorn iterations (a warning when a row has not converged by then)
-ot_scaling: std          # resampler=ot: the cost |x_i - x_j|^2 / s^2 with s the cloud's weighted std (std) | its diameter (diameter) | 1 (none)
+ot_scaling: std          # resampler=ot: the cost |x_i - x_j|^2 / s^2 with s the cloud's weighted std (std) | its diameter (diameter) | 1 (none) | each coordinate by its unweighted std (per_coordinate)
 ot_gradient: autograd    # resampler=ot: autograd (through the Sinkhorn iterations) | implicit (implicit differentiation at convergence, less memory)
 resampling_gradient: values  # ol_dpf's ELBO gradient: values (through resampled values, the paper) | score (plus a score-function term for the ancestor draws; needs resampler=multinomial) | stop_gradient (Scibior and Wood) | marginal (Poyiadjis et al., O(N^2) a step, truncated at the window) | recursive (marginal with d log W / d theta carried across windows: the whole history's score)
 score_baseline: none     # score term baseline: none | leave_one_out (the member's other streams)

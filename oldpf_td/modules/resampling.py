@@ -286,7 +286,8 @@ class Resampler(TensorDictModuleBase):
             next four too).
         tolerance: ``ot`` only: the Sinkhorn iterations' tolerance on the column marginal.
         max_iterations: ``ot`` only: the cap on Sinkhorn iterations.
-        scaling: ``ot`` only: the cost's per-row scale (``std``, ``diameter`` or ``none``).
+        scaling: ``ot`` only: the cost's per-row scale (``std``, ``diameter``, ``none`` or
+            ``per_coordinate``).
         ot_gradient: ``ot`` only: ``autograd`` (through the iterations) or ``implicit``.
 
     With ``ot`` every leaf of the particle state but ``log_weight`` is transported by the plan

@@ -54,9 +54,13 @@ __all__ = [
 ]
 
 #: Per-row scales ``s`` of the cost ``|x_i - x_j|^2 / s^2``: ``std`` (``s^2`` the trace of the
-#: weighted covariance of ``x``), ``diameter`` (``s`` the largest distance between two particles)
-#: or ``none`` (``s = 1``). A row whose particles all coincide has a zero cost whatever ``s``.
-SCALINGS = ("std", "diameter", "none")
+#: weighted covariance of ``x``), ``diameter`` (``s`` the largest distance between two particles),
+#: ``none`` (``s = 1``), or ``per_coordinate``: each coordinate ``k`` divided by its own scale,
+#: ``C_ij = sum_k (x_ik - x_jk)^2 / (d s_k^2)`` with ``s_k`` the *unweighted* standard deviation
+#: of coordinate ``k`` over the particles (for coordinates in different units, and for weights
+#: that degenerate: the weighted spread of ``std`` then collapses while far particles stay far).
+#: A row (a coordinate) whose particles all coincide has a zero cost whatever ``s``.
+SCALINGS = ("std", "diameter", "none", "per_coordinate")
 #: How the plan is differentiated: through the unrolled iterations, or implicitly at the fixed point.
 OT_GRADIENTS = ("autograd", "implicit")
 
@@ -104,6 +108,10 @@ class OTOptions:
 
 def _pairwise_cost(x: torch.Tensor, log_weight: torch.Tensor, scaling: str) -> torch.Tensor:
     """``|x_i - x_j|^2 / s^2`` ``(B, N, N)`` for ``x`` ``(B, N, d)``, ``s`` as ``scaling`` says."""
+    if scaling == "per_coordinate":
+        variance = x.var(1, unbiased=False, keepdim=True) * x.shape[-1]
+        x = x / torch.where(variance > 0, variance, torch.ones_like(variance)).sqrt()
+        scaling = "none"
     difference = x.unsqueeze(2) - x.unsqueeze(1)
     squared = difference.square().sum(-1)
     if scaling == "none":
