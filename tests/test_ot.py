@@ -208,17 +208,20 @@ def test_a_large_epsilon_collapses_the_cloud_to_its_weighted_mean() -> None:
 # --------------------------------------------------------------------------- gradients
 
 
-def _transport_loss(x: torch.Tensor, logits: torch.Tensor, gradient: str) -> torch.Tensor:
+def _transport_loss(
+    x: torch.Tensor, logits: torch.Tensor, gradient: str, scaling: str = "std"
+) -> torch.Tensor:
     """A scalar of the transported cloud: a fixed random projection of its particles and of a
     second leaf made from them (so both leaves carry the gradient)."""
     log_weight = torch.log_softmax(logits, -1)
-    options = OTOptions(epsilon=0.3, scaling="std", gradient=gradient, **TIGHT)
+    options = OTOptions(epsilon=0.3, scaling=scaling, gradient=gradient, **TIGHT)
     moved = transport_cloud({"x": x, "h": x.sin()}, log_weight, options)
     projection = torch.linspace(-1.0, 1.0, moved["x"].numel(), dtype=F64).reshape(moved["x"].shape)
     return (moved["x"] * projection).sum() + (moved["h"] * projection.flip(-1)).square().sum()
 
 
-def test_autograd_and_implicit_gradients_agree_with_each_other_and_a_finite_difference() -> None:
+@pytest.mark.parametrize("scaling", ["std", "per_coordinate"])
+def test_autograd_and_implicit_gradients_agree_with_each_other_and_a_finite_difference(scaling: str) -> None:
     """float64, Sinkhorn to 1e-12: the two gradients agree to 1e-8 (relative; both solve the
     same fixed point, to the tolerance) and each matches central differences of step 1e-5 on
     every coordinate to 1e-6 (their truncation error is O(h^2) = 1e-10 times the third
@@ -228,7 +231,7 @@ def test_autograd_and_implicit_gradients_agree_with_each_other_and_a_finite_diff
     grads = {}
     for gradient in ("autograd", "implicit"):
         xv, lv = x.clone().requires_grad_(), logits.clone().requires_grad_()
-        grads[gradient] = torch.autograd.grad(_transport_loss(xv, lv, gradient), (xv, lv))
+        grads[gradient] = torch.autograd.grad(_transport_loss(xv, lv, gradient, scaling), (xv, lv))
     for auto, implicit in zip(grads["autograd"], grads["implicit"], strict=True):
         torch.testing.assert_close(implicit, auto, rtol=1e-8, atol=1e-10)
     h = 1e-5
@@ -237,9 +240,9 @@ def test_autograd_and_implicit_gradients_agree_with_each_other_and_a_finite_diff
         for index in itertools.product(*map(range, value.shape)):
             shifted = [x.clone(), logits.clone()]
             shifted[which][index] += h
-            up = _transport_loss(*shifted, "autograd").item()
+            up = _transport_loss(*shifted, "autograd", scaling).item()
             shifted[which][index] -= 2 * h
-            down = _transport_loss(*shifted, "autograd").item()
+            down = _transport_loss(*shifted, "autograd", scaling).item()
             numeric[index] = (up - down) / (2 * h)
         torch.testing.assert_close(grads["autograd"][which], numeric, rtol=1e-6, atol=1e-8)
 
