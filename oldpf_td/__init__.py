@@ -63,7 +63,7 @@ _EXPORTS = {
     **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),
     # online learning and its surroundings
     **dict.fromkeys(["OnlineLearner", "OnlineResult", "scheduler_steps"], "oldpf_td.online"),
-    "make_optimizer": "oldpf_td.optim",
+    **dict.fromkeys(["decreasing_step", "make_optimizer"], "oldpf_td.optim"),
     "pretrain": "oldpf_td.training",
     **dict.fromkeys(["ParticleFilterPolicy", "StreamEnv"], "oldpf_td.envs"),
     "make_logger": "oldpf_td.loggers",

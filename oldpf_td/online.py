@@ -107,6 +107,32 @@ class OnlineResult:
             )
         return torch.stack([values[name] for values in self.parameters])
 
+    def averaged_parameters(self, start: float = 0.5) -> dict[str, torch.Tensor]:
+        """The Polyak average of each recorded parameter over the windows from ``start`` on.
+
+        The mean of the iterates of the last ``1 - start`` of the windows (``start = 0.5``:
+        the second half), the estimate to report after online maximum likelihood with a
+        decreasing step (:func:`~oldpf_td.optim.decreasing_step`): it averages out the
+        iterates' noise, which the last iterate keeps.
+
+        Args:
+            start: the fraction of the windows left out, in ``[0, 1)``.
+
+        Raises:
+            ValueError: ``start`` outside ``[0, 1)``, or nothing recorded.
+
+        >>> windows = [{"a": torch.tensor(float(k))} for k in range(4)]
+        >>> result = OnlineResult(torch.empty(0), parameters=windows)
+        >>> result.averaged_parameters()["a"].item()  # windows 2 and 3
+        2.5
+        """
+        if not 0.0 <= start < 1.0:
+            raise ValueError(f"start: expected a fraction in [0, 1), got {start}")
+        if not self.parameters:
+            raise ValueError("no parameters were recorded (OnlineLearner's record_parameters)")
+        first = math.floor(start * len(self.parameters))
+        return {name: self.parameter_history(name)[first:].mean(0) for name in self.parameters[0]}
+
 
 def scheduler_steps(
     stream: TensorDictBase | int,

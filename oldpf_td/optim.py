@@ -10,6 +10,7 @@ __all__ = [
     "NonFiniteError",
     "check_grad_clip",
     "clip_gradients",
+    "decreasing_step",
     "guard_finite",
     "make_optimizer",
     "member_norms",
@@ -57,6 +58,43 @@ def make_optimizer(
     if name == "adamw":
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, **kernel)
     raise ValueError(f"unknown optimiser {name!r}; known: ['adam', 'adamw']")
+
+
+def decreasing_step(
+    optimizer: torch.optim.Optimizer, scale: float = 50.0, decay: float = 0.6
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """The step ``lr (1 + k / scale) ** -decay`` after ``k`` scheduler steps: online maximum
+    likelihood's schedule.
+
+    A decay exponent in (0.5, 1] satisfies the Robbins-Monro conditions (the steps sum to
+    infinity, their squares do not); with ``decay`` near 0.5 and the Polyak average of the
+    iterates (:meth:`~oldpf_td.online.OnlineResult.averaged_parameters`) the average converges
+    at the best rate. The defaults (with Adam at ``lr = 0.02``) are the LGSSM convergence study's
+    (``docs/howto-learn-parameters.md``): the recommended schedule for the consistent gradient
+    estimators (``stop_gradient``, ``marginal``, ``recursive``, ``paris``). Pass it as
+    :class:`~oldpf_td.online.OnlineLearner`'s ``lr_scheduler``; it steps once per optimiser step.
+
+    Args:
+        optimizer: the optimiser whose learning rates decrease.
+        scale: ``k0 > 0``, the number of steps over which the step stays near ``lr``.
+        decay: the exponent, ``>= 0`` (0: a constant step).
+
+    Raises:
+        ValueError: a ``scale`` that is not positive or a negative ``decay``.
+
+    >>> optimizer = torch.optim.Adam([nn.Parameter(torch.zeros(1))], lr=0.02)
+    >>> schedule = decreasing_step(optimizer, scale=50.0, decay=0.6)
+    >>> for _ in range(50):
+    ...     optimizer.step()
+    ...     schedule.step()
+    >>> round(optimizer.param_groups[0]["lr"] / 0.02, 4)  # (1 + 50 / 50) ** -0.6
+    0.6598
+    """
+    if not scale > 0:
+        raise ValueError(f"scale: expected a positive number of steps, got {scale}")
+    if not decay >= 0:
+        raise ValueError(f"decay: expected an exponent >= 0, got {decay}")
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: (1.0 + k / scale) ** -decay)
 
 
 def check_grad_clip(grad_clip: float | None) -> None:

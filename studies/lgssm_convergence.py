@@ -49,7 +49,7 @@ from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.linear_gaussian import linear_gaussian_models, linear_gaussian_values
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.online import OnlineLearner
-from oldpf_td.optim import make_optimizer
+from oldpf_td.optim import decreasing_step, make_optimizer
 
 GROUPS = ("transition", "process_noise", "observation_noise")
 ESTIMATORS = ("values", "stop_gradient", "marginal", "recursive", "paris", "kalman_window")
@@ -225,7 +225,7 @@ def exact_log_likelihood(truth: LGSSMParams, values: Values, y: torch.Tensor) ->
 
 
 def _schedule(optimizer: torch.optim.Optimizer, k0: float, decay: float) -> torch.optim.lr_scheduler.LambdaLR:
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: (1.0 + k / k0) ** -decay)
+    return decreasing_step(optimizer, scale=k0, decay=decay)
 
 
 def run_particle(

@@ -20,6 +20,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
+from oldpf_td.optim import decreasing_step, make_optimizer
 
 D, WINDOW, STEPS = 2, 10, 35  # four windows, the last of five steps
 
@@ -186,3 +187,36 @@ def test_copies_of_a_series_are_laid_out_as_np_tile() -> None:
     assert torch.equal(stream["state"][4], stream["state"][0])  # row k B + b is stream b
     with pytest.raises(ValueError, match="as_stream: copies must be an integer >= 1, got 0"):
         as_stream(series, copies=0)
+
+
+def test_the_polyak_average_is_the_mean_of_the_later_windows() -> None:
+    values = [{"a": torch.tensor([float(k), -float(k)]), "b": torch.tensor(2.0 * k)} for k in range(10)]
+    result = OnlineResult(torch.empty(0), parameters=values)
+    averaged = result.averaged_parameters(start=0.7)  # windows 7, 8 and 9
+    torch.testing.assert_close(averaged["a"], torch.tensor([8.0, -8.0]))
+    torch.testing.assert_close(averaged["b"], torch.tensor(16.0))
+    torch.testing.assert_close(result.averaged_parameters(0.0)["b"], torch.tensor(9.0))
+    with pytest.raises(ValueError, match=r"start: expected a fraction in \[0, 1\), got 1.0"):
+        result.averaged_parameters(1.0)
+    with pytest.raises(ValueError, match="no parameters were recorded"):
+        OnlineResult(torch.empty(0)).averaged_parameters()
+
+
+def test_the_decreasing_step_follows_its_formula_through_the_learner() -> None:
+    """Through ``OnlineLearner``: after window ``k`` the rate is ``lr (1 + k / 4) ** -0.6``."""
+    pf = _filter()
+    optimizer = make_optimizer(pf.parameters(), "adam", lr=0.01)
+    rates = []
+    learner = OnlineLearner(
+        pf,
+        "ol_dpf",
+        optimizer,
+        window_length=5,
+        lr_scheduler=decreasing_step(optimizer, scale=4.0, decay=0.6),
+        hooks=[lambda learner, k: rates.append(optimizer.param_groups[0]["lr"])],
+    )
+    learner.run(_stream(), generator=torch.Generator().manual_seed(0))  # 7 windows
+    expected = [0.01 * (1 + k / 4.0) ** -0.6 for k in range(1, 8)]
+    assert rates == pytest.approx(expected, rel=1e-12)
+    with pytest.raises(ValueError, match="scale: expected a positive"):
+        decreasing_step(optimizer, scale=0.0)
