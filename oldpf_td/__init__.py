@@ -55,6 +55,9 @@ _EXPORTS = {
         "oldpf_td.objectives",
     ),
     **dict.fromkeys(["Method", "get_method", "method_names", "register_method"], "oldpf_td.methods"),
+    # tasks: an experiment's simulator, prior, filter builder and references, one registration
+    "Task": "oldpf_td.task_types",
+    **dict.fromkeys(["get_task", "register_task", "task_names"], "oldpf_td.tasks"),
     **dict.fromkeys(["label_mask", "with_labels"], "oldpf_td.data.labels"),
     # data
     **dict.fromkeys(["RollingWindows", "as_stream", "load_stream", "save_stream"], "oldpf_td.data.windows"),

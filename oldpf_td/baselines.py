@@ -29,7 +29,7 @@ from oldpf_td.data.tracking import invert_observations
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
 from oldpf_td.online import step_errors
-from oldpf_td.tasks import ExperimentData
+from oldpf_td.task_types import ExperimentData
 
 __all__ = [
     "INVERSION",
@@ -37,8 +37,12 @@ __all__ = [
     "baseline_errors",
     "constant_errors",
     "inversion_errors",
+    "invert_lgssm",
+    "invert_tracking",
+    "kalman_reference",
     "optimal_reference_errors",
     "prior_mean",
+    "true_tracking_reference",
 ]
 
 #: The name of the unattainable stream-mean constant (the ``*`` marks it).
@@ -69,16 +73,20 @@ def optimal_reference_errors(
     The Kalman filter (float64) for the linear Gaussian model; for tracking, a
     bootstrap filter with the true online model, ``particles`` particles and
     process noise inflated by ``noise_inflation``, started from the same box as
-    the learned filters.
+    the learned filters. Another task's is its :attr:`~oldpf_td.task_types.Task.reference`
+    (read from ``data.task``).
     """
-    if data.name not in REFERENCES:
-        raise ValueError(f"no optimal reference for the task {data.name!r}; known: {sorted(REFERENCES)}")
-    return REFERENCES[data.name](data, variant, particles, noise_inflation, window)
+    reference = data.task.reference
+    if reference is None:
+        raise ValueError(f"no optimal reference for the task {data.name!r} (its Task has reference=None)")
+    return reference(data, variant, particles, noise_inflation, window)
 
 
-def _kalman_reference(
+def kalman_reference(
     data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
 ) -> torch.Tensor:
+    """The ``lgssm`` task's reference: the Kalman filter (float64) of the true online model
+    (``particles``, ``noise_inflation`` and ``window`` unused)."""
     stream = data.stream
     d = stream.get("state").shape[-1]
     params = lgssm_params(d, "online", variant, dtype=torch.float64)
@@ -86,9 +94,12 @@ def _kalman_reference(
     return step_errors(result.means, stream.get("state").double()).float()
 
 
-def _true_tracking_reference(
+def true_tracking_reference(
     data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
 ) -> torch.Tensor:
+    """The ``tracking`` task's reference: a bootstrap filter with the true online model,
+    ``particles`` particles, the process noise inflated by ``noise_inflation``, resampling
+    every step, run ``window`` steps a call."""
     stream = data.stream
     pf = bootstrap_tracking_filter(
         data.params["online"], particles, data.prior, noise_inflation, ess_threshold=1.0  # every step
@@ -101,25 +112,18 @@ def _true_tracking_reference(
     return torch.cat(errors, 1)
 
 
-#: Per task, ``reference(data, variant, particles, noise_inflation, window) -> errors (E, T)``;
-#: the tasks in :data:`EXACT_REFERENCES` have one exact reference, whatever the particles.
-REFERENCES = {"lgssm": _kalman_reference, "tracking": _true_tracking_reference}
-EXACT_REFERENCES = {"lgssm": "reference_kalman"}
-
-
-def _invert_tracking(data: ExperimentData) -> torch.Tensor:
+def invert_tracking(data: ExperimentData) -> torch.Tensor:
+    """The ``tracking`` task's inversion: each bearing and range inverted alone with the true
+    sensor (the first velocity at the prior's mean)."""
     first_velocity = prior_mean(data.prior)[2:4]
     return invert_observations(data.stream.get("observation"), data.params["online"], first_velocity)
 
 
-def _invert_lgssm(data: ExperimentData) -> torch.Tensor:
+def invert_lgssm(data: ExperimentData) -> torch.Tensor:
+    """The ``lgssm`` task's inversion: the least-squares ``C^+ y`` of each observation."""
     emission = data.params["online"].emission.to(torch.float64)
     observation = data.stream.get("observation").to(torch.float64)
     return (observation @ torch.linalg.pinv(emission).mT).to(data.stream.get("state").dtype)
-
-
-#: Per task, ``invert(data) -> states (E, T, d_x)``: each observation inverted alone.
-INVERSIONS = {"lgssm": _invert_lgssm, "tracking": _invert_tracking}
 
 
 def inversion_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
@@ -133,7 +137,7 @@ def inversion_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
     >>> errors.shape, 50 < errors.mean().item() < 400
     (torch.Size([2, 200]), True)
     """
-    invert = INVERSIONS.get(data.name)
+    invert = data.task.inversion
     if invert is None:
         return {}
     return {INVERSION: step_errors(invert(data), data.stream.get("state"))}
@@ -155,8 +159,9 @@ def baseline_errors(
     """Per-step errors ``(E, T)`` of each baseline on ``data``'s streams (see the module).
 
     ``references`` lists ``{particles, noise_inflation}`` entries for the tracking reference
-    filters; the linear Gaussian task has one exact reference (the Kalman filter) whatever
-    the list holds, as long as it is not empty.
+    filters; a task with an exact reference (:attr:`~oldpf_td.task_types.Task.exact_reference`:
+    the linear Gaussian task's Kalman filter) has that one row whatever the list holds, as long
+    as it is not empty.
 
     >>> from types import SimpleNamespace
     >>> from oldpf_td.tasks import make_data
@@ -166,7 +171,7 @@ def baseline_errors(
     """
     out: dict[str, torch.Tensor] = {}
     references = list(references)
-    exact = EXACT_REFERENCES.get(data.name)
+    exact = data.task.exact_reference
     if exact is not None and references:
         out[exact] = optimal_reference_errors(data, variant, 0, 1.0)
     elif references:

@@ -274,7 +274,11 @@ class _RunKeys:
 class OnlineJobConfig(_RunKeys):
     """``online_tracking`` and ``online_lgssm``: pre-train, then run the methods online."""
 
-    experiment: Any = MISSING  # LgssmExperimentConfig | TrackingExperimentConfig, typed by the option
+    # LgssmExperimentConfig | TrackingExperimentConfig, typed by the option, or the section of a
+    # task registered from outside (oldpf_td.tasks.register_task) with its own option in the
+    # ConfigStore; `name` is any registered task's, checked against the registry when the data are
+    # made (the schema lists no task: a task registered at run time runs from a config)
+    experiment: Any = MISSING
     baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
 
 

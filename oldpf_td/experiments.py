@@ -2,9 +2,9 @@
 their summary. The examples and the benchmarks call :func:`run_experiment` with a hydra config
 (see ``configs/``).
 
-The parts it composes live in their own modules: the tasks' data in :mod:`oldpf_td.tasks`,
-the filters built from a config in :mod:`oldpf_td.filters`, pre-training (saved once) in
-:mod:`oldpf_td.pretraining`. Their names stay importable from here.
+The parts it composes live in their own modules: the task registry and the tasks' data in
+:mod:`oldpf_td.tasks`, the filters built from a config in :mod:`oldpf_td.filters`,
+pre-training (saved once) in :mod:`oldpf_td.pretraining`.
 """
 
 from __future__ import annotations
@@ -29,8 +29,10 @@ from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.filters import (
     elbo_options,
     frozen_components,
+    increment_scale,
     learned_components,
     make_filter,
+    standardiser,
 )
 from oldpf_td.methods import get_method, method_names
 from oldpf_td.modules.filter import ParticleFilter
@@ -39,11 +41,8 @@ from oldpf_td.optim import NonFiniteError, make_optimizer
 from oldpf_td.pretraining import (
     saved_pretraining,
 )
-from oldpf_td.tasks import (
-    ExperimentData,
-    increment_scale,
-    standardiser,
-)
+from oldpf_td.task_types import ExperimentData
+from oldpf_td.tasks import get_task, task_names
 
 __all__ = [
     "LABEL_SCALES",
@@ -118,23 +117,29 @@ def _set_online(optimizer: torch.optim.Optimizer, cfg: Any) -> None:
 
 
 def check_obs_norm_supported(experiment: str) -> None:
-    """``online_obs_norm`` is for the linear Gaussian experiment only: the tracking bearing is an angle.
+    """``online_obs_norm`` is for the tasks registered with ``obs_norm=True``
+    (:attr:`~oldpf_td.task_types.Task.obs_norm`): the linear Gaussian experiment, not tracking,
+    whose bearing is an angle.
 
+    >>> check_obs_norm_supported("lgssm")
     >>> check_obs_norm_supported("tracking")
     Traceback (most recent call last):
         ...
     ValueError: online_obs_norm supports the lgssm experiment only, not 'tracking'
     """
-    if experiment != "lgssm":
-        raise ValueError(f"online_obs_norm supports the lgssm experiment only, not {experiment!r}")
+    if get_task(experiment).obs_norm:
+        return
+    supported = [name for name in task_names() if get_task(name).obs_norm]
+    which = f"the {supported[0]} experiment" if len(supported) == 1 else f"the experiments {supported}"
+    raise ValueError(f"online_obs_norm supports {which} only, not {experiment!r}")
 
 
 def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationNorm | None:
     """The online re-normalisation of ``cfg.online_obs_norm`` (``None`` when off).
 
     It maps each stream's observations onto the pre-training observations' mean and
-    standard deviation (see :mod:`oldpf_td.data.normalisation`); the linear
-    Gaussian experiment only: the tracking bearing is an angle.
+    standard deviation (see :mod:`oldpf_td.data.normalisation`); for the tasks that support
+    it only (:func:`check_obs_norm_supported`): the tracking bearing is an angle.
 
     >>> from types import SimpleNamespace
     >>> from oldpf_td.tasks import make_data

@@ -27,7 +27,19 @@ from oldpf_td.modules.tracking_models import (
     tracking_birth,
     tracking_state_normaliser,
 )
-from oldpf_td.tasks import ExperimentData, increment_scale, standardiser
+from oldpf_td.task_types import ExperimentData
+
+
+def increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
+    """Per-dimension std of one-step state increments: the initial base scales (floored)."""
+    increments = (states[:, 1:] - states[:, :-1]).reshape(-1, states.shape[-1])
+    return increments.std(0).clamp_min(floor)
+
+
+def standardiser(values: torch.Tensor) -> FixedAffine:
+    """The fixed affine map that standardises ``values`` ``(..., d)`` per dimension."""
+    flat = values.reshape(-1, values.shape[-1])
+    return FixedAffine(flat.mean(0), flat.std(0).clamp_min(1e-6))
 
 
 def resampling_gradient(filter_cfg: Any) -> str:
@@ -141,7 +153,10 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
     true measurement form (sensor position and gain learned) on the tracking task, and with
     ``filter_cfg.dynamics == "known"`` the true dynamic form too (tracking: the turn learned;
     LGSSM: the linear Gaussian form, ``A`` and ``C`` learned). ``filter_cfg.proposal ==
-    "bootstrap"`` proposes from the dynamics instead of a learned proposal."""
+    "bootstrap"`` proposes from the dynamics instead of a learned proposal.
+
+    The task's own builder (:attr:`~oldpf_td.task_types.Task.filter_builder`, read from
+    ``data.task``) builds the filter from the settings common to the NF-DPFs."""
     states = data.pretrain.get("state")
     dx = states.shape[-1]
     scale = increment_scale(states)
@@ -162,17 +177,18 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         bootstrap=proposal_kind(filter_cfg) == "bootstrap",
         dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
     )
-    if data.name not in FILTER_BUILDERS:
-        raise ValueError(f"no filter for the task {data.name!r}; known: {sorted(FILTER_BUILDERS)}")
-    particle_filter = FILTER_BUILDERS[data.name](data, filter_cfg, num_particles, common)
+    particle_filter = data.task.filter_builder(data, filter_cfg, num_particles, common)
     particle_filter.compile_step = bool(getattr(filter_cfg, "compile_step", False))
     particle_filter.compile_unroll = getattr(filter_cfg, "compile_unroll", 1)
     return particle_filter
 
 
-def _tracking_task_filter(
+def tracking_task_filter(
     data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
 ) -> ParticleFilter:
+    """The ``tracking`` task's :attr:`~oldpf_td.task_types.Task.filter_builder`: the NF-DPF
+    of ``filter.dynamics`` (:data:`TRACKING_DYNAMICS`), or with ``known`` the bootstrap filter
+    of the true models (the turn learned)."""
     if filter_cfg.dynamics == "known":
         return _known_tracking_filter(data, filter_cfg, num_particles, common["resampler"])
     _check_dynamics(filter_cfg, TRACKING_DYNAMICS, "tracking")
@@ -191,9 +207,12 @@ def _check_dynamics(filter_cfg: Any, known: Sequence[str], task: str) -> None:
         raise ValueError(f"filter.dynamics must be one of {list(known)} on {task}, got {kind!r}")
 
 
-def _lgssm_task_filter(
+def lgssm_task_filter(
     data: ExperimentData, filter_cfg: Any, num_particles: int, common: dict[str, Any]
 ) -> ParticleFilter:
+    """The ``lgssm`` task's :attr:`~oldpf_td.task_types.Task.filter_builder`: the generic
+    NF-DPF, or with ``filter.dynamics=known`` and ``filter.measurement=known`` the linear
+    Gaussian form (``A`` and ``C`` learned)."""
     if "known" in (filter_cfg.dynamics, filter_cfg.measurement):
         return _known_lgssm_filter(data, filter_cfg, num_particles, common["resampler"])
     _check_dynamics(filter_cfg, ("flow", "known"), "lgssm")
@@ -360,11 +379,6 @@ def _known_lgssm_filter(
 
 
 #: The learned components of a filter built by :func:`make_filter`, by name.
-#: Per task (:data:`oldpf_td.tasks.TASKS`), ``builder(data, filter_cfg, num_particles, common)``
-#: with ``common`` the NF-DPF settings :func:`make_filter` reads from ``filter_cfg``.
-FILTER_BUILDERS = {"tracking": _tracking_task_filter, "lgssm": _lgssm_task_filter}
-
-
 COMPONENTS = {
     "dynamics": ("propose", "dynamics"),
     "proposal": ("propose", "proposal"),

@@ -25,7 +25,8 @@ from oldpf_td.filters import COMPONENTS, frozen_components, make_filter
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.optim import make_optimizer
 from oldpf_td.pretrain_guard import ConvergedOptions, NoProgressError, PretrainReport
-from oldpf_td.tasks import ExperimentData, experiment_data
+from oldpf_td.task_types import ExperimentData
+from oldpf_td.tasks import experiment_data
 from oldpf_td.training import pretrain
 
 

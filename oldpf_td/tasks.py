@@ -1,67 +1,52 @@
-"""The tasks' data: each seed's simulated pre-training trajectories and online stream.
+"""The task registry, and each seed's simulated pre-training trajectories and online stream.
+
+A task is one :class:`~oldpf_td.task_types.Task`: its simulator, its parameters by stage, its
+prior, its filter builder, its reference filter and memoryless baseline, and whether the
+online observation re-normalisation suits it. :func:`register_task` adds one, and a config
+selects it by ``experiment.name``; the built-in tasks (``tracking``, ``lgssm``) are
+registered at the bottom of this module, the one place that gathers their parts.
+
+Why here, with no import cycle: :mod:`oldpf_td.filters` (the filter builders) and
+:mod:`oldpf_td.baselines` (the references) import the types from
+:mod:`oldpf_td.task_types`, below this module, and never this one; the data that
+:func:`make_data` returns carry their task (:attr:`~oldpf_td.task_types.ExperimentData.task`),
+so :func:`~oldpf_td.filters.make_filter` and :func:`~oldpf_td.baselines.baseline_errors`
+read the builder and the reference from the data. This module imports them to register the
+built-in tasks, and is the only registry.
 
 :func:`experiment_data` reads a run config; :func:`make_data` takes the experiment section
-directly. The tasks (``tracking``, ``lgssm``) are a registry, :data:`TASKS`.
+directly.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
 
+from oldpf_td.baselines import invert_lgssm, invert_tracking, kalman_reference, true_tracking_reference
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.modules.maps import FixedAffine
+from oldpf_td.filters import lgssm_task_filter, tracking_task_filter
 from oldpf_td.modules.priors import UniformBoxPrior
 from oldpf_td.modules.tracking_models import tracking_prior
+from oldpf_td.task_types import ExperimentData, Task
 
-
-@dataclass
-class ExperimentData:
-    """Pre-training trajectories and the online stream of one seed."""
-
-    name: str
-    variant: str
-    pretrain: TensorDictBase
-    stream: TensorDictBase
-    prior: nn.Module
-    num_seeds: int = 1
-    #: The task's model parameters by stage (``pretrain``, ``online``), as simulated.
-    params: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def ensemble_size(self) -> int | None:
-        """``E`` for several seeds (one filter each, in one pass), ``None`` for one."""
-        return self.num_seeds if self.num_seeds > 1 else None
-
+__all__ = [
+    "PRETRAIN_STAGES",
+    "TASKS",
+    "experiment_data",
+    "get_task",
+    "make_data",
+    "register_task",
+    "task_names",
+]
 
 #: Which model simulates the pre-training trajectories: ``pretrain`` (the protocol) or
 #: ``online`` (the online model itself: a control without distribution shift).
 PRETRAIN_STAGES = ("pretrain", "online")
-
-
-@dataclass(frozen=True)
-class Task:
-    """A task: how its data are simulated and where the filter's initial particles lie.
-
-    Attributes:
-        name: the ``experiment.name`` that selects it.
-        params: ``params(experiment, stage) -> parameters`` of the model at ``stage``
-            (``pretrain`` or ``online``) for the experiment config section.
-        simulate: ``simulate(params, trajectories, length, generator=...) -> TensorDict``
-            of batch ``[trajectories, length]`` with ``state`` and ``observation``.
-        prior: ``prior(states) -> module`` with ``sample(B, N)``, from the pre-training states.
-    """
-
-    name: str
-    params: Callable[[Any, str], Any]
-    simulate: Callable[..., TensorDictBase]
-    prior: Callable[[torch.Tensor], nn.Module]
 
 
 #: The registered tasks by name (:func:`register_task`).
@@ -69,10 +54,23 @@ TASKS: dict[str, Task] = {}
 
 
 def register_task(task: Task) -> Task:
-    """Add ``task`` to :data:`TASKS` (refusing a name already taken).
+    """Add ``task`` to the registry under its name (refusing a name already taken).
 
-    >>> sorted(TASKS)
-    ['lgssm', 'tracking']
+    A config then runs it with ``experiment.name=<task.name>`` (the ``experiment`` section is
+    the task's own: :attr:`~oldpf_td.task_types.Task.params` reads it).
+
+    Args:
+        task: the task, registered under ``task.name``.
+
+    Returns:
+        ``task``.
+
+    >>> {"lgssm", "tracking"} <= set(task_names())
+    True
+    >>> register_task(get_task("lgssm"))
+    Traceback (most recent call last):
+        ...
+    ValueError: task 'lgssm' is already registered
     """
     if task.name in TASKS:
         raise ValueError(f"task {task.name!r} is already registered")
@@ -81,33 +79,26 @@ def register_task(task: Task) -> Task:
 
 
 def get_task(name: str) -> Task:
-    """The registered task ``name``, or an error listing the known ones."""
+    """The registered task ``name``, or an error listing the known ones.
+
+    Args:
+        name: a registered task's name (see :func:`task_names`), as ``experiment.name``.
+
+    >>> get_task("lgssm").name
+    'lgssm'
+    """
     if name not in TASKS:
         raise ValueError(f"unknown experiment {name!r}; known: {sorted(TASKS)}")
     return TASKS[name]
 
 
-register_task(
-    Task(
-        "tracking",
-        params=lambda experiment, stage: tracking_params(
-            stage,
-            experiment.variant,
-            float(getattr(experiment, "pretrain_turn", 5.0)),
-            float(getattr(experiment, "online_turn", -5.0)),
-        ),
-        simulate=simulate_tracking,
-        prior=tracking_prior,
-    )
-)
-register_task(
-    Task(
-        "lgssm",
-        params=lambda experiment, stage: lgssm_params(experiment.d, stage, experiment.variant),
-        simulate=simulate_lgssm,
-        prior=UniformBoxPrior.from_states,
-    )
-)
+def task_names() -> tuple[str, ...]:
+    """The registered tasks' names, in the order of registration.
+
+    >>> task_names()[:2]
+    ('tracking', 'lgssm')
+    """
+    return tuple(TASKS)
 
 
 def _simulate(
@@ -130,7 +121,7 @@ def make_data(
     length: int,
     pretrain_stage: str = "pretrain",
 ) -> ExperimentData:
-    """Simulate each seed's pre-training set and online stream (``tracking`` or ``lgssm``).
+    """Simulate each seed's pre-training set and online stream (of the task ``experiment.name``).
 
     ``pretrain_stage="online"`` simulates the pre-training trajectories from the online
     model instead of the pre-training one (:data:`PRETRAIN_STAGES`): a control without
@@ -158,7 +149,7 @@ def make_data(
     task = get_task(experiment.name)
     prior = task.prior(train.get("state"))
     params = {stage: task.params(experiment, stage) for stage in ("pretrain", "online")}
-    return ExperimentData(experiment.name, experiment.variant, train, stream, prior, len(seeds), params)
+    return ExperimentData(task, experiment.variant, train, stream, prior, len(seeds), params)
 
 
 def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
@@ -168,13 +159,32 @@ def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
     return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, pretrain.stage)
 
 
-def increment_scale(states: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
-    """Per-dimension std of one-step state increments: the initial base scales (floored)."""
-    increments = (states[:, 1:] - states[:, :-1]).reshape(-1, states.shape[-1])
-    return increments.std(0).clamp_min(floor)
-
-
-def standardiser(values: torch.Tensor) -> FixedAffine:
-    """The fixed affine map that standardises ``values`` ``(..., d)`` per dimension."""
-    flat = values.reshape(-1, values.shape[-1])
-    return FixedAffine(flat.mean(0), flat.std(0).clamp_min(1e-6))
+register_task(
+    Task(
+        "tracking",
+        params=lambda experiment, stage: tracking_params(
+            stage,
+            experiment.variant,
+            float(getattr(experiment, "pretrain_turn", 5.0)),
+            float(getattr(experiment, "online_turn", -5.0)),
+        ),
+        simulate=simulate_tracking,
+        prior=tracking_prior,
+        filter_builder=tracking_task_filter,
+        reference=true_tracking_reference,
+        inversion=invert_tracking,
+    )
+)
+register_task(
+    Task(
+        "lgssm",
+        params=lambda experiment, stage: lgssm_params(experiment.d, stage, experiment.variant),
+        simulate=simulate_lgssm,
+        prior=UniformBoxPrior.from_states,
+        filter_builder=lgssm_task_filter,
+        reference=kalman_reference,
+        exact_reference="reference_kalman",
+        inversion=invert_lgssm,
+        obs_norm=True,
+    )
+)

@@ -25,7 +25,6 @@ import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
 import oldpf_td.experiments as experiments
 import oldpf_td.online as online
 import oldpf_td.tasks as tasks
-from oldpf_td.baselines import INVERSIONS
 from oldpf_td.methods import Method, register_method
 from oldpf_td.objectives import WindowLikelihoodLoss
 from oldpf_td.runtime import configure_cpu
@@ -115,7 +114,7 @@ def _run(job: tuple[str, int, list[str]]) -> list[str]:
         )
     if name == "plain":
         data = tasks.experiment_data(cfg, [seed])
-        inverted, state = INVERSIONS["tracking"](data), data.stream.get("state")
+        inverted, state = data.task.inversion(data), data.stream.get("state")
         position, velocity, turn = _split(inverted, state)
         total = (inverted - state).norm(dim=-1)
         lines.append(
