@@ -222,6 +222,17 @@ class GateConfig:
 
 
 @dataclass
+class WidthSearchConfig:
+    """``width_search``: the online choice of the dynamics noise's width
+    (:class:`~oldpf_td.addons.inflation.WidthSearch`)."""
+
+    enabled: bool = False
+    steps: list[float] = field(default_factory=lambda: [0.5, 2.0])
+    every: int = 50
+    history: int = 25
+
+
+@dataclass
 class _RunKeys:
     """The keys every run config has: ``online/default``, ``study/none``, ``runtime/default``
     (merged at the top level) and the seeds, stream and filter size."""
@@ -236,6 +247,7 @@ class _RunKeys:
     online_learn: list[str] = field(default_factory=lambda: ["dynamics", "proposal", "measurement"])
     oracle_learn: list[str] | None = None
     gate: GateConfig = field(default_factory=GateConfig)
+    width_search: WidthSearchConfig = field(default_factory=WidthSearchConfig)
     labels: LabelsConfig = field(default_factory=LabelsConfig)
     # study/none.yaml
     anchor_rate: float = 0.0

@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 
 from oldpf_td.addons.anchor import ParameterAnchor
 from oldpf_td.addons.gate import EvidenceGate
+from oldpf_td.addons.inflation import WidthSearch
 from oldpf_td.addons.multistart import replicate_streams, widen_to_starts
 from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.addons.selection import followed_windows, select_by_evidence, window_scores_from_errors
@@ -55,6 +56,7 @@ __all__ = [
     "run_experiment",
     "set_online_hyperparameters",
     "summarise",
+    "width_search",
 ]
 
 
@@ -169,6 +171,23 @@ def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
         return []
     keys = ("threshold", "discount", "min_windows", "shrink", "grow")
     return [EvidenceGate(**{key: float(options[key]) for key in keys})]
+
+
+def width_search(cfg: Any, method: str, seed: int) -> list[WidthSearch]:
+    """The online search of the dynamics noise's width that ``method`` runs with
+    (``cfg.width_search``), as a plug-in list (none for a method that does not learn).
+
+    >>> from omegaconf import OmegaConf
+    >>> options = {"enabled": True, "steps": [0.5, 2], "every": 50, "history": 25}
+    >>> cfg = OmegaConf.create({"width_search": options})
+    >>> [type(p).__name__ for p in width_search(cfg, "ol_dpf", 0)], width_search(cfg, "pretrained", 0)
+    (['WidthSearch'], [])
+    """
+    options = cfg.width_search
+    if not options.enabled or not get_method(method.removesuffix("_starts")).learns:
+        return []
+    steps = [float(v) for v in options.steps]
+    return [WidthSearch(steps, every=int(options.every), history=int(options.history), seed=seed + 3)]
 
 
 def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> PretrainReplay | None:
@@ -393,7 +412,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         anchor_rate, replay = float(cfg.anchor_rate), pretrain_replay(cfg, data, method, seeds[0])
         plugins = [] if anchor_rate == 0.0 else [ParameterAnchor(anchor_rate)]
         plugins += [] if replay is None else [SupervisedReplay(replay)]
-        plugins += evidence_gate(cfg, method)
+        plugins += evidence_gate(cfg, method) + width_search(cfg, method, seeds[0])
         learner = OnlineLearner(
             plan.particle_filter,
             plan.method,

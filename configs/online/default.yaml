@@ -14,6 +14,11 @@ gate:                     # filter with an incumbent; the learning challenger re
   min_windows: 5.0        # effective number of windows the test needs before it decides
   shrink: 0.5             # a member's step scale at a reset is multiplied by this
   grow: 2.0               # and at a promotion by this (at most 1: never longer than the optimiser's step)
+width_search:             # choose the dynamics noise's width online by the recent evidence (oldpf_td.addons.inflation.WidthSearch)
+  enabled: false
+  steps: [0.5, 2.0]       # multipliers of the width tried at each search (1 always)
+  every: 50               # windows between searches
+  history: 25             # past windows filtered again at each search
 oracle_learn: null      # components the oracle updates online instead (null: online_learn)
 labels:                   # method semi: which steps of the stream carry their true state (one rule)
   every: null             # every k-th step
