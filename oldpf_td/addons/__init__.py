@@ -10,7 +10,9 @@ its ``plugins=`` protocol:
   supervised loss on labelled pre-training trajectories
   (:class:`~oldpf_td.addons.replay.PretrainReplay`) to each step;
 - :class:`~oldpf_td.addons.gate.EvidenceGate` (:mod:`oldpf_td.addons.gate`): filter with an
-  incumbent and promote the learning challenger only on held-out evidence.
+  incumbent and promote the learning challenger only on held-out evidence;
+- :class:`~oldpf_td.addons.inflation.WidthSearch` (:mod:`oldpf_td.addons.inflation`): choose
+  the dynamics noise's width online by the recent evidence.
 
 The others are used beside the learner:
 
@@ -32,6 +34,7 @@ _EXPORTS = {
     "ParameterAnchor": "oldpf_td.addons.anchor",
     **dict.fromkeys(["EvidenceGate", "member_evidence"], "oldpf_td.addons.gate"),
     **dict.fromkeys(["PretrainReplay", "SupervisedReplay"], "oldpf_td.addons.replay"),
+    "WidthSearch": "oldpf_td.addons.inflation",
 }
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
