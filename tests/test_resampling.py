@@ -398,9 +398,9 @@ def test_adaptive_resampling_skips_the_rows_that_keep_their_particles_bit_identi
     inverted: list[int] = []  # the rows each inversion of the CDF had
     invert = resampling._invert_cdf
 
-    def counting(lw: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    def counting(lw: torch.Tensor, u: torch.Tensor, *weight: torch.Tensor | None) -> torch.Tensor:
         inverted.append(lw.shape[0])
-        return invert(lw, u)
+        return invert(lw, u, *weight)
 
     monkeypatch.setattr(resampling, "_invert_cdf", counting)
     split, split_state = _adaptive_run(scheme, log_weight, 11, **options)
@@ -496,8 +496,8 @@ def test_skipping_the_steps_that_keep_their_particles_keeps_outputs_and_gradient
     scheme_indices = resampling.scheme_indices
     skipped = []
 
-    def counting(scheme, log_weight, due=None, none_when_kept=False):
-        index = scheme_indices(scheme, log_weight, due, none_when_kept)
+    def counting(scheme, log_weight, due=None, none_when_kept=False, weight=None):
+        index = scheme_indices(scheme, log_weight, due, none_when_kept, weight)
         skipped.append(index is None)
         return index
 
@@ -508,8 +508,32 @@ def test_skipping_the_steps_that_keep_their_particles_keeps_outputs_and_gradient
     monkeypatch.setattr(
         resampling,
         "scheme_indices",
-        lambda scheme, log_weight, due=None, none_when_kept=False: scheme_indices(scheme, log_weight, due),
+        # The full scheme, its CDF from a softmax of its own (not the ESS's weights).
+        lambda scheme, log_weight, due=None, none_when_kept=False, weight=None: scheme_indices(
+            scheme, log_weight, due
+        ),
     )
     full_outputs, full_grads = run()
     assert (full_outputs == outputs).all()
     assert all(torch.equal(a, b) for a, b in zip(grads, full_grads))
+
+
+@pytest.mark.parametrize("scheme", ["multinomial", "stratified", "systematic"])
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_scheme_indices_from_the_ess_weights_equal_the_schemes_own(scheme, dtype) -> None:
+    """The CDF summed from weights the caller has (the resampler's ESS softmax) gives the
+    scheme's own indices to the bit, on every row, on the due rows only, and with a gradient."""
+    from oldpf_td.modules.resampling import scheme_indices
+
+    gen = torch.Generator().manual_seed(3)
+    concentration = torch.linspace(0.1, 5.0, 8, dtype=dtype)[:, None]
+    log_weight = torch.log_softmax(concentration * torch.randn(8, 333, generator=gen, dtype=dtype), -1)
+    log_weight.requires_grad_(True)
+    weight = torch.softmax(log_weight, -1)
+    due = torch.tensor([True, False, True, True, False, False, True, False])
+    for rows in (None, due):
+        torch.manual_seed(11)
+        own = scheme_indices(get_resampler(scheme), log_weight, rows)
+        torch.manual_seed(11)
+        given = scheme_indices(get_resampler(scheme), log_weight, rows, weight=weight)
+        assert torch.equal(own, given)

@@ -159,13 +159,24 @@ class FusedStep:
             labels: exact labels the cloud is conditioned on after each step's outputs
                 (:class:`Labels`), or ``None``.
             compiled: run the steps through :func:`compiled_steps` (``torch.compile``) instead
-                of :meth:`advance_steps`.
+                of :meth:`advance` on each row in turn.
             unroll: with ``compiled``, the steps each compiled call runs (the last call of a
                 window runs the rest); with labels, one (they condition the cloud between steps).
         """
-        advance_steps = compiled_steps() if compiled else FusedStep.advance_steps
-        block = unroll if compiled and labels is None else 1
-        with recompile_limit() if compiled else contextlib.nullcontext():
+        if not compiled:
+            # Eager: the window's rows as views made in one call each (the same tensors the
+            # compiled calls' slices hold), one step a time.
+            rows = observation.unbind(1)
+            masks = (None,) * len(rows) if observed is None else observed.unbind(1)
+            for t, (y, row_observed) in enumerate(zip(rows, masks, strict=True)):
+                x, log_weight, step_outputs = self.advance(x, log_weight, y, row_observed)
+                record(t, step_outputs)
+                if labels is not None:
+                    x, log_weight = labels.condition(x, log_weight, t)
+            return x, log_weight
+        advance_steps = compiled_steps()
+        block = unroll if labels is None else 1
+        with recompile_limit():
             for start in range(0, observation.shape[1], block):
                 rows = slice(start, start + block)
                 x, log_weight, outputs = advance_steps(

@@ -158,12 +158,24 @@ def effective_sample_size(log_weight: torch.Tensor) -> torch.Tensor:
     >>> effective_sample_size(torch.zeros(1, 4)).tolist()
     [4.0]
     """
-    weight = torch.softmax(log_weight, -1)
+    return _ess_of(torch.softmax(log_weight, -1))
+
+
+def _ess_of(weight: torch.Tensor) -> torch.Tensor:
+    """:func:`effective_sample_size` from the normalised weights ``softmax(log_weight)``."""
     return weight.square().sum(-1).reciprocal()
 
 
-def _invert_cdf(log_weight: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
-    cdf = torch.cumsum(torch.softmax(log_weight.detach(), -1), -1)
+def _invert_cdf(
+    log_weight: torch.Tensor, uniforms: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The indices of ``uniforms`` in the CDF of ``softmax(log_weight)``; ``weight``: that
+    softmax where the caller has it already (the same values: it is not computed again)."""
+    if weight is None:
+        weight = torch.softmax(log_weight.detach(), -1)
+    elif weight.requires_grad:
+        weight = weight.detach()
+    cdf = torch.cumsum(weight, -1)
     cdf = cdf / cdf[..., -1:]
     index = torch.searchsorted(cdf, uniforms, right=True)
     return index.clamp_(max=log_weight.shape[-1] - 1)
@@ -209,7 +221,11 @@ _SPLIT_SCHEMES: dict[Scheme, tuple[Callable, Callable]] = {
 
 
 def scheme_indices(
-    scheme: Scheme, log_weight: torch.Tensor, due: torch.Tensor | None = None, none_when_kept: bool = False
+    scheme: Scheme,
+    log_weight: torch.Tensor,
+    due: torch.Tensor | None = None,
+    none_when_kept: bool = False,
+    weight: torch.Tensor | None = None,
 ) -> torch.Tensor | None:
     """``scheme(log_weight)``, the ancestor indices ``(B, N)``, computed only where ``due``.
 
@@ -230,6 +246,9 @@ def scheme_indices(
         none_when_kept: return ``None`` instead of the identity indices in a step where no row
             is due (where the rows are split as above; the uniforms are drawn all the same), so
             that the caller skips the gather and keeps the candidates as they are.
+        weight: ``softmax(log_weight, -1)`` where the caller has computed it (the ESS's weights):
+            a built-in scheme's CDF is then summed from it instead of computing it again (the
+            same values, so the same indices); ignored by any other scheme.
 
     >>> log_weight = torch.log_softmax(torch.randn(3, 5), -1)
     >>> state = torch.get_rng_state()
@@ -242,19 +261,24 @@ def scheme_indices(
     None
     """
     parts = _SPLIT_SCHEMES.get(scheme)
-    if due is None or parts is None or not host_reads_are_cheap(log_weight):
+    if parts is None:
         return scheme(log_weight)
     uniforms, points = parts
+    if due is None or not host_reads_are_cheap(log_weight):
+        if weight is None:
+            return scheme(log_weight)
+        return _invert_cdf(log_weight, points(log_weight, uniforms(log_weight)), weight)
     drawn = uniforms(log_weight)
     if none_when_kept and not bool(due.any()):
         return None
     rows = due.nonzero().squeeze(-1)
     if rows.numel() == due.numel():
-        return _invert_cdf(log_weight, points(log_weight, drawn))
+        return _invert_cdf(log_weight, points(log_weight, drawn), weight)
     index = torch.arange(log_weight.shape[-1]).expand(log_weight.shape).clone()
     if rows.numel():
         subset = log_weight[rows]
-        index[rows] = _invert_cdf(subset, points(subset, drawn[rows]))
+        subset_weight = None if weight is None else weight[rows]
+        index[rows] = _invert_cdf(subset, points(subset, drawn[rows]), subset_weight)
     return index
 
 
@@ -427,7 +451,8 @@ class Resampler(TensorDictModuleBase):
             )
         n = log_weight.shape[-1]
         threshold = self.ess_threshold
-        ess_value = effective_sample_size(log_weight) if ess or threshold < 1.0 else None
+        weight = torch.softmax(log_weight, -1) if ess or threshold < 1.0 else None
+        ess_value = None if weight is None else _ess_of(weight)
         record = self.record_ancestor_log_prob
         if threshold <= 0.0:
             resampled = torch.zeros_like(ess_value, dtype=torch.bool)
@@ -436,7 +461,13 @@ class Resampler(TensorDictModuleBase):
         due = None if threshold >= 1.0 else ess_value < threshold * n
         # A step where no row resamples keeps its candidates without a gather (the marginal
         # gradient's cloud record is written by the resampled branch, so it takes that).
-        index = scheme_indices(self.scheme, sampling_log_weight, due, none_when_kept=mode != "marginal")
+        index = scheme_indices(
+            self.scheme,
+            sampling_log_weight,
+            due,
+            none_when_kept=mode != "marginal",
+            weight=weight if sampling_log_weight is log_weight else None,
+        )
         if index is None:
             return ess_value, None, log_weight, due, torch.zeros_like(ess_value) if record else None
         if self.soft_alpha is None:
