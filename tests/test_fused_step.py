@@ -360,3 +360,36 @@ def test_a_users_own_model_runs_fused_over_a_long_window(grad: bool) -> None:
     assert 0.0 < fused_out["resampled"].float().mean() < 1.0
     for a, b in zip(fused_grads, generic_grads):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["no_grad", "grad"])
+@pytest.mark.parametrize("outputs", [None, ["log_evidence"]], ids=["all", "log_evidence"])
+def test_the_uniform_weights_normaliser_kept_over_a_window_changes_no_bit(grad, outputs, monkeypatch) -> None:
+    """Resampling every row to uniform weights, the fused step keeps their normaliser for the
+    window's next steps: outputs, particles and gradients equal to the bit those of the fused
+    step computing it at every step (``_prev_total`` disabled), over two windows."""
+    from oldpf_td.modules.fused import FusedStep
+
+    kept_total = FusedStep._prev_total
+    used: list[bool] = []
+
+    def counting(self, log_weight):
+        total = kept_total(self, log_weight)
+        used.append(total is not None)
+        return total
+
+    pf = _lgssm_filter(Resampler("multinomial", ess_threshold=1.0), outputs=outputs)
+    y = _observations()
+    runs = []
+    for prev_total in (counting, lambda self, log_weight: None):
+        monkeypatch.setattr(FusedStep, "_prev_total", prev_total)
+        first = _run(pf, True, y, None, seed=3, grad=grad)
+        second = _run(pf, True, y, first[1].detach(), seed=4, grad=grad)
+        runs.append((first, second))
+    assert used.count(True) == 2 * (L - 1)  # every step of each window but its first
+    for (out, state, grads), (out_again, state_again, grads_again) in zip(*runs):
+        _assert_same(out, out_again)
+        _assert_same(state, state_again)
+        assert len(grads) == len(grads_again) and all(
+            torch.equal(a, b) for a, b in zip(grads, grads_again) if a is not None
+        )

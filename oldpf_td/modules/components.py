@@ -432,6 +432,7 @@ def weigh(
     log_proposal: torch.Tensor | None,
     observed: torch.Tensor | None,
     mode: str,
+    prev_total: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:class:`Weigh` on plain tensors: ``(log_weight, log_evidence, degenerate)``.
 
@@ -443,6 +444,9 @@ def weigh(
         log_proposal: ``log q(x)`` ``(B, N)``, given with ``log_transition``.
         observed: the ``(B,)`` mask of observed rows, or ``None`` (all observed).
         mode: the resampling gradient mode.
+        prev_total: ``logsumexp(prev, -1, keepdim=True)`` ``(B, 1)`` where the caller knows it
+            (the fused step, for the uniform weights it carries after resampling every row),
+            or ``None``: computed here, beside the new weights' normaliser.
 
     >>> lw, ev, degenerate = weigh(torch.zeros(1, 2), torch.tensor([[0.0, -math.inf]]),
     ...                            None, None, None, "values")
@@ -465,7 +469,10 @@ def weigh(
     # Both normalisers in one call: at a few hundred particles logsumexp's fixed
     # cost is several times its arithmetic (the rows are reduced independently,
     # so the values are those of two separate calls).
-    total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
+    if prev_total is None:
+        total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
+    else:
+        total = torch.logsumexp(unnormalised, -1, keepdim=True)
     degenerate = torch.isneginf(total)
     if host_reads_are_cheap(total) and not bool(degenerate.any()):
         log_weight = unnormalised - total  # the guarded expression's value where no row is degenerate

@@ -136,6 +136,15 @@ class FusedStep:
             resampler,
         )
         self.mode, self.estimate, self.ess = mode, estimate, ess
+        # Eager, resampling every row to uniform weights (the values mode, no soft resampling):
+        # the carried uniform log-weights (the tensor and its version) and, once computed, their
+        # normaliser ``(B, 1)``, the same every step of the window, so that :func:`weigh` need
+        # not compute it again (``_prev_total``).
+        self.uniform_after = (
+            mode == "values" and resampler.soft_alpha is None and resampler.ess_threshold >= 1.0
+        )
+        self._uniform: tuple[torch.Tensor, int] | None = None
+        self._uniform_total: torch.Tensor | None = None
 
     def run(
         self,
@@ -212,7 +221,7 @@ class FusedStep:
             log_p = transition.density(candidates, x, mode)
         log_l = self.likelihood.density(y, candidates)
         candidate_log_weight, log_evidence, degenerate = weigh(
-            log_weight, log_l, log_p, log_q, observed, mode
+            log_weight, log_l, log_p, log_q, observed, mode, self._prev_total(log_weight)
         )
         outputs = {"log_evidence": log_evidence, "degenerate": degenerate}
         if self.estimate:
@@ -227,7 +236,20 @@ class FusedStep:
             outputs[ANCESTOR_LOG_PROB_KEY] = ancestor_log_prob
         if index is None:
             return candidates, candidate_log_weight, outputs
+        if self.uniform_after and not torch.compiler.is_compiling():
+            self._uniform = (new_log_weight, new_log_weight._version)
         return gather_leaf(candidates, index), new_log_weight, outputs
+
+    def _prev_total(self, log_weight: torch.Tensor) -> torch.Tensor | None:
+        """``logsumexp(log_weight, -1, keepdim=True)`` where ``log_weight`` is the uniform
+        log-weights the last step resampled to, unchanged since (its normaliser computed at the
+        first such step of the window and kept: the same values each step); else ``None``."""
+        kept = self._uniform
+        if kept is None or kept[0] is not log_weight or log_weight._version != kept[1]:
+            return None
+        if self._uniform_total is None:
+            self._uniform_total = torch.logsumexp(log_weight, -1, keepdim=True)
+        return self._uniform_total
 
 
 def recompile_limit() -> contextlib.AbstractContextManager:
