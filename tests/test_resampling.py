@@ -537,3 +537,26 @@ def test_scheme_indices_from_the_ess_weights_equal_the_schemes_own(scheme, dtype
         torch.manual_seed(11)
         given = scheme_indices(get_resampler(scheme), log_weight, rows, weight=weight)
         assert torch.equal(own, given)
+
+
+@pytest.mark.parametrize("scheme", ["multinomial", "stratified", "systematic"])
+def test_scheme_indices_of_one_stream_read_its_flag_directly(scheme) -> None:
+    """One stream (a one-element ``due``, read without a reduction or a search for the rows):
+    due, the scheme's own indices; not due, ``None`` or the identity; the random stream advanced
+    as the scheme advances it either way."""
+    from oldpf_td.modules.resampling import scheme_indices
+
+    log_weight = torch.log_softmax(3.0 * torch.randn(1, 50, generator=torch.Generator().manual_seed(2)), -1)
+    torch.manual_seed(8)
+    full = get_resampler(scheme)(log_weight)
+    after = torch.get_rng_state()
+    for due, none_when_kept in [(True, False), (True, True), (False, False), (False, True)]:
+        torch.manual_seed(8)
+        index = scheme_indices(get_resampler(scheme), log_weight, torch.tensor([due]), none_when_kept)
+        assert torch.equal(torch.get_rng_state(), after)
+        if due:
+            assert torch.equal(index, full)
+        elif none_when_kept:
+            assert index is None
+        else:
+            assert torch.equal(index, torch.arange(50).unsqueeze(0))

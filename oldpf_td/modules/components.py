@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from oldpf_td.checks import check_output, require_method
-from oldpf_td.modules.fastpath import host_reads_are_cheap, new_particles, set_computed
+from oldpf_td.modules.fastpath import any_on_host, host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density, pairwise_log_density
 
 __all__ = [
@@ -474,7 +474,7 @@ def weigh(
     else:
         total = torch.logsumexp(unnormalised, -1, keepdim=True)
     degenerate = torch.isneginf(total)
-    if host_reads_are_cheap(total) and not bool(degenerate.any()):
+    if host_reads_are_cheap(total) and not any_on_host(degenerate):
         log_weight = unnormalised - total  # the guarded expression's value where no row is degenerate
     else:
         log_weight = torch.where(

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["host_reads_are_cheap", "new_particles", "set_computed"]
+__all__ = ["any_on_host", "host_reads_are_cheap", "new_particles", "set_computed"]
 
 NestedKey = str | tuple[str, ...]
 
@@ -64,3 +64,15 @@ def host_reads_are_cheap(tensor: torch.Tensor) -> bool:
     True
     """
     return tensor.device.type == "cpu" and not torch.compiler.is_compiling()
+
+
+def any_on_host(mask: torch.Tensor) -> bool:
+    """``bool(mask.any())``, read on the host; a one-element mask (one stream) is read as it is,
+    without the reduction (an operation a step fewer at one stream).
+
+    >>> any_on_host(torch.tensor([False, True])), any_on_host(torch.zeros(1, 1, dtype=torch.bool))
+    (True, False)
+    """
+    if mask.numel() == 1:
+        return bool(mask)
+    return bool(mask.any())

@@ -36,7 +36,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from oldpf_td.modules.fastpath import host_reads_are_cheap, new_particles, set_computed
+from oldpf_td.modules.fastpath import any_on_host, host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import (
     CLOUD_DIAGONAL,
     CLOUD_KEEPING_MODES,
@@ -269,7 +269,9 @@ def scheme_indices(
             return scheme(log_weight)
         return _invert_cdf(log_weight, points(log_weight, uniforms(log_weight)), weight)
     drawn = uniforms(log_weight)
-    if none_when_kept and not bool(due.any()):
+    if due.numel() == 1 and bool(due):  # one stream, due: no rows to find
+        return _invert_cdf(log_weight, points(log_weight, drawn), weight)
+    if none_when_kept and not any_on_host(due):
         return None
     rows = due.nonzero().squeeze(-1)
     if rows.numel() == due.numel():
