@@ -233,3 +233,41 @@ def test_the_recompile_limit_is_raised_never_lowered(outside: int) -> None:
         with fused_module.recompile_limit():
             assert torch._dynamo.config.recompile_limit == max(outside, fused_module.RECOMPILE_LIMIT)
         assert torch._dynamo.config.recompile_limit == outside
+
+
+@needs_compiler
+@pytest.mark.parametrize("streams", [1, B])
+def test_compiled_adaptive_resampling_inverts_the_cdf_only_in_steps_with_a_due_row(streams, monkeypatch):
+    """ESS-adaptive resampling compiled: the inversion of the CDF is a ``torch.cond`` branch
+    of the one graph, taken in the steps where some row is due; outputs, particles and
+    gradients equal to the bit those of the compiled step inverting it in every step (one
+    stream: steps that resample and steps that do not; three: rows that do and rows that do not)."""
+    from oldpf_td.modules import resampling
+
+    pf = _filter("systematic", ess_threshold=0.1)
+    window = _window()[:streams]
+    fused = fuse(pf.step, pf.observation_key, pf.outputs, STEP_OUTPUT_KEYS, None)
+    particles = pf.init_particles(streams)
+    with torch.no_grad():
+        explained = torch._dynamo.explain(FusedStep.advance_steps)(
+            fused, particles["x"], particles["log_weight"], window["observation"][:, :3], None
+        )
+    assert explained.graph_break_count == 0 and explained.graph_count == 1
+    assert "torch.ops.higher_order.cond" in explained.graphs[0].code
+    torch._dynamo.reset()
+    results = [_run(pf, window, compiled=True)]
+    resampled = results[0][0]["resampled"]
+    assert not resampled.all() and resampled.any() and (streams > 1 or not resampled.any(0).all())
+
+    def every_step(log_weight, points, due, weight):
+        return resampling._invert_all(log_weight.detach(), points.detach(), weight.detach())
+
+    monkeypatch.setattr(resampling, "_inverted_if_any_due", every_step)
+    torch._dynamo.reset()
+    results.append(_run(pf, window, compiled=True))
+    (outputs, state, grads), (every_outputs, every_state, every_grads) = results
+    for key in outputs.keys():
+        assert torch.equal(outputs[key], every_outputs[key]), key
+    for key in ("x", "log_weight"):
+        assert torch.equal(state[key], every_state[key]), key
+    assert all(torch.equal(a, b) for a, b in zip(grads, every_grads, strict=True))

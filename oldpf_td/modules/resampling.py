@@ -236,8 +236,10 @@ def scheme_indices(
     same, and the CDF is inverted only for the rows ``due`` ``(B,)`` marks (none at all in a
     step where no row resamples): the indices of those rows equal the scheme's to the bit;
     the other rows get their own index (``0 .. N-1``), which the resampler keeps anyway.
-    Anything else (``due=None``, another scheme, another device, a compiled step) runs
-    ``scheme`` on every row.
+    Inside ``torch.compile`` (with ``due``) the built-in schemes draw their uniforms in the same
+    way and invert the CDF on every row only where some row is due, through ``torch.cond`` (a
+    branch of the graph, no graph break; else the identity indices). Anything else
+    (``due=None``, another scheme, another device eager) runs ``scheme`` on every row.
 
     Args:
         scheme: a registered scheme.
@@ -264,6 +266,8 @@ def scheme_indices(
     if parts is None:
         return scheme(log_weight)
     uniforms, points = parts
+    if due is not None and torch.compiler.is_compiling():
+        return _inverted_if_any_due(log_weight, points(log_weight, uniforms(log_weight)), due, weight)
     if due is None or not host_reads_are_cheap(log_weight):
         if weight is None:
             return scheme(log_weight)
@@ -282,6 +286,27 @@ def scheme_indices(
         subset_weight = None if weight is None else weight[rows]
         index[rows] = _invert_cdf(subset, points(subset, drawn[rows]), subset_weight)
     return index
+
+
+def _inverted_if_any_due(
+    log_weight: torch.Tensor, points: torch.Tensor, due: torch.Tensor, weight: torch.Tensor | None
+) -> torch.Tensor:
+    """Inside ``torch.compile``: the CDF inverted at ``points`` on every row if any row is due,
+    else the identity indices, through ``torch.cond`` (a branch the graph keeps: a step where no
+    row resamples skips the inversion, as an eager one does, without a graph break)."""
+    if weight is None:
+        weight = torch.softmax(log_weight.detach(), -1)
+    operands = (log_weight.detach(), points.detach(), weight.detach())
+    return torch.cond(due.any(), _invert_all, _identity_index, operands)
+
+
+def _invert_all(log_weight: torch.Tensor, points: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return _invert_cdf(log_weight, points, weight)
+
+
+def _identity_index(log_weight: torch.Tensor, points: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    n = log_weight.shape[-1]
+    return torch.arange(n, device=log_weight.device).expand(log_weight.shape).clone()
 
 
 @register_resampler("residual")
