@@ -141,17 +141,18 @@ class Propose(TensorDictModuleBase):
             proposal in a gradient mode: see :mod:`~oldpf_td.modules.gradients`), else ``None``.
         """
         if self.proposal is None:
-            x = check_output(self.dynamics.sample(x_prev), x_prev.shape, self.dynamics, "sample(x_prev)")
+            dynamics = self.dynamics  # a submodule: one lookup through nn.Module's __getattr__
+            x = check_output(dynamics.sample(x_prev), x_prev.shape, dynamics, "sample(x_prev)")
             if mode == "values":
                 return x, None, None
             # The transition density (with its gradient) and the same density as a constant
             # proposal density; the candidates are constants.
-            require_method(self.dynamics, "log_prob", "dynamics", f"a bootstrap filter's {mode} gradient")
+            require_method(dynamics, "log_prob", "dynamics", f"a bootstrap filter's {mode} gradient")
             drawn = x.detach()
             if mode == "marginal":
-                log_p = _marginal_transition(self.dynamics, drawn, particles)
+                log_p = _marginal_transition(dynamics, drawn, particles)
             else:
-                log_p = transition_log_prob(self.dynamics, drawn, x_prev)
+                log_p = transition_log_prob(dynamics, drawn, x_prev)
             return x.detach(), log_p.detach(), log_p
         x, log_q = self.proposal.sample(x_prev, y)
         check_output(x, x_prev.shape, self.proposal, "sample(x_prev, y)[0]")
@@ -357,7 +358,8 @@ class Likelihood(TensorDictModuleBase):
 
     def density(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``log p(y | x)`` ``(B, N)`` on plain tensors, its shape checked."""
-        return check_output(self.measurement.log_prob(y, x), x.shape[:2], self.measurement, "log_prob(y, x)")
+        measurement = self.measurement  # a submodule: one lookup through nn.Module's __getattr__
+        return check_output(measurement.log_prob(y, x), x.shape[:2], measurement, "log_prob(y, x)")
 
 
 class Weigh(TensorDictModuleBase):

@@ -63,7 +63,7 @@ def host_reads_are_cheap(tensor: torch.Tensor) -> bool:
     >>> host_reads_are_cheap(torch.zeros(2))
     True
     """
-    return tensor.device.type == "cpu" and not torch.compiler.is_compiling()
+    return not torch.compiler.is_compiling() and tensor.is_cpu
 
 
 def any_on_host(mask: torch.Tensor) -> bool:
