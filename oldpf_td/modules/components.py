@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from oldpf_td.checks import check_output, require_method
-from oldpf_td.modules.fastpath import host_reads_are_cheap, new_particles, set_computed
+from oldpf_td.modules.fastpath import any_on_host, host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density, pairwise_log_density
 
 __all__ = [
@@ -141,17 +141,18 @@ class Propose(TensorDictModuleBase):
             proposal in a gradient mode: see :mod:`~oldpf_td.modules.gradients`), else ``None``.
         """
         if self.proposal is None:
-            x = check_output(self.dynamics.sample(x_prev), x_prev.shape, self.dynamics, "sample(x_prev)")
+            dynamics = self.dynamics  # a submodule: one lookup through nn.Module's __getattr__
+            x = check_output(dynamics.sample(x_prev), x_prev.shape, dynamics, "sample(x_prev)")
             if mode == "values":
                 return x, None, None
             # The transition density (with its gradient) and the same density as a constant
             # proposal density; the candidates are constants.
-            require_method(self.dynamics, "log_prob", "dynamics", f"a bootstrap filter's {mode} gradient")
+            require_method(dynamics, "log_prob", "dynamics", f"a bootstrap filter's {mode} gradient")
             drawn = x.detach()
             if mode == "marginal":
-                log_p = _marginal_transition(self.dynamics, drawn, particles)
+                log_p = _marginal_transition(dynamics, drawn, particles)
             else:
-                log_p = transition_log_prob(self.dynamics, drawn, x_prev)
+                log_p = transition_log_prob(dynamics, drawn, x_prev)
             return x.detach(), log_p.detach(), log_p
         x, log_q = self.proposal.sample(x_prev, y)
         check_output(x, x_prev.shape, self.proposal, "sample(x_prev, y)[0]")
@@ -357,7 +358,8 @@ class Likelihood(TensorDictModuleBase):
 
     def density(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``log p(y | x)`` ``(B, N)`` on plain tensors, its shape checked."""
-        return check_output(self.measurement.log_prob(y, x), x.shape[:2], self.measurement, "log_prob(y, x)")
+        measurement = self.measurement  # a submodule: one lookup through nn.Module's __getattr__
+        return check_output(measurement.log_prob(y, x), x.shape[:2], measurement, "log_prob(y, x)")
 
 
 class Weigh(TensorDictModuleBase):
@@ -432,6 +434,7 @@ def weigh(
     log_proposal: torch.Tensor | None,
     observed: torch.Tensor | None,
     mode: str,
+    prev_total: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:class:`Weigh` on plain tensors: ``(log_weight, log_evidence, degenerate)``.
 
@@ -443,6 +446,9 @@ def weigh(
         log_proposal: ``log q(x)`` ``(B, N)``, given with ``log_transition``.
         observed: the ``(B,)`` mask of observed rows, or ``None`` (all observed).
         mode: the resampling gradient mode.
+        prev_total: ``logsumexp(prev, -1, keepdim=True)`` ``(B, 1)`` where the caller knows it
+            (the fused step, for the uniform weights it carries after resampling every row),
+            or ``None``: computed here, beside the new weights' normaliser.
 
     >>> lw, ev, degenerate = weigh(torch.zeros(1, 2), torch.tensor([[0.0, -math.inf]]),
     ...                            None, None, None, "values")
@@ -465,9 +471,12 @@ def weigh(
     # Both normalisers in one call: at a few hundred particles logsumexp's fixed
     # cost is several times its arithmetic (the rows are reduced independently,
     # so the values are those of two separate calls).
-    total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
+    if prev_total is None:
+        total, prev_total = torch.logsumexp(torch.stack((unnormalised, prev)), -1, keepdim=True).unbind(0)
+    else:
+        total = torch.logsumexp(unnormalised, -1, keepdim=True)
     degenerate = torch.isneginf(total)
-    if host_reads_are_cheap(total) and not bool(degenerate.any()):
+    if host_reads_are_cheap(total) and not any_on_host(degenerate):
         log_weight = unnormalised - total  # the guarded expression's value where no row is degenerate
     else:
         log_weight = torch.where(
