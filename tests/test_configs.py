@@ -86,11 +86,13 @@ def test_tracking_config_defaults() -> None:
     # against a lost cloud and learns the dynamics' noise.
     assert cfg.filter.measurement == "known" and cfg.filter.proposal == "bootstrap"
     assert cfg.filter.dynamics == "turn_state"
+    assert cfg.filter.resampling_gradient == "stop_gradient" and cfg.width_search.enabled
     assert cfg.filter.defensive_fraction == 0.1 and list(cfg.online_learn) == ["dynamics"]
     assert cfg.pretrain.profile == "converged" and cfg.pretrain.objective == "likelihood"
     sensor = _compose("online_tracking", ["setup=sensor"])  # generic flow dynamics, 100 particles
     assert sensor.filter.dynamics == "flow" and sensor.num_particles == 100
     assert sensor.filter.measurement == "known" and list(sensor.online_learn) == ["dynamics"]
+    assert sensor.filter.resampling_gradient == "values" and not sensor.width_search.enabled
     generic = _compose("online_tracking", ["setup=generic"])  # the paper's NF-DPF, one override away
     assert generic.filter.measurement == "flow" and generic.filter.proposal == "flow"
     assert generic.filter.defensive_fraction is None and generic.pretrain.profile == "paper"
