@@ -156,6 +156,11 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     return RunningObservationNorm(reference.shift, reference.scale)
 
 
+def _learns(method: str) -> bool:
+    """Whether ``method`` (a several-starts one by its base method) learns online."""
+    return get_method(method.removesuffix("_starts")).learns
+
+
 def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
     """The evidence gate ``method`` learns behind (``cfg.gate``), as a plug-in list.
 
@@ -167,7 +172,7 @@ def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
     (['EvidenceGate'], [])
     """
     options = cfg.gate
-    if not options.enabled or not get_method(method.removesuffix("_starts")).learns:
+    if not options.enabled or not _learns(method):
         return []
     keys = ("threshold", "discount", "min_windows", "shrink", "grow")
     return [EvidenceGate(**{key: float(options[key]) for key in keys})]
@@ -184,7 +189,7 @@ def width_search(cfg: Any, method: str, seed: int) -> list[WidthSearch]:
     (['WidthSearch'], [])
     """
     options = cfg.width_search
-    if not options.enabled or not get_method(method.removesuffix("_starts")).learns:
+    if not options.enabled or not _learns(method):
         return []
     steps = [float(v) for v in options.steps]
     return [WidthSearch(steps, every=int(options.every), history=int(options.history), seed=seed + 3)]

@@ -224,10 +224,6 @@ def exact_log_likelihood(truth: LGSSMParams, values: Values, y: torch.Tensor) ->
         return model(y, *model.initial())[0]
 
 
-def _schedule(optimizer: torch.optim.Optimizer, k0: float, decay: float) -> torch.optim.lr_scheduler.LambdaLR:
-    return decreasing_step(optimizer, scale=k0, decay=decay)
-
-
 def run_particle(
     estimator: str, start: LGSSMParams, y: torch.Tensor, args: argparse.Namespace
 ) -> list[Values]:
@@ -251,7 +247,7 @@ def run_particle(
         ensemble_size=members,
         elbo_options={"resampling_gradient": estimator}
         | ({"backward_draws": args.backward_draws} if estimator == "paris" else {}),
-        lr_scheduler=_schedule(optimizer, args.k0, args.decay),
+        lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=args.decay),
         hooks=[lambda _learner, _k: record.append(linear_gaussian_values(dynamics, measurement))],
     )
     stream = TensorDict({"observation": y.float()}, [members, y.shape[1]])
@@ -263,7 +259,7 @@ def run_kalman_window(start: LGSSMParams, y: torch.Tensor, args: argparse.Namesp
     """The values after every window of the exact windowed gradient (float64)."""
     model = BatchedLinearGaussian(start, y.shape[0])
     optimizer = make_optimizer(model.parameters(), "adam", lr=args.lr)
-    scheduler = _schedule(optimizer, args.k0, args.decay)
+    scheduler = decreasing_step(optimizer, scale=args.k0, decay=args.decay)
     mean, cov = model.initial()
     record: list[Values] = []
     for begin in range(0, y.shape[1], args.window):
