@@ -13,6 +13,7 @@ explains the table)::
 
     python examples/nile_local_level.py           # the full table, about a minute on one thread
     python examples/nile_local_level.py --quick   # the tests' short form, a few seconds
+    python examples/nile_local_level.py --learner-seeds 0 1 2 3 4   # each online row for 5 seeds
 
 Needs statsmodels (``pip install -e ".[examples]"``).
 """
@@ -219,7 +220,8 @@ class OnlineSetting:
     """One online run: the gradient estimator, the window and the optimiser's schedule.
 
     Attributes:
-        resampling_gradient: ``values``, ``stop_gradient`` or ``marginal``.
+        resampling_gradient: ``values``, ``stop_gradient``, ``marginal``, ``recursive`` or
+            ``paris``.
         window_length: ``L``, the steps of a window (one optimiser step each).
         passes: the passes over the 100 readings.
         learning_rate: Adam's rate on ``log q`` and ``log r`` at the start, decayed
@@ -273,6 +275,8 @@ FULL = (
     OnlineSetting("values", 10, passes=30, learning_rate=0.2),
     OnlineSetting("stop_gradient", 10, passes=30, learning_rate=0.2),
     OnlineSetting("marginal", 10, passes=30, learning_rate=0.2),
+    OnlineSetting("recursive", 10, passes=30, learning_rate=0.2),
+    OnlineSetting("paris", 10, passes=30, learning_rate=0.2),
     OnlineSetting("values", 50, passes=60, learning_rate=0.3),
     OnlineSetting("stop_gradient", 50, passes=60, learning_rate=0.3),
 )
@@ -365,8 +369,9 @@ def references(flow: np.ndarray) -> Results:
     return Results(q_mle, r_mle, best, estimates, [])
 
 
-def main(quick: bool = False) -> Results:
-    """Print the checks and the table, and return them (``quick``: the tests' short form)."""
+def main(quick: bool = False, learner_seeds: tuple[int, ...] = (0,)) -> Results:
+    """Print the checks and the table, and return them (``quick``: the tests' short form;
+    ``learner_seeds``: the seeds of each online row's draws, one row each, in turn)."""
     flow = load_nile()
     results = references(flow)
     header = ("gradient", "L", "start", "q / q_mle", "r / r_mle", "gap (nats)", "s")
@@ -380,15 +385,18 @@ def main(quick: bool = False) -> Results:
         print_row(results.rows[-1], time.perf_counter() - started)
     for setting in QUICK if quick else FULL:
         for factor in STARTS:
-            started = time.perf_counter()
-            q, r = learn_online(flow, factor * results.q_mle, factor * results.r_mle, setting, seed=0)
-            where = (setting.resampling_gradient, setting.window_length, factor)
-            results.rows.append(table_row(flow, results, where, q, r))
-            print_row(results.rows[-1], time.perf_counter() - started)
+            for seed in learner_seeds:
+                started = time.perf_counter()
+                q, r = learn_online(flow, factor * results.q_mle, factor * results.r_mle, setting, seed=seed)
+                where = (setting.resampling_gradient, setting.window_length, factor)
+                results.rows.append(table_row(flow, results, where, q, r))
+                print_row(results.rows[-1], time.perf_counter() - started)
     return results
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="the tests' short form")
-    main(parser.parse_args().quick)
+    parser.add_argument("--learner-seeds", type=int, nargs="+", default=[0], help="one online row per seed")
+    arguments = parser.parse_args()
+    main(arguments.quick, tuple(arguments.learner_seeds))

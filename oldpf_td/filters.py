@@ -365,7 +365,9 @@ def _known_lgssm_filter(
         )
     d = data.stream.get("state").shape[-1]
     dynamics, measurement = linear_gaussian_models(
-        lgssm_params(d, "pretrain", data.variant), ensemble_size=data.ensemble_size
+        lgssm_params(d, "pretrain", data.variant),
+        ensemble_size=data.ensemble_size,
+        noise_parameterisation="bounded",  # the setting the lgssm tables were made with
     )
     bootstrap = proposal_kind(filter_cfg) == "bootstrap"
     return build_filter(

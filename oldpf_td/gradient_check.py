@@ -75,7 +75,9 @@ def _models(ensemble_size: int | None):
         LinearMap(3, 3, weight=p.transition, ensemble_size=ensemble_size),
         FullGaussianNoise(p.transition_cov),
     )
-    noise = DiagonalGaussianNoise(2, p.emission_cov.diagonal().sqrt(), ensemble_size=ensemble_size)
+    noise = DiagonalGaussianNoise(
+        2, p.emission_cov.diagonal().sqrt(), ensemble_size=ensemble_size, parameterisation="bounded"
+    )
     measurement = GaussianMeasurement(
         3, 2, LinearMap(3, 2, weight=p.emission, ensemble_size=ensemble_size), noise
     )
@@ -234,7 +236,9 @@ def flow_filter(num_particles: int, members: int | None = None) -> ParticleFilte
     """A bootstrap filter in float64 with the flow dynamics of :data:`FLOW_BIAS` (``A`` and ``Q``
     the model's, fixed) and the model's measurement, known."""
     p = true_params()
-    noise = DiagonalGaussianNoise(2, p.emission_cov.diagonal().sqrt(), learnable=False)
+    noise = DiagonalGaussianNoise(
+        2, p.emission_cov.diagonal().sqrt(), learnable=False, parameterisation="bounded"
+    )
     measurement = GaussianMeasurement(3, 2, LinearMap(3, 2, weight=p.emission, learnable=False), noise)
     pf = build_filter(
         dynamics=_flow_dynamics(members),

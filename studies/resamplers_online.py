@@ -149,8 +149,8 @@ def learn(
     members, steps = stream.batch_size
     learns = make is not None
     dynamics, measurement = linear_gaussian_models(
-        start_model(), members, learn=("transition",) if learns else ()
-    )
+        start_model(), members, learn=("transition",) if learns else (), noise_parameterisation="bounded"
+    )  # the fixed noises as the committed table had them
     truth = model()
     pf = build_filter(
         dynamics=dynamics,

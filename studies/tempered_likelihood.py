@@ -46,7 +46,7 @@ def filter_statistics(
     params: LGSSMParams, data: TensorDict, num_particles: int, proposal: str
 ) -> dict[str, float]:
     """Mean log-evidence estimate per step, RMSE and mean ESS of one filter of ``params``."""
-    dynamics, measurement = linear_gaussian_models(params)
+    dynamics, measurement = linear_gaussian_models(params, noise_parameterisation="bounded")
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,

@@ -76,7 +76,7 @@ NEAR = 100.0
 def _noise(scales: tuple[float, float, float]) -> DiagonalGaussianNoise:
     position, velocity, turn = scales
     scale = torch.tensor([position, position, velocity, velocity, turn])
-    return DiagonalGaussianNoise(5, scale, learnable=False)
+    return DiagonalGaussianNoise(5, scale, learnable=False, parameterisation="bounded")
 
 
 def _filter(data, row: tuple, cfg):

@@ -56,7 +56,9 @@ def test_diagonal_noise_log_prob_is_normal() -> None:
 
 @pytest.mark.parametrize("raw", [1e6, -1e6, 1e30, -1e30])
 def test_diagonal_noise_scale_stays_bounded(raw: float) -> None:
-    noise = DiagonalGaussianNoise(2, scale=0.5, min_log_scale=-4.0, max_log_scale=2.0)
+    noise = DiagonalGaussianNoise(
+        2, scale=0.5, min_log_scale=-4.0, max_log_scale=2.0, parameterisation="bounded"
+    )
     with torch.no_grad():
         noise.raw.fill_(raw)
     scale = noise.scale(torch.zeros(1, 2))
@@ -68,7 +70,7 @@ def test_diagonal_noise_scale_stays_bounded(raw: float) -> None:
 
 
 def test_diagonal_noise_rejects_an_initial_scale_outside_the_bounds() -> None:
-    bounds = {"min_log_scale": -7.0, "max_log_scale": 5.0}
+    bounds = {"min_log_scale": -7.0, "max_log_scale": 5.0, "parameterisation": "bounded"}
     with pytest.raises(ValueError, match="outside the allowed range"):
         DiagonalGaussianNoise(2, scale=1e-4, **bounds)  # log 1e-4 = -9.2 < -7
     with pytest.raises(ValueError, match="outside the allowed range"):

@@ -15,13 +15,23 @@ from oldpf_td.modules.noise import DiagonalGaussianNoise, log_scale_limit, stand
 F64 = torch.float64
 
 
-# --------------------------------------------------------------------------- the default, unchanged
+# --------------------------------------------------------------------------- the two parameterisations
 
 
 @pytest.mark.parametrize("ensemble_size", [None, 3])
-def test_the_default_parameterisation_is_the_bounded_sigmoid_to_the_bit(ensemble_size) -> None:
+def test_the_default_parameterisation_is_the_log_scale_itself(ensemble_size) -> None:
+    scale = torch.tensor([0.05, 1.0, 30.0, 5e3])
+    noise = DiagonalGaussianNoise(4, scale, ensemble_size=ensemble_size)
+    expected_raw = torch.log(scale) if ensemble_size is None else torch.log(scale).expand(ensemble_size, 4)
+    assert noise.parameterisation == "log" and torch.equal(noise.raw, expected_raw)
+    dynamics, _ = linear_gaussian_models(lgssm_params(2), learn=["process_noise"])
+    assert dynamics.noise.parameterisation == "log"
+
+
+@pytest.mark.parametrize("ensemble_size", [None, 3])
+def test_the_bounded_parameterisation_is_the_sigmoid_to_the_bit(ensemble_size) -> None:
     scale = torch.tensor([0.05, 1.0, 30.0])
-    noise = DiagonalGaussianNoise(3, scale, ensemble_size=ensemble_size)
+    noise = DiagonalGaussianNoise(3, scale, ensemble_size=ensemble_size, parameterisation="bounded")
     lo, hi = -9.0, 8.0
     raw = torch.logit((torch.log(scale) - lo) / (hi - lo))
     expected_raw = raw if ensemble_size is None else raw.expand(ensemble_size, 3)
@@ -87,8 +97,8 @@ def test_ensemble_members_take_their_own_initial_scale(learnable, parameterisati
 
 def test_the_log_parameterisation_holds_a_variance_the_bounds_refuse() -> None:
     with pytest.raises(ValueError, match="outside the allowed range"):
-        DiagonalGaussianNoise(1, variance=2.5e7)  # std 5000, log 8.5 > 8
-    noise = DiagonalGaussianNoise(1, variance=2.5e7, parameterisation="log")
+        DiagonalGaussianNoise(1, variance=2.5e7, parameterisation="bounded")  # std 5000, log 8.5 > 8
+    noise = DiagonalGaussianNoise(1, variance=2.5e7)  # the default, "log"
     torch.testing.assert_close(noise.variance, torch.tensor([2.5e7]), rtol=1e-6, atol=0)
     torch.testing.assert_close(noise.scale(torch.zeros(1, 1)), torch.tensor([5000.0]), rtol=1e-6, atol=0)
 

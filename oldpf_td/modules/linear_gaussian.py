@@ -69,7 +69,7 @@ def linear_gaussian_models(
     learn_noise: bool = False,
     *,
     learn: Iterable[str] | None = None,
-    noise_parameterisation: str = "bounded",
+    noise_parameterisation: str = "log",
 ) -> tuple[FlowDynamics, GaussianMeasurement]:
     """Dynamics and measurement of the linear Gaussian form, started at ``params``.
 
@@ -90,8 +90,8 @@ def linear_gaussian_models(
         learn: the names of what learns (any of :data:`LEARNABLE`; ``()``: nothing), in place
             of the default.
         noise_parameterisation: the noises' log-scale parameterisation (see
-            :class:`~oldpf_td.modules.noise.DiagonalGaussianNoise`): ``"bounded"`` (the
-            default, inside ``[-9, 8]``) or ``"log"`` (unbounded).
+            :class:`~oldpf_td.modules.noise.DiagonalGaussianNoise`): ``"log"`` (the default,
+            unbounded) or ``"bounded"`` (inside ``[-9, 8]``, the experiments' setting).
 
     Raises:
         ValueError: an unknown name in ``learn`` (the message names the accepted ones), or
@@ -102,7 +102,7 @@ def linear_gaussian_models(
     >>> dynamics.mean_map.layer.weight.shape, measurement.mean_map.layer.weight.shape
     (torch.Size([3, 2, 2]), torch.Size([3, 2, 2]))
     >>> dynamics, measurement = linear_gaussian_models(
-    ...     lgssm_params(2), learn=("transition", "process_noise"), noise_parameterisation="log")
+    ...     lgssm_params(2), learn=("transition", "process_noise"))
     >>> [n for n, p in [*dynamics.named_parameters(), *measurement.named_parameters()] if p.requires_grad]
     ['mean_map.layer.weight', 'noise.raw']
     """

@@ -84,7 +84,7 @@ def flow_dynamics(
     flow = _normalised_flow(
         realnvp(state_dim, 0, num_blocks, hidden, ensemble_size=ensemble_size), state_normaliser
     )
-    noise = DiagonalGaussianNoise(state_dim, scale, ensemble_size=ensemble_size)
+    noise = DiagonalGaussianNoise(state_dim, scale, ensemble_size=ensemble_size, parameterisation="bounded")
     return FlowDynamics(state_dim, mean, noise, flow)
 
 
@@ -132,7 +132,7 @@ def flow_proposal(
     flow = _normalised_flow(
         realnvp(state_dim, features, num_blocks, hidden, ensemble_size=ensemble_size), state_normaliser
     )
-    noise = DiagonalGaussianNoise(state_dim, scale, ensemble_size=ensemble_size)
+    noise = DiagonalGaussianNoise(state_dim, scale, ensemble_size=ensemble_size, parameterisation="bounded")
     return FlowProposal(state_dim, obs_dim, base_mean, noise, flow, obs_encoder)
 
 

@@ -1,10 +1,10 @@
 """Gaussian noise terms shared by dynamics, proposals and measurement models.
 
 :class:`DiagonalGaussianNoise` has a learnable (or fixed) per-dimension scale
-whose logarithm is, by default, kept inside ``[min_log_scale, max_log_scale]`` by a smooth
-reparameterisation (a sigmoid), so learned scales can neither collapse to zero
-(NaN weights) nor explode; ``parameterisation="log"`` learns the log-scale itself, unbounded,
-with a check against overflow. :class:`FullGaussianNoise` is a fixed full
+whose logarithm is, by default, learned itself (``parameterisation="log"``: unbounded, with a
+guard against overflow); ``parameterisation="bounded"`` keeps it inside
+``[min_log_scale, max_log_scale]`` by a smooth reparameterisation (a sigmoid), the paper's
+network filters' setting. :class:`FullGaussianNoise` is a fixed full
 covariance, for known models.
 """
 
@@ -85,17 +85,18 @@ class DiagonalGaussianNoise(nn.Module):
     ``scale`` is always a standard deviation (``variance`` its square). Two parameterisations
     of the log-scale, both initialised exactly at ``scale`` (up to rounding):
 
-    - ``"bounded"`` (the default): ``lo + (hi - lo) * sigmoid(raw)``, smooth and kept inside
+    - ``"log"`` (the default): ``raw`` is the log-scale itself, unbounded, so that any positive
+      scale can be learned (a variance of ``2.5e7`` in raw units too) at a learning rate that
+      does not depend on where the scale sits. Its guard against overflow: every evaluation
+      checks that ``|log-scale| <= log(finfo.max) / 2`` (:func:`log_scale_limit`: 44.4 in
+      float32), where the variance and the precision are finite, and raises
+      ``FloatingPointError`` otherwise (a NaN too). It never clamps. The check reads one value
+      back (a device synchronisation) per evaluation, and is skipped inside ``torch.compile``.
+    - ``"bounded"``: ``lo + (hi - lo) * sigmoid(raw)``, smooth and kept inside
       ``[min_log_scale, max_log_scale]`` (default ``[-9, 8]``), so a learned scale can neither
       collapse to zero (NaN weights) nor explode; the sigmoid also damps the effective learning
-      rate near the bounds.
-    - ``"log"``: ``raw`` is the log-scale itself, unbounded, for scales the bounds refuse (a
-      variance of ``2.5e7`` in raw units) and a learning rate that does not depend on where the
-      scale sits. Its guard against overflow: every evaluation checks that ``|log-scale| <=
-      log(finfo.max) / 2`` (:func:`log_scale_limit`: 44.4 in float32), where the variance and
-      the precision are finite, and raises ``FloatingPointError`` otherwise (a NaN too). It
-      never clamps. The check reads one value back (a device synchronisation) per evaluation,
-      and is skipped inside ``torch.compile``.
+      rate near the bounds. The paper's network filters (:func:`~oldpf_td.modules.nfdpf.nf_dpf`)
+      and the experiments' tables use it.
 
     In both, the parameter is ``raw`` (a buffer when not ``learnable``). A fixed inflation
     (:meth:`set_inflation`, a buffer, 1 by default) multiplies the scale on top: a filter can
@@ -121,7 +122,7 @@ class DiagonalGaussianNoise(nn.Module):
     >>> noise = DiagonalGaussianNoise(2, scale=0.5)
     >>> [round(v, 4) for v in noise.scale(torch.zeros(1, 2)).tolist()]
     [0.5, 0.5]
-    >>> wide = DiagonalGaussianNoise(1, variance=2.5e7, parameterisation="log")
+    >>> wide = DiagonalGaussianNoise(1, variance=2.5e7)
     >>> round(wide.variance.item() / 2.5e7, 4)
     1.0
     >>> members = DiagonalGaussianNoise(2, scale=torch.tensor([[0.1, 0.2], [1.0, 2.0]]), ensemble_size=2)
@@ -137,7 +138,7 @@ class DiagonalGaussianNoise(nn.Module):
         min_log_scale: float | None = None,
         max_log_scale: float | None = None,
         ensemble_size: int | None = None,
-        parameterisation: str = "bounded",
+        parameterisation: str = "log",
         *,
         variance: float | torch.Tensor | None = None,
     ) -> None:
