@@ -49,6 +49,16 @@ _EXPORTS = {
     **dict.fromkeys(["network_kernels", "set_network_kernels"], f"{_MODULES}.mlp_kernels"),
     **dict.fromkeys(["LinearMap", "ResidualMLP"], f"{_MODULES}.maps"),
     **dict.fromkeys(["MixtureProposal", "RobustTransition", "defend"], f"{_MODULES}.defensive"),
+    **dict.fromkeys(
+        [
+            "VolatilityDynamics",
+            "VolatilityReturns",
+            "theta_to_unconstrained",
+            "unconstrained_to_theta",
+            "volatility_log_likelihood",
+        ],
+        f"{_MODULES}.volatility",
+    ),
     # objectives
     **dict.fromkeys(
         ["ComponentLikelihoodLoss", "OnlineELBOLoss", "SemiSupervisedLoss", "SupervisedLoss"],
@@ -63,6 +73,7 @@ _EXPORTS = {
     **dict.fromkeys(["RollingWindows", "as_stream", "load_stream", "save_stream"], "oldpf_td.data.windows"),
     **dict.fromkeys(["LGSSMParams", "lgssm_params", "simulate_lgssm"], "oldpf_td.data.lgssm"),
     "kalman_filter": "oldpf_td.data.kalman",
+    "point_mass_log_likelihood": "oldpf_td.data.point_mass",
     **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),
     # online learning and its surroundings
     **dict.fromkeys(["OnlineLearner", "OnlineResult", "scheduler_steps"], "oldpf_td.online"),
