@@ -74,7 +74,7 @@ def elbo_options(filter_cfg: Any) -> dict[str, Any]:
         "score_baseline": filter_cfg.score_baseline,
         "score_horizon": filter_cfg.score_horizon,
     }
-    draws = getattr(filter_cfg, "backward_draws", None)
+    draws = filter_cfg.backward_draws
     if draws is not None:  # an option of resampling_gradient=paris, refused by the loss otherwise
         options["backward_draws"] = draws
     return options
@@ -178,8 +178,8 @@ def make_filter(data: ExperimentData, filter_cfg: Any, num_particles: int) -> Pa
         dynamics_linear_weight=dynamics_linear_weight(filter_cfg, dx),
     )
     particle_filter = data.task.filter_builder(data, filter_cfg, num_particles, common)
-    particle_filter.compile_step = bool(getattr(filter_cfg, "compile_step", False))
-    particle_filter.compile_unroll = getattr(filter_cfg, "compile_unroll", 1)
+    particle_filter.compile_step = bool(filter_cfg.compile_step)
+    particle_filter.compile_unroll = filter_cfg.compile_unroll
     return particle_filter
 
 

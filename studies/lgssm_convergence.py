@@ -63,11 +63,17 @@ STEADY = 1e-15
 Values = dict[str, torch.Tensor]
 
 
-def _start(truth: LGSSMParams, factor: float) -> LGSSMParams:
-    """``A`` and both noises' standard deviations at ``factor`` times the truth."""
+def _start(truth: LGSSMParams, factor: float, max_radius: float | None = None) -> LGSSMParams:
+    """``A`` and both noises' standard deviations at ``factor`` times the truth; with
+    ``max_radius``, ``factor A`` scaled down to that spectral radius where it exceeds it (at
+    d = 5, ``2 A`` has radius 1.67: an explosive start whose particles overflow float32)."""
+    transition = factor * truth.transition
+    radius = torch.linalg.eigvals(transition.double()).abs().max().item()
+    if max_radius is not None and radius > max_radius:
+        transition = transition * (max_radius / radius)
     return dataclasses.replace(
         truth,
-        transition=factor * truth.transition,
+        transition=transition,
         transition_cov=factor**2 * truth.transition_cov,
         emission_cov=factor**2 * truth.emission_cov,
     )
@@ -305,6 +311,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), choices=ESTIMATORS)
     parser.add_argument("--starts", type=float, nargs="+", default=[0.5, 2.0])
+    parser.add_argument(
+        "--max-radius", type=float, default=None, help="cap the start's spectral radius of A (default: none)"
+    )
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--lr", type=float, default=0.02, help="Adam's first step")
@@ -331,7 +340,9 @@ def main() -> None:
     header = (
         f"d = {args.d}, seeds {args.seeds}, {args.steps} steps, N = {args.particles}, windows of "
         f"{args.window}, Adam lr {args.lr} (1 + k / {args.k0}) ** -{args.decay}, paris K = "
-        f"{args.backward_draws}; offline MLE in "
+        f"{args.backward_draws}"
+        + (f"; the start's A capped at spectral radius {args.max_radius}" if args.max_radius else "")
+        + "; offline MLE in "
         f"{time.perf_counter() - tic:.0f} s (largest gradient entry left {left:.1e}); truth vs MLE: "
         + ", ".join(f"{g} {_median_worst(e, '.3f')}" for g, e in truth_error.items())
     )
@@ -346,7 +357,7 @@ def main() -> None:
     print("\n".join(rows), flush=True)
     for estimator in args.estimators:
         for factor in args.starts:
-            start = _start(truth, factor)
+            start = _start(truth, factor, args.max_radius)
             tic = time.perf_counter()
             if estimator == "kalman_window":
                 record = run_kalman_window(start, y, args)

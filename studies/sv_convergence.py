@@ -60,8 +60,9 @@ LOG_2PI = math.log(2 * math.pi)
 NAMES = ("mu", "phi", "sigma")
 TRUTH = (-1.0, 0.95, 0.3)
 PRIOR_MEAN, PRIOR_VARIANCE = -1.0, 1.0
-#: The starts: one below the truth in every parameter, one above in ``phi`` and below in ``sigma``.
-STARTS = {"low": (-0.5, 0.85, 0.5), "high": (-1.5, 0.98, 0.15)}
+#: The starts: one below the truth in every parameter, one above in ``phi`` and below in ``sigma``
+#: (and the truth itself, near the MLE: where an estimator's own fixed point shows).
+STARTS = {"low": (-0.5, 0.85, 0.5), "high": (-1.5, 0.98, 0.15), "truth": TRUTH}
 ESTIMATORS = ("values", "stop_gradient", "paris", "recursive", "marginal")
 #: The grid of the exact likelihood (in log-variance): the filtering densities of the truth and
 #: of the estimates live well inside it.
@@ -195,7 +196,7 @@ def main() -> None:
     parser.add_argument(
         "--estimators", nargs="+", default=["values", "stop_gradient", "paris"], choices=ESTIMATORS
     )
-    parser.add_argument("--starts", nargs="+", default=list(STARTS), choices=list(STARTS))
+    parser.add_argument("--starts", nargs="+", default=["low", "high"], choices=list(STARTS))
     parser.add_argument("--draws", type=int, default=4, help="independent filters per stream")
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--window", type=int, default=10)
@@ -262,6 +263,7 @@ def main() -> None:
             print(rows[-1], flush=True)
             per_seed[f"{estimator} {name}"] = {
                 "mean": summary["mean"].tolist(),
+                "last": unconstrained_to_theta(record[-1]).view(-1, args.draws, 3).mean(1).tolist(),
                 "mc_se": summary["mc_se"].tolist(),
                 "gap": gap.tolist(),
                 "seconds": seconds,

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -36,7 +35,7 @@ from torch import nn
 
 from oldpf_td import checkpoints, optim
 from oldpf_td.checkpoints import read_checkpoint
-from oldpf_td.config_schema import FilterConfig
+from oldpf_td.config_schema import FilterConfig, TrackingExperimentConfig
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.data.tracking import initial_state, measurement_function, simulate_tracking, tracking_params
@@ -335,7 +334,7 @@ def test_tracking_faults_known_model_with_the_sensor_inside_the_orbit_stay_finit
 
 @pytest.fixture(scope="module")
 def tracking_data():
-    return make_data(SimpleNamespace(name="tracking", variant="code"), 0, 60, 20, 20)
+    return make_data(TrackingExperimentConfig(), 0, 60, 20, 20)
 
 
 @pytest.mark.parametrize("measurement", ["flow", "known"])
