@@ -46,7 +46,11 @@ from torch import nn
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.linear_gaussian import linear_gaussian_models, linear_gaussian_values
+from oldpf_td.modules.linear_gaussian import (
+    LinearGaussianProposal,
+    linear_gaussian_models,
+    linear_gaussian_values,
+)
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import decreasing_step, make_optimizer
@@ -239,6 +243,7 @@ def run_particle(
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,
+        proposal=LinearGaussianProposal(dynamics, measurement) if args.proposal == "optimal" else None,
         prior=GaussianPrior(start.initial_mean, start.initial_cov),
         num_particles=args.particles,
         ess_threshold=1.0,
@@ -315,6 +320,12 @@ def main() -> None:
         "--max-radius", type=float, default=None, help="cap the start's spectral radius of A (default: none)"
     )
     parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument(
+        "--proposal",
+        choices=("bootstrap", "optimal"),
+        default="bootstrap",
+        help="the particle filters' proposal: the transition, or the locally optimal p(x_t | x_t-1, y_t)",
+    )
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--lr", type=float, default=0.02, help="Adam's first step")
     parser.add_argument("--k0", type=float, default=50.0, help="the schedule's scale, in windows")
@@ -340,7 +351,7 @@ def main() -> None:
     header = (
         f"d = {args.d}, seeds {args.seeds}, {args.steps} steps, N = {args.particles}, windows of "
         f"{args.window}, Adam lr {args.lr} (1 + k / {args.k0}) ** -{args.decay}, paris K = "
-        f"{args.backward_draws}"
+        f"{args.backward_draws}, {args.proposal} proposal"
         + (f"; the start's A capped at spectral radius {args.max_radius}" if args.max_radius else "")
         + "; offline MLE in "
         f"{time.perf_counter() - tic:.0f} s (largest gradient entry left {left:.1e}); truth vs MLE: "
@@ -391,6 +402,7 @@ def main() -> None:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         name = f"d{args.d}_T{args.steps}" + (f"_N{args.particles}" if args.particles != 100 else "")
+        name += "_optimal" if args.proposal == "optimal" else ""
         (args.out / f"{name}.md").write_text(header + "\n\n" + "\n".join(rows) + "\n")
         (args.out / f"{name}.json").write_text(
             json.dumps({"setup": vars(args) | {"out": str(args.out)}, "per_seed": per_seed}, indent=1)

@@ -187,6 +187,12 @@ def summarise(
     }
 
 
+def _stem(args: argparse.Namespace) -> str:
+    """The streams and the reference's settings, for the MLE's cache file."""
+    seeds = "-".join(map(str, args.seeds))
+    return f"seeds{seeds}_T{args.steps}_grid{args.grid}_it{args.mle_iterations}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -206,13 +212,23 @@ def main() -> None:
     parser.add_argument("--mle-iterations", type=int, default=100)
     parser.add_argument("--learner-seed", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--mle-cache", type=Path, default=None, help="a folder that keeps the offline MLE of a setting"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
 
     y = torch.stack([simulate(TRUTH, args.steps, seed) for seed in args.seeds])  # (S, T)
     started = time.perf_counter()
-    mle, left = offline_mle(y, args.grid, args.mle_iterations)
-    se_stat = standard_errors(mle, y, args.grid)
+    cached = None if args.mle_cache is None else args.mle_cache / f"mle_{_stem(args)}.pt"
+    if cached is not None and cached.exists():
+        mle, left, se_stat = torch.load(cached).values()
+    else:
+        mle, left = offline_mle(y, args.grid, args.mle_iterations)
+        se_stat = standard_errors(mle, y, args.grid)
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"mle": mle, "left": left, "se": se_stat}, cached)
     with torch.no_grad():
         best = grid_log_likelihood(mle, y, args.grid)
         finer = volatility_log_likelihood(mle, y, PRIOR_MEAN, PRIOR_VARIANCE, 3 * args.grid, (-10.0, 8.0))
