@@ -291,7 +291,7 @@ def main() -> None:
         (args.out / f"{stem}.json").write_text(
             json.dumps(
                 {
-                    "setup": vars(args) | {"out": str(args.out)},
+                    "setup": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
                     "mle": unconstrained_to_theta(mle).tolist(),
                     "se_stat": se_stat.tolist(),
                     "per_seed": per_seed,
