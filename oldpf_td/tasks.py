@@ -165,8 +165,8 @@ register_task(
         params=lambda experiment, stage: tracking_params(
             stage,
             experiment.variant,
-            float(experiment.pretrain_turn),
-            float(experiment.online_turn),
+            float(getattr(experiment, "pretrain_turn", 5.0)),
+            float(getattr(experiment, "online_turn", -5.0)),
         ),
         simulate=simulate_tracking,
         prior=tracking_prior,

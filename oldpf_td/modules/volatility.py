@@ -47,6 +47,9 @@ _LOG_2PI = math.log(2 * math.pi)
 def theta_to_unconstrained(theta: torch.Tensor) -> torch.Tensor:
     """``(..., 3)`` ``(mu, phi, sigma)`` to the learned ``(mu, atanh(phi), log(sigma))``.
 
+    Args:
+        theta: ``(..., 3)``, ``|phi| < 1`` and ``sigma > 0``.
+
     >>> theta_to_unconstrained(torch.tensor([0.0, 0.0, 1.0])).tolist()
     [0.0, 0.0, 0.0]
     """
@@ -55,6 +58,9 @@ def theta_to_unconstrained(theta: torch.Tensor) -> torch.Tensor:
 
 def unconstrained_to_theta(raw: torch.Tensor) -> torch.Tensor:
     """``(..., 3)`` learned ``(mu, atanh(phi), log(sigma))`` back to ``(mu, phi, sigma)``.
+
+    Args:
+        raw: ``(..., 3)`` unconstrained values.
 
     >>> unconstrained_to_theta(torch.zeros(3)).tolist()
     [0.0, 0.0, 1.0]
