@@ -53,6 +53,7 @@ _EXPORTS = {
         [
             "VolatilityDynamics",
             "VolatilityReturns",
+            "simulate_volatility",
             "theta_to_unconstrained",
             "unconstrained_to_theta",
             "volatility_log_likelihood",

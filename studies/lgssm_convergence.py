@@ -72,9 +72,10 @@ def _start(truth: LGSSMParams, factor: float, max_radius: float | None = None) -
     ``max_radius``, ``factor A`` scaled down to that spectral radius where it exceeds it (at
     d = 5, ``2 A`` has radius 1.67: an explosive start whose particles overflow float32)."""
     transition = factor * truth.transition
-    radius = torch.linalg.eigvals(transition.double()).abs().max().item()
-    if max_radius is not None and radius > max_radius:
-        transition = transition * (max_radius / radius)
+    if max_radius is not None:
+        radius = torch.linalg.eigvals(transition.double()).abs().max().item()
+        if radius > max_radius:
+            transition = transition * (max_radius / radius)
     return dataclasses.replace(
         truth,
         transition=transition,

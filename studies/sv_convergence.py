@@ -48,6 +48,7 @@ from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.volatility import (
     VolatilityDynamics,
     VolatilityReturns,
+    simulate_volatility,
     theta_to_unconstrained,
     unconstrained_to_theta,
     volatility_log_likelihood,
@@ -78,16 +79,9 @@ def unconstrained(theta: tuple[float, float, float]) -> torch.Tensor:
 
 
 def simulate(theta: tuple[float, float, float], steps: int, seed: int) -> torch.Tensor:
-    """One stream ``(steps,)`` of returns, float64."""
-    mu, phi, sigma = theta
+    """Seed ``seed``'s stream ``(steps,)`` of returns, float64, from the study's prior."""
     generator = torch.Generator().manual_seed(seed)
-    noise = torch.randn(2, steps + 1, generator=generator, dtype=F64)
-    x = PRIOR_MEAN + math.sqrt(PRIOR_VARIANCE) * noise[0, 0].item()
-    y = torch.empty(steps, dtype=F64)
-    for t in range(steps):
-        x = mu + phi * (x - mu) + sigma * noise[0, t + 1].item()
-        y[t] = math.exp(x / 2) * noise[1, t + 1]
-    return y
+    return simulate_volatility(theta, steps, PRIOR_MEAN, PRIOR_VARIANCE, generator)
 
 
 def grid_log_likelihood(raw: torch.Tensor, y: torch.Tensor, points: int) -> torch.Tensor:

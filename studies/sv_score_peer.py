@@ -22,7 +22,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -43,6 +45,8 @@ from oldpf_td.objectives import OnlineELBOLoss
 
 F64 = torch.float64
 PEER = Path(__file__).resolve().parents[1] / "benchmarks" / "peers" / "particles_score.py"
+sys.path.insert(0, str(PEER.parent))
+from worker import ONE_THREAD  # noqa: E402  (the peers' one-thread settings, standard library only)
 
 
 def library_scores(estimator: str, y: torch.Tensor, args: argparse.Namespace) -> torch.Tensor:
@@ -84,12 +88,7 @@ def peer_scores(python: str, y: torch.Tensor, args: argparse.Namespace) -> dict:
     }
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as file:
         json.dump(config, file)
-    env = {
-        "OMP_NUM_THREADS": "1",
-        "OPENBLAS_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-        "PATH": "/usr/bin:/bin",
-    }
+    env = os.environ | ONE_THREAD
     done = subprocess.run([python, str(PEER), file.name], capture_output=True, text=True, check=True, env=env)
     Path(file.name).unlink()
     return json.loads(done.stdout.strip().splitlines()[-1])

@@ -19,6 +19,7 @@ from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.volatility import (
     VolatilityDynamics,
     VolatilityReturns,
+    simulate_volatility,
     theta_to_unconstrained,
     volatility_log_likelihood,
 )
@@ -34,13 +35,7 @@ def _gaussian(z: torch.Tensor, variance: float) -> torch.Tensor:
 
 def _returns(steps: int, seed: int) -> torch.Tensor:
     """One simulated stream ``(1, steps)`` of the model at :data:`TRUTH`, ``x_0 ~ N(-1, 1)``."""
-    mu, phi, sigma = TRUTH
-    noise = torch.randn(2, steps + 1, generator=torch.Generator().manual_seed(seed), dtype=F64)
-    x, y = -1.0 + noise[0, 0], torch.empty(steps, dtype=F64)
-    for t in range(steps):
-        x = mu + phi * (x - mu) + sigma * noise[0, t + 1]
-        y[t] = torch.exp(x / 2) * noise[1, t + 1]
-    return y.unsqueeze(0)
+    return simulate_volatility(TRUTH, steps, -1.0, 1.0, torch.Generator().manual_seed(seed)).unsqueeze(0)
 
 
 def test_the_point_mass_filter_is_the_kalman_filter_on_a_linear_gaussian_model() -> None:

@@ -36,6 +36,7 @@ from oldpf_td.modules.nets import ensemble_view, member_parameter
 __all__ = [
     "VolatilityDynamics",
     "VolatilityReturns",
+    "simulate_volatility",
     "theta_to_unconstrained",
     "unconstrained_to_theta",
     "volatility_log_likelihood",
@@ -161,6 +162,36 @@ class VolatilityReturns(nn.Module):
     def log_prob(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``(B, N)`` for ``y`` ``(B, 1)`` and ``x`` ``(B, N, 1)``."""
         return (-0.5 * (_LOG_2PI + x + y.unsqueeze(1).square() * torch.exp(-x))).squeeze(-1)
+
+
+def simulate_volatility(
+    theta: tuple[float, float, float],
+    steps: int,
+    prior_mean: float,
+    prior_variance: float,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """One stream ``(steps,)`` of returns at ``theta = (mu, phi, sigma)``, float64, in the
+    library's convention: ``x_0`` from the Gaussian prior, the first return at ``x_1``.
+
+    Args:
+        theta: ``(mu, phi, sigma)``.
+        steps: ``T``.
+        prior_mean: the mean of ``x_0``.
+        prior_variance: its variance.
+        generator: where the state's and the returns' noises come from (``2 (T + 1)`` draws).
+
+    >>> simulate_volatility((-1.0, 0.95, 0.3), 4, -1.0, 1.0, torch.Generator().manual_seed(0)).shape
+    torch.Size([4])
+    """
+    mu, phi, sigma = theta
+    noise = torch.randn(2, steps + 1, generator=generator, dtype=torch.float64)
+    x = prior_mean + math.sqrt(prior_variance) * noise[0, 0].item()
+    returns = torch.empty(steps, dtype=torch.float64)
+    for t in range(steps):
+        x = mu + phi * (x - mu) + sigma * noise[0, t + 1].item()
+        returns[t] = math.exp(x / 2) * noise[1, t + 1]
+    return returns
 
 
 def volatility_log_likelihood(
