@@ -29,7 +29,7 @@ import torch
 from peers.lgssm_floor import lgssm_floor
 from tensordict import TensorDict
 
-from oldpf_td import build_filter, lgssm_params, linear_gaussian_model, simulate_lgssm
+from oldpf_td import build_filter, known_linear_gaussian, lgssm_params, simulate_lgssm
 
 N_PARTICLES = 100
 DIM = 5
@@ -63,7 +63,7 @@ def _library(
     generic one (a ``TensorDictSequential`` over TensorDicts); ``compile_step``: the fused step
     through ``torch.compile`` (``ParticleFilter``'s ``compile_step``), ``compile_unroll`` steps a
     compiled call."""
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,

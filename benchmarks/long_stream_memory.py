@@ -51,12 +51,13 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params
-from oldpf_td.filters import make_filter
+from oldpf_td.data.lgssm import lgssm_params
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
+from oldpf_td.modules.linear_gaussian import LGSSMParams
+from oldpf_td.offline import pretrain
 from oldpf_td.online import OnlineLearner, step_errors
 from oldpf_td.optim import make_optimizer
-from oldpf_td.tasks import make_data
-from oldpf_td.training import pretrain
 
 MIB = 2**20
 FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "filter" / "nf.yaml"

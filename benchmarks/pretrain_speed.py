@@ -48,12 +48,12 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from oldpf_td.filters import make_filter
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
 from oldpf_td.modules.mlp_kernels import KERNELS, network_kernels
+from oldpf_td.offline import pretrain
 from oldpf_td.optim import make_optimizer
 from oldpf_td.runtime import configure_cpu
-from oldpf_td.tasks import make_data
-from oldpf_td.training import pretrain
 
 BATCH = 10
 
@@ -83,8 +83,8 @@ def _converged_seconds(overrides: list[str]) -> list[tuple[float, int]]:
     on ``sys.path``), each from the same seed, the data simulated outside the timing."""
     from hydra import compose, initialize_config_dir
 
-    import oldpf_td.pretraining as pretraining
-    from oldpf_td.config_schema import register_configs
+    import oldpf_td.experiments.run_pretraining as pretraining
+    from oldpf_td.experiments.config_schema import register_configs
 
     register_configs()
     configure_cpu(1)

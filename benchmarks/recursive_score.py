@@ -27,7 +27,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.linear_gaussian import linear_gaussian_models
+from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss
 
@@ -37,7 +37,7 @@ LEARN = ("transition", "process_noise", "observation_noise")
 
 def _filter(d: int, particles: int) -> ParticleFilter:
     params = lgssm_params(d, "online", "paper")
-    dynamics, measurement = linear_gaussian_models(params, learn=LEARN, noise_parameterisation="log")
+    dynamics, measurement = learned_linear_gaussian(params, learn=LEARN, noise_parameterisation="log")
     prior = GaussianPrior(params.initial_mean, params.initial_cov)
     return build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=particles, ess_threshold=1.0

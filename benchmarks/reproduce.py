@@ -9,7 +9,7 @@ With ``-m`` each setting of ``settings`` is one hydra job (``setting=<name>``), 
 first: hydra's joblib launcher runs ``workers`` of them at once on this machine
 (``configs/hydra/launcher/local.yaml``), or ``hydra/launcher=submitit_slurm`` submits them to a
 Slurm cluster (the ``cluster`` extra, docs/sweeps.md). Each job saves ``result_<setting>.pt`` in
-its job folder, and at the end the callback :class:`oldpf_td.reproduction.CollectResults`
+its job folder, and at the end the callback :class:`oldpf_td.experiments.reproduction.CollectResults`
 gathers them into the sweep folder. Without ``-m`` the settings run one after another in this
 process, into the run folder; ``setting=<name>`` alone runs one setting and saves its result.
 
@@ -31,7 +31,13 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from oldpf_td.reproduction import check_settings, run_setting, save_result, setting_summary, write_outputs
+from oldpf_td.experiments.reproduction import (
+    check_settings,
+    run_setting,
+    save_result,
+    setting_summary,
+    write_outputs,
+)
 from oldpf_td.runtime import configure_cpu
 
 

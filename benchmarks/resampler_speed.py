@@ -30,7 +30,7 @@ from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.resampling import Resampler
 
 WINDOW = 10
@@ -56,7 +56,7 @@ def window_fn(
     """One 10-step window of the bootstrap filter, without autograd or with the backward pass of
     its log-evidence to the models' parameters (the dynamics' and measurement's linear maps)."""
     params = lgssm_params(2, "pretrain", "paper")
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=particles, resampler=resampler
     )

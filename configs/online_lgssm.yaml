@@ -1,6 +1,6 @@
 # The linear Gaussian experiment (choose d with experiment.d=2|5|10). Groups as in online_tracking.yaml.
 defaults:
-  - online_schema        # the schema (oldpf_td/config_schema.py): every key typed, checked at composition
+  - online_schema        # the schema (oldpf_td/experiments/config_schema.py): every key typed, checked at composition
   - experiment: lgssm
   - filter: nf
   - optimizer: adamw

@@ -2,7 +2,7 @@
 # Each group is a file in this folder: online/ (how methods learn), study/ (research switches),
 # runtime/ (device, threads, checkpoints), baselines/ (rows beside the methods).
 defaults:
-  - online_schema        # the schema (oldpf_td/config_schema.py): every key typed, checked at composition
+  - online_schema        # the schema (oldpf_td/experiments/config_schema.py): every key typed, checked at composition
   - experiment: tracking
   - filter: nf
   - optimizer: adamw

@@ -1,6 +1,6 @@
 # benchmarks/reproduce.py: the paper's tables and figures for many seeds.
 defaults:
-  - reproduce_schema        # the schema (oldpf_td/config_schema.py): every key typed, checked at composition
+  - reproduce_schema        # the schema (oldpf_td/experiments/config_schema.py): every key typed, checked at composition
   - filter: nf
   - optimizer: adamw
   - pretrain: paper
@@ -45,7 +45,7 @@ hydra:
     subdir: ${hydra.job.num}_${setting}
   sweeper:
     params:
-      setting: ${longest_first:${settings}}   # one job per setting, the long ones first (oldpf_td.reproduction)
+      setting: ${longest_first:${settings}}   # one job per setting, the long ones first (oldpf_td.experiments.reproduction)
   callbacks:
     collect:                  # at the end of -m: gather the jobs' results into the sweep folder
-      _target_: oldpf_td.reproduction.CollectResults
+      _target_: oldpf_td.experiments.reproduction.CollectResults

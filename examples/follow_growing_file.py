@@ -31,11 +31,11 @@ from tensordict import TensorDictBase
 from oldpf_td.checkpoints import read_checkpoint
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.windows import load_stream, save_stream
-from oldpf_td.filters import make_filter
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
+from oldpf_td.offline import pretrain
 from oldpf_td.online import OnlineLearner, OnlineResult
 from oldpf_td.optim import make_optimizer
-from oldpf_td.tasks import make_data
-from oldpf_td.training import pretrain
 
 FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "filter" / "nf.yaml"
 

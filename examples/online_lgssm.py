@@ -12,7 +12,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
-from oldpf_td.cli import run_and_report
+from oldpf_td.experiments.cli import run_and_report
 
 
 @hydra.main(config_path="../configs", config_name="online_lgssm", version_base="1.3")

@@ -5,9 +5,9 @@ of imports (see ``examples/custom_dpf.py``):
 
 >>> import torch
 >>> from oldpf_td import OnlineELBOLoss, RollingWindows, build_filter
->>> from oldpf_td import lgssm_params, linear_gaussian_model, simulate_lgssm
+>>> from oldpf_td import lgssm_params, known_linear_gaussian, simulate_lgssm
 >>> params = lgssm_params(2, "online", "paper")
->>> dynamics, measurement, prior = linear_gaussian_model(params)
+>>> dynamics, measurement, prior = known_linear_gaussian(params)
 >>> pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=50)
 >>> stream = simulate_lgssm(params, batch_size=3, num_steps=20)
 >>> out = OnlineELBOLoss(pf)(next(iter(RollingWindows(stream, window_length=10))))
@@ -41,8 +41,8 @@ _EXPORTS = {
     **dict.fromkeys(["FlowMeasurement", "GaussianMeasurement"], f"{_MODULES}.measurement"),
     **dict.fromkeys(["flow_dynamics", "flow_measurement", "flow_proposal", "nf_dpf"], f"{_MODULES}.nfdpf"),
     **dict.fromkeys(
-        ["linear_gaussian_dynamics", "linear_gaussian_measurement", "linear_gaussian_model"],
-        f"{_MODULES}.known",
+        ["LGSSMParams", "known_linear_gaussian", "linear_gaussian_dynamics", "linear_gaussian_measurement"],
+        f"{_MODULES}.linear_gaussian",
     ),
     **dict.fromkeys(["Flow", "realnvp"], f"{_MODULES}.flows"),
     **dict.fromkeys(["DiagonalGaussianNoise", "FullGaussianNoise"], f"{_MODULES}.noise"),
@@ -66,20 +66,16 @@ _EXPORTS = {
         "oldpf_td.objectives",
     ),
     **dict.fromkeys(["Method", "get_method", "method_names", "register_method"], "oldpf_td.methods"),
-    # tasks: an experiment's simulator, prior, filter builder and references, one registration
-    "Task": "oldpf_td.task_types",
-    **dict.fromkeys(["get_task", "register_task", "task_names"], "oldpf_td.tasks"),
     **dict.fromkeys(["label_mask", "with_labels"], "oldpf_td.data.labels"),
     # data
     **dict.fromkeys(["RollingWindows", "as_stream", "load_stream", "save_stream"], "oldpf_td.data.windows"),
-    **dict.fromkeys(["LGSSMParams", "lgssm_params", "simulate_lgssm"], "oldpf_td.data.lgssm"),
+    **dict.fromkeys(["lgssm_params", "simulate_lgssm"], "oldpf_td.data.lgssm"),
     "kalman_filter": "oldpf_td.data.kalman",
     "point_mass_log_likelihood": "oldpf_td.data.point_mass",
-    **dict.fromkeys(["simulate_tracking", "tracking_params"], "oldpf_td.data.tracking"),
     # online learning and its surroundings
     **dict.fromkeys(["OnlineLearner", "OnlineResult", "scheduler_steps"], "oldpf_td.online"),
     **dict.fromkeys(["decreasing_step", "make_optimizer"], "oldpf_td.optim"),
-    "pretrain": "oldpf_td.training",
+    "pretrain": "oldpf_td.offline",
     **dict.fromkeys(["ParticleFilterPolicy", "StreamEnv"], "oldpf_td.envs"),
     "make_logger": "oldpf_td.loggers",
 }

@@ -20,12 +20,12 @@ state each step started from (``"particles_x"``, ``"particles_log_weight"``):
 >>> from torchrl.envs import Compose, InitTracker, TransformedEnv
 >>> from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 >>> from oldpf_td.modules.filter import build_filter
->>> from oldpf_td.modules.known import linear_gaussian_model
+>>> from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 >>> with warnings.catch_warnings():  # torchrl.collectors warns (DeprecationWarning) on import
 ...     warnings.simplefilter("ignore", DeprecationWarning)
 ...     from torchrl.collectors import Collector
 >>> params = lgssm_params(2)
->>> dynamics, measurement, prior = linear_gaussian_model(params)
+>>> dynamics, measurement, prior = known_linear_gaussian(params)
 >>> pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=100)
 >>> B, T, L = 4, 12, 4
 >>> stream = simulate_lgssm(params, B, T, generator=torch.Generator().manual_seed(0))
@@ -265,7 +265,7 @@ class ParticleFilterPolicy(TensorDictModuleBase):
 
     >>> from torchrl.envs import Compose, InitTracker, TransformedEnv
     >>> from oldpf_td.modules.filter import build_filter
-    >>> from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
     ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=64)
@@ -359,7 +359,7 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         fill is a placeholder: the policy draws from the prior where ``is_init`` is set.
 
         >>> from oldpf_td.modules.filter import build_filter
-        >>> from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+        >>> from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
         >>> from oldpf_td.modules.priors import GaussianPrior
         >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
         ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8)

@@ -22,10 +22,11 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
+from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.flows import ConditionalAffineCoupling, Flow
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.maps import LinearMap
 from oldpf_td.modules.measurement import GaussianMeasurement
 from oldpf_td.modules.noise import DiagonalGaussianNoise, FullGaussianNoise

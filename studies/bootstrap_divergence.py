@@ -40,15 +40,15 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDictBase
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.experiments import frozen_components, set_online_hyperparameters
-from oldpf_td.filters import elbo_options, learned_components
+from oldpf_td.experiments.filters_from_config import elbo_options, learned_components
+from oldpf_td.experiments.reproduction import setting_config
+from oldpf_td.experiments.run_pretraining import Pretrained, pretrained_filter
+from oldpf_td.experiments.runner import frozen_components, set_online_hyperparameters
 from oldpf_td.modules.nfdpf import MEAN_BOUND
 from oldpf_td.online import OnlineLearner
-from oldpf_td.pretraining import Pretrained, pretrained_filter
-from oldpf_td.reproduction import setting_config
 
 TAIL = 1000
 

@@ -26,11 +26,11 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
-from oldpf_td.baselines import INVERSION
-from oldpf_td.cli import run_baselines
-from oldpf_td.experiments import run_experiment
-from oldpf_td.reporting import per_seed_rmse
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
+from oldpf_td.experiments.baselines import INVERSION
+from oldpf_td.experiments.cli import run_baselines
+from oldpf_td.experiments.reporting import per_seed_rmse
+from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")

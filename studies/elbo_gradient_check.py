@@ -32,12 +32,12 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.experiments import observation_norm
-from oldpf_td.filters import COMPONENTS, elbo_options
+from oldpf_td.experiments.filters_from_config import COMPONENTS, elbo_options
+from oldpf_td.experiments.run_pretraining import pretrained_filter
+from oldpf_td.experiments.runner import observation_norm
 from oldpf_td.objectives.elbo import OnlineELBOLoss
-from oldpf_td.pretraining import pretrained_filter
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

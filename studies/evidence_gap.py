@@ -25,11 +25,11 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.kalman import KalmanResult, kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.experiments import run_experiment
-from oldpf_td.tasks import experiment_data
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.runner import run_experiment
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
-from oldpf_td import experiments
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
+from oldpf_td.experiments import runner
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
@@ -43,14 +43,14 @@ def main() -> None:
         cfg = compose("online_tracking", overrides=overrides)
     configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
     trace: list[dict[str, float]] = []
-    learner_init = experiments.OnlineLearner.__init__
+    learner_init = runner.OnlineLearner.__init__
 
     def with_recorder(self, *args, **kwargs):
         learner_init(self, *args, hooks=[*kwargs.pop("hooks", ()), _recorder(trace)], **kwargs)
 
-    experiments.OnlineLearner.__init__ = with_recorder
+    runner.OnlineLearner.__init__ = with_recorder
     torch.manual_seed(cfg.seed)
-    result = experiments.run_experiment(cfg)["ol_dpf"]
+    result = runner.run_experiment(cfg)["ol_dpf"]
     groups = sorted({group for norms in trace for group in norms})
     zero = sum(all(value == 0.0 for value in norms.values()) for norms in trace)
     print(f"pooled RMSE {result['rmse']:.1f}; windows with a zero gradient: {zero} of {len(trace)}")

@@ -10,7 +10,7 @@ filter of 100 particles weighs without collapse. Seed ``k`` simulates one stream
 of one ensemble (``ensemble_size = len(seeds)``), a bootstrap filter of ``--particles``
 particles per member, resampling every step, windows of ``--window`` with the particles carried.
 
-Learned, in the known linear Gaussian form (``linear_gaussian_models``, log-scale noises): the
+Learned, in the known linear Gaussian form (``learned_linear_gaussian``, log-scale noises): the
 transition ``A``, the process noise and the observation noise (diagonal); ``C`` and the prior
 are fixed at the truth. Each run starts from ``A``, and both noises' standard deviations, at
 ``--starts`` times the truth (0.5x and 2x). Adam (``--lr``) with the decreasing step
@@ -44,13 +44,14 @@ from tensordict import TensorDict
 from torch import nn
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.linear_gaussian import (
+from oldpf_td.modules.learned_linear_gaussian import (
     LinearGaussianProposal,
-    linear_gaussian_models,
+    learned_linear_gaussian,
     linear_gaussian_values,
 )
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import decreasing_step, make_optimizer
@@ -95,7 +96,7 @@ def _streams(truth: LGSSMParams, seeds: list[int], steps: int) -> torch.Tensor:
 
 class BatchedLinearGaussian(nn.Module):
     """Per-member ``A`` ``(E, d, d)`` and log standard deviations of ``Q`` and ``R`` ``(E, d)``
-    (the parameterisation of ``linear_gaussian_models(..., noise_parameterisation="log")``), with
+    (the parameterisation of ``learned_linear_gaussian(..., noise_parameterisation="log")``), with
     ``C`` and the prior fixed: the exact Kalman filter of ``E`` models on ``E`` streams at once
     (:func:`~oldpf_td.data.kalman.kalman_filter` takes one model)."""
 
@@ -240,7 +241,9 @@ def run_particle(
 ) -> list[Values]:
     """The values after every window of ``OnlineLearner`` with ``estimator`` (float32 filter)."""
     members = y.shape[0]
-    dynamics, measurement = linear_gaussian_models(start, members, learn=GROUPS, noise_parameterisation="log")
+    dynamics, measurement = learned_linear_gaussian(
+        start, members, learn=GROUPS, noise_parameterisation="log"
+    )
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,

@@ -25,13 +25,13 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.experiments import frozen_components, set_online_hyperparameters
-from oldpf_td.filters import elbo_options
+from oldpf_td.experiments.filters_from_config import elbo_options
+from oldpf_td.experiments.run_pretraining import pretrained_filter
+from oldpf_td.experiments.runner import frozen_components, set_online_hyperparameters
 from oldpf_td.online import OnlineLearner
-from oldpf_td.pretraining import pretrained_filter
 
 EVIDENCE_STEPS = 2000
 

@@ -17,12 +17,12 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 from oldpf_td.addons.inflation import dynamics_noises
-from oldpf_td.experiments import set_online_hyperparameters
-from oldpf_td.filters import elbo_options, frozen_components
+from oldpf_td.experiments.filters_from_config import elbo_options, frozen_components
+from oldpf_td.experiments.run_pretraining import pretrained_filter
+from oldpf_td.experiments.runner import set_online_hyperparameters
 from oldpf_td.online import OnlineLearner
-from oldpf_td.pretraining import pretrained_filter
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")

@@ -23,9 +23,9 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.resampling import Resampler
 
 F64 = torch.float64
@@ -51,7 +51,7 @@ def persistent_model() -> LGSSMParams:
 
 def row(name: str, resampler: Resampler, params: LGSSMParams, observation: torch.Tensor, kalman) -> str:
     """One resampler's table row."""
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=PARTICLES, resampler=resampler
     )

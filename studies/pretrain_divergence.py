@@ -19,10 +19,10 @@ from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
-from oldpf_td.experiments import run_experiment
-from oldpf_td.filters import COMPONENTS
-from oldpf_td.reporting import last_over_lowest
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
+from oldpf_td.experiments.filters_from_config import COMPONENTS
+from oldpf_td.experiments.reporting import last_over_lowest
+from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

@@ -14,8 +14,8 @@ from types import SimpleNamespace
 
 import torch
 
-from oldpf_td.reproduction import optimal_reference_errors, seed_statistics
-from oldpf_td.tasks import make_data
+from oldpf_td.experiments.registry import make_data
+from oldpf_td.experiments.reproduction import optimal_reference_errors, seed_statistics
 
 
 def main() -> None:

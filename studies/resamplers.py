@@ -32,9 +32,9 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
+from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.resampling import Resampler
 
 F64 = torch.float64
@@ -73,7 +73,7 @@ def exact_gradient(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tenso
 
 def filter_run(resampler: Resampler, observation: torch.Tensor, seed: int) -> dict[str, torch.Tensor | float]:
     """The bootstrap filter's outputs, its gradient in ``A`` and the time per step."""
-    dynamics, measurement, prior = linear_gaussian_model(model())
+    dynamics, measurement, prior = known_linear_gaussian(model())
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=PARTICLES, resampler=resampler
     )

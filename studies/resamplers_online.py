@@ -45,8 +45,8 @@ from tensordict import TensorDict
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
-from oldpf_td.modules.linear_gaussian import linear_gaussian_models, linear_gaussian_values
+from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian, linear_gaussian_values
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.resampling import Resampler
 from oldpf_td.online import OnlineLearner
@@ -95,7 +95,7 @@ def saved_tensor_bytes(forward: Callable[[], object]) -> int:
 
 def memory_per_step(make: Callable[[], Resampler], particles: int, streams: int, steps: int) -> float:
     """Bytes saved for backward per filter step and stream (:func:`saved_tensor_bytes`)."""
-    dynamics, measurement, prior = linear_gaussian_model(model())
+    dynamics, measurement, prior = known_linear_gaussian(model())
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=particles, resampler=make()
     )
@@ -148,7 +148,7 @@ def learn(
     systematic, nothing learned): final relative error of ``A``, squared errors, time a step."""
     members, steps = stream.batch_size
     learns = make is not None
-    dynamics, measurement = linear_gaussian_models(
+    dynamics, measurement = learned_linear_gaussian(
         start_model(), members, learn=("transition",) if learns else (), noise_parameterisation="bounded"
     )  # the fixed noises as the committed table had them
     truth = model()

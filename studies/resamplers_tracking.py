@@ -56,16 +56,16 @@ from hydra import compose, initialize_config_dir
 from resamplers import EVERY_STEP, RESAMPLERS, summary
 from resamplers_online import saved_tensor_bytes
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
-from oldpf_td.baselines import INVERSION, constant_errors, inversion_errors
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 from oldpf_td.data.windows import RollingWindows
+from oldpf_td.experiments.baselines import INVERSION, constant_errors, inversion_errors
+from oldpf_td.experiments.registry import ExperimentData, experiment_data
+from oldpf_td.experiments.tasks.tracking.models import TrackingDynamics, TrackingMeasurement
 from oldpf_td.modules.filter import ParticleFilter, build_filter, drawing_from
 from oldpf_td.modules.resampling import Resampler
-from oldpf_td.modules.tracking_models import TrackingDynamics, TrackingMeasurement
 from oldpf_td.modules.transport import OTOptions, transport_cloud
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import make_optimizer
-from oldpf_td.tasks import ExperimentData, experiment_data
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 PARTICLES = 100

@@ -22,8 +22,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
-from oldpf_td.pretraining import pretrained_filter
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
+from oldpf_td.experiments.run_pretraining import pretrained_filter
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")

@@ -21,10 +21,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict, TensorDictBase
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
-import oldpf_td.experiments as experiments
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
+import oldpf_td.experiments.registry as tasks
+import oldpf_td.experiments.runner as experiments
 import oldpf_td.online as online
-import oldpf_td.tasks as tasks
 from oldpf_td.methods import Method, register_method
 from oldpf_td.objectives import WindowLikelihoodLoss
 from oldpf_td.runtime import configure_cpu

@@ -19,13 +19,13 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
-from oldpf_td.filters import frozen_components, make_filter
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
+from oldpf_td.experiments.filters_from_config import frozen_components, make_filter
+from oldpf_td.experiments.run_pretraining import pretrained_filter
+from oldpf_td.offline import pretrain
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import make_optimizer
-from oldpf_td.pretraining import pretrained_filter
 from oldpf_td.runtime import configure_cpu
-from oldpf_td.training import pretrain
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 

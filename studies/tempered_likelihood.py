@@ -31,9 +31,10 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
+from oldpf_td.modules.learned_linear_gaussian import LinearGaussianProposal, learned_linear_gaussian
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
 
 
@@ -46,7 +47,7 @@ def filter_statistics(
     params: LGSSMParams, data: TensorDict, num_particles: int, proposal: str
 ) -> dict[str, float]:
     """Mean log-evidence estimate per step, RMSE and mean ESS of one filter of ``params``."""
-    dynamics, measurement = linear_gaussian_models(params, noise_parameterisation="bounded")
+    dynamics, measurement = learned_linear_gaussian(params, noise_parameterisation="bounded")
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,

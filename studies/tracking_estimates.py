@@ -15,11 +15,11 @@ import torch
 from omegaconf import OmegaConf
 
 from oldpf_td.data.windows import RollingWindows
-from oldpf_td.filters import make_filter
-from oldpf_td.modules.tracking_models import tracking_state_normaliser
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
+from oldpf_td.experiments.tasks.tracking.models import tracking_state_normaliser
+from oldpf_td.offline import pretrain
 from oldpf_td.optim import make_optimizer
-from oldpf_td.tasks import make_data
-from oldpf_td.training import pretrain
 
 
 def main() -> None:

@@ -18,8 +18,8 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
-from oldpf_td.experiments import run_experiment
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
+from oldpf_td.experiments.runner import run_experiment
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

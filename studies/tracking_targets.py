@@ -26,9 +26,9 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from oldpf_td.cli import run_baselines
-from oldpf_td.experiments import run_experiment
-from oldpf_td.reporting import per_seed_rmse
+from oldpf_td.experiments.cli import run_baselines
+from oldpf_td.experiments.reporting import per_seed_rmse
+from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")

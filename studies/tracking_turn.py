@@ -3,8 +3,8 @@
     python studies/tracking_turn.py --seeds 0 1 2 3 4 --steps 5000
 
 The filter is a bootstrap particle filter with the true form of both models
-(:class:`~oldpf_td.modules.tracking_models.TrackingDynamics`, process noise inflated
-``--inflation`` times, and :class:`~oldpf_td.modules.tracking_models.TrackingMeasurement`);
+(:class:`~oldpf_td.experiments.tasks.tracking.models.TrackingDynamics`, process noise inflated
+``--inflation`` times, and :class:`~oldpf_td.experiments.tasks.tracking.models.TrackingMeasurement`);
 the only unknown is the turn constant ``a`` (``+5`` in pre-training, ``-5`` online), so the
 state's coordinates are pinned and the shift is the paper's real one. For each seed (the
 ``--variant``'s online stream of ``configs/online_tracking.yaml``) it prints:
@@ -33,12 +33,12 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.addons.multistart import replicate_streams
 from oldpf_td.addons.selection import select_by_evidence
-from oldpf_td.filters import make_filter
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
 from oldpf_td.online import OnlineLearner, OnlineResult
-from oldpf_td.tasks import make_data
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

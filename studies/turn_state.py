@@ -32,24 +32,29 @@ import torch
 from hydra import compose, initialize_config_dir
 from torch import nn
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema)
-from oldpf_td.baselines import INVERSION, constant_errors, inversion_errors, optimal_reference_errors
-from oldpf_td.data.tracking import initial_state
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 from oldpf_td.data.windows import RollingWindows
+from oldpf_td.experiments.baselines import (
+    INVERSION,
+    constant_errors,
+    inversion_errors,
+    optimal_reference_errors,
+)
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.tasks.tracking.models import (
+    KinematicMean,
+    SensorInversionProposal,
+    TrackingMeasurement,
+    tracking_birth,
+)
+from oldpf_td.experiments.tasks.tracking.simulator import initial_state
 from oldpf_td.modules.defensive import defend
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.linearised import LinearisedGaussianProposal
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.modules.tracking_models import (
-    KinematicMean,
-    SensorInversionProposal,
-    TrackingMeasurement,
-    tracking_birth,
-)
 from oldpf_td.online import step_errors
-from oldpf_td.tasks import experiment_data
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 #: The noise of the kinematic model (position m, velocity m/s, turn rate rad/s), per step.

@@ -4,7 +4,7 @@
 
 Arguments are hydra overrides of ``configs/online_tracking.yaml`` (``--config online_lgssm``
 first for the linear Gaussian model). It pre-trains once, then runs each method online as
-:func:`oldpf_td.experiments.run_experiment` does, recording at every step the three terms
+:func:`oldpf_td.experiments.runner.run_experiment` does, recording at every step the three terms
 of the log-weight of each proposed particle, ``log p(y | x)`` (``log_likelihood``),
 ``log f(x | x_prev)`` (``log_transition``) and ``log q(x | x_prev, y)`` (``log_proposal``),
 as the filter's weigh module receives them. Over the second half of the stream it prints, per
@@ -22,11 +22,11 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema before compose)
-from oldpf_td.experiments import frozen_components, set_online_hyperparameters
-from oldpf_td.filters import learned_components
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
+from oldpf_td.experiments.filters_from_config import learned_components
+from oldpf_td.experiments.run_pretraining import pretrained_filter
+from oldpf_td.experiments.runner import frozen_components, set_online_hyperparameters
 from oldpf_td.online import OnlineLearner
-from oldpf_td.pretraining import pretrained_filter
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 TERMS = ("log_likelihood", "log_transition", "log_proposal")

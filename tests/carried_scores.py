@@ -8,10 +8,10 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams
 from oldpf_td.modules.defensive import IndependentGaussian, MixtureProposal, TransitionProposal
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.linear_gaussian import linear_gaussian_models
+from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss
 
@@ -32,7 +32,7 @@ def lgssm_filter(
     defensive: bool = False,
 ) -> ParticleFilter:
     """A float64 filter of ``params`` learning the transition and both noise scales."""
-    dynamics, measurement = linear_gaussian_models(
+    dynamics, measurement = learned_linear_gaussian(
         params, ensemble_size, learn=LEARN, noise_parameterisation="log"
     )
     dynamics, measurement = dynamics.double(), measurement.double()

@@ -14,10 +14,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for the tests' compose)
-from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema for the tests' compose)
+from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 
 F64 = torch.float64
 
@@ -80,7 +80,7 @@ def _true_filter(
 ) -> ParticleFilter:
     """The particle filter with the true LGSSM, in float64 (``.double()`` also casts any
     default-dtype tensor of a proposal given alongside)."""
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,

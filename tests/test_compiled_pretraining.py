@@ -14,12 +14,12 @@ import torch
 from test_compiled_step import D, _filter, needs_compiler
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.data.tracking import initial_state, tracking_params
-from oldpf_td.modules.tracking_models import TrackingDynamics
+from oldpf_td.experiments.tasks.tracking.models import TrackingDynamics
+from oldpf_td.experiments.tasks.tracking.simulator import initial_state, tracking_params
 from oldpf_td.objectives import ComponentLikelihoodLoss, likelihood
 from oldpf_td.objectives.likelihood import component_log_density, filter_components, has_density
+from oldpf_td.offline import pretrain
 from oldpf_td.optim import make_optimizer
-from oldpf_td.training import pretrain
 
 
 def _trajectories(count: int = 6):

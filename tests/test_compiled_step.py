@@ -22,14 +22,14 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.filters import make_filter
-from oldpf_td.modules import fused as fused_module
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
+from oldpf_td.modules import fused_step as fused_module
 from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, build_filter
-from oldpf_td.modules.fused import FusedStep, fuse
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.fused_step import FusedStep, fuse
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.tasks import make_data
 
 D, B, L, N = 2, 3, 6, 16
 
@@ -154,7 +154,7 @@ def test_the_filter_config_switches_the_compiled_step():
 
 
 def _bootstrap_lgssm() -> torch.nn.Module:
-    dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm_params(D))
     return build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N, resampler="multinomial"
     )
@@ -214,7 +214,7 @@ def test_unrolled_compiled_calls_condition_on_labels_after_each_step(call_length
 
 def test_compile_unroll_must_be_a_positive_integer():
     with pytest.raises(ValueError, match="compile_unroll must be an integer >= 1, got 0"):
-        dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+        dynamics, measurement, prior = known_linear_gaussian(lgssm_params(D))
         build_filter(
             dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N, compile_unroll=0
         )

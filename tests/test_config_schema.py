@@ -1,4 +1,4 @@
-"""The configs' schema (oldpf_td.config_schema): a wrong key or type fails at composition, with an
+"""The configs' schema (oldpf_td.experiments.config_schema): a wrong key or type fails at composition, with an
 error naming the key, and every schema default is the value the YAML gives."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from oldpf_td.config_schema import (
+from oldpf_td.experiments.config_schema import (
     AdamConfig,
     AdamWConfig,
     BaselinesConfig,

@@ -2,7 +2,7 @@
 
 ``configs/online_tracking.yaml`` and ``configs/online_lgssm.yaml`` are composed with
 hydra's compose API and run end to end on tiny settings through
-:func:`oldpf_td.experiments.run_experiment`; the CSV and (offline) wandb loggers
+:func:`oldpf_td.experiments.runner.run_experiment`; the CSV and (offline) wandb loggers
 must write their files; and the example script runs as a subprocess, once as a
 single run and once as a two-seed multirun (both launched together, to share the
 start-up cost).
@@ -22,16 +22,15 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from run_scripts import run_together
 
-from oldpf_td import experiments, filters, pretraining, tasks
 from oldpf_td.checkpoints import SetupMismatchError
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.experiments import observation_norm, run_experiment
-from oldpf_td.filters import elbo_options, make_filter
+from oldpf_td.experiments import filters_from_config, registry, run_pretraining, runner
+from oldpf_td.experiments.filters_from_config import elbo_options, make_filter
+from oldpf_td.experiments.runner import PAPER_METHODS, observation_norm, run_experiment
+from oldpf_td.experiments.tasks.tracking.simulator import simulate_tracking, tracking_params
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError
-from oldpf_td.training import PAPER_METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -59,7 +58,7 @@ def test_the_experiments_resample_every_step_whatever_the_librarys_default(name)
     """The paper's setting (ESS threshold 1: every step) is the experiments' own config; the
     library's default (0.5, adaptive) does not reach them (issue 37, item 7)."""
     from oldpf_td import Resampler, build_filter
-    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
     from oldpf_td.modules.priors import GaussianPrior
 
     cfg = _compose(name)
@@ -183,14 +182,14 @@ def test_draw_seed_changes_the_filters_draws_and_not_the_data() -> None:
 
 
 def test_a_non_finite_method_is_recorded_when_asked(monkeypatch) -> None:
-    original = experiments.OnlineLearner.run
+    original = runner.OnlineLearner.run
 
     def failing_run(self, *args, **kwargs):
         if self.method == "ol_dpf":
             raise NonFiniteError("non-finite loss at window 3 (ol_dpf); the update was not applied")
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(experiments.OnlineLearner, "run", failing_run)
+    monkeypatch.setattr(runner.OnlineLearner, "run", failing_run)
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "steps=20"])
     with pytest.raises(NonFiniteError, match="window 3"):
         run_experiment(cfg)
@@ -236,7 +235,7 @@ def test_online_lr_changes_online_learning_only() -> None:
 def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
     overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[pretrained,ol_dpf]", "steps=20"]
     seen = []
-    original = experiments.OnlineLearner.__init__
+    original = runner.OnlineLearner.__init__
 
     def recording_init(self, particle_filter, method, optimizer, *args, **kwargs):
         if optimizer is not None:
@@ -244,7 +243,7 @@ def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
         original(self, particle_filter, method, optimizer, *args, **kwargs)
 
     base = run_experiment(_compose("online_lgssm", overrides))
-    monkeypatch.setattr(experiments.OnlineLearner, "__init__", recording_init)
+    monkeypatch.setattr(runner.OnlineLearner, "__init__", recording_init)
     shorter = run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=0.9"]))
     assert seen == [(0.9, 0.9)]  # ol_dpf learns with it; the frozen method has no optimiser
     assert shorter["ol_dpf"]["pretrain_losses"] == base["ol_dpf"]["pretrain_losses"]
@@ -281,9 +280,9 @@ def test_replay_weight_reaches_the_learning_methods_only() -> None:
     with pytest.raises(ValueError, match="method 'replay' needs replay trajectories"):
         run_experiment(_compose("online_lgssm", [*overrides, "methods=[replay]"]))
     cfg = _compose("online_lgssm", [*overrides, "replay.weight=1.0"])
-    data = tasks.experiment_data(cfg, [0, 1])
+    data = registry.experiment_data(cfg, [0, 1])
     with pytest.raises(ValueError, match="not supported with method 'ol_dpf_starts'"):
-        experiments.pretrain_replay(cfg, data, "ol_dpf_starts", 0)
+        runner.pretrain_replay(cfg, data, "ol_dpf_starts", 0)
 
 
 def test_a_method_starts_from_the_pretrained_state_whatever_ran_before() -> None:
@@ -298,21 +297,21 @@ def test_a_method_starts_from_the_pretrained_state_whatever_ran_before() -> None
 def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
     overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[ol_dpf,oracle]", "steps=20"]
     seen = []
-    original = experiments.frozen_components
+    original = runner.frozen_components
 
     def recording(particle_filter, learn):
         seen.append(list(learn))
         return original(particle_filter, learn)
 
-    monkeypatch.setattr(experiments, "frozen_components", recording)  # the online methods
-    monkeypatch.setattr(pretraining, "frozen_components", recording)  # pre-training
+    monkeypatch.setattr(runner, "frozen_components", recording)  # the online methods
+    monkeypatch.setattr(run_pretraining, "frozen_components", recording)  # pre-training
     run_experiment(_compose("online_lgssm", [*overrides, "online_learn=[measurement]"]))
     run_experiment(
         _compose(
             "online_lgssm", [*overrides, "online_learn=[measurement]", "oracle_learn=[dynamics,proposal]"]
         )
     )
-    everything = list(filters.COMPONENTS)  # pre-training learns them all
+    everything = list(filters_from_config.COMPONENTS)  # pre-training learns them all
     first = [everything, ["measurement"], ["measurement"]]
     assert seen == [*first, everything, ["measurement"], ["dynamics", "proposal"]]
     with pytest.raises(ValueError, match=r"unknown components \['turn'\]"):
@@ -321,17 +320,17 @@ def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
 
 def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "pretrain.learn=[proposal]"])
-    trained = pretraining.pretrained_filter(cfg).particle_filter
+    trained = run_pretraining.pretrained_filter(cfg).particle_filter
     torch.manual_seed(cfg.seed)  # the draws pretrained_filter makes before pre-training
-    data = tasks.experiment_data(cfg, [cfg.seed])
+    data = registry.experiment_data(cfg, [cfg.seed])
     initial = make_filter(data, cfg.filter, cfg.num_particles)
-    for name, (module, attribute) in filters.COMPONENTS.items():
+    for name, (module, attribute) in filters_from_config.COMPONENTS.items():
         before = getattr(initial.step.module[module], attribute).parameters()
         after = getattr(trained.step.module[module], attribute).parameters()
         same = all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
         assert same == (name != "proposal"), name
     with pytest.raises(ValueError, match=r"unknown components \['flow'\]"):
-        pretraining.pretrained_filter(
+        run_pretraining.pretrained_filter(
             _compose("online_lgssm", [*TINY, "experiment.d=2", "pretrain.learn=[flow]"])
         )
 
@@ -340,8 +339,8 @@ def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() ->
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
 def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(name: str, variant: str) -> None:
     overrides = [*TINY, *EXPERIMENTS[name], f"experiment.variant={variant}", "seeds=[0,1]"]
-    protocol = tasks.experiment_data(_compose(name, overrides), [0, 1])
-    control = tasks.experiment_data(_compose(name, [*overrides, "pretrain.stage=online"]), [0, 1])
+    protocol = registry.experiment_data(_compose(name, overrides), [0, 1])
+    control = registry.experiment_data(_compose(name, [*overrides, "pretrain.stage=online"]), [0, 1])
     assert torch.equal(protocol.stream.get("observation"), control.stream.get("observation"))
     assert torch.equal(protocol.stream.get("state"), control.stream.get("state"))
     # Member 1's pre-training set is the online model's, drawn first from seed 1's generator.
@@ -359,12 +358,12 @@ def test_pretrain_stage_online_simulates_the_online_model_on_the_same_stream(nam
     with pytest.raises(
         ValueError, match=r"pretrain_stage \(pretrain.stage\) must be one of \['pretrain', 'online'\]"
     ):
-        tasks.experiment_data(_compose(name, [*overrides, "pretrain.stage=shifted"]), [0])
+        registry.experiment_data(_compose(name, [*overrides, "pretrain.stage=shifted"]), [0])
 
 
 def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]"])
-    data = tasks.experiment_data(cfg, cfg.seeds)
+    data = registry.experiment_data(cfg, cfg.seeds)
     norm = observation_norm(data, True)
     normaliser = (
         make_filter(data, cfg.filter, cfg.num_particles).step.module["likelihood"].measurement.normaliser
@@ -380,7 +379,7 @@ def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() 
 def test_filter_soft_alpha_reaches_the_resampler() -> None:
     for override, expected in (([], None), (["filter.soft_alpha=0.5"], 0.5)):
         cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *override])
-        data = tasks.experiment_data(cfg, cfg.seed)
+        data = registry.experiment_data(cfg, cfg.seed)
         resampler = make_filter(data, cfg.filter, cfg.num_particles).step.module["resample"]
         assert resampler.soft_alpha == expected and resampler.ess_threshold == cfg.filter.ess_threshold
 
@@ -389,7 +388,7 @@ def test_filter_soft_alpha_reaches_the_resampler() -> None:
 def test_filter_proposal_bootstrap_drops_the_proposal_network(name: str) -> None:
     for kind, bootstrap in (("flow", False), ("bootstrap", True)):
         cfg = _compose(name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.proposal={kind}"])
-        data = tasks.experiment_data(cfg, cfg.seed)
+        data = registry.experiment_data(cfg, cfg.seed)
         modules = make_filter(data, cfg.filter, cfg.num_particles).step.module
         assert ("transition" in modules) is not bootstrap
         assert (modules["propose"].proposal is None) is bootstrap
@@ -405,7 +404,7 @@ def test_dynamics_linear_init_sets_only_the_dynamics_linear_part(name: str) -> N
         cfg = _compose(
             name, [*TINY, *EXPERIMENTS[name], "logger=none", f"filter.dynamics_linear_init={kind}"]
         )
-        data = tasks.experiment_data(cfg, cfg.seed)
+        data = registry.experiment_data(cfg, cfg.seed)
         torch.manual_seed(0)
         filters[kind] = make_filter(data, cfg.filter, cfg.num_particles)
     key = "step.module.propose.dynamics.mean_map.inner.linear.layer.weight"
@@ -523,7 +522,7 @@ def _check_run_folder(folder: Path) -> dict:
     ]
     # The constants and the inversion's position error against computations of their own on
     # the run's stream (the inversion's position: the sensor plus the RSS's range along the bearing).
-    data = tasks.experiment_data(config, [config.seed])
+    data = registry.experiment_data(config, [config.seed])
     state, observation = data.stream.get("state")[0], data.stream.get("observation")[0]
     box_centre = (data.prior.low + data.prior.high) / 2
     params = data.params["online"]
@@ -574,7 +573,7 @@ def test_example_script_multirun(example_runs) -> None:
 def test_filter_score_gradient_reaches_the_resampler_and_the_loss() -> None:
     score = ["filter.resampler=multinomial", "filter.resampling_gradient=score", "filter.score_horizon=3"]
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", *score])
-    data = tasks.experiment_data(cfg, cfg.seed)
+    data = registry.experiment_data(cfg, cfg.seed)
     pf = make_filter(data, cfg.filter, cfg.num_particles)
     assert pf.step.module["resample"].record_ancestor_log_prob
     learner = OnlineLearner(
@@ -628,27 +627,27 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
     reference = run_experiment(_compose("online_lgssm", overrides))
     folder = tmp_path / "checkpoints"
     job = [*overrides, f"checkpoint_dir={folder}"]
-    original = experiments.OnlineLearner.run
+    original = runner.OnlineLearner.run
 
     def killed(self, stream, **kwargs):
         if self.method == "oracle":
             raise KeyboardInterrupt("the job was killed (simulated)")
         return original(self, stream, **kwargs, stop_after=2 if self.method == "ol_dpf" else None)
 
-    monkeypatch.setattr(experiments.OnlineLearner, "run", killed)
+    monkeypatch.setattr(runner.OnlineLearner, "run", killed)
     with pytest.raises(KeyboardInterrupt):
         run_experiment(_compose("online_lgssm", job))
     assert sorted(p.name for p in folder.iterdir()) == ["ol_dpf.pt", "pretrained.pt", "pretraining.pt"]
-    monkeypatch.setattr(experiments.OnlineLearner, "run", original)
+    monkeypatch.setattr(runner.OnlineLearner, "run", original)
 
     def pretrain_again(*args, **kwargs):
         raise AssertionError("pre-training ran again")
 
-    monkeypatch.setattr(pretraining, "pretrain", pretrain_again)
+    monkeypatch.setattr(run_pretraining, "pretrain", pretrain_again)
     resumed = run_experiment(_compose("online_lgssm", [*job, "resume=true"]))
     assert list(resumed) == ["pretrained", "ol_dpf", "oracle"]
     for method, result in resumed.items():
-        assert result["pretrain_loaded_from"] == str(folder / pretraining.PRETRAINED_FILE)
+        assert result["pretrain_loaded_from"] == str(folder / run_pretraining.PRETRAINED_FILE)
         assert torch.equal(result["errors"], reference[method]["errors"]), method
         assert torch.equal(result["window_evidence"], reference[method]["window_evidence"]), method
         assert _comparable(result) == _comparable(reference[method]), method
@@ -656,10 +655,10 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
 
 def test_a_saved_pre_training_of_another_config_is_refused_by_name(tmp_path) -> None:
     job = [*TINY, "experiment.d=2", "logger=none", f"checkpoint_dir={tmp_path}", "resume=true"]
-    pretraining.saved_pretraining(_compose("online_lgssm", job))  # nothing saved yet: trains, saves
+    run_pretraining.saved_pretraining(_compose("online_lgssm", job))  # nothing saved yet: trains, saves
     other = _compose("online_lgssm", [*job, "pretrain.epochs=2", "num_particles=30", "steps=80"])
     with pytest.raises(SetupMismatchError) as info:
-        pretraining.saved_pretraining(other)
+        run_pretraining.saved_pretraining(other)
     lines = str(info.value).splitlines()
     assert lines[0].startswith(f"pre-trained filter {tmp_path / 'pretraining.pt'} was saved with another")
     differences = [line.strip() for line in lines[1:]]
@@ -671,15 +670,15 @@ def test_turn_constants_are_config_keys() -> None:
     value the no-shift control's pre-training set is the shifted run's (the same draws under
     the same law); elsewhere the stream, the true-model reference and the inversion follow it."""
     overrides = [*TINY, "logger=none"]
-    shifted = tasks.experiment_data(_compose("online_tracking", overrides), [0])
-    same_law = tasks.experiment_data(
+    shifted = registry.experiment_data(_compose("online_tracking", overrides), [0])
+    same_law = registry.experiment_data(
         _compose("online_tracking", [*overrides, "experiment.online_turn=5.0", "pretrain.stage=online"]), [0]
     )
     assert shifted.params["online"].a == -5.0 and same_law.params["online"].a == 5.0
     assert torch.equal(same_law.pretrain.get("state"), shifted.pretrain.get("state"))
     assert not torch.equal(same_law.stream.get("state"), shifted.stream.get("state"))
     moved_cfg = _compose("online_tracking", [*overrides, "experiment.pretrain_turn=2.0"])
-    moved = tasks.experiment_data(moved_cfg, [0])
+    moved = registry.experiment_data(moved_cfg, [0])
     assert moved.params["pretrain"].a == 2.0
     assert not torch.equal(moved.pretrain.get("state"), shifted.pretrain.get("state"))
     assert torch.equal(moved.stream.get("state"), shifted.stream.get("state"))
@@ -690,7 +689,7 @@ def _beside_generic_dynamics(overrides: list[str], dynamics: str):
     the generic one (``setup=sensor``'s), each built from the same seed."""
     overrides = ["setup=sensor", *overrides]
     cfg = _compose("online_tracking", [*overrides, f"filter.dynamics={dynamics}"])
-    data = tasks.experiment_data(cfg, [0])
+    data = registry.experiment_data(cfg, [0])
     torch.manual_seed(0)
     built = make_filter(data, cfg.filter, cfg.num_particles)
     torch.manual_seed(0)
@@ -704,8 +703,8 @@ def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
     starts at the identity, up to the mean network's soft bound) and its parameters are the
     generic dynamics' (the same names and shapes: the kinematics add none); other tasks and
     linear starts are refused by name."""
-    from oldpf_td.data.tracking import turn_move
-    from oldpf_td.modules.tracking_models import KinematicMean
+    from oldpf_td.experiments.tasks.tracking.models import KinematicMean
+    from oldpf_td.experiments.tasks.tracking.simulator import turn_move
 
     overrides = [*TINY, "logger=none"]
     cfg, data, kinematic, generic = _beside_generic_dynamics(overrides, "kinematic")
@@ -726,7 +725,7 @@ def test_kinematic_dynamics_start_as_the_simulators_move() -> None:
         make_filter(data, cfg.filter, cfg.num_particles)
     lgssm = _compose("online_lgssm", [*overrides, "experiment.d=2", "filter.dynamics=kinematic"])
     with pytest.raises(ValueError, match=r"filter.dynamics must be one of \['flow', 'known'\] on lgssm"):
-        make_filter(tasks.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)
+        make_filter(registry.experiment_data(lgssm, [0]), lgssm.filter, lgssm.num_particles)
 
 
 def test_turn_state_setup_moves_like_the_simulator_and_learns_only_its_noise() -> None:
@@ -735,13 +734,13 @@ def test_turn_state_setup_moves_like_the_simulator_and_learns_only_its_noise() -
     (``turn_move``, the turn rate kept); the only learned dynamics parameter is the noise's
     log-scale; ``filter.proposal=linearised`` puts the extended-Kalman proposal in the defensive
     mixture, and is refused by name without the Gaussian transition."""
-    from oldpf_td.data.tracking import turn_move
+    from oldpf_td.experiments.tasks.tracking.simulator import turn_move
     from oldpf_td.modules.defensive import MixtureProposal
     from oldpf_td.modules.linearised import LinearisedGaussianProposal
 
     assert _compose("online_tracking", ["setup=turn_state"]).num_particles == 1000
     cfg = _compose("online_tracking", [*TINY, "logger=none", "setup=turn_state"])
-    data = tasks.experiment_data(cfg, [0])
+    data = registry.experiment_data(cfg, [0])
     pf = make_filter(data, cfg.filter, 7)
     inner = pf.dynamics.dynamics  # the robust transition's own model
     assert [name for name, p in inner.named_parameters() if p.requires_grad] == ["noise.raw"]
@@ -801,7 +800,7 @@ def test_pretraining_calibrates_the_dynamics_inflation_on_held_out_trajectories(
     is the argmax of the recorded table, and the noise holds it); the paper's profile, which
     holds nothing out, is refused by name."""
     from oldpf_td.addons.inflation import dynamics_noises
-    from oldpf_td.pretraining import pretrained_filter
+    from oldpf_td.experiments.run_pretraining import pretrained_filter
 
     overrides = [
         *TINY,

@@ -10,7 +10,13 @@ from tensordict import TensorDict
 from test_filter import _assert_means_match as assert_means_match
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.tracking import simulate_tracking, tracking_params
+from oldpf_td.experiments.tasks.tracking.models import (
+    SensorInversionProposal,
+    TrackingMeasurement,
+    tracking_birth,
+    tracking_prior,
+)
+from oldpf_td.experiments.tasks.tracking.simulator import simulate_tracking, tracking_params
 from oldpf_td.modules.defensive import (
     IndependentGaussian,
     MixtureProposal,
@@ -19,20 +25,14 @@ from oldpf_td.modules.defensive import (
     defend,
 )
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import (
+from oldpf_td.modules.linear_gaussian import (
     identity_measurement,
+    known_linear_gaussian,
     linear_gaussian_dynamics,
-    linear_gaussian_model,
     random_walk_dynamics,
 )
 from oldpf_td.modules.nfdpf import flow_dynamics
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.modules.tracking_models import (
-    SensorInversionProposal,
-    TrackingMeasurement,
-    tracking_birth,
-    tracking_prior,
-)
 from oldpf_td.online import step_errors
 
 F64 = torch.float64
@@ -112,7 +112,7 @@ def test_defended_filter_matches_the_kalman_filter_with_a_negligible_jump(lgssm,
     torch.manual_seed(3)
     params = lgssm(2, 2)
     y = observations(params, 15)
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     broad = IndependentGaussian(torch.zeros(2, dtype=F64), torch.full((2,), 5.0, dtype=F64))
     robust, proposal = defend(dynamics, None, broad, broad, fraction=0.2, jump=1e-12)
     pf = build_filter(

@@ -11,10 +11,10 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.data.tracking import simulate_tracking, tracking_params
 from oldpf_td.envs import ParticleFilterPolicy, StreamEnv
+from oldpf_td.experiments.tasks.tracking.simulator import simulate_tracking, tracking_params
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 
 with warnings.catch_warnings():
     # Only the four import-time DeprecationWarnings of torchrl.collectors (WeightUpdaterBase subclasses).
@@ -29,7 +29,7 @@ B, T, N, D = 3, 8, 64, 2
 @pytest.fixture
 def setting():
     params = lgssm_params(D)
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=N)
     stream = simulate_lgssm(params, B, T, generator=torch.Generator().manual_seed(0))
     policy = ParticleFilterPolicy(pf)

@@ -20,7 +20,7 @@ from torch import nn
 from oldpf_td.data.kalman import KalmanResult, kalman_filter
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.maps import FixedAffine, ResidualMLP
 from oldpf_td.modules.nfdpf import flow_dynamics, flow_proposal, nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise
@@ -396,7 +396,7 @@ class _GatedMeasurement(nn.Module):
 
 def test_degenerate_step_is_flagged_and_recovered(lgssm) -> None:
     params = lgssm(2, 2)
-    dynamics, _, prior = linear_gaussian_model(params)
+    dynamics, _, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics, measurement=_GatedMeasurement(), prior=prior, num_particles=20
     ).double()
@@ -471,7 +471,7 @@ def test_wrong_dtype(small_filter: ParticleFilter) -> None:
 
 @pytest.mark.parametrize("num_particles", [0, -3, 2.5, "10", None])
 def test_bad_num_particles(num_particles, lgssm) -> None:
-    dynamics, measurement, prior = linear_gaussian_model(lgssm(2, 2))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm(2, 2))
     with pytest.raises(ValueError, match="num_particles"):
         build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=num_particles)
 
@@ -479,7 +479,7 @@ def test_bad_num_particles(num_particles, lgssm) -> None:
 def test_bool_num_particles_is_rejected(lgssm) -> None:
     # ``True`` is an ``int`` subclass; the data helpers (lgssm_params, simulate_lgssm)
     # reject bools as counts, the filter accepts ``num_particles=True`` as 1.
-    dynamics, measurement, prior = linear_gaussian_model(lgssm(2, 2))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm(2, 2))
     with pytest.raises(ValueError, match="num_particles"):
         build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=True)
 
@@ -492,7 +492,7 @@ def test_infinite_observation_names_its_location(small_filter: ParticleFilter) -
 
 
 def test_unknown_resampler(lgssm) -> None:
-    dynamics, measurement, prior = linear_gaussian_model(lgssm(2, 2))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm(2, 2))
     with pytest.raises(ValueError, match=r"unknown resampler 'bogus'.*systematic"):
         build_filter(
             dynamics=dynamics, measurement=measurement, prior=prior, num_particles=5, resampler="bogus"
@@ -630,7 +630,7 @@ def test_a_long_window_without_gradient_keeps_no_tensor_per_step() -> None:
 
 
 def test_the_filter_infers_its_dimensions_from_its_parts_and_names_a_missing_one() -> None:
-    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
     from oldpf_td.modules.priors import GaussianPrior
 
     pf = build_filter(
@@ -711,7 +711,7 @@ def test_the_generator_is_advanced_so_a_second_call_draws_afresh(drawing_filter)
 
 def test_outputs_on_request_record_those_alone_and_draw_the_same(lgssm, observations, window) -> None:
     params = lgssm(2, 2)
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     parts = {"dynamics": dynamics, "measurement": measurement, "prior": prior, "num_particles": 64}
     full = build_filter(**parts, resampler="multinomial").double()
     lean = build_filter(**parts, resampler="multinomial", outputs=["log_evidence", "ess"]).double()
@@ -729,7 +729,7 @@ def test_outputs_on_request_record_those_alone_and_draw_the_same(lgssm, observat
 
 
 def test_an_unknown_output_is_refused_by_name(lgssm) -> None:
-    dynamics, measurement, prior = linear_gaussian_model(lgssm(2, 2))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm(2, 2))
     with pytest.raises(ValueError, match=r"outputs: unknown \['estimates'\]"):
         build_filter(
             dynamics=dynamics, measurement=measurement, prior=prior, num_particles=4, outputs=["estimates"]

@@ -1,4 +1,4 @@
-"""The fused filter step (oldpf_td.modules.fused) against the generic TensorDictSequential step.
+"""The fused filter step (oldpf_td.modules.fused_step) against the generic TensorDictSequential step.
 
 One filter runs each window twice from the same generator state, once with ``fused=True`` (which
 raises where the step cannot run fused) and once with ``fused=False``: outputs and particle
@@ -21,7 +21,7 @@ from oldpf_td.modules import components as c
 from oldpf_td.modules.defensive import IndependentGaussian, defend
 from oldpf_td.modules.filter import GenericStepWarning, ParticleFilter, build_filter
 from oldpf_td.modules.gradients import resampling_gradient_mode
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.resampling import Resampler
@@ -40,7 +40,7 @@ def _observations(missing: bool = False) -> torch.Tensor:
 
 
 def _lgssm_filter(resampler: Resampler | str = "multinomial", **kwargs) -> ParticleFilter:
-    dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm_params(D))
     for module in (dynamics, measurement):
         module.mean_map.layer.weight.requires_grad_(True)
     return build_filter(
@@ -54,7 +54,7 @@ def _lgssm_filter(resampler: Resampler | str = "multinomial", **kwargs) -> Parti
 
 
 def _defensive_filter(**kwargs) -> ParticleFilter:
-    dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm_params(D))
     dynamics.mean_map.layer.weight.requires_grad_(True)
     broad = IndependentGaussian(torch.zeros(D), torch.full((D,), 5.0))
     robust, proposal = defend(dynamics, None, broad, broad)
@@ -211,7 +211,7 @@ def _falls_back(
 
 def _readme_filter(container: type[TensorDictSequential] = TensorDictSequential) -> ParticleFilter:
     """The README's composition: the library's modules in a sequential of ``container``."""
-    dynamics, measurement, prior = linear_gaussian_model(lgssm_params(D))
+    dynamics, measurement, prior = known_linear_gaussian(lgssm_params(D))
     dynamics.mean_map.layer.weight.requires_grad_(True)
     step = container(
         c.Propose(None, dynamics), c.Likelihood(measurement), c.Weigh(True), c.Estimate(), Resampler()
@@ -368,7 +368,7 @@ def test_the_uniform_weights_normaliser_kept_over_a_window_changes_no_bit(grad, 
     """Resampling every row to uniform weights, the fused step keeps their normaliser for the
     window's next steps: outputs, particles and gradients equal to the bit those of the fused
     step computing it at every step (``_prev_total`` disabled), over two windows."""
-    from oldpf_td.modules.fused import FusedStep
+    from oldpf_td.modules.fused_step import FusedStep
 
     kept_total = FusedStep._prev_total
     used: list[bool] = []

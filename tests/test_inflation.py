@@ -13,10 +13,10 @@ import torch
 
 from oldpf_td.addons.inflation import calibrate_inflation, dynamics_noises
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
+from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_measurement
+from oldpf_td.modules.linear_gaussian import LGSSMParams, linear_gaussian_measurement
 from oldpf_td.modules.maps import LinearMap
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior

@@ -7,7 +7,8 @@ import torch
 from torch.distributions import MultivariateNormal
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 
 DX, DY, T = 3, 2, 4
 

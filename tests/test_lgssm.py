@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm, simulate_lgssm_with_initial
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm, simulate_lgssm_with_initial
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 
 
 def _expected(d: int, stage: str, variant: str) -> dict[str, list]:

@@ -12,19 +12,19 @@ from tensordict import TensorDict
 from torch.distributions import MultivariateNormal
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams
-from oldpf_td.filters import frozen_components, make_filter
+from oldpf_td.experiments.filters_from_config import frozen_components, make_filter
+from oldpf_td.experiments.registry import make_data
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.flows import realnvp
-from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
+from oldpf_td.modules.learned_linear_gaussian import LinearGaussianProposal, learned_linear_gaussian
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.tasks import make_data
 
 F64 = torch.float64
 
 
 def _double_models(params: LGSSMParams, ensemble_size: int | None = None, learn_noise: bool = False):
-    dynamics, measurement = linear_gaussian_models(params, ensemble_size, learn_noise)
+    dynamics, measurement = learned_linear_gaussian(params, ensemble_size, learn_noise)
     return dynamics.double(), measurement.double()
 
 
@@ -181,7 +181,7 @@ def test_a_full_covariance_is_refused() -> None:
         torch.eye(2),
     )
     with pytest.raises(ValueError, match="transition_cov: expected a diagonal covariance"):
-        linear_gaussian_models(params)
+        learned_linear_gaussian(params)
 
 
 def _filter_config(**overrides):

@@ -12,23 +12,23 @@ from tensordict import TensorDict
 from torch import nn
 
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.data.tracking import TrackingParams
+from oldpf_td.experiments.tasks.tracking.models import TrackingMeasurement
+from oldpf_td.experiments.tasks.tracking.simulator import TrackingParams
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.flows import realnvp
-from oldpf_td.modules.linear_gaussian import LinearGaussianProposal, linear_gaussian_models
+from oldpf_td.modules.learned_linear_gaussian import LinearGaussianProposal, learned_linear_gaussian
 from oldpf_td.modules.linearised import LinearisedGaussianProposal
 from oldpf_td.modules.maps import LinearMap
 from oldpf_td.modules.measurement import GaussianMeasurement
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.modules.tracking_models import TrackingMeasurement
 
 
 @pytest.mark.parametrize("ensemble_size", [None, 2])
 def test_equals_the_exact_optimal_proposal_of_a_linear_model(ensemble_size):
     torch.manual_seed(0)
-    dynamics, measurement = linear_gaussian_models(lgssm_params(3), ensemble_size=ensemble_size)
+    dynamics, measurement = learned_linear_gaussian(lgssm_params(3), ensemble_size=ensemble_size)
     with torch.no_grad():  # members differ, so a row read with another member's matrices would show
         for parameter in (*dynamics.parameters(), *measurement.parameters()):
             parameter.add_(0.3 * torch.randn_like(parameter))

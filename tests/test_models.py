@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from torch.distributions import MultivariateNormal, Normal
 
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.maps import FixedAffine, LinearMap, ResidualMLP
 from oldpf_td.modules.nfdpf import flow_measurement, nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise, FullGaussianNoise
@@ -208,7 +208,7 @@ def test_linear_gaussian_model_keeps_the_params_dtype(lgssm) -> None:
     then rejects float64 observations ("expected dtype torch.float32").
     """
     params = lgssm(2, 2)
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     tensors = [*dynamics.parameters(), *dynamics.buffers(), *measurement.parameters(), *measurement.buffers()]
     assert {t.dtype for t in tensors if t.is_floating_point()} == {F64}
     torch.testing.assert_close(dynamics.mean_map.layer.weight, params.transition, rtol=0, atol=0)
@@ -219,7 +219,7 @@ def test_linear_gaussian_model_keeps_the_params_dtype(lgssm) -> None:
 
 def test_linear_gaussian_model_densities(lgssm) -> None:
     params = lgssm(3, 2)
-    dynamics, measurement, _ = linear_gaussian_model(params)
+    dynamics, measurement, _ = known_linear_gaussian(params)
     dynamics, measurement = dynamics.double(), measurement.double()
     x_prev, x = torch.randn(2, 5, 3, dtype=F64), torch.randn(2, 5, 3, dtype=F64)
     y = torch.randn(2, 2, dtype=F64)

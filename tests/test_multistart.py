@@ -9,10 +9,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from oldpf_td.addons.multistart import widen_to_starts
-from oldpf_td.experiments import run_experiment
-from oldpf_td.filters import make_filter
-from oldpf_td.modules.tracking_models import TrackingDynamics
-from oldpf_td.tasks import experiment_data
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.runner import run_experiment
+from oldpf_td.experiments.tasks.tracking.models import TrackingDynamics
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SMALL = [

@@ -26,10 +26,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.maps import LinearMap
 from oldpf_td.modules.measurement import GaussianMeasurement
 from oldpf_td.modules.nfdpf import flow_proposal, nf_dpf
@@ -80,7 +80,7 @@ def _known_filter(
         )
         prior = GaussianPrior(p.initial_mean, p.initial_cov)
     else:
-        dynamics, measurement, prior = linear_gaussian_model(p)
+        dynamics, measurement, prior = known_linear_gaussian(p)
     pf = build_filter(
         dynamics=dynamics,
         measurement=measurement,

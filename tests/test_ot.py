@@ -16,14 +16,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from oldpf_td.config_schema import FilterConfig
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
-from oldpf_td.filters import resampling_gradient, transport_options
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.experiments.config_schema import FilterConfig
+from oldpf_td.experiments.filters_from_config import resampling_gradient, transport_options
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.fused import fuse
+from oldpf_td.modules.fused_step import fuse
 from oldpf_td.modules.gradients import resampling_gradient_mode
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.resampling import (
     Resampler,
@@ -381,7 +381,7 @@ PARAMS = lgssm_params(2, "pretrain", "paper", dtype=F64)
 
 
 def _lgssm_filter(resampler: Resampler, num_particles: int = 50, **kwargs):
-    dynamics, measurement, prior = linear_gaussian_model(PARAMS)
+    dynamics, measurement, prior = known_linear_gaussian(PARAMS)
     return build_filter(
         dynamics=dynamics,
         measurement=measurement,
@@ -474,7 +474,7 @@ def _per_step_log_likelihood_error(resampler: Resampler, streams: int) -> tuple[
     y = simulate_lgssm(params, batch_size=streams, num_steps=50, generator=torch.Generator().manual_seed(0))
     observation = y["observation"]
     exact = kalman_filter(params, observation).log_likelihood
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=100, resampler=resampler
     )

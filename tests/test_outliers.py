@@ -35,20 +35,25 @@ from torch import nn
 
 from oldpf_td import checkpoints, optim
 from oldpf_td.checkpoints import read_checkpoint
-from oldpf_td.config_schema import FilterConfig, TrackingExperimentConfig
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
-from oldpf_td.data.tracking import initial_state, measurement_function, simulate_tracking, tracking_params
-from oldpf_td.filters import make_filter
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
+from oldpf_td.experiments.config_schema import FilterConfig, TrackingExperimentConfig
+from oldpf_td.experiments.filters_from_config import make_filter
+from oldpf_td.experiments.registry import make_data
+from oldpf_td.experiments.tasks.tracking.models import TrackingMeasurement, bootstrap_tracking_filter
+from oldpf_td.experiments.tasks.tracking.simulator import (
+    initial_state,
+    measurement_function,
+    simulate_tracking,
+    tracking_params,
+)
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.modules.tracking_models import TrackingMeasurement, bootstrap_tracking_filter
+from oldpf_td.offline import pretrain
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
-from oldpf_td.tasks import make_data
-from oldpf_td.training import pretrain
 
 F64 = torch.float64
 
@@ -85,7 +90,7 @@ def _lgssm(dtype: torch.dtype = F64) -> LGSSMParams:
 
 
 def _lgssm_filter(params: LGSSMParams, num_particles: int, ess_threshold: float, measurement=None):
-    dynamics, known, prior = linear_gaussian_model(params)
+    dynamics, known, prior = known_linear_gaussian(params)
     pf = build_filter(
         dynamics=dynamics,
         measurement=known if measurement is None else measurement,
@@ -393,7 +398,7 @@ def _impossible_stream(params: LGSSMParams, seed: int = 0) -> torch.Tensor:
 @pytest.mark.parametrize("scheme", ["systematic", "multinomial", "stratified", "residual"])
 def test_impossible_observation_is_flagged_and_the_filter_continues(scheme: str, ess_threshold) -> None:
     params = _lgssm()
-    dynamics, known, prior = linear_gaussian_model(params)
+    dynamics, known, prior = known_linear_gaussian(params)
     measurement = BoundedSupportMeasurement(known, bound=20 * SIGMA)
     torch.manual_seed(0)
     pf = build_filter(
@@ -430,7 +435,7 @@ def test_impossible_observation_is_flagged_and_the_filter_continues(scheme: str,
 
 def _bounded_nf_dpf(seed: int = 0) -> ParticleFilter:
     params = _lgssm(torch.float32)
-    _, known, _ = linear_gaussian_model(params)
+    _, known, _ = known_linear_gaussian(params)
     torch.manual_seed(seed)
     pf = nf_dpf(
         D,

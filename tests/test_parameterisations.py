@@ -9,7 +9,11 @@ import pytest
 import torch
 
 from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.modules.linear_gaussian import LEARNABLE, linear_gaussian_models, linear_gaussian_values
+from oldpf_td.modules.learned_linear_gaussian import (
+    LEARNABLE,
+    learned_linear_gaussian,
+    linear_gaussian_values,
+)
 from oldpf_td.modules.noise import DiagonalGaussianNoise, log_scale_limit, standard_normal_log_prob
 
 F64 = torch.float64
@@ -24,7 +28,7 @@ def test_the_default_parameterisation_is_the_log_scale_itself(ensemble_size) -> 
     noise = DiagonalGaussianNoise(4, scale, ensemble_size=ensemble_size)
     expected_raw = torch.log(scale) if ensemble_size is None else torch.log(scale).expand(ensemble_size, 4)
     assert noise.parameterisation == "log" and torch.equal(noise.raw, expected_raw)
-    dynamics, _ = linear_gaussian_models(lgssm_params(2), learn=["process_noise"])
+    dynamics, _ = learned_linear_gaussian(lgssm_params(2), learn=["process_noise"])
     assert dynamics.noise.parameterisation == "log"
 
 
@@ -164,28 +168,28 @@ _NAMES = {
 )
 @pytest.mark.parametrize("ensemble_size", [None, 2])
 def test_learn_makes_exactly_those_parameters_require_grad(learn, ensemble_size) -> None:
-    models = linear_gaussian_models(lgssm_params(2), ensemble_size, learn=learn)
+    models = learned_linear_gaussian(lgssm_params(2), ensemble_size, learn=learn)
     assert _learning(*models) == {_NAMES[name] for name in learn}
 
 
 def test_the_default_and_learn_noise_are_the_named_choices() -> None:
     params = lgssm_params(2)
-    assert _learning(*linear_gaussian_models(params)) == {_NAMES["transition"], _NAMES["emission"]}
-    assert _learning(*linear_gaussian_models(params, learn_noise=True)) == set(_NAMES.values())
+    assert _learning(*learned_linear_gaussian(params)) == {_NAMES["transition"], _NAMES["emission"]}
+    assert _learning(*learned_linear_gaussian(params, learn_noise=True)) == set(_NAMES.values())
     with pytest.raises(ValueError, match="not both"):
-        linear_gaussian_models(params, learn_noise=True, learn=("transition",))
+        learned_linear_gaussian(params, learn_noise=True, learn=("transition",))
 
 
 def test_an_unknown_name_is_refused_naming_the_accepted_ones() -> None:
     accepted = "'transition', 'emission', 'process_noise', 'observation_noise'"
     with pytest.raises(ValueError, match=rf"unknown 'Q'; the accepted names are {accepted}$"):
-        linear_gaussian_models(lgssm_params(2), learn=("transition", "Q"))
+        learned_linear_gaussian(lgssm_params(2), learn=("transition", "Q"))
 
 
 @pytest.mark.parametrize("ensemble_size", [None, 3])
 def test_the_values_read_back_are_the_initial_model(ensemble_size) -> None:
     params = lgssm_params(3, "pretrain", "paper")
-    dynamics, measurement = linear_gaussian_models(
+    dynamics, measurement = learned_linear_gaussian(
         params, ensemble_size, learn=LEARNABLE, noise_parameterisation="log"
     )
     values = linear_gaussian_values(dynamics, measurement)

@@ -16,9 +16,9 @@ import torch
 from carried_scores import errors, kalman_scores, lgssm_filter, params_of, windowed
 from tensordict import TensorDict
 
-from oldpf_td.config_schema import FilterConfig
 from oldpf_td.data.lgssm import simulate_lgssm
-from oldpf_td.filters import elbo_options
+from oldpf_td.experiments.config_schema import FilterConfig
+from oldpf_td.experiments.filters_from_config import elbo_options
 from oldpf_td.modules.components import pairwise_transition_log_prob
 from oldpf_td.modules.paris import BackwardSmoothing
 from oldpf_td.objectives import OnlineELBOLoss

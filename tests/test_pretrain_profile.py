@@ -9,11 +9,11 @@ from torch import nn
 
 from oldpf_td.data.lgssm import simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.objectives import ComponentLikelihoodLoss
+from oldpf_td.offline import pretrain
+from oldpf_td.offline_profile import ConvergedOptions, MemberStepScale, PretrainReport
 from oldpf_td.optim import make_optimizer
-from oldpf_td.pretrain_guard import ConvergedOptions, MemberStepScale, PretrainReport
-from oldpf_td.training import pretrain
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -26,7 +26,7 @@ def _data(trajectories: int, steps: int, seed: int = 0):
 
 def test_component_likelihood_is_the_exact_gaussian_log_density(lgssm):
     params = lgssm(3, 2)
-    dynamics, measurement, prior = linear_gaussian_model(params)
+    dynamics, measurement, prior = known_linear_gaussian(params)
     pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=4).double()
     data = simulate_lgssm(params, 6, 9, generator=torch.Generator().manual_seed(1))
     x, y = data["state"], data["observation"]
@@ -207,7 +207,7 @@ def test_member_step_scale_moves_each_member_by_its_factor(members):
 def _guard_on(losses: list[list[float]]) -> list[tuple[int, int]]:
     """The guard's restores when the members' per-step losses are ``losses`` (no validation
     pass after step 0, an SGD step of rate 0 so that only the guard's bookkeeping acts)."""
-    from oldpf_td.training import _Profile
+    from oldpf_td.offline import _Profile
 
     members = len(losses[0])
     weight = nn.Parameter(torch.zeros(members, 1))

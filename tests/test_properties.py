@@ -28,10 +28,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from oldpf_td.data.lgssm import LGSSMParams
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.modules.filter import ParticleFilter, build_filter
-from oldpf_td.modules.known import linear_gaussian_model
+from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.resampling import Resampler, resampler_names
@@ -89,12 +88,12 @@ def _bootstrap(
     ess_threshold: float = 1.0,
     soft_alpha: float | None = None,
 ) -> ParticleFilter:
-    dynamics, measurement, prior = linear_gaussian_model(_params(d, dy))
+    dynamics, measurement, prior = known_linear_gaussian(_params(d, dy))
     resampler = Resampler(scheme, ess_threshold=ess_threshold, soft_alpha=soft_alpha)
     pf = build_filter(
         dynamics=dynamics, measurement=measurement, prior=prior, num_particles=n, resampler=resampler
     )
-    return pf.to(dtype)  # linear_gaussian_model builds its fixed maps in the default dtype
+    return pf.to(dtype)  # known_linear_gaussian builds its fixed maps in the default dtype
 
 
 def _nf(
@@ -341,7 +340,7 @@ def test_wrong_observation_dtype(model_dtype, obs_dtype, kind) -> None:
     )
 )
 def test_invalid_num_particles(n) -> None:
-    dynamics, measurement, prior = linear_gaussian_model(_params(2, 2))
+    dynamics, measurement, prior = known_linear_gaussian(_params(2, 2))
     message = f"num_particles must be an integer >= 1, got {n!r}"
     with _raises(ValueError, message):
         build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=n)
@@ -394,7 +393,7 @@ def test_unknown_resampler_name(name) -> None:
     fragment = f"unknown resampler {name!r}; known: "
     with _raises(ValueError, fragment):
         Resampler(name)
-    dynamics, measurement, prior = linear_gaussian_model(_params(2, 2))
+    dynamics, measurement, prior = known_linear_gaussian(_params(2, 2))
     with _raises(ValueError, fragment):
         build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=3, resampler=name)
     with _raises(ValueError, fragment):

@@ -24,11 +24,12 @@ import torch
 from carried_scores import F64, errors, flat, kalman_scores, learned, lgssm_filter, params_of, windowed
 from tensordict import TensorDict
 
-from oldpf_td.config_schema import FilterConfig
-from oldpf_td.data.lgssm import LGSSMParams, simulate_lgssm
-from oldpf_td.filters import elbo_options, resampling_gradient
+from oldpf_td.data.lgssm import simulate_lgssm
+from oldpf_td.experiments.config_schema import FilterConfig
+from oldpf_td.experiments.filters_from_config import elbo_options, resampling_gradient
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.gradients import resampling_gradient_mode
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.paris import SCORE_CLOUD_PARIS_STATISTIC, SCORE_PARIS_STATISTIC
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.recursive_score import (

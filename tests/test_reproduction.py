@@ -14,12 +14,10 @@ from omegaconf import OmegaConf
 from run_scripts import run_together
 from tensordict import TensorDict
 
-from oldpf_td.config_schema import LoggerConfig
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.modules.nets import load_into_ensemble
-from oldpf_td.modules.nfdpf import nf_dpf
-from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.reproduction import (
+from oldpf_td.experiments.config_schema import LoggerConfig
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.reproduction import (
     check_settings,
     collect,
     load_results,
@@ -31,7 +29,9 @@ from oldpf_td.reproduction import (
     t_quantile_975,
     write_tables,
 )
-from oldpf_td.tasks import experiment_data
+from oldpf_td.modules.nets import load_into_ensemble
+from oldpf_td.modules.nfdpf import nf_dpf
+from oldpf_td.modules.priors import GaussianPrior
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -166,7 +166,7 @@ def test_a_stopped_method_gets_a_row_and_the_others_stay(small_runs, tmp_path) -
 
 
 def test_tracking_known_setting_injects_the_measurement_form() -> None:
-    from oldpf_td.reproduction import setting_config
+    from oldpf_td.experiments.reproduction import setting_config
 
     cfg = _small_config(["tracking_known"])
     assert setting_config(cfg, "tracking_known").filter.measurement == "known"
@@ -174,7 +174,7 @@ def test_tracking_known_setting_injects_the_measurement_form() -> None:
 
 
 def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> None:
-    from oldpf_td.reproduction import setting_config
+    from oldpf_td.experiments.reproduction import setting_config
 
     cfg = _small_config(["tracking_kinematic"])
     kinematic = setting_config(cfg, "tracking_kinematic")
@@ -189,8 +189,12 @@ def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> Non
 def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
     # run_setting seeds the reference's draws, so recomputing it alone (as a re-tabulation
     # from saved errors does) gives the run's figures exactly.
-    from oldpf_td.reproduction import optimal_reference_errors, reference_inflation, setting_config
-    from oldpf_td.tasks import experiment_data
+    from oldpf_td.experiments.registry import experiment_data
+    from oldpf_td.experiments.reproduction import (
+        optimal_reference_errors,
+        reference_inflation,
+        setting_config,
+    )
 
     base, results = small_runs
     cfg = setting_config(base, "tracking")
@@ -215,7 +219,7 @@ def test_known_lgssm_form_learns_the_paper_shift_online() -> None:
     # pre-training model is about 18 from the truth (a Kalman filter with those parameters:
     # 18.0 at d = 2), and 50 windows of ELBO steps at online_lr = 0.05 move C a long way
     # towards 10 I. The gap is several times the pre-trained filter's error, on each seed.
-    from oldpf_td.reproduction import setting_config
+    from oldpf_td.experiments.reproduction import setting_config
 
     cfg = _small_config(["lgssm2_known"])
     cfg.update({"variant": "paper", "steps": 500})

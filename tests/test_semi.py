@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from oldpf_td.data.labels import label_mask, labelled_rows, with_labels
 from oldpf_td.data.windows import load_stream, save_stream
 from oldpf_td.envs import StreamEnv
-from oldpf_td.experiments import run_experiment
+from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss, SemiSupervisedLoss

@@ -34,18 +34,15 @@ from oldpf_td import (
     LinearMap,
     Method,
     OnlineELBOLoss,
-    Task,
     build_filter,
-    get_task,
     kalman_filter,
     linear_gaussian_measurement,
     register_method,
-    register_task,
-    task_names,
 )
-from oldpf_td.cli import run_baseline_errors
-from oldpf_td.experiments import check_obs_norm_supported, run_experiment
-from oldpf_td.tasks import TASKS, experiment_data
+from oldpf_td.experiments import Task, get_task, register_task, task_names
+from oldpf_td.experiments.cli import run_baseline_errors
+from oldpf_td.experiments.registry import TASKS, experiment_data
+from oldpf_td.experiments.runner import check_obs_norm_supported, run_experiment
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TOY, TOY_METHOD = "toy_walk", "toy_elbo"

@@ -1,4 +1,4 @@
-"""Tests of the tracking-task components (oldpf_td.modules.tracking_models)."""
+"""Tests of the tracking-task components (oldpf_td.experiments.tasks.tracking.models)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,15 @@ import math
 import pytest
 import torch
 
-from oldpf_td.data.tracking import (
+from oldpf_td.experiments.tasks.tracking.models import (
+    BearingEncoder,
+    TrackingDynamics,
+    TrackingMeasurement,
+    bootstrap_tracking_filter,
+    tracking_prior,
+    tracking_state_normaliser,
+)
+from oldpf_td.experiments.tasks.tracking.simulator import (
     TrackingParams,
     initial_state,
     measurement_function,
@@ -15,14 +23,6 @@ from oldpf_td.data.tracking import (
     tracking_params,
     tracking_transition,
     wrap_angle,
-)
-from oldpf_td.modules.tracking_models import (
-    BearingEncoder,
-    TrackingDynamics,
-    TrackingMeasurement,
-    bootstrap_tracking_filter,
-    tracking_prior,
-    tracking_state_normaliser,
 )
 
 F64 = torch.float64

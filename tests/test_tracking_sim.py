@@ -1,4 +1,4 @@
-"""Tests of the maneuvering-target tracking model and simulator (oldpf_td.data.tracking)."""
+"""Tests of the maneuvering-target tracking model and simulator (the tracking task's `simulator`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import distributions as D
 
-from oldpf_td.data.tracking import (
+from oldpf_td.experiments.tasks.tracking.simulator import (
     TrackingParams,
     initial_state,
     invert_observations,

@@ -1,4 +1,4 @@
-"""Tests of the training loops (oldpf_td.training): pre-training and online learning.
+"""Tests of the training loops (oldpf_td.offline): pre-training and online learning.
 
 - Online ELBO learning on a linear Gaussian model whose emission shifts from 0.5 I
   (pre-training) to 2 I (online) moves the learnable transition and emission
@@ -23,21 +23,22 @@ from oldpf_td.addons.best_members import BestMembers
 from oldpf_td.addons.gate import EvidenceGate
 from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.checkpoints import read_checkpoint
-from oldpf_td.data.lgssm import LGSSMParams, lgssm_params, simulate_lgssm
+from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.methods import method_names
 from oldpf_td.modules.dynamics import FlowDynamics
 from oldpf_td.modules.filter import ParticleFilter, build_filter
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.maps import LinearMap
 from oldpf_td.modules.measurement import GaussianMeasurement
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
+from oldpf_td.offline import pretrain
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
-from oldpf_td.training import pretrain
 
 D = 2
 
@@ -785,7 +786,7 @@ def test_chunked_pretraining_takes_the_same_step(monkeypatch) -> None:
     from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
     from oldpf_td.modules.nfdpf import nf_dpf
     from oldpf_td.modules.priors import UniformBoxPrior
-    from oldpf_td.training import pretrain
+    from oldpf_td.offline import pretrain
 
     def patterned_rand(*size, dtype=None, device=None, **_):
         shape = size[0] if len(size) == 1 and isinstance(size[0], tuple | list | torch.Size) else size

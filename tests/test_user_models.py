@@ -15,7 +15,11 @@ from torch import nn
 
 from oldpf_td import OnlineELBOLoss, OnlineLearner, build_filter, resampling_gradient_mode
 from oldpf_td.modules import components
-from oldpf_td.modules.known import identity_measurement, linear_gaussian_dynamics, random_walk_dynamics
+from oldpf_td.modules.linear_gaussian import (
+    identity_measurement,
+    linear_gaussian_dynamics,
+    random_walk_dynamics,
+)
 from oldpf_td.modules.priors import GaussianPrior
 
 F64 = torch.float64

@@ -12,9 +12,9 @@ import torch
 from tensordict import TensorDict
 
 from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import LGSSMParams
 from oldpf_td.data.point_mass import point_mass_log_likelihood
 from oldpf_td.modules.filter import build_filter
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.volatility import (
     VolatilityDynamics,

@@ -16,7 +16,7 @@ from oldpf_td.addons.inflation import WidthSearch, dynamics_noises
 from oldpf_td.data.kalman import kalman_filter
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
-from oldpf_td.modules.linear_gaussian import linear_gaussian_models
+from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.online import OnlineLearner
 
@@ -27,7 +27,7 @@ GRID = [2.0**k / 8 for k in range(7)]  # the scales a search from 1/8 by factors
 def _setting():
     params = lgssm_params(2, "pretrain", "paper")
     stream = simulate_lgssm(params, MEMBERS, STEPS, generator=torch.Generator().manual_seed(4))
-    dynamics, measurement = linear_gaussian_models(params, MEMBERS, learn=["transition"])
+    dynamics, measurement = learned_linear_gaussian(params, MEMBERS, learn=["transition"])
     prior = GaussianPrior(params.initial_mean, params.initial_cov)
     pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=200)
     for noise in dynamics_noises(pf):
@@ -68,7 +68,7 @@ def test_the_search_refuses_what_it_cannot_do() -> None:
         WidthSearch(steps=(0.0, 2.0))
     with pytest.raises(ValueError, match="every: expected an integer >= 1"):
         WidthSearch(every=0)
-    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
 
     pf = build_filter(
         dynamics=random_walk_dynamics(2),
@@ -87,7 +87,7 @@ def test_the_width_search_runs_from_a_config() -> None:
 
     from hydra import compose, initialize_config_dir
 
-    from oldpf_td.experiments import run_experiment
+    from oldpf_td.experiments.runner import run_experiment
 
     configs = str(Path(__file__).resolve().parents[1] / "configs")
     overrides = ["steps=40", "pretrain.trajectories=20", "pretrain.length=10", "num_particles=20"]

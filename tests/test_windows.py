@@ -354,7 +354,7 @@ def test_save_stream_writes_whole_pt_files_only(tmp_path) -> None:
 
 def test_as_stream_converts_float64_arrays_to_the_models_dtype_and_the_filter_takes_them() -> None:
     from oldpf_td import as_stream, build_filter
-    from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
     from oldpf_td.modules.priors import GaussianPrior
 
     pf = build_filter(

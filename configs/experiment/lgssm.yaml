@@ -1,6 +1,6 @@
 # Multivariate linear Gaussian state-space model.
 defaults:
-  - lgssm_schema   # the schema (oldpf_td/config_schema.py): keys and types checked at composition
+  - lgssm_schema   # the schema (oldpf_td/experiments/config_schema.py): keys and types checked at composition
   - _self_
 name: lgssm
 d: 2

@@ -1,5 +1,5 @@
 defaults:
-  - adam_schema   # the schema (oldpf_td/config_schema.py): keys and types checked at composition
+  - adam_schema   # the schema (oldpf_td/experiments/config_schema.py): keys and types checked at composition
   - _self_
 name: adam
 lr: ${experiment.lr}

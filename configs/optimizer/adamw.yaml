@@ -1,5 +1,5 @@
 defaults:
-  - adamw_schema   # the schema (oldpf_td/config_schema.py): keys and types checked at composition
+  - adamw_schema   # the schema (oldpf_td/experiments/config_schema.py): keys and types checked at composition
   - _self_
 name: adamw
 lr: ${experiment.lr}

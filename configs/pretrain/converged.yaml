@@ -1,8 +1,8 @@
 # A pre-training that converges: held-out validation (parameters chosen by it), a cosine
-# schedule, adaptive gradient clipping and a guard against blow-ups (oldpf_td.pretrain_guard).
+# schedule, adaptive gradient clipping and a guard against blow-ups (oldpf_td.offline_profile).
 defaults:
   - paper
-  - converged_schema   # its schema (oldpf_td/config_schema.py), after paper's
+  - converged_schema   # its schema (oldpf_td/experiments/config_schema.py), after paper's
   - _self_
 profile: converged
 objective: likelihood      # each component fitted by teacher-forced maximum likelihood (fast, converges)

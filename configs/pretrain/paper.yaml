@@ -1,6 +1,6 @@
 # The published protocol: one epoch of 50 steps with batch 10, the last parameters kept.
 defaults:
-  - paper_schema   # the schema (oldpf_td/config_schema.py): keys and types checked at composition
+  - paper_schema   # the schema (oldpf_td/experiments/config_schema.py): keys and types checked at composition
   - _self_
 profile: paper
 trajectories: 500

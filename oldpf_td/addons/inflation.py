@@ -113,13 +113,13 @@ def calibrate_inflation(
     Returns:
         The :class:`InflationChoice`; the filter is left at the chosen factors.
 
-    >>> from oldpf_td.modules.known import linear_gaussian_model
+    >>> from oldpf_td.modules.linear_gaussian import known_linear_gaussian
     >>> from oldpf_td.modules.filter import build_filter
     >>> from oldpf_td.modules.nfdpf import flow_dynamics
     >>> from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
     >>> params = lgssm_params(2, "online", "code")
     >>> data = simulate_lgssm(params, 8, 20, generator=torch.Generator().manual_seed(0))
-    >>> _, measurement, prior = linear_gaussian_model(params)
+    >>> _, measurement, prior = known_linear_gaussian(params)
     >>> pf = build_filter(dynamics=flow_dynamics(2, scale=0.01), measurement=measurement, prior=prior,
     ...                   num_particles=64)
     >>> choice = calibrate_inflation(pf, data, [1.0, 10.0, 100.0])

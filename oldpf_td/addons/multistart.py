@@ -44,10 +44,10 @@ def widen_to_starts(
     ``starts[c - 1]`` for ``c >= 1`` (``c = 0`` keeps the pre-trained value). Buffers
     (shared by all members) are copied as they are.
 
-    >>> from oldpf_td.data.tracking import tracking_params
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import tracking_params
     >>> from oldpf_td.modules.filter import build_filter
     >>> from oldpf_td.modules.priors import GaussianPrior
-    >>> from oldpf_td.modules.tracking_models import TrackingDynamics, TrackingMeasurement
+    >>> from oldpf_td.experiments.tasks.tracking.models import TrackingDynamics, TrackingMeasurement
     >>> def known(e):
     ...     return build_filter(dynamics=TrackingDynamics(tracking_params("pretrain"), 100.0, True, e),
     ...                         measurement=TrackingMeasurement(tracking_params("pretrain")),

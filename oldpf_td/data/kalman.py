@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from oldpf_td.data.lgssm import LGSSMParams
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 
 __all__ = ["KalmanResult", "kalman_filter"]
 

@@ -13,15 +13,14 @@ The model of the paper's first experiment is::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from tensordict import TensorDict
+
+from oldpf_td.modules.linear_gaussian import LGSSMParams
 
 __all__ = [
     "STAGES",
     "VARIANTS",
-    "LGSSMParams",
     "lgssm_params",
     "simulate_lgssm",
     "simulate_lgssm_with_initial",
@@ -29,108 +28,6 @@ __all__ = [
 
 STAGES = ("pretrain", "online")
 VARIANTS = ("paper", "code")
-
-
-def _check_square(name: str, value: torch.Tensor, size: int) -> None:
-    if value.shape != (size, size):
-        raise ValueError(f"{name}: expected shape ({size}, {size}), got {tuple(value.shape)}")
-
-
-@dataclass(frozen=True)
-class LGSSMParams:
-    """Parameters of a linear Gaussian state-space model.
-
-    Attributes:
-        transition: ``A``, shape ``(dx, dx)``.
-        transition_cov: ``Q``, the covariance of the process noise, shape ``(dx, dx)``.
-        emission: ``C``, shape ``(dy, dx)``.
-        emission_cov: ``R``, the covariance of the observation noise, shape ``(dy, dy)``.
-        initial_mean: ``m0``, the mean of ``x_0``, shape ``(dx,)``.
-        initial_cov: ``P0``, the covariance of ``x_0``, shape ``(dx, dx)``.
-
-    All six tensors must share one floating dtype and one device.
-
-    >>> p = LGSSMParams(torch.eye(2), torch.eye(2), torch.ones(1, 2), torch.eye(1),
-    ...                 torch.zeros(2), torch.eye(2))
-    >>> p.state_dim, p.obs_dim
-    (2, 1)
-    >>> p.to(dtype=torch.float64).transition.dtype
-    torch.float64
-    >>> LGSSMParams(torch.eye(2), torch.eye(3), torch.ones(1, 2), torch.eye(1),
-    ...             torch.zeros(2), torch.eye(2))
-    Traceback (most recent call last):
-        ...
-    ValueError: transition_cov: expected shape (2, 2), got (3, 3)
-    """
-
-    transition: torch.Tensor
-    transition_cov: torch.Tensor
-    emission: torch.Tensor
-    emission_cov: torch.Tensor
-    initial_mean: torch.Tensor
-    initial_cov: torch.Tensor
-
-    def __post_init__(self) -> None:
-        names = ("transition", "transition_cov", "emission", "emission_cov", "initial_mean", "initial_cov")
-        for name in names:
-            value = getattr(self, name)
-            if not isinstance(value, torch.Tensor):
-                raise ValueError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
-            if not value.is_floating_point():
-                raise ValueError(f"{name}: expected a floating-point tensor, got dtype {value.dtype}")
-        if self.transition.dim() != 2 or self.transition.shape[0] != self.transition.shape[1]:
-            raise ValueError(f"transition: expected shape (dx, dx), got {tuple(self.transition.shape)}")
-        dx = self.transition.shape[0]
-        if self.emission.dim() != 2 or self.emission.shape[1] != dx:
-            raise ValueError(f"emission: expected shape (dy, {dx}), got {tuple(self.emission.shape)}")
-        dy = self.emission.shape[0]
-        _check_square("transition_cov", self.transition_cov, dx)
-        _check_square("emission_cov", self.emission_cov, dy)
-        _check_square("initial_cov", self.initial_cov, dx)
-        if self.initial_mean.shape != (dx,):
-            raise ValueError(f"initial_mean: expected shape ({dx},), got {tuple(self.initial_mean.shape)}")
-        dtypes = {getattr(self, n).dtype for n in names}
-        devices = {getattr(self, n).device for n in names}
-        if len(dtypes) != 1:
-            raise ValueError(f"all parameters: expected one dtype, got {sorted(str(d) for d in dtypes)}")
-        if len(devices) != 1:
-            raise ValueError(f"all parameters: expected one device, got {sorted(str(d) for d in devices)}")
-
-    @property
-    def state_dim(self) -> int:
-        """The state dimension ``dx``."""
-        return self.transition.shape[0]
-
-    @property
-    def obs_dim(self) -> int:
-        """The observation dimension ``dy``."""
-        return self.emission.shape[0]
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """The dtype shared by all parameters."""
-        return self.transition.dtype
-
-    @property
-    def device(self) -> torch.device:
-        """The device shared by all parameters."""
-        return self.transition.device
-
-    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> LGSSMParams:
-        """A copy with every tensor cast to ``dtype`` and/or moved to ``device``."""
-        return LGSSMParams(
-            *(
-                t.to(dtype=dtype, device=device)
-                for t in (
-                    self.transition,
-                    self.transition_cov,
-                    self.emission,
-                    self.emission_cov,
-                    self.initial_mean,
-                    self.initial_cov,
-                )
-            )
-        )
 
 
 def lgssm_params(

@@ -29,8 +29,13 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from oldpf_td.checks import check_output, require_method
-from oldpf_td.modules.fastpath import any_on_host, host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import current_mode, marginal_log_density, pairwise_log_density
+from oldpf_td.modules.tensordict_shortcuts import (
+    any_on_host,
+    host_reads_are_cheap,
+    new_particles,
+    set_computed,
+)
 
 __all__ = [
     "Estimate",
@@ -69,7 +74,7 @@ class Propose(TensorDictModuleBase):
     another shape raises a ``ValueError`` naming the model and the shape expected.
 
     >>> from tensordict import TensorDict
-    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics
     >>> td = TensorDict({"particles": TensorDict({"x": torch.zeros(2, 4, 3)}, [2, 4]),
     ...                  "observation": torch.zeros(2, 3)}, [2])
     >>> Propose(None, random_walk_dynamics(3))(td)["candidates", "x"].shape
@@ -175,7 +180,7 @@ class Propose(TensorDictModuleBase):
 def transition_log_prob(dynamics: nn.Module, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
     """``dynamics.log_prob(x, x_prev)`` ``(B, N)``, its shape checked (:func:`~oldpf_td.checks.check_output`).
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics
     >>> transition_log_prob(random_walk_dynamics(2), torch.zeros(3, 4, 2), torch.zeros(3, 4, 2)).shape
     torch.Size([3, 4])
     """
@@ -199,7 +204,7 @@ def pairwise_transition_log_prob(dynamics: nn.Module, x: torch.Tensor, x_prev: t
     ``pairwise_log_prob`` where it has one (its orientation checked once per model), else
     ``log_prob`` on the expanded pairs (with a warning, once per class).
 
-    >>> from oldpf_td.modules.known import linear_gaussian_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import linear_gaussian_dynamics
     >>> dynamics = linear_gaussian_dynamics(torch.eye(1), torch.eye(1))
     >>> pairwise_transition_log_prob(dynamics, torch.zeros(2, 3, 1), torch.zeros(2, 4, 1)).shape
     torch.Size([2, 3, 4])
@@ -254,7 +259,7 @@ def check_pairwise_orientation(dynamics: nn.Module, x: torch.Tensor, x_prev: tor
         x: new particles ``(B, N, d_x)``.
         x_prev: previous particles ``(B, M, d_x)``.
 
-    >>> from oldpf_td.modules.known import linear_gaussian_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import linear_gaussian_dynamics
     >>> dynamics = linear_gaussian_dynamics(2.0 * torch.eye(1), torch.eye(1))
     >>> check_pairwise_orientation(dynamics, torch.randn(1, 3, 1), torch.randn(1, 3, 1))
     """

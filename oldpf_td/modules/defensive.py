@@ -23,7 +23,7 @@ impossible. Recovery needs two principled pieces, used together:
 bootstrap filter with a defensive share), and :class:`IndependentGaussian` is a broad
 state-independent density (a birth density, or a defensive proposal).
 
->>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+>>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
 >>> from oldpf_td.modules.filter import build_filter
 >>> from oldpf_td.modules.priors import GaussianPrior
 >>> dynamics = random_walk_dynamics(2)
@@ -119,7 +119,7 @@ class RobustTransition(nn.Module):
             stands for the dynamics' (it hands back the value it computed for the mixture
             proposal; ``None``: ``dynamics.log_prob``). :func:`defend` passes it.
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics
     >>> birth = IndependentGaussian(torch.zeros(2), 10 * torch.ones(2))
     >>> r = RobustTransition(random_walk_dynamics(2), birth, 0.01)
     >>> far = torch.full((1, 1, 2), 50.0)
@@ -164,7 +164,7 @@ class TransitionProposal(nn.Module):
     by reference, not registered, so their parameters belong to the filter's dynamics only
     (freezing the proposal does not freeze them).
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics
     >>> q = TransitionProposal(random_walk_dynamics(2))
     >>> x, log_q = q.sample(torch.zeros(3, 4, 2), torch.zeros(3, 2))
     >>> torch.allclose(log_q, q.log_prob(x, torch.zeros(3, 4, 2), torch.zeros(3, 2)))
@@ -212,7 +212,7 @@ class MixtureProposal(nn.Module):
         main: the proposal used most of the time (a learned proposal, or
             :class:`TransitionProposal`).
         defensive: a broad or observation-driven proposal (e.g. :class:`IndependentGaussian`
-            or :class:`~oldpf_td.modules.tracking_models.SensorInversionProposal`).
+            or :class:`~oldpf_td.experiments.tasks.tracking.models.SensorInversionProposal`).
         fraction: the defensive share ``0 < fraction < 1``.
     """
 
@@ -268,7 +268,7 @@ def defend(
         fraction: the defensive proposal's share of the particles (see :class:`MixtureProposal`).
         jump: the jump probability of :class:`RobustTransition`.
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics
     >>> broad = IndependentGaussian(torch.zeros(2), torch.full((2,), 10.0))
     >>> dynamics, proposal = defend(random_walk_dynamics(2), None, broad, broad)
     >>> type(dynamics).__name__, type(proposal.main).__name__

@@ -24,10 +24,10 @@ from torch import nn
 from oldpf_td.checks import check_integer, check_output, require_method
 from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
-from oldpf_td.modules.fastpath import new_particles, set_computed
-from oldpf_td.modules.fused import FusedStep, Labels, fuse
+from oldpf_td.modules.fused_step import FusedStep, Labels, fuse
 from oldpf_td.modules.gradients import CLOUD_KEEPING_MODES, current_mode, detaches_values
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, DEFAULT_ESS_THRESHOLD, Resampler
+from oldpf_td.modules.tensordict_shortcuts import new_particles, set_computed
 
 __all__ = [
     "OPTIONAL_STEP_OUTPUT_KEYS",
@@ -118,7 +118,7 @@ def build_filter(
     A model's outputs are checked at the filter's boundary when it runs: a shape other than
     the protocol's (``docs/model-protocol.md``) raises a ``ValueError`` naming the model.
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
     ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=50)
@@ -336,21 +336,21 @@ class ParticleFilter(nn.Module):
             :data:`OPTIONAL_STEP_OUTPUT_KEYS` (``None``: all that the step writes). Fewer
             outputs cost less a step (``benchmarks/floor_speed.py``).
         fused: whether a window runs the step fused, its modules' functions called on plain
-            tensors with no TensorDict inside the loop (:mod:`~oldpf_td.modules.fused`: the
+            tensors with no TensorDict inside the loop (:mod:`~oldpf_td.modules.fused_step`: the
             same draws, outputs and gradients, less overhead a step): ``None`` wherever the
             step allows it (:func:`build_filter`'s composition of the library's own modules,
             no hooks, not the ``marginal`` gradient; otherwise the generic step), ``True``
             always (a ``ValueError`` saying why where the step does not allow it), ``False``
             never. An attribute, which may be changed.
         compile_step: run each step of the fused step through ``torch.compile``
-            (:func:`~oldpf_td.modules.fused.compiled_steps`: the same random draws, outputs
+            (:func:`~oldpf_td.modules.fused_step.compiled_steps`: the same random draws, outputs
             equal to float tolerance rather than to the bit). The first window of each new
             shape, gradient mode or model compiles (seconds to a minute on a CPU, less from
             inductor's disk cache); after that a step costs less where the per-operation
             overhead dominates, as for the flow filters at few streams
             (``benchmarks/nfdpf_floor.py``, ``docs/speed.md``). Needs a step that runs fused
             (a ``ValueError`` saying why otherwise). Pre-training such a filter with the
-            likelihood objective compiles its densities too (:func:`~oldpf_td.training.pretrain`).
+            likelihood objective compiles its densities too (:func:`~oldpf_td.offline.pretrain`).
             An attribute, which may be changed.
         compile_unroll: with ``compile_step``, the steps of a window that each compiled call
             runs, unrolled into one graph (the last call of a window runs the rest; one with
@@ -365,7 +365,7 @@ class ParticleFilter(nn.Module):
 
     >>> from tensordict.nn import TensorDictSequential
     >>> from oldpf_td.modules import components as c
-    >>> from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.resampling import Resampler
     >>> dynamics, measurement = random_walk_dynamics(2), identity_measurement(2)
@@ -418,7 +418,7 @@ class ParticleFilter(nn.Module):
     def dynamics(self) -> nn.Module:
         """The step's dynamic model (the first component holding one), to read learned values.
 
-        >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+        >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
         >>> from oldpf_td.modules.priors import GaussianPrior
         >>> dyn, meas = random_walk_dynamics(2), identity_measurement(2)
         >>> pf = build_filter(dynamics=dyn, measurement=meas,

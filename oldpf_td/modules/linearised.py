@@ -2,7 +2,7 @@
 
 The locally optimal proposal ``p(x_t | x_{t-1}, y_t) ∝ p(x_t | x_{t-1}) g(y_t | x_t)`` is
 Gaussian and exact when the sensor is linear
-(:class:`~oldpf_td.modules.linear_gaussian.LinearGaussianProposal`). With a nonlinear sensor
+(:class:`~oldpf_td.modules.learned_linear_gaussian.LinearGaussianProposal`). With a nonlinear sensor
 ``y = h(x) + v``, ``v ~ N(0, diag(r^2))``, :class:`LinearisedGaussianProposal` linearises
 ``h`` at each particle's predicted mean ``mu = m(x_{t-1})`` (one extended-Kalman update a
 particle, the "EKF proposal" of Doucet, Godsill and Andrieu, 2000):
@@ -21,8 +21,8 @@ The linearisation point is a constant for the gradient (``H`` is computed on a d
 ``mu``); the draw is reparameterised through ``mu``, ``q``, ``r`` and the residual.
 
 >>> from oldpf_td.data.lgssm import lgssm_params
->>> from oldpf_td.modules.linear_gaussian import linear_gaussian_models
->>> q = LinearisedGaussianProposal(*linear_gaussian_models(lgssm_params(2)))
+>>> from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian
+>>> q = LinearisedGaussianProposal(*learned_linear_gaussian(lgssm_params(2)))
 >>> x, log_q = q.sample(torch.zeros(3, 5, 2), torch.ones(3, 2))
 >>> x.shape, torch.allclose(log_q, q.log_prob(x, torch.zeros(3, 5, 2), torch.ones(3, 2)), atol=1e-5)
 (torch.Size([3, 5, 2]), True)
@@ -67,7 +67,7 @@ class LinearisedGaussianProposal(nn.Module):
     """``q(x_t | x_{t-1}, y_t)``: one extended-Kalman update a particle (see the module docstring).
 
     The models are read, not owned (as in
-    :class:`~oldpf_td.modules.linear_gaussian.LinearGaussianProposal`): their parameters belong
+    :class:`~oldpf_td.modules.learned_linear_gaussian.LinearGaussianProposal`): their parameters belong
     to the filter's dynamics and measurement, and freezing "proposal" freezes nothing.
 
     Args:

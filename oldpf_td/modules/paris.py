@@ -44,7 +44,7 @@ particles and of the cloud before the last resampling), as ``recursive``; see
 
 >>> import torch
 >>> from tensordict import TensorDict
->>> from oldpf_td.modules.known import linear_gaussian_dynamics
+>>> from oldpf_td.modules.linear_gaussian import linear_gaussian_dynamics
 >>> from oldpf_td.modules.gradients import resampling_gradient_mode
 >>> step = BackwardSmoothing(linear_gaussian_dynamics(torch.eye(1), torch.eye(1)), draws=2)
 >>> root = TensorDict({"particles": TensorDict({"x": torch.zeros(1, 3, 1),
@@ -319,7 +319,7 @@ def with_backward_smoothing(
         TypeError: a step without a :class:`~oldpf_td.modules.components.Propose` module (the
             dynamics) or a :class:`~oldpf_td.modules.resampling.Resampler`.
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.filter import build_filter
     >>> pf = build_filter(dynamics=random_walk_dynamics(1), measurement=identity_measurement(1),

@@ -36,7 +36,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from oldpf_td.modules.fastpath import any_on_host, host_reads_are_cheap, new_particles, set_computed
 from oldpf_td.modules.gradients import (
     CLOUD_DIAGONAL,
     CLOUD_KEEPING_MODES,
@@ -45,6 +44,12 @@ from oldpf_td.modules.gradients import (
     CLOUD_X,
     PARIS_STATISTIC,
     current_mode,
+)
+from oldpf_td.modules.tensordict_shortcuts import (
+    any_on_host,
+    host_reads_are_cheap,
+    new_particles,
+    set_computed,
 )
 from oldpf_td.modules.transport import OTOptions, transport_cloud
 

@@ -172,7 +172,7 @@ class OnlineELBOLoss(LossModule):
         ``(B, L)``, and the final ``particles`` (detached, batch ``[B, N]``).
 
     >>> import torch
-    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.filter import build_filter
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),

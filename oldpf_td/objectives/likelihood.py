@@ -12,7 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.modules.fused import recompile_limit
+from oldpf_td.modules.fused_step import recompile_limit
 from oldpf_td.objectives.elbo import OnlineELBOLoss
 
 __all__ = [
@@ -60,7 +60,7 @@ class ComponentLikelihoodLoss(LossModule):
             same values to float tolerance; a first call compiles, then a step costs less where
             per-operation overhead dominates, as at one filter's few hundred rows).
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.filter import build_filter
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
@@ -136,9 +136,9 @@ def has_density(dynamics: torch.nn.Module, x: torch.Tensor, x_prev: torch.Tensor
     """Whether ``dynamics.log_prob`` exists: a model without a density says so by raising
     ``NotImplementedError`` (asked once per model, without gradient).
 
-    >>> from oldpf_td.data.tracking import initial_state, tracking_params
-    >>> from oldpf_td.modules.known import random_walk_dynamics
-    >>> from oldpf_td.modules.tracking_models import TrackingDynamics
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import initial_state, tracking_params
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics
+    >>> from oldpf_td.experiments.tasks.tracking.models import TrackingDynamics
     >>> x = initial_state(tracking_params("online"), 3)[:, None]
     >>> has_density(TrackingDynamics(tracking_params("online")), x, x)
     False
@@ -170,7 +170,7 @@ def component_log_density(
     """The summed log-densities of the labelled rows under each component
     (:func:`filter_components`; the dynamics' only ``with_dynamics``).
 
-    >>> from oldpf_td.modules.known import identity_measurement, random_walk_dynamics
+    >>> from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
     >>> components = {"dynamics": random_walk_dynamics(1), "proposal": None,
     ...               "measurement": identity_measurement(1)}
     >>> x = torch.zeros(2, 1, 1)
@@ -209,7 +209,7 @@ class WindowLikelihoodLoss(LossModule):
         particle_filter: the filter whose components are fitted.
         ensemble_size: ``E`` independent members (member-contiguous rows), or ``None``.
 
-    >>> from oldpf_td.modules.known import random_walk_dynamics, identity_measurement
+    >>> from oldpf_td.modules.linear_gaussian import random_walk_dynamics, identity_measurement
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> from oldpf_td.modules.filter import build_filter
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),

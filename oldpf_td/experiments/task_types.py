@@ -1,8 +1,9 @@
 """What a task is (:class:`Task`) and what it yields (:class:`ExperimentData`).
 
-This module sits below the task registry (:mod:`oldpf_td.tasks`) and below the modules that
-hold the built-in tasks' parts (:mod:`oldpf_td.filters`, :mod:`oldpf_td.baselines`): they
-import the two types from here, and :mod:`oldpf_td.tasks` imports their parts to register
+This module sits below the task registry (:mod:`oldpf_td.experiments.registry`) and below the modules that
+hold the built-in tasks' parts (:mod:`oldpf_td.experiments.filters_from_config`,
+:mod:`oldpf_td.experiments.baselines`): they
+import the two types from here, and :mod:`oldpf_td.experiments.registry` imports their parts to register
 the built-in tasks. The data carry their task (:attr:`ExperimentData.task`), so the code that
 builds a filter or a reference for them reads it there and never looks the registry up: one
 registry, and no import cycle.
@@ -25,7 +26,7 @@ __all__ = ["ExperimentData", "FilterBuilder", "ReferenceErrors", "Task"]
 
 #: ``builder(data, filter_cfg, num_particles, common) -> ParticleFilter``: the task's filter for
 #: the ``filter`` config section; ``common`` holds the NF-DPF settings that
-#: :func:`~oldpf_td.filters.make_filter` reads from the section (``resampler``, a
+#: :func:`~oldpf_td.experiments.filters_from_config.make_filter` reads from the section (``resampler``, a
 #: :class:`~oldpf_td.modules.resampling.Resampler`, ``ensemble_size``, ``hidden``, ...).
 FilterBuilder = Callable[["ExperimentData", Any, int, dict[str, Any]], "ParticleFilter"]
 #: ``reference(data, variant, particles, noise_inflation, window) -> errors (E, T)``: the
@@ -37,7 +38,7 @@ ReferenceErrors = Callable[["ExperimentData", str, int, float, int], torch.Tenso
 class Task:
     """A task: everything that differs from one experiment to another, in one registration.
 
-    :func:`~oldpf_td.tasks.register_task` adds one to the registry; ``experiment.name`` in a
+    :func:`~oldpf_td.experiments.registry.register_task` adds one to the registry; ``experiment.name`` in a
     config selects it.
 
     Attributes:
@@ -58,7 +59,7 @@ class Task:
         obs_norm: whether the online observation re-normalisation (``online_obs_norm``) makes
             sense for the task's observations (not for an angle).
 
-    >>> from oldpf_td.tasks import get_task
+    >>> from oldpf_td.experiments.registry import get_task
     >>> lgssm = get_task("lgssm")
     >>> lgssm.exact_reference, lgssm.obs_norm, get_task("tracking").exact_reference
     ('reference_kalman', True, None)

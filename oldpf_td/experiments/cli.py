@@ -7,11 +7,10 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for hydra.main)
-from oldpf_td.baselines import INVERSION, baseline_errors
-from oldpf_td.experiments import run_experiment
-from oldpf_td.loggers import close_logger, make_logger
-from oldpf_td.reporting import (
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema for hydra.main)
+from oldpf_td.experiments.baselines import INVERSION, baseline_errors
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.reporting import (
     baseline_summaries,
     format_baselines,
     format_table,
@@ -20,8 +19,9 @@ from oldpf_td.reporting import (
     pretraining_summary,
     write_results,
 )
+from oldpf_td.experiments.runner import run_experiment
+from oldpf_td.loggers import close_logger, make_logger
 from oldpf_td.runtime import configure_cpu
-from oldpf_td.tasks import experiment_data
 
 __all__ = ["pretraining_time", "run_and_report", "run_baseline_errors", "run_baselines"]
 
@@ -71,7 +71,7 @@ def pretraining_time(result: dict) -> str:
 
 
 def run_baseline_errors(cfg: DictConfig, seeds: list[int]) -> dict:
-    """The per-step errors of :func:`~oldpf_td.baselines.baseline_errors` on the run's streams."""
+    """The per-step errors of :func:`~oldpf_td.experiments.baselines.baseline_errors` on the run's streams."""
     references = list(cfg.baselines.references)
     data = experiment_data(cfg, seeds)
     return baseline_errors(data, cfg.experiment.variant, references)

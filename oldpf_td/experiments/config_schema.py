@@ -8,7 +8,8 @@ the value the YAML gives (``tests/test_config_schema.py`` checks that they agree
 YAML may leave out is ``Optional[...] = None``.
 
 Importing this module registers the schemas (:func:`register_configs`, idempotent); the places
-that compose configs import it: :mod:`oldpf_td.cli`, :mod:`oldpf_td.reproduction`, the tests'
+that compose configs import it: :mod:`oldpf_td.experiments.cli`,
+:mod:`oldpf_td.experiments.reproduction`, the tests'
 ``conftest.py`` and the benchmarks and studies that call ``hydra.compose``.
 
 >>> from omegaconf import OmegaConf
@@ -170,7 +171,7 @@ class PaperPretrainConfig:
 @dataclass
 class ConvergedPretrainConfig(PaperPretrainConfig):
     """``pretrain/converged``: validation, a cosine schedule, clipping and a guard
-    (:class:`~oldpf_td.pretrain_guard.ConvergedOptions` reads these keys)."""
+    (:class:`~oldpf_td.offline_profile.ConvergedOptions` reads these keys)."""
 
     profile: str = "converged"
     objective: str = "likelihood"
@@ -287,7 +288,7 @@ class OnlineJobConfig(_RunKeys):
     """``online_tracking`` and ``online_lgssm``: pre-train, then run the methods online."""
 
     # LgssmExperimentConfig | TrackingExperimentConfig, typed by the option, or the section of a
-    # task registered from outside (oldpf_td.tasks.register_task) with its own option in the
+    # task registered from outside (oldpf_td.experiments.registry.register_task) with its own option in the
     # ConfigStore; `name` is any registered task's, checked against the registry when the data are
     # made (the schema lists no task: a task registered at run time runs from a config)
     experiment: Any = MISSING
@@ -306,7 +307,7 @@ class ReproduceReferenceConfig:
 @dataclass
 class ReproduceConfig(_RunKeys):
     """``reproduce`` (``benchmarks/reproduce.py``): the paper's tables for many seeds; the
-    experiment of each setting is filled in by :func:`~oldpf_td.reproduction.setting_config`."""
+    experiment of each setting is filled in by :func:`~oldpf_td.experiments.reproduction.setting_config`."""
 
     variant: str = "code"
     settings: list[str] = field(default_factory=lambda: ["lgssm2", "lgssm5", "lgssm10", "tracking"])

@@ -2,7 +2,7 @@
 
 :func:`pretrain` fits a filter on labelled trajectories, by its filtering error (the paper's
 objective) or by each component's likelihood (``objective="likelihood"``, the converged profile
-of :mod:`oldpf_td.pretrain_guard`). Online learning is in :mod:`oldpf_td.online`, the optimiser
+of :mod:`oldpf_td.offline_profile`). Online learning is in :mod:`oldpf_td.online`, the optimiser
 helpers in :mod:`oldpf_td.optim`.
 """
 
@@ -18,16 +18,9 @@ from torch import nn
 from oldpf_td.addons.best_members import BestMembers
 from oldpf_td.addons.replay import member_orders
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.modules.fused import recompile_limit
+from oldpf_td.modules.fused_step import recompile_limit
 from oldpf_td.objectives import ComponentLikelihoodLoss, SupervisedLoss
-from oldpf_td.optim import (
-    check_grad_clip,
-    clip_gradients,
-    guard_finite,
-    member_norms,
-    total_norm,
-)
-from oldpf_td.pretrain_guard import (
+from oldpf_td.offline_profile import (
     AdaptiveClip,
     ConvergedOptions,
     LossNoise,
@@ -35,15 +28,19 @@ from oldpf_td.pretrain_guard import (
     PretrainReport,
     cosine_factor,
 )
+from oldpf_td.optim import (
+    check_grad_clip,
+    clip_gradients,
+    guard_finite,
+    member_norms,
+    total_norm,
+)
 
 __all__ = [
-    "PAPER_METHODS",
     "PRETRAIN_OBJECTIVES",
     "pretrain",
 ]
 
-#: The paper's three methods (the default of every run config).
-PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
 #: Pre-training objectives: the filtering error (the paper's) or each component's likelihood.
 PRETRAIN_OBJECTIVES = ("filter", "likelihood")
 
@@ -102,10 +99,10 @@ def pretrain(
     did not lower the lost seeds (``docs/results/README.md``).
 
     ``converged`` (with ``validation``, held-out trajectories laid out like
-    ``trajectories``) adds the converged profile of :mod:`oldpf_td.pretrain_guard`: a cosine
+    ``trajectories``) adds the converged profile of :mod:`oldpf_td.offline_profile`: a cosine
     schedule, adaptive gradient clipping, the blow-up guard and the choice of each member's
     parameters by validation loss; ``report`` receives what happened
-    (:class:`~oldpf_td.pretrain_guard.PretrainReport`). The learning rate is put back to its
+    (:class:`~oldpf_td.offline_profile.PretrainReport`). The learning rate is put back to its
     starting value at the end, for the online stage.
 
     ``objective="likelihood"`` minimises

@@ -8,7 +8,8 @@ gives, per seed and step:
   on the linear Gaussian task; on tracking a bootstrap filter with ``n`` particles);
 - ``observation_inversion``: the best memoryless estimate that knows the sensor: each
   observation inverted alone with the true sensor's constants, no dynamics, no filter (on
-  tracking, :func:`~oldpf_td.data.tracking.invert_observations`; on the linear Gaussian task
+  tracking, :func:`~oldpf_td.experiments.tasks.tracking.simulator.invert_observations`; on the
+  linear Gaussian task
   the least-squares ``C^+ y``). A filter that knows the sensor earns its dynamics only below it;
 - ``constant_prior_mean``: the constant estimate at the initial distribution's mean (what a
   filter that never moves scores);
@@ -23,13 +24,8 @@ from typing import Any
 
 import torch
 
-from oldpf_td.data.kalman import kalman_filter
-from oldpf_td.data.lgssm import lgssm_params
-from oldpf_td.data.tracking import invert_observations
-from oldpf_td.data.windows import RollingWindows
-from oldpf_td.modules.tracking_models import bootstrap_tracking_filter
+from oldpf_td.experiments.task_types import ExperimentData
 from oldpf_td.online import step_errors
-from oldpf_td.task_types import ExperimentData
 
 __all__ = [
     "INVERSION",
@@ -37,12 +33,8 @@ __all__ = [
     "baseline_errors",
     "constant_errors",
     "inversion_errors",
-    "invert_lgssm",
-    "invert_tracking",
-    "kalman_reference",
     "optimal_reference_errors",
     "prior_mean",
-    "true_tracking_reference",
 ]
 
 #: The name of the unattainable stream-mean constant (the ``*`` marks it).
@@ -73,7 +65,7 @@ def optimal_reference_errors(
     The Kalman filter (float64) for the linear Gaussian model; for tracking, a
     bootstrap filter with the true online model, ``particles`` particles and
     process noise inflated by ``noise_inflation``, started from the same box as
-    the learned filters. Another task's is its :attr:`~oldpf_td.task_types.Task.reference`
+    the learned filters. Another task's is its :attr:`~oldpf_td.experiments.task_types.Task.reference`
     (read from ``data.task``).
     """
     reference = data.task.reference
@@ -82,56 +74,12 @@ def optimal_reference_errors(
     return reference(data, variant, particles, noise_inflation, window)
 
 
-def kalman_reference(
-    data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
-) -> torch.Tensor:
-    """The ``lgssm`` task's reference: the Kalman filter (float64) of the true online model
-    (``particles``, ``noise_inflation`` and ``window`` unused)."""
-    stream = data.stream
-    d = stream.get("state").shape[-1]
-    params = lgssm_params(d, "online", variant, dtype=torch.float64)
-    result = kalman_filter(params, stream.get("observation").double())
-    return step_errors(result.means, stream.get("state").double()).float()
-
-
-def true_tracking_reference(
-    data: ExperimentData, variant: str, particles: int, noise_inflation: float, window: int
-) -> torch.Tensor:
-    """The ``tracking`` task's reference: a bootstrap filter with the true online model,
-    ``particles`` particles, the process noise inflated by ``noise_inflation``, resampling
-    every step, run ``window`` steps a call."""
-    stream = data.stream
-    pf = bootstrap_tracking_filter(
-        data.params["online"], particles, data.prior, noise_inflation, ess_threshold=1.0  # every step
-    )
-    errors, state = [], None
-    with torch.no_grad():
-        for chunk in RollingWindows(stream, window):
-            outputs, state = pf(chunk, state)
-            errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
-    return torch.cat(errors, 1)
-
-
-def invert_tracking(data: ExperimentData) -> torch.Tensor:
-    """The ``tracking`` task's inversion: each bearing and range inverted alone with the true
-    sensor (the first velocity at the prior's mean)."""
-    first_velocity = prior_mean(data.prior)[2:4]
-    return invert_observations(data.stream.get("observation"), data.params["online"], first_velocity)
-
-
-def invert_lgssm(data: ExperimentData) -> torch.Tensor:
-    """The ``lgssm`` task's inversion: the least-squares ``C^+ y`` of each observation."""
-    emission = data.params["online"].emission.to(torch.float64)
-    observation = data.stream.get("observation").to(torch.float64)
-    return (observation @ torch.linalg.pinv(emission).mT).to(data.stream.get("state").dtype)
-
-
 def inversion_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
     """Per-step errors ``(E, T)`` of the memoryless inverted observation (see the module), under
     :data:`INVERSION`; empty for a task without an inversion.
 
     >>> from types import SimpleNamespace
-    >>> from oldpf_td.tasks import make_data
+    >>> from oldpf_td.experiments.registry import make_data
     >>> data = make_data(SimpleNamespace(name="tracking", variant="code"), [0, 1], 200, 4, 5)
     >>> errors = inversion_errors(data)[INVERSION]
     >>> errors.shape, 50 < errors.mean().item() < 400
@@ -159,12 +107,12 @@ def baseline_errors(
     """Per-step errors ``(E, T)`` of each baseline on ``data``'s streams (see the module).
 
     ``references`` lists ``{particles, noise_inflation}`` entries for the tracking reference
-    filters; a task with an exact reference (:attr:`~oldpf_td.task_types.Task.exact_reference`:
+    filters; a task with an exact reference (:attr:`~oldpf_td.experiments.task_types.Task.exact_reference`:
     the linear Gaussian task's Kalman filter) has that one row whatever the list holds, as long
     as it is not empty.
 
     >>> from types import SimpleNamespace
-    >>> from oldpf_td.tasks import make_data
+    >>> from oldpf_td.experiments.registry import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> sorted(baseline_errors(data, "code", [{"particles": 100, "noise_inflation": 1.0}]))
     ['constant_prior_mean', 'constant_stream_mean*', 'observation_inversion', 'reference_kalman']

@@ -21,13 +21,13 @@ from oldpf_td.checkpoints import (
     setup_differences,
     write_checkpoint,
 )
-from oldpf_td.filters import COMPONENTS, frozen_components, make_filter
+from oldpf_td.experiments.filters_from_config import COMPONENTS, frozen_components, make_filter
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.task_types import ExperimentData
 from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.offline import pretrain
+from oldpf_td.offline_profile import ConvergedOptions, NoProgressError, PretrainReport
 from oldpf_td.optim import make_optimizer
-from oldpf_td.pretrain_guard import ConvergedOptions, NoProgressError, PretrainReport
-from oldpf_td.task_types import ExperimentData
-from oldpf_td.tasks import experiment_data
-from oldpf_td.training import pretrain
 
 
 @dataclass
@@ -227,7 +227,7 @@ def converged_profile(
 
     >>> from types import SimpleNamespace
     >>> from omegaconf import OmegaConf
-    >>> from oldpf_td.tasks import make_data
+    >>> from oldpf_td.experiments.registry import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 10, 5)
     >>> cfg = OmegaConf.create({"profile": "converged", "validation_fraction": 0.2})
     >>> options, train, validation = converged_profile(cfg, data)

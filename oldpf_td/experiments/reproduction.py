@@ -2,7 +2,7 @@
 
 Each *setting* (``lgssm2``, ``lgssm5``, ``lgssm10``, ``tracking``) runs all its
 seeds as one ensemble of independent filters in a single vectorised pass
-(:func:`oldpf_td.experiments.run_experiment` with ``seeds``), next to an optimal
+(:func:`oldpf_td.experiments.runner.run_experiment` with ``seeds``), next to an optimal
 reference that knows the true online model: the Kalman filter for the linear
 Gaussian model, and a bootstrap particle filter with the true tracking model
 and many particles.
@@ -27,11 +27,11 @@ import torch
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-import oldpf_td.config_schema  # noqa: F401  (registers the configs' schema for benchmarks/reproduce.py)
-from oldpf_td.baselines import constant_errors, optimal_reference_errors
-from oldpf_td.experiments import check_obs_norm_supported, run_experiment
-from oldpf_td.reporting import member_last_over_lowest, member_pretraining_summary
-from oldpf_td.tasks import experiment_data
+import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema for benchmarks/reproduce.py)
+from oldpf_td.experiments.baselines import constant_errors, optimal_reference_errors
+from oldpf_td.experiments.registry import experiment_data
+from oldpf_td.experiments.reporting import member_last_over_lowest, member_pretraining_summary
+from oldpf_td.experiments.runner import check_obs_norm_supported, run_experiment
 
 __all__ = [
     "SETTINGS",
@@ -419,7 +419,7 @@ def plot_setting(result: dict[str, Any], path: Path, every: int = 25, title: str
 
 def setting_summary(result: dict[str, Any], epochs: int) -> str:
     """Two lines on one setting's run: its time and pre-training loss per epoch, and each seed's
-    pre-training (:func:`~oldpf_td.reporting.member_pretraining_summary`).
+    pre-training (:func:`~oldpf_td.experiments.reporting.member_pretraining_summary`).
 
     >>> result = {"setting": "lgssm2", "seconds": 12.3, "pretrain_losses": [4.0, 2.0, 3.0, 1.0],
     ...           "pretrain_member_losses": [[2.0, 1.0], [1.0, 0.5], [2.0, 0.5], [0.5, 0.5]], "seeds": [0, 1]}

@@ -3,8 +3,9 @@ their summary. The examples and the benchmarks call :func:`run_experiment` with 
 (see ``configs/``).
 
 The parts it composes live in their own modules: the task registry and the tasks' data in
-:mod:`oldpf_td.tasks`, the filters built from a config in :mod:`oldpf_td.filters`,
-pre-training (saved once) in :mod:`oldpf_td.pretraining`.
+:mod:`oldpf_td.experiments.registry`, the filters built from a config in
+:mod:`oldpf_td.experiments.filters_from_config`,
+pre-training (saved once) in :mod:`oldpf_td.experiments.run_pretraining`.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from oldpf_td.addons.replay import PretrainReplay, SupervisedReplay
 from oldpf_td.addons.selection import followed_windows, select_by_evidence, window_scores_from_errors
 from oldpf_td.data.labels import LABEL_KEY, label_mask, with_labels
 from oldpf_td.data.normalisation import RunningObservationNorm
-from oldpf_td.filters import (
+from oldpf_td.experiments.filters_from_config import (
     elbo_options,
     frozen_components,
     increment_scale,
@@ -35,18 +36,19 @@ from oldpf_td.filters import (
     make_filter,
     standardiser,
 )
+from oldpf_td.experiments.registry import get_task, task_names
+from oldpf_td.experiments.run_pretraining import (
+    saved_pretraining,
+)
+from oldpf_td.experiments.task_types import ExperimentData
 from oldpf_td.methods import get_method, method_names
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.online import OnlineLearner
 from oldpf_td.optim import NonFiniteError, make_optimizer
-from oldpf_td.pretraining import (
-    saved_pretraining,
-)
-from oldpf_td.task_types import ExperimentData
-from oldpf_td.tasks import get_task, task_names
 
 __all__ = [
     "LABEL_SCALES",
+    "PAPER_METHODS",
     "STARTS_METHODS",
     "check_obs_norm_supported",
     "experiment_methods",
@@ -62,6 +64,8 @@ __all__ = [
 
 #: ``ol_dpf`` and the oracle from several starts of the turn constant (see :func:`run_experiment`).
 STARTS_METHODS = ("ol_dpf_starts", "oracle_starts")
+#: The paper's three methods (the default of every run config).
+PAPER_METHODS = ("pretrained", "ol_dpf", "oracle")
 
 
 def experiment_methods() -> tuple[str, ...]:
@@ -120,7 +124,7 @@ def _set_online(optimizer: torch.optim.Optimizer, cfg: Any) -> None:
 
 def check_obs_norm_supported(experiment: str) -> None:
     """``online_obs_norm`` is for the tasks registered with ``obs_norm=True``
-    (:attr:`~oldpf_td.task_types.Task.obs_norm`): the linear Gaussian experiment, not tracking,
+    (:attr:`~oldpf_td.experiments.task_types.Task.obs_norm`): the linear Gaussian experiment, not tracking,
     whose bearing is an angle.
 
     >>> check_obs_norm_supported("lgssm")
@@ -144,7 +148,7 @@ def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationN
     it only (:func:`check_obs_norm_supported`): the tracking bearing is an angle.
 
     >>> from types import SimpleNamespace
-    >>> from oldpf_td.tasks import make_data
+    >>> from oldpf_td.experiments.registry import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="paper"), [0], 30, 4, 5)
     >>> observation_norm(data, True).reference_std.shape, observation_norm(data, False)
     (torch.Size([2]), None)
@@ -205,7 +209,7 @@ def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> P
     >>> from omegaconf import OmegaConf
     >>> from types import SimpleNamespace
     >>> cfg = OmegaConf.create({"replay": {"weight": 0.5, "batch_size": 1, "length": None}, "device": "cpu"})
-    >>> from oldpf_td.tasks import make_data
+    >>> from oldpf_td.experiments.registry import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> pretrain_replay(cfg, data, "ol_dpf", 0).sample().batch_size
     torch.Size([2, 5])

@@ -1,6 +1,6 @@
 """Known-model and fixed-feature components for the maneuvering-target tracking task.
 
-The true model of :mod:`oldpf_td.data.tracking` wrapped in the library's component
+The true model of :mod:`oldpf_td.experiments.tasks.tracking.simulator` wrapped in the library's component
 conventions, so a bootstrap particle filter with the true (or a mis-specified) model is
 one call away, and so known structure can be injected into learned filters piece by piece:
 
@@ -26,7 +26,12 @@ import math
 import torch
 from torch import nn
 
-from oldpf_td.data.tracking import TrackingParams, tracking_transition, turn_move, wrap_angle
+from oldpf_td.experiments.tasks.tracking.simulator import (
+    TrackingParams,
+    tracking_transition,
+    turn_move,
+    wrap_angle,
+)
 from oldpf_td.modules.defensive import IndependentGaussian
 from oldpf_td.modules.filter import ParticleFilter, build_filter
 from oldpf_td.modules.maps import FixedAffine, check_last_dim
@@ -75,7 +80,8 @@ class TrackingDynamics(nn.Module):
     ``sample(x_prev)`` draws the velocity noise ``u_t`` ``(..., 2)`` and the turn noise
     ``u_omega`` ``(...)`` from the global RNG (standard deviations
     ``params.velocity_noise_std`` and ``params.turn_noise_std``, both times
-    ``noise_inflation``) and applies :func:`~oldpf_td.data.tracking.tracking_transition`.
+    ``noise_inflation``) and applies
+    :func:`~oldpf_td.experiments.tasks.tracking.simulator.tracking_transition`.
 
     ``noise_inflation`` widens the process noise the *filter* assumes. The true noise is
     tiny (``code`` variant: std ``0.01`` on ``u_t``, ``1e-4`` on ``u_omega``), so with about
@@ -99,7 +105,7 @@ class TrackingDynamics(nn.Module):
         learn_turn: learn the turn constant ``a``.
         ensemble_size: ``E`` independent members (each its own ``a``), or ``None``.
 
-    >>> from oldpf_td.data.tracking import initial_state, tracking_params
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import initial_state, tracking_params
     >>> dyn = TrackingDynamics(tracking_params("online"), noise_inflation=100.0)
     >>> x_prev = initial_state(tracking_params("online"), 2)[:, None].expand(2, 7, 5)
     >>> dyn.sample(x_prev).shape
@@ -166,7 +172,8 @@ class KinematicMean(nn.Module):
 
     ``mean(x) = k(x) + learned(x) - x``, where ``k`` moves the position along the velocity and
     turns the velocity at the state's own turn rate over one sampling period
-    (:func:`~oldpf_td.data.tracking.turn_move`), keeping the turn rate, and ``learned`` is a
+    (:func:`~oldpf_td.experiments.tasks.tracking.simulator.turn_move`), keeping the turn rate, and
+    ``learned`` is a
     generic mean network that starts at the identity (the NF-DPF's): the model starts as the
     kinematics, and what it learns is the correction. Only the physics a user of a tracker
     knows is built in (a target moves with its velocity and turns at its turn rate); how the
@@ -207,7 +214,8 @@ class TrackingMeasurement(nn.Module):
     ``s = noise_scale`` (the noise law scaled by ``s`` in both coordinates).
 
     ``h`` is computed here rather than by
-    :func:`~oldpf_td.data.tracking.measurement_function` so that the sensor, the gain and
+    :func:`~oldpf_td.experiments.tasks.tracking.simulator.measurement_function` so that the sensor,
+    the gain and
     ``beta`` can be tensors: with ``learn_sensor`` the sensor position ``r`` is an
     ``nn.Parameter`` (initialised from ``params.sensor``), with ``learn_gain`` the gain ``g``
     and the path-loss exponent ``beta`` are (initialised from ``params.p0`` and
@@ -222,7 +230,7 @@ class TrackingMeasurement(nn.Module):
         ensemble_size: ``E`` independent members (each its own learned sensor, gain and
             ``beta``; see :mod:`oldpf_td.modules.nets`), or ``None`` for one.
 
-    >>> from oldpf_td.data.tracking import TrackingParams
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import TrackingParams
     >>> m = TrackingMeasurement(TrackingParams())
     >>> x = torch.tensor([[[12.0, 2.0, 0.0, 0.0, 0.0]]])           # 10 m east of the sensor
     >>> m.predict(x)
@@ -287,7 +295,7 @@ class TrackingMeasurement(nn.Module):
         included (the mixture's overall one for the ``paper`` variant): the spread a Gaussian
         proposal such as :class:`~oldpf_td.modules.linearised.LinearisedGaussianProposal` uses.
 
-        >>> from oldpf_td.data.tracking import TrackingParams
+        >>> from oldpf_td.experiments.tasks.tracking.simulator import TrackingParams
         >>> round(TrackingMeasurement(TrackingParams(), noise_scale=2.0).noise_std, 4)
         0.5797
         """
@@ -364,7 +372,7 @@ class SensorInversionProposal(nn.Module):
         velocity_std: spread of the velocity around the chord (m/s).
         turn_std: spread of the turn rate around the particle's previous one (rad/s).
 
-    >>> from oldpf_td.data.tracking import TrackingParams
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import TrackingParams
     >>> q = SensorInversionProposal(TrackingMeasurement(TrackingParams()))
     >>> y = torch.tensor([[-60.0, 0.5]])                        # 1 km from the sensor
     >>> x, log_q = q.sample(torch.zeros(1, 4000, 5), y)
@@ -542,7 +550,7 @@ def tracking_birth(params: TrackingParams, spread: float = 2.0) -> IndependentGa
     ``0.1`` rad/s): with the default, 2 km around the sensor, whose RSS reach it covers. The
     birth density of a :class:`~oldpf_td.modules.defensive.RobustTransition`.
 
-    >>> from oldpf_td.data.tracking import TrackingParams
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import TrackingParams
     >>> tracking_birth(TrackingParams()).scale.tolist()
     [2000.0, 2000.0, 100.0, 100.0, 0.20000000298023224]
     """
@@ -562,7 +570,7 @@ def tracking_prior(pretrain_states: torch.Tensor) -> UniformBoxPrior:
     turn-rate range does not matter there, even though the online turn rate (``a < 0``)
     lies outside it.
 
-    >>> from oldpf_td.data.tracking import simulate_tracking, tracking_params
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import simulate_tracking, tracking_params
     >>> g = torch.Generator().manual_seed(0)
     >>> data = simulate_tracking(tracking_params("pretrain"), 4, 20, generator=g)
     >>> tracking_prior(data["state"]).sample(2, 3).shape
@@ -596,7 +604,7 @@ def bootstrap_tracking_filter(
             the experiments' baseline passes ``1.0``, every step).
 
     >>> from tensordict import TensorDict
-    >>> from oldpf_td.data.tracking import simulate_tracking, tracking_params
+    >>> from oldpf_td.experiments.tasks.tracking.simulator import simulate_tracking, tracking_params
     >>> g = torch.Generator().manual_seed(0)
     >>> prior = tracking_prior(simulate_tracking(tracking_params("pretrain"), 4, 20, generator=g)["state"])
     >>> pf = bootstrap_tracking_filter(tracking_params("online"), 64, prior, noise_inflation=100.0)

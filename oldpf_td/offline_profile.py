@@ -2,7 +2,7 @@
 
 Supervised pre-training of a tracking filter is chaotic: on some seeds (and some CPUs) the
 loss falls for a few steps, then climbs to hundreds of times its lowest
-(``docs/results/report.md``). :func:`~oldpf_td.training.pretrain` with a
+(``docs/results/report.md``). :func:`~oldpf_td.offline.pretrain` with a
 :class:`ConvergedOptions` uses:
 
 - a cosine learning-rate schedule (:func:`cosine_factor`);

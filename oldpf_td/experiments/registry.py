@@ -1,16 +1,17 @@
 """The task registry, and each seed's simulated pre-training trajectories and online stream.
 
-A task is one :class:`~oldpf_td.task_types.Task`: its simulator, its parameters by stage, its
+A task is one :class:`~oldpf_td.experiments.task_types.Task`: its simulator, its parameters by stage, its
 prior, its filter builder, its reference filter and memoryless baseline, and whether the
 online observation re-normalisation suits it. :func:`register_task` adds one, and a config
 selects it by ``experiment.name``; the built-in tasks (``tracking``, ``lgssm``) are
 registered at the bottom of this module, the one place that gathers their parts.
 
-Why here, with no import cycle: :mod:`oldpf_td.filters` (the filter builders) and
-:mod:`oldpf_td.baselines` (the references) import the types from
-:mod:`oldpf_td.task_types`, below this module, and never this one; the data that
-:func:`make_data` returns carry their task (:attr:`~oldpf_td.task_types.ExperimentData.task`),
-so :func:`~oldpf_td.filters.make_filter` and :func:`~oldpf_td.baselines.baseline_errors`
+Why here, with no import cycle: :mod:`oldpf_td.experiments.filters_from_config` (the filter builders) and
+:mod:`oldpf_td.experiments.baselines` (the references) import the types from
+:mod:`oldpf_td.experiments.task_types`, below this module, and never this one; the data that
+:func:`make_data` returns carry their task (:attr:`~oldpf_td.experiments.task_types.ExperimentData.task`),
+so :func:`~oldpf_td.experiments.filters_from_config.make_filter` and
+:func:`~oldpf_td.experiments.baselines.baseline_errors`
 read the builder and the reference from the data. This module imports them to register the
 built-in tasks, and is the only registry.
 
@@ -26,13 +27,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from oldpf_td.baselines import invert_lgssm, invert_tracking, kalman_reference, true_tracking_reference
-from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
-from oldpf_td.data.tracking import simulate_tracking, tracking_params
-from oldpf_td.filters import lgssm_task_filter, tracking_task_filter
-from oldpf_td.modules.priors import UniformBoxPrior
-from oldpf_td.modules.tracking_models import tracking_prior
-from oldpf_td.task_types import ExperimentData, Task
+from oldpf_td.experiments.task_types import ExperimentData, Task
+from oldpf_td.experiments.tasks.lgssm.task import LGSSM_TASK
+from oldpf_td.experiments.tasks.tracking.task import TRACKING_TASK
 
 __all__ = [
     "PRETRAIN_STAGES",
@@ -57,7 +54,7 @@ def register_task(task: Task) -> Task:
     """Add ``task`` to the registry under its name (refusing a name already taken).
 
     A config then runs it with ``experiment.name=<task.name>`` (the ``experiment`` section is
-    the task's own: :attr:`~oldpf_td.task_types.Task.params` reads it).
+    the task's own: :attr:`~oldpf_td.experiments.task_types.Task.params` reads it).
 
     Args:
         task: the task, registered under ``task.name``.
@@ -159,32 +156,5 @@ def experiment_data(cfg: Any, seeds: int | Sequence[int]) -> ExperimentData:
     return make_data(cfg.experiment, seeds, cfg.steps, pretrain.trajectories, pretrain.length, pretrain.stage)
 
 
-register_task(
-    Task(
-        "tracking",
-        params=lambda experiment, stage: tracking_params(
-            stage,
-            experiment.variant,
-            float(getattr(experiment, "pretrain_turn", 5.0)),
-            float(getattr(experiment, "online_turn", -5.0)),
-        ),
-        simulate=simulate_tracking,
-        prior=tracking_prior,
-        filter_builder=tracking_task_filter,
-        reference=true_tracking_reference,
-        inversion=invert_tracking,
-    )
-)
-register_task(
-    Task(
-        "lgssm",
-        params=lambda experiment, stage: lgssm_params(experiment.d, stage, experiment.variant),
-        simulate=simulate_lgssm,
-        prior=UniformBoxPrior.from_states,
-        filter_builder=lgssm_task_filter,
-        reference=kalman_reference,
-        exact_reference="reference_kalman",
-        inversion=invert_lgssm,
-        obs_norm=True,
-    )
-)
+register_task(TRACKING_TASK)
+register_task(LGSSM_TASK)
