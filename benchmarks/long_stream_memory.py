@@ -56,7 +56,7 @@ from oldpf_td.experiments.filters_from_config import make_filter
 from oldpf_td.experiments.registry import make_data
 from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.offline import pretrain
-from oldpf_td.online import OnlineLearner, step_errors
+from oldpf_td.online import OnlineLearner, Recording, step_errors
 from oldpf_td.optim import make_optimizer
 
 MIB = 2**20
@@ -120,8 +120,7 @@ def build_learner(args) -> OnlineLearner:
         "ol_dpf",
         optimizer,
         window_length=args.window,
-        checkpoint_path=checkpoint,
-        checkpoint_every=args.checkpoint_every or 50,
+        records=Recording(checkpoint_path=checkpoint, checkpoint_every=args.checkpoint_every or 50),
     )
 
 

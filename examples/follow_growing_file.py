@@ -34,7 +34,7 @@ from oldpf_td.data.windows import load_stream, save_stream
 from oldpf_td.experiments.filters_from_config import make_filter
 from oldpf_td.experiments.registry import make_data
 from oldpf_td.offline import pretrain
-from oldpf_td.online import OnlineLearner, OnlineResult
+from oldpf_td.online import OnlineLearner, OnlineResult, Recording
 from oldpf_td.optim import make_optimizer
 
 FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "filter" / "nf.yaml"
@@ -53,8 +53,7 @@ def build_learner(args: argparse.Namespace, checkpoint: Path | None) -> OnlineLe
         "ol_dpf",
         optimizer,
         window_length=args.window,
-        checkpoint_path=checkpoint,
-        checkpoint_every=args.checkpoint_every,
+        records=Recording(checkpoint_path=checkpoint, checkpoint_every=args.checkpoint_every),
     )
 
 

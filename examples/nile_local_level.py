@@ -31,9 +31,11 @@ from torch import nn
 
 from oldpf_td import (
     GaussianPrior,
+    LearningOptions,
     LGSSMParams,
     OnlineLearner,
     ParticleFilter,
+    Recording,
     as_stream,
     build_filter,
     kalman_filter,
@@ -257,9 +259,10 @@ def learn_online(
         "ol_dpf",
         optimizer,
         window_length=setting.window_length,
-        elbo_options={"resampling_gradient": setting.resampling_gradient},
-        lr_scheduler=decay,
-        record_parameters=learned,
+        options=LearningOptions(
+            elbo_options={"resampling_gradient": setting.resampling_gradient}, lr_scheduler=decay
+        ),
+        records=Recording(record_parameters=learned),
     )
     stream = as_stream(flow, like=pf, copies=setting.streams)
     result = learner.run(stream, passes=setting.passes, generator=torch.Generator().manual_seed(seed))

@@ -73,7 +73,10 @@ _EXPORTS = {
     "kalman_filter": "oldpf_td.data.kalman",
     "point_mass_log_likelihood": "oldpf_td.data.point_mass",
     # online learning and its surroundings
-    **dict.fromkeys(["OnlineLearner", "OnlineResult", "scheduler_steps"], "oldpf_td.online"),
+    **dict.fromkeys(
+        ["AfterEachStep", "LearningOptions", "OnlineLearner", "OnlineResult", "Recording", "scheduler_steps"],
+        "oldpf_td.online",
+    ),
     **dict.fromkeys(["decreasing_step", "make_optimizer"], "oldpf_td.optim"),
     "pretrain": "oldpf_td.offline",
     **dict.fromkeys(["ParticleFilterPolicy", "StreamEnv"], "oldpf_td.envs"),

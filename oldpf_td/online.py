@@ -43,7 +43,15 @@ from oldpf_td.methods import Method, get_method, total_loss
 from oldpf_td.modules.filter import ParticleFilter, drawing_from
 from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
 
-__all__ = ["OnlineLearner", "OnlineResult", "scheduler_steps", "step_errors"]
+__all__ = [
+    "AfterEachStep",
+    "LearningOptions",
+    "OnlineLearner",
+    "OnlineResult",
+    "Recording",
+    "scheduler_steps",
+    "step_errors",
+]
 
 
 def step_errors(estimate: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -174,6 +182,108 @@ def scheduler_steps(
     return math.ceil(length / window_length) * steps_per_window * passes
 
 
+@dataclass(frozen=True)
+class LearningOptions:
+    """How an :class:`OnlineLearner` learns from each window (the defaults: one plain step).
+
+    Attributes:
+        steps_per_window: ``K`` optimiser steps per window (the paper: 1). The window's first
+            pass gives the recorded estimates and the particles carried on; the further
+            passes only learn.
+        grad_clip: max gradient norm (``None``: no clipping); with ``ensemble_size``, of each
+            member's gradient, so members stay independent.
+        ensemble_size: independent members ``E`` (see :mod:`oldpf_td.modules.nets`).
+        observation_norm: a causal per-stream re-normalisation of the observations
+            (:class:`~oldpf_td.data.normalisation.RunningObservationNorm`): each window is
+            mapped with the statistics of the windows before it, then added to them.
+        elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss` for the
+            ELBO methods (``ol_dpf``, ``semi``: ``resampling_gradient``, ``score_baseline``,
+            ``score_horizon``, ``backward_draws``).
+        loss_options: further options of the method's loss (``semi``: ``label_scale``,
+            ``weight``, ``label_key``).
+        lr_scheduler: a torch learning-rate scheduler of the learner's optimiser (``step()``
+            without arguments: not ``ReduceLROnPlateau``), stepped as ``scheduler_interval``
+            says; its state is in the checkpoints.
+        scheduler_interval: ``"step"``: after every optimiser step (``steps_per_window`` a
+            window); ``"pass"``: once at the end of each pass over the stream (of each
+            :meth:`OnlineLearner.run`, and of each of its ``passes``). :func:`scheduler_steps`
+            counts the scheduler's steps over a run, for a schedule defined by its length.
+
+    >>> LearningOptions(steps_per_window=2, grad_clip=10.0).steps_per_window
+    2
+    """
+
+    steps_per_window: int = 1
+    grad_clip: float | None = None
+    ensemble_size: int | None = None
+    observation_norm: RunningObservationNorm | None = None
+    elbo_options: Mapping[str, Any] | None = None
+    loss_options: Mapping[str, Any] | None = None
+    lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+    scheduler_interval: str = "step"
+
+
+@dataclass(frozen=True)
+class Recording:
+    """What an :class:`OnlineLearner` keeps beyond its :class:`OnlineResult`.
+
+    Attributes:
+        logger: a torchrl logger (``log_scalar(name, value, step)``) or ``None``.
+        metric_prefix: prefix of the logged metric names (default: the method).
+        record_parameters: what to record after each window's optimiser steps, into
+            :attr:`OnlineResult.parameters`: names of the filter's parameters (as
+            ``particle_filter.named_parameters()`` names them; an unknown name is refused,
+            listing the known ones), or a callable ``record(learner) -> {name: tensor}`` (a
+            transform of them, such as a variance from its log). ``None``: nothing. The values
+            are detached copies on the CPU; a checkpoint keeps them, so a resumed run's record
+            is the uninterrupted run's.
+        checkpoint_path: file for checkpoints (``None``: none; checksummed,
+            :mod:`oldpf_td.checkpoints`).
+        checkpoint_every: windows between checkpoints.
+
+    >>> Recording(checkpoint_path="run.pt", checkpoint_every=5).checkpoint_every
+    5
+    """
+
+    logger: Any = None
+    metric_prefix: str | None = None
+    record_parameters: Sequence[str] | Callable[[Any], Mapping[str, torch.Tensor]] | None = None
+    checkpoint_path: str | Path | None = None
+    checkpoint_every: int = 50
+
+
+class AfterEachStep:
+    """A plug-in that calls ``function(learner, window_index)`` after every optimiser step
+    (a projection of the parameters, a custom record).
+
+    Args:
+        function: called as ``function(learner, window_index)``.
+
+    >>> calls = []
+    >>> AfterEachStep(lambda learner, index: calls.append(index)).after_step(None, 3)
+    >>> calls
+    [3]
+    """
+
+    def __init__(self, function: Callable[[Any, int], None]) -> None:
+        if not callable(function):
+            raise ValueError(f"AfterEachStep: expected a callable, got {type(function).__name__}")
+        self.function = function
+
+    def after_step(self, learner: Any, window_index: int) -> None:
+        """Call the function."""
+        self.function(learner, window_index)
+
+
+def _checked_option(value: Any, kind: type, name: str) -> Any:
+    """``value``, or ``kind()`` for ``None``; anything else is refused by name."""
+    if value is None:
+        return kind()
+    if not isinstance(value, kind):
+        raise ValueError(f"{name}: expected a {kind.__name__} (or None), got {type(value).__name__}")
+    return value
+
+
 class OnlineLearner:
     """Run one online method over a stream, window by window.
 
@@ -184,44 +294,15 @@ class OnlineLearner:
             metrics and checkpoints.
         optimizer: required unless the method does not learn (``pretrained``).
         window_length: ``L``.
-        steps_per_window: ``K`` optimiser steps per window (the paper: 1). The
-            window's first pass gives the recorded estimates and the particles
-            carried on; the further passes only learn.
-        grad_clip: max gradient norm (``None``: no clipping); with ``ensemble_size``,
-            of each member's gradient, so members stay independent.
-        ensemble_size: independent members ``E`` (see :mod:`oldpf_td.modules.nets`).
-        logger: a torchrl logger (``log_scalar(name, value, step)``) or ``None``.
-        checkpoint_path: file for checkpoints (``None``: none; checksummed, :mod:`oldpf_td.checkpoints`).
-        checkpoint_every: windows between checkpoints.
-        metric_prefix: prefix of the logged metric names (default: the method).
-        observation_norm: a causal per-stream re-normalisation of the observations
-            (:class:`~oldpf_td.data.normalisation.RunningObservationNorm`): each window
-            is mapped with the statistics of the windows before it, then added to them.
-        elbo_options: keyword arguments of :class:`~oldpf_td.objectives.OnlineELBOLoss`
-            for the ELBO methods (``ol_dpf``, ``semi``: ``resampling_gradient``,
-            ``score_baseline``, ``score_horizon``, ``backward_draws``).
-        loss_options: further options of the method's loss (``semi``: ``label_scale``,
-            ``weight``, ``label_key``).
         loss_module: learn from this torchrl ``LossModule`` instead of the method's: it takes
             ``(window, particles)`` and returns its scalar ``loss_*`` terms (summed), the
             ``estimate``, ``log_evidence``, ``ess_mean``, ``resampling_rate`` and the carried
             ``particles``, as the library's losses do.
-        hooks: callables ``hook(learner, window_index)`` run after every optimiser step (for
-            example a projection of the parameters, or a custom metric).
-        lr_scheduler: a torch learning-rate scheduler of ``optimizer`` (``step()`` without
-            arguments: not ``ReduceLROnPlateau``), stepped as ``scheduler_interval`` says; its
-            state is in the checkpoints.
-        scheduler_interval: ``"step"``: after every optimiser step (``steps_per_window`` a
-            window); ``"pass"``: once at the end of each pass over the stream (of each
-            :meth:`run`, and of each of its ``passes``). :func:`scheduler_steps` counts the
-            scheduler's steps over a run, for a schedule defined by its length.
-        record_parameters: what to record after each window's optimiser steps, into
-            :attr:`OnlineResult.parameters`: names of the filter's parameters (as
-            ``particle_filter.named_parameters()`` names them; an unknown name is refused,
-            listing the known ones), or a callable ``record(learner) -> {name: tensor}`` (a
-            transform of them, such as a variance from its log). ``None``: nothing. The values
-            are detached copies on the CPU; a checkpoint keeps them, so a resumed run's
-            record is the uninterrupted run's.
+        options: how it learns from each window (:class:`LearningOptions`: optimiser steps a
+            window, clipping, ensemble members, observation re-normalisation, the loss's options,
+            a learning-rate schedule); ``None``: the defaults.
+        records: what it keeps (:class:`Recording`: a logger, recorded parameters,
+            checkpoints); ``None``: nothing beyond :class:`OnlineResult`.
         plugins: add-ons to the loop, called in this order (a plug-in object serves one
             learner). A plug-in is any object with any of these methods:
 
@@ -240,8 +321,8 @@ class OnlineLearner:
               sees the window's first learning pass (``output``, the loss module's) before its
               optimiser step; what it returns is recorded and carried for the window in its
               place (for example a pass with other parameters), ``None`` keeps the pass's;
-            - ``after_step(learner, window_index)``: after each optimiser step, before the
-              ``hooks``;
+            - ``after_step(learner, window_index)``: after each optimiser step (a function
+              alone: :class:`AfterEachStep`);
             - ``metrics(learner, window_index) -> dict[str, float]``: entries joined to each
               window's metrics (logged, and in :attr:`OnlineResult.metrics`);
             - ``setup() -> dict``: entries joined to the checkpoint set-up (:meth:`setup`),
@@ -262,7 +343,8 @@ class OnlineLearner:
     >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
     >>> steps = []
     >>> learner = OnlineLearner(pf, "my_elbo", make_optimizer(pf.parameters()),
-    ...                         loss_module=OnlineELBOLoss(pf), hooks=[lambda lr, i: steps.append(i)])
+    ...                         loss_module=OnlineELBOLoss(pf),
+    ...                         plugins=[AfterEachStep(lambda learner, i: steps.append(i))])
     >>> run = learner.run(TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30]))
     >>> steps
     [0, 1, 2]
@@ -295,25 +377,16 @@ class OnlineLearner:
         optimizer: torch.optim.Optimizer | None = None,
         *,
         window_length: int = 10,
-        steps_per_window: int = 1,
-        grad_clip: float | None = None,
-        ensemble_size: int | None = None,
-        logger=None,
-        checkpoint_path: str | Path | None = None,
-        checkpoint_every: int = 50,
-        metric_prefix: str | None = None,
-        observation_norm: RunningObservationNorm | None = None,
-        elbo_options: Mapping[str, Any] | None = None,
-        loss_options: Mapping[str, Any] | None = None,
         loss_module: torch.nn.Module | None = None,
-        hooks: Sequence[Callable[[OnlineLearner, int], None]] = (),
+        options: LearningOptions | None = None,
+        records: Recording | None = None,
         plugins: Sequence[Any] = (),
-        lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
-        scheduler_interval: str = "step",
-        record_parameters: Sequence[str]
-        | Callable[[OnlineLearner], Mapping[str, torch.Tensor]]
-        | None = None,
     ) -> None:
+        options = _checked_option(options, LearningOptions, "options")
+        records = _checked_option(records, Recording, "records")
+        steps_per_window, grad_clip = options.steps_per_window, options.grad_clip
+        lr_scheduler, scheduler_interval = options.lr_scheduler, options.scheduler_interval
+        checkpoint_every = records.checkpoint_every
         spec = _method_spec(method, loss_module)
         _check_scheduler(lr_scheduler, optimizer, scheduler_interval)
         if spec.learns and optimizer is None:
@@ -339,24 +412,23 @@ class OnlineLearner:
         self.window_length = window_length
         self.steps_per_window = steps_per_window
         self.grad_clip = grad_clip
-        self.ensemble_size = ensemble_size
-        self.logger = logger
-        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.ensemble_size = options.ensemble_size
+        self.logger = records.logger
+        self.checkpoint_path = None if records.checkpoint_path is None else Path(records.checkpoint_path)
         self.checkpoint_every = checkpoint_every
-        self.prefix = metric_prefix or spec.name
-        self.observation_norm = observation_norm
+        self.prefix = records.metric_prefix or spec.name
+        self.observation_norm = options.observation_norm
         # The options are the set-up's only where the method's loss uses them.
-        self.elbo_options = dict(elbo_options or {}) if spec.takes_options else {}
-        self.loss_options = dict(loss_options or {}) if spec.takes_options else {}
-        options = {**self.elbo_options, **self.loss_options}
-        self.loss_module = loss_module or spec.make_loss(particle_filter, ensemble_size, options)
-        self.hooks = list(hooks)
+        self.elbo_options = dict(options.elbo_options or {}) if spec.takes_options else {}
+        self.loss_options = dict(options.loss_options or {}) if spec.takes_options else {}
+        loss_settings = {**self.elbo_options, **self.loss_options}
+        self.loss_module = loss_module or spec.make_loss(particle_filter, self.ensemble_size, loss_settings)
         self.parameters = (
             [] if optimizer is None else [p for group in optimizer.param_groups for p in group["params"]]
         )
         self.plugins = plugins
         self.lr_scheduler, self.scheduler_interval = lr_scheduler, scheduler_interval
-        self.record_parameters = _parameter_recorder(particle_filter, record_parameters)
+        self.record_parameters = _parameter_recorder(particle_filter, records.record_parameters)
         for plugin in self._plugins_with("attach"):
             plugin.attach(self)
 
@@ -399,8 +471,8 @@ class OnlineLearner:
                 window. Everything else carries on from the pass before: the parameters, the
                 optimiser's state (its moments), the scheduler, the plug-ins' state, the
                 observation norm's statistics and ``generator``'s stream (not re-seeded). So
-                ``passes=K`` is ``K`` calls of ``run`` in a row, to the bit; the plug-ins and
-                ``hooks`` see each pass's window indices from 0, and the logger's step goes
+                ``passes=K`` is ``K`` calls of ``run`` in a row, to the bit; the plug-ins see
+                each pass's window indices from 0, and the logger's step goes
                 on counting windows over the passes. Checkpoints are single-pass:
                 ``passes > 1`` refuses a ``checkpoint_path``, ``resume`` and ``stop_after``.
                 See :class:`OnlineResult` for what a run of several passes returns.
@@ -420,7 +492,8 @@ class OnlineLearner:
         >>> pf = nf_dpf(2, 2, GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8, hidden=(4,))
         >>> optimizer = torch.optim.Adam(pf.parameters(), lr=1e-3)
         >>> halve = torch.optim.lr_scheduler.StepLR(optimizer, step_size=1, gamma=0.5)
-        >>> learner = OnlineLearner(pf, "ol_dpf", optimizer, lr_scheduler=halve, scheduler_interval="pass")
+        >>> options = LearningOptions(lr_scheduler=halve, scheduler_interval="pass")
+        >>> learner = OnlineLearner(pf, "ol_dpf", optimizer, options=options)
         >>> stream = TensorDict({"observation": torch.randn(2, 30, 2)}, [2, 30])
         >>> run = learner.run(stream, passes=3, generator=torch.Generator().manual_seed(0))
         >>> run.pass_evidence.shape, [m["pass"] for m in run.metrics], optimizer.param_groups[0]["lr"]
@@ -642,8 +715,6 @@ class OnlineLearner:
                 self.lr_scheduler.step()
             for plugin in acting:
                 plugin.after_step(self, index)
-            for hook in self.hooks:
-                hook(self, index)
             if first_grad_norm is None:
                 first_grad_norm = grad_norm
         assert first_grad_norm is not None

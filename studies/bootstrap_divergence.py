@@ -48,7 +48,7 @@ from oldpf_td.experiments.reproduction import setting_config
 from oldpf_td.experiments.run_pretraining import Pretrained, pretrained_filter
 from oldpf_td.experiments.runner import frozen_components, set_online_hyperparameters
 from oldpf_td.modules.nfdpf import MEAN_BOUND
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 
 TAIL = 1000
 
@@ -85,8 +85,7 @@ def run_chunks(cfg, pre: Pretrained, method: str, chunk: int) -> tuple[dict[str,
         method,
         None if method == "pretrained" else optimizer,
         window_length=cfg.window_length,
-        ensemble_size=len(cfg.seeds),
-        elbo_options=elbo_options(cfg.filter),
+        options=LearningOptions(ensemble_size=len(cfg.seeds), elbo_options=elbo_options(cfg.filter)),
     )
     normaliser = pf.step.module["propose"].dynamics.mean_map.normaliser
     stream = pre.data.stream

@@ -26,7 +26,7 @@ from hydra import compose, initialize_config_dir
 import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 from oldpf_td.addons.inflation import dynamics_noises
 from oldpf_td.experiments.run_pretraining import pretrained_filter
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
@@ -66,7 +66,11 @@ def main() -> None:
         for online_seed in args.online_seeds:
             torch.manual_seed(online_seed)
             learner = OnlineLearner(
-                pf, "pretrained", None, window_length=cfg.window_length, ensemble_size=data.ensemble_size
+                pf,
+                "pretrained",
+                None,
+                window_length=cfg.window_length,
+                options=LearningOptions(ensemble_size=data.ensemble_size),
             )
             run = learner.run(data.stream)
             rmse = ", ".join(f"{v:.1f}" for v in run.errors.nanmean(1).tolist())

@@ -20,6 +20,7 @@ from hydra import compose, initialize_config_dir
 
 import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema before compose)
 from oldpf_td.experiments import runner
+from oldpf_td.online import AfterEachStep
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
@@ -46,7 +47,8 @@ def main() -> None:
     learner_init = runner.OnlineLearner.__init__
 
     def with_recorder(self, *args, **kwargs):
-        learner_init(self, *args, hooks=[*kwargs.pop("hooks", ()), _recorder(trace)], **kwargs)
+        plugins = [*kwargs.pop("plugins", ()), AfterEachStep(_recorder(trace))]
+        learner_init(self, *args, plugins=plugins, **kwargs)
 
     runner.OnlineLearner.__init__ = with_recorder
     torch.manual_seed(cfg.seed)

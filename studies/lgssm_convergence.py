@@ -53,7 +53,7 @@ from oldpf_td.modules.learned_linear_gaussian import (
 )
 from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import AfterEachStep, LearningOptions, OnlineLearner
 from oldpf_td.optim import decreasing_step, make_optimizer
 
 GROUPS = ("transition", "process_noise", "observation_noise")
@@ -259,11 +259,15 @@ def run_particle(
         "ol_dpf",
         optimizer,
         window_length=args.window,
-        ensemble_size=members,
-        elbo_options={"resampling_gradient": estimator}
-        | ({"backward_draws": args.backward_draws} if estimator == "paris" else {}),
-        lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=args.decay),
-        hooks=[lambda _learner, _k: record.append(linear_gaussian_values(dynamics, measurement))],
+        options=LearningOptions(
+            ensemble_size=members,
+            elbo_options={"resampling_gradient": estimator}
+            | ({"backward_draws": args.backward_draws} if estimator == "paris" else {}),
+            lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=args.decay),
+        ),
+        plugins=[
+            AfterEachStep(lambda _learner, _k: record.append(linear_gaussian_values(dynamics, measurement)))
+        ],
     )
     stream = TensorDict({"observation": y.float()}, [members, y.shape[1]])
     learner.run(stream, generator=torch.Generator().manual_seed(args.learner_seed))

@@ -31,7 +31,7 @@ from oldpf_td.data.lgssm import lgssm_params
 from oldpf_td.experiments.filters_from_config import elbo_options
 from oldpf_td.experiments.run_pretraining import pretrained_filter
 from oldpf_td.experiments.runner import frozen_components, set_online_hyperparameters
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 
 EVIDENCE_STEPS = 2000
 
@@ -110,8 +110,7 @@ def main() -> None:
         args.method,
         optimizer,
         window_length=cfg.window_length,
-        ensemble_size=pre.data.ensemble_size,
-        elbo_options=elbo_options(cfg.filter),
+        options=LearningOptions(ensemble_size=pre.data.ensemble_size, elbo_options=elbo_options(cfg.filter)),
     )
     particles = None
     with frozen_components(pf, list(cfg.online_learn)):

@@ -22,7 +22,7 @@ from oldpf_td.addons.inflation import dynamics_noises
 from oldpf_td.experiments.filters_from_config import elbo_options, frozen_components
 from oldpf_td.experiments.run_pretraining import pretrained_filter
 from oldpf_td.experiments.runner import set_online_hyperparameters
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
@@ -55,7 +55,11 @@ def main() -> None:
     set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
     torch.manual_seed(1)
     learner = OnlineLearner(
-        pf, "ol_dpf", optimizer, window_length=cfg.window_length, elbo_options=elbo_options(cfg.filter)
+        pf,
+        "ol_dpf",
+        optimizer,
+        window_length=cfg.window_length,
+        options=LearningOptions(elbo_options=elbo_options(cfg.filter)),
     )
     with frozen_components(pf, list(cfg.online_learn)):
         for noise in noises if args.freeze_noise else []:

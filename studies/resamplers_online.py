@@ -49,7 +49,7 @@ from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian, li
 from oldpf_td.modules.linear_gaussian import known_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.modules.resampling import Resampler
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 from oldpf_td.optim import make_optimizer
 
 PARTICLES = 100
@@ -165,8 +165,7 @@ def learn(
         "ol_dpf" if learns else "pretrained",
         optimizer,
         window_length=WINDOW,
-        ensemble_size=members,
-        elbo_options={"resampling_gradient": "values"},
+        options=LearningOptions(ensemble_size=members, elbo_options={"resampling_gradient": "values"}),
     )
     start = time.perf_counter()
     run = learner.run(stream, generator=torch.Generator().manual_seed(1))

@@ -64,7 +64,7 @@ from oldpf_td.experiments.tasks.tracking.models import TrackingDynamics, Trackin
 from oldpf_td.modules.filter import ParticleFilter, build_filter, drawing_from
 from oldpf_td.modules.resampling import Resampler
 from oldpf_td.modules.transport import OTOptions, transport_cloud
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 from oldpf_td.optim import make_optimizer
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
@@ -167,7 +167,7 @@ def run_filter(
         "ol_dpf" if learns else "pretrained",
         make_optimizer(pf.parameters(), "adam", lr=lr) if learns else None,
         window_length=WINDOW,
-        elbo_options={"resampling_gradient": "values"},
+        options=LearningOptions(elbo_options={"resampling_gradient": "values"}),
         plugins=[counter],
     )
     start = time.perf_counter()

@@ -53,7 +53,7 @@ from oldpf_td.modules.volatility import (
     unconstrained_to_theta,
     volatility_log_likelihood,
 )
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import AfterEachStep, LearningOptions, OnlineLearner
 from oldpf_td.optim import decreasing_step, make_optimizer
 
 F64 = torch.float64
@@ -155,10 +155,12 @@ def run_online(
         "ol_dpf",
         optimizer,
         window_length=args.window,
-        ensemble_size=members,
-        elbo_options={"resampling_gradient": estimator},
-        lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=0.6),
-        hooks=[lambda _learner, _k: record.append(dynamics.raw.detach().to(F64).clone())],
+        options=LearningOptions(
+            ensemble_size=members,
+            elbo_options={"resampling_gradient": estimator},
+            lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=0.6),
+        ),
+        plugins=[AfterEachStep(lambda _learner, _k: record.append(dynamics.raw.detach().to(F64).clone()))],
     )
     stream = TensorDict({"observation": y.float().unsqueeze(-1)}, [members, y.shape[1]])
     learner.run(stream, generator=torch.Generator().manual_seed(args.learner_seed))

@@ -38,7 +38,7 @@ from oldpf_td.addons.multistart import replicate_streams
 from oldpf_td.addons.selection import select_by_evidence
 from oldpf_td.experiments.filters_from_config import make_filter
 from oldpf_td.experiments.registry import make_data
-from oldpf_td.online import OnlineLearner, OnlineResult
+from oldpf_td.online import LearningOptions, OnlineLearner, OnlineResult
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -69,7 +69,9 @@ def _run(
     with torch.no_grad():
         dynamics.a.copy_(torch.tensor(starts).reshape(dynamics.a.shape))
     optimizer = None if method == "pretrained" else torch.optim.Adam(dynamics.parameters(), lr=lr)
-    learner = OnlineLearner(pf, method, optimizer, window_length=args.window, ensemble_size=len(starts))
+    learner = OnlineLearner(
+        pf, method, optimizer, window_length=args.window, options=LearningOptions(ensemble_size=len(starts))
+    )
     result = learner.run(replicate_streams(data.stream, len(starts)))
     return result, dynamics.a.detach().reshape(-1).tolist()
 

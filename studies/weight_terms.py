@@ -26,7 +26,7 @@ import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs'
 from oldpf_td.experiments.filters_from_config import learned_components
 from oldpf_td.experiments.run_pretraining import pretrained_filter
 from oldpf_td.experiments.runner import frozen_components, set_online_hyperparameters
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 TERMS = ("log_likelihood", "log_transition", "log_proposal")
@@ -87,7 +87,7 @@ def main(argv: list[str]) -> None:
             method,
             None if method == "pretrained" else optimizer,
             window_length=cfg.window_length,
-            ensemble_size=pre.data.ensemble_size,
+            options=LearningOptions(ensemble_size=pre.data.ensemble_size),
         )
         result = {}
 

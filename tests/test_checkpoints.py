@@ -26,7 +26,7 @@ from oldpf_td.data.windows import load_stream, save_stream
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.online import OnlineLearner, OnlineResult
+from oldpf_td.online import OnlineLearner, OnlineResult, Recording
 from oldpf_td.optim import make_optimizer
 
 D = 2
@@ -49,7 +49,11 @@ def _learner(
     pf = _filter() if pf is None else pf
     optimizer = make_optimizer(pf.parameters(), "adam", lr=0.01)
     return OnlineLearner(
-        pf, "ol_dpf", optimizer, window_length=window_length, checkpoint_path=path, checkpoint_every=every
+        pf,
+        "ol_dpf",
+        optimizer,
+        window_length=window_length,
+        records=Recording(checkpoint_path=path, checkpoint_every=every),
     )
 
 

@@ -29,7 +29,7 @@ from oldpf_td.experiments.filters_from_config import elbo_options, make_filter
 from oldpf_td.experiments.runner import PAPER_METHODS, observation_norm, run_experiment
 from oldpf_td.experiments.tasks.tracking.simulator import simulate_tracking, tracking_params
 from oldpf_td.loggers import LOGGER_KINDS, close_logger, make_logger
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 from oldpf_td.optim import NonFiniteError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -577,7 +577,10 @@ def test_filter_score_gradient_reaches_the_resampler_and_the_loss() -> None:
     pf = make_filter(data, cfg.filter, cfg.num_particles)
     assert pf.step.module["resample"].record_ancestor_log_prob
     learner = OnlineLearner(
-        pf, "ol_dpf", torch.optim.Adam(pf.parameters()), elbo_options=elbo_options(cfg.filter)
+        pf,
+        "ol_dpf",
+        torch.optim.Adam(pf.parameters()),
+        options=LearningOptions(elbo_options=elbo_options(cfg.filter)),
     )
     assert (learner.loss_module.resampling_gradient, learner.loss_module.score_horizon) == ("score", 3)
     default = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none"])

@@ -11,7 +11,7 @@ from torch import nn
 from oldpf_td.addons.gate import EvidenceGate, member_evidence
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import AfterEachStep, LearningOptions, OnlineLearner
 
 
 class _Quadratic(nn.Module):
@@ -65,10 +65,9 @@ def test_promotions_resets_and_scales_as_worked_out_by_hand() -> None:
         "quadratic",
         torch.optim.SGD(loss.parameters(), lr=1.5),
         window_length=5,
-        ensemble_size=2,
         loss_module=loss,
-        plugins=[gate],
-        hooks=[lambda lr, i: thetas.append(loss.theta.detach().clone())],
+        options=LearningOptions(ensemble_size=2),
+        plugins=[gate, AfterEachStep(lambda lr, i: thetas.append(loss.theta.detach().clone()))],
     )
     run = learner.run(_stream(2, 4))
     assert [m["gate_reset"] for m in run.metrics] == [0.0, 0.5, 0.0, 0.0]

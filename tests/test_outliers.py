@@ -52,7 +52,7 @@ from oldpf_td.modules.linear_gaussian import LGSSMParams, known_linear_gaussian
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.offline import pretrain
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import OnlineLearner, Recording
 from oldpf_td.optim import NonFiniteError, make_optimizer
 
 F64 = torch.float64
@@ -597,7 +597,10 @@ def test_nan_gradient_midway_is_named_and_the_run_resumes_from_its_checkpoint(tm
     handle = weight.register_hook(poison)
     path = tmp_path / "run.pt"
     learner = OnlineLearner(
-        pf, "ol_dpf", make_optimizer(pf.parameters()), checkpoint_path=path, checkpoint_every=1
+        pf,
+        "ol_dpf",
+        make_optimizer(pf.parameters()),
+        records=Recording(checkpoint_path=path, checkpoint_every=1),
     )
     torch.manual_seed(7)
     with pytest.raises(NonFiniteError, match=r"non-finite gradient norm at window 3 \(ol_dpf\)"):
@@ -609,7 +612,7 @@ def test_nan_gradient_midway_is_named_and_the_run_resumes_from_its_checkpoint(tm
 
     resumed_pf = _nf_lgssm(seed=123)  # different weights: all state must come from the checkpoint
     resumed_learner = OnlineLearner(
-        resumed_pf, "ol_dpf", make_optimizer(resumed_pf.parameters()), checkpoint_path=path
+        resumed_pf, "ol_dpf", make_optimizer(resumed_pf.parameters()), records=Recording(checkpoint_path=path)
     )
     resumed = resumed_learner.run(stream, resume=True)
     assert torch.equal(resumed.errors, reference.errors)
@@ -643,7 +646,10 @@ def test_crash_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path, monke
     monkeypatch.setattr(checkpoints, "_write_file", dying_write)
     pf = _nf_lgssm()
     learner = OnlineLearner(
-        pf, "ol_dpf", make_optimizer(pf.parameters()), checkpoint_path=path, checkpoint_every=1
+        pf,
+        "ol_dpf",
+        make_optimizer(pf.parameters()),
+        records=Recording(checkpoint_path=path, checkpoint_every=1),
     )
     torch.manual_seed(7)
     with pytest.raises(OSError, match="simulated"):
@@ -654,7 +660,7 @@ def test_crash_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path, monke
 
     resumed_pf = _nf_lgssm(seed=123)
     resumed = OnlineLearner(
-        resumed_pf, "ol_dpf", make_optimizer(resumed_pf.parameters()), checkpoint_path=path
+        resumed_pf, "ol_dpf", make_optimizer(resumed_pf.parameters()), records=Recording(checkpoint_path=path)
     ).run(stream, resume=True)
     assert torch.equal(resumed.errors, reference.errors)
     assert read_checkpoint(path)["windows_done"] == 5  # the stale .tmp was overwritten
@@ -677,7 +683,9 @@ def test_wandb_that_cannot_start_falls_back_to_csv(tmp_path, monkeypatch, capsys
         capsys.readouterr().out
     )
     pf = _nf_lgssm()
-    OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), logger=logger).run(_stream(20))
+    OnlineLearner(pf, "ol_dpf", make_optimizer(pf.parameters()), records=Recording(logger=logger)).run(
+        _stream(20)
+    )
     rows = (tmp_path / "run" / "scalars" / "ol_dpf" / "loss.csv").read_text().split()
     assert [row.split(",")[0] for row in rows] == ["0", "1"]  # one row a window
     assert all(math.isfinite(float(row.split(",")[1])) for row in rows)

@@ -15,7 +15,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from oldpf_td import OnlineLearner, OnlineResult, as_stream, scheduler_steps
+from oldpf_td import (
+    AfterEachStep,
+    LearningOptions,
+    OnlineLearner,
+    OnlineResult,
+    Recording,
+    as_stream,
+    scheduler_steps,
+)
 from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.nfdpf import nf_dpf
@@ -53,14 +61,10 @@ def _run(
         values = dict(pf.named_parameters())
         seen.append({name: values[name].detach().clone() for name in names})
 
+    records = Recording(record_parameters=record(pf) if callable(record) else record, **options)
+    optimizer = torch.optim.Adam(pf.parameters(), lr=0.05)
     learner = OnlineLearner(
-        pf,
-        "ol_dpf",
-        torch.optim.Adam(pf.parameters(), lr=0.05),
-        window_length=WINDOW,
-        hooks=[hook],
-        record_parameters=record(pf) if callable(record) else record,
-        **options,
+        pf, "ol_dpf", optimizer, window_length=WINDOW, records=records, plugins=[AfterEachStep(hook)]
     )
     result = learner.run(_stream(), generator=torch.Generator().manual_seed(1), passes=passes)
     return result, seen, pf
@@ -116,9 +120,7 @@ def _learner_with_checkpoint(names: list[str], path) -> OnlineLearner:
         "ol_dpf",
         torch.optim.Adam(pf.parameters(), lr=0.05),
         window_length=WINDOW,
-        record_parameters=names,
-        checkpoint_path=path,
-        checkpoint_every=1,
+        records=Recording(record_parameters=names, checkpoint_path=path, checkpoint_every=1),
     )
 
 
@@ -133,7 +135,9 @@ def _learner_with_checkpoint(names: list[str], path) -> OnlineLearner:
 def test_bad_records_are_refused_by_name(record, match) -> None:
     pf = _filter()
     with pytest.raises(ValueError, match=match):
-        OnlineLearner(pf, "ol_dpf", torch.optim.Adam(pf.parameters()), record_parameters=record)
+        OnlineLearner(
+            pf, "ol_dpf", torch.optim.Adam(pf.parameters()), records=Recording(record_parameters=record)
+        )
 
 
 @pytest.mark.parametrize(
@@ -149,9 +153,9 @@ def test_scheduler_steps_counts_the_learners_scheduler_steps(interval, steps_per
         "ol_dpf",
         optimizer,
         window_length=WINDOW,
-        steps_per_window=steps_per_window,
-        lr_scheduler=schedule,
-        scheduler_interval=interval,
+        options=LearningOptions(
+            steps_per_window=steps_per_window, lr_scheduler=schedule, scheduler_interval=interval
+        ),
     )
     stream = _stream()
     learner.run(stream, passes=passes)
@@ -212,8 +216,8 @@ def test_the_decreasing_step_follows_its_formula_through_the_learner() -> None:
         "ol_dpf",
         optimizer,
         window_length=5,
-        lr_scheduler=decreasing_step(optimizer, scale=4.0, decay=0.6),
-        hooks=[lambda learner, k: rates.append(optimizer.param_groups[0]["lr"])],
+        options=LearningOptions(lr_scheduler=decreasing_step(optimizer, scale=4.0, decay=0.6)),
+        plugins=[AfterEachStep(lambda learner, k: rates.append(optimizer.param_groups[0]["lr"]))],
     )
     learner.run(_stream(), generator=torch.Generator().manual_seed(0))  # 7 windows
     expected = [0.01 * (1 + k / 4.0) ** -0.6 for k in range(1, 8)]

@@ -19,7 +19,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import ParticleFilter
 from oldpf_td.modules.nfdpf import nf_dpf
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner, Recording
 
 D, WINDOW, STEPS = 2, 10, 40
 WINDOWS = STEPS // WINDOW
@@ -35,18 +35,17 @@ def _stream() -> TensorDict:
     return simulate_lgssm(params, 2, STEPS, generator=torch.Generator().manual_seed(3))
 
 
-def _learner(lr: float = 0.01, scheduler=None, interval: str = "step", **options) -> OnlineLearner:
+def _learner(
+    lr: float = 0.01, scheduler=None, interval: str = "step", steps_per_window: int = 1, **records
+) -> OnlineLearner:
     pf = _filter()
     optimizer = torch.optim.Adam(pf.parameters(), lr=lr) if lr else torch.optim.SGD(pf.parameters(), lr=0.0)
     lr_scheduler = None if scheduler is None else scheduler(optimizer)
+    options = LearningOptions(
+        steps_per_window=steps_per_window, lr_scheduler=lr_scheduler, scheduler_interval=interval
+    )
     return OnlineLearner(
-        pf,
-        "ol_dpf",
-        optimizer,
-        window_length=WINDOW,
-        lr_scheduler=lr_scheduler,
-        scheduler_interval=interval,
-        **options,
+        pf, "ol_dpf", optimizer, window_length=WINDOW, options=options, records=Recording(**records)
     )
 
 

@@ -40,7 +40,7 @@ from oldpf_td.modules.recursive_score import (
 )
 from oldpf_td.modules.resampling import Resampler
 from oldpf_td.objectives import OnlineELBOLoss
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner, Recording
 from oldpf_td.optim import make_optimizer
 
 CASES = {
@@ -173,9 +173,8 @@ def _learner(params: LGSSMParams, path, gradient: str) -> OnlineLearner:
         "ol_dpf",
         make_optimizer(pf.parameters(), "adam", lr=0.01),
         window_length=10,
-        checkpoint_path=path,
-        checkpoint_every=1,
-        elbo_options={"resampling_gradient": gradient},
+        options=LearningOptions(elbo_options={"resampling_gradient": gradient}),
+        records=Recording(checkpoint_path=path, checkpoint_every=1),
     )
 
 

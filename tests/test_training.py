@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import pytest
@@ -37,7 +38,7 @@ from oldpf_td.modules.noise import DiagonalGaussianNoise
 from oldpf_td.modules.priors import GaussianPrior
 from oldpf_td.objectives import OnlineELBOLoss, SupervisedLoss
 from oldpf_td.offline import pretrain
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import AfterEachStep, LearningOptions, OnlineLearner, Recording
 from oldpf_td.optim import NonFiniteError, make_optimizer
 
 D = 2
@@ -150,7 +151,13 @@ def test_methods_run_end_to_end(method: str) -> None:
     torch.manual_seed(1)
     options = {"label_scale": 1.0} if method == "semi" else None  # semi: the stream's 'state' as labels
     learner = OnlineLearner(
-        pf, method, optimizer, window_length=10, logger=logger, plugins=plugins, loss_options=options
+        pf,
+        method,
+        optimizer,
+        window_length=10,
+        options=LearningOptions(loss_options=options),
+        records=Recording(logger=logger),
+        plugins=plugins,
     )
     result = learner.run(stream)
     assert result.errors.shape == (2, 25)
@@ -211,18 +218,50 @@ def test_learner_argument_checks() -> None:
     with pytest.raises(ValueError, match="window_length"):
         OnlineLearner(pf, "ol_dpf", _adam(pf), window_length=0)
     with pytest.raises(ValueError, match="steps_per_window"):
-        OnlineLearner(pf, "ol_dpf", _adam(pf), steps_per_window=0)
+        OnlineLearner(pf, "ol_dpf", _adam(pf), options=LearningOptions(steps_per_window=0))
     with pytest.raises(ValueError, match="unknown optimiser"):
         make_optimizer(pf.parameters(), "sgd")
     # a negative max norm makes clip_grad_norm_ flip the gradients (ascent): refused
     for bad in (-1.0, 0.0):
         with pytest.raises(ValueError, match="grad_clip must be positive"):
-            OnlineLearner(pf, "ol_dpf", _adam(pf), grad_clip=bad)
+            OnlineLearner(pf, "ol_dpf", _adam(pf), options=LearningOptions(grad_clip=bad))
         with pytest.raises(ValueError, match="grad_clip must be positive"):
             pretrain(pf, _short_stream(batch=4, steps=3), _adam(pf), batch_size=2, grad_clip=bad)
     # checkpoint_every=0 used to fail with ZeroDivisionError after the first window
     with pytest.raises(ValueError, match="checkpoint_every"):
-        OnlineLearner(pf, "ol_dpf", _adam(pf), checkpoint_path="unused.pt", checkpoint_every=0)
+        OnlineLearner(
+            pf, "ol_dpf", _adam(pf), records=Recording(checkpoint_path="unused.pt", checkpoint_every=0)
+        )
+    # the option objects are checked by type and named: a plain dict is not silently read
+    with pytest.raises(ValueError, match="options: expected a LearningOptions"):
+        OnlineLearner(pf, "ol_dpf", _adam(pf), options={"steps_per_window": 2})
+    with pytest.raises(ValueError, match="records: expected a Recording"):
+        OnlineLearner(pf, "ol_dpf", _adam(pf), records=LearningOptions())
+    with pytest.raises(ValueError, match="AfterEachStep: expected a callable"):
+        AfterEachStep(3)
+
+
+def test_the_learner_takes_the_filter_the_optimiser_the_loss_and_option_objects() -> None:
+    parameters = list(inspect.signature(OnlineLearner).parameters)
+    assert len(parameters) <= 8, parameters
+    assert {"particle_filter", "optimizer", "loss_module", "options", "records", "plugins"} <= set(parameters)
+
+
+def test_a_function_after_each_step_is_a_plugin_in_order() -> None:
+    """``AfterEachStep`` runs after the plug-ins listed before it, once a step, with the window index."""
+    pf, calls = _nf_filter(), []
+
+    class First:
+        def after_step(self, learner, window_index):
+            calls.append(("first", window_index))
+
+    after = AfterEachStep(lambda learner, index: calls.append(("function", index)))
+    options = LearningOptions(steps_per_window=2)
+    learner = OnlineLearner(
+        pf, "ol_dpf", _adam(pf), window_length=5, options=options, plugins=[First(), after]
+    )
+    learner.run(_short_stream(steps=10))
+    assert calls == [(name, k) for k in (0, 1) for _ in range(2) for name in ("first", "function")]
 
 
 def test_two_steps_per_window() -> None:
@@ -232,7 +271,9 @@ def test_two_steps_per_window() -> None:
         pf = _nf_filter()
         optimizer = _adam(pf, 0.01)
         torch.manual_seed(1)
-        result = OnlineLearner(pf, "ol_dpf", optimizer, window_length=10, steps_per_window=k).run(stream)
+        result = OnlineLearner(
+            pf, "ol_dpf", optimizer, window_length=10, options=LearningOptions(steps_per_window=k)
+        ).run(stream)
         steps = {int(s["step"]) for s in optimizer.state_dict()["state"].values()}
         runs[k] = (result, _state(pf), steps)
     (one, state_one, steps_one), (two, state_two, steps_two) = runs[1], runs[2]
@@ -254,7 +295,9 @@ def test_grad_clip_caps_the_update_and_reports_the_pre_clip_norm() -> None:
         before = _theta(pf)
         optimizer = torch.optim.SGD([p for p in pf.parameters() if p.requires_grad], lr=lr)
         torch.manual_seed(5)
-        result = OnlineLearner(pf, "ol_dpf", optimizer, window_length=10, grad_clip=grad_clip).run(stream)
+        result = OnlineLearner(
+            pf, "ol_dpf", optimizer, window_length=10, options=LearningOptions(grad_clip=grad_clip)
+        ).run(stream)
         return result.metrics[0]["grad_norm"], (_theta(pf) - before).norm().item()
 
     norm, step = one_window(None)
@@ -284,7 +327,9 @@ def test_non_finite_error_names_the_window(method: str, quantity: str) -> None:
                 target.fill_(float("nan"))
 
     optimizer = None if method == "pretrained" else _adam(pf, 0.01)
-    learner = OnlineLearner(pf, method, optimizer, window_length=5, logger=_RecordingLogger(poison))
+    learner = OnlineLearner(
+        pf, method, optimizer, window_length=5, records=Recording(logger=_RecordingLogger(poison))
+    )
     with pytest.raises(NonFiniteError, match=rf"non-finite {quantity} at window 2 \({method}\)"):
         learner.run(_short_stream())
     # the failing window's update was not applied: everything else is as after window 1
@@ -325,9 +370,8 @@ def _learner(
         method,
         _adam(pf, 0.01),
         window_length=5,
-        checkpoint_path=path,
-        checkpoint_every=every,
-        observation_norm=observation_norm,
+        options=LearningOptions(observation_norm=observation_norm),
+        records=Recording(checkpoint_path=path, checkpoint_every=every),
         plugins=plugins,
     ), pf
 
@@ -452,7 +496,12 @@ def test_resume_with_another_anchor_rate_is_refused(tmp_path) -> None:
     learner.run(_short_stream(steps=10), stop_after=1)
     pf = _nf_filter(seed=0)
     anchored = OnlineLearner(
-        pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path, plugins=[ParameterAnchor(0.1)]
+        pf,
+        "ol_dpf",
+        _adam(pf, 0.01),
+        window_length=5,
+        records=Recording(checkpoint_path=path),
+        plugins=[ParameterAnchor(0.1)],
     )
     with pytest.raises(ValueError, match=r"anchor_rate: saved <absent>, given 0\.1"):
         anchored.run(_short_stream(steps=10), resume=True)
@@ -495,8 +544,15 @@ def test_a_plugins_parts_run_and_its_state_and_set_up_go_with_the_checkpoints(tm
 
     def learner(plugins, path=path):
         pf = _nf_filter(seed=0)
-        return OnlineLearner(pf, "ol_dpf", _adam(pf, 0.01), window_length=5, checkpoint_path=path,
-                             checkpoint_every=1, steps_per_window=2, plugins=plugins)
+        return OnlineLearner(
+            pf,
+            "ol_dpf",
+            _adam(pf, 0.01),
+            window_length=5,
+            options=LearningOptions(steps_per_window=2),
+            records=Recording(checkpoint_path=path, checkpoint_every=1),
+            plugins=plugins,
+        )
 
     plugin = _CountingPlugin()
     full = learner([plugin], tmp_path / "full.pt")
@@ -668,7 +724,13 @@ def test_online_clipping_keeps_members_independent() -> None:
         pf = _nf_filter(seed=0, ensemble_size=2, num_particles=8)
         optimizer = make_optimizer(pf.parameters(), "adam", lr=0.01)
         torch.manual_seed(4)
-        learner = OnlineLearner(pf, "oracle", optimizer, window_length=10, grad_clip=0.01, ensemble_size=2)
+        learner = OnlineLearner(
+            pf,
+            "oracle",
+            optimizer,
+            window_length=10,
+            options=LearningOptions(grad_clip=0.01, ensemble_size=2),
+        )
         result = learner.run(data)
         return dict(pf.named_parameters()), result
 
@@ -873,7 +935,12 @@ def test_replay_draws_each_member_from_its_own_trajectories() -> None:
         draws = SupervisedReplay(PretrainReplay(data, 1.0, ensemble_size=2, batch_size=2))
         torch.manual_seed(4)
         learner = OnlineLearner(
-            pf, "replay", _adam(pf, 0.01), window_length=5, ensemble_size=2, plugins=[draws]
+            pf,
+            "replay",
+            _adam(pf, 0.01),
+            window_length=5,
+            options=LearningOptions(ensemble_size=2),
+            plugins=[draws],
         )
         result = learner.run(_short_stream(batch=2, steps=15))
         assert all(math.isfinite(m["replay_loss"]) for m in result.metrics)

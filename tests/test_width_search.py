@@ -18,7 +18,7 @@ from oldpf_td.data.lgssm import lgssm_params, simulate_lgssm
 from oldpf_td.modules.filter import build_filter
 from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner
 
 MEMBERS, STEPS, WINDOW = 2, 400, 10
 GRID = [2.0**k / 8 for k in range(7)]  # the scales a search from 1/8 by factors of 2 can reach
@@ -51,7 +51,12 @@ def test_the_search_climbs_to_the_maximum_likelihood_width() -> None:
     search = WidthSearch(steps=(0.5, 2.0), every=4, history=8)
     optimizer = torch.optim.SGD([p for p in pf.parameters() if p.requires_grad], lr=0.0)  # learns nothing
     learner = OnlineLearner(
-        pf, "ol_dpf", optimizer, window_length=WINDOW, ensemble_size=MEMBERS, plugins=[search]
+        pf,
+        "ol_dpf",
+        optimizer,
+        window_length=WINDOW,
+        options=LearningOptions(ensemble_size=MEMBERS),
+        plugins=[search],
     )
     run = learner.run(stream.exclude("state"), generator=torch.Generator().manual_seed(0))
     widths = [m["width"] for m in run.metrics]

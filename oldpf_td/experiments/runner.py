@@ -43,7 +43,7 @@ from oldpf_td.experiments.run_pretraining import (
 from oldpf_td.experiments.task_types import ExperimentData
 from oldpf_td.methods import get_method, method_names
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.online import OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner, Recording
 from oldpf_td.optim import NonFiniteError, make_optimizer
 
 __all__ = [
@@ -427,15 +427,19 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             plan.method,
             None if method == "pretrained" else plan.optimizer,
             window_length=cfg.window_length,
-            steps_per_window=cfg.steps_per_window,
-            grad_clip=cfg.grad_clip,
-            ensemble_size=plan.ensemble,
-            logger=logger,
-            checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
-            checkpoint_every=cfg.checkpoint_every,
-            observation_norm=observation_norm(data, cfg.online_obs_norm),
-            elbo_options=elbo_options(cfg.filter),
-            loss_options=loss_options,
+            options=LearningOptions(
+                steps_per_window=cfg.steps_per_window,
+                grad_clip=cfg.grad_clip,
+                ensemble_size=plan.ensemble,
+                observation_norm=observation_norm(data, cfg.online_obs_norm),
+                elbo_options=elbo_options(cfg.filter),
+                loss_options=loss_options,
+            ),
+            records=Recording(
+                logger=logger,
+                checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
+                checkpoint_every=cfg.checkpoint_every,
+            ),
             plugins=plugins,
         )
         try:
