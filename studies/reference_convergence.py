@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from types import SimpleNamespace
 
 import torch
 
+from oldpf_td.experiments.config_schema import TrackingExperimentConfig
 from oldpf_td.experiments.registry import make_data
 from oldpf_td.experiments.reproduction import optimal_reference_errors, seed_statistics
 
@@ -28,7 +28,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    experiment = SimpleNamespace(name="tracking", variant=args.variant)
+    experiment = TrackingExperimentConfig(variant=args.variant)
     data = make_data(experiment, list(range(args.seeds)), args.steps, 500, 50)
     print(f"threads={args.threads} seeds={args.seeds} steps={args.steps} variant={args.variant}")
     print("| particles | noise inflation | pooled RMSE | across seeds | worst seed | seconds |")

@@ -15,6 +15,7 @@ import torch
 from omegaconf import OmegaConf
 
 from oldpf_td.data.windows import RollingWindows
+from oldpf_td.experiments.config_schema import TrackingExperimentConfig
 from oldpf_td.experiments.filters_from_config import make_filter
 from oldpf_td.experiments.registry import make_data
 from oldpf_td.experiments.tasks.tracking.models import tracking_state_normaliser
@@ -31,7 +32,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    experiment = OmegaConf.create({"name": "tracking", "variant": args.variant})
+    experiment = TrackingExperimentConfig(variant=args.variant)
     data = make_data(experiment, [args.seed], args.steps, 500, 50)
     pf = make_filter(data, OmegaConf.load("configs/filter/nf.yaml"), 100)
     optimizer = make_optimizer(pf.parameters(), lr=0.005)

@@ -78,9 +78,9 @@ def inversion_errors(data: ExperimentData) -> dict[str, torch.Tensor]:
     """Per-step errors ``(E, T)`` of the memoryless inverted observation (see the module), under
     :data:`INVERSION`; empty for a task without an inversion.
 
-    >>> from types import SimpleNamespace
+    >>> from oldpf_td.experiments.config_schema import TrackingExperimentConfig
     >>> from oldpf_td.experiments.registry import make_data
-    >>> data = make_data(SimpleNamespace(name="tracking", variant="code"), [0, 1], 200, 4, 5)
+    >>> data = make_data(TrackingExperimentConfig(variant="code"), [0, 1], 200, 4, 5)
     >>> errors = inversion_errors(data)[INVERSION]
     >>> errors.shape, 50 < errors.mean().item() < 400
     (torch.Size([2, 200]), True)

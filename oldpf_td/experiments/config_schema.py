@@ -29,9 +29,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 __all__ = [
+    "EXPERIMENT_SCHEMAS",
     "AdamConfig",
     "AdamWConfig",
     "BaselinesConfig",
@@ -48,6 +49,7 @@ __all__ = [
     "ReproduceReferenceConfig",
     "TrackingExperimentConfig",
     "register_configs",
+    "typed_experiment",
 ]
 
 
@@ -317,6 +319,28 @@ class ReproduceConfig(_RunKeys):
     workers: int = 2  # -m on one machine: jobs at once (the joblib launcher's n_jobs)
     reference: ReproduceReferenceConfig = field(default_factory=ReproduceReferenceConfig)
     experiment: dict[str, Any] = field(default_factory=dict)
+
+
+#: The schema of each built-in task's ``experiment`` section, by task name.
+EXPERIMENT_SCHEMAS: dict[str, type] = {"lgssm": LgssmExperimentConfig, "tracking": TrackingExperimentConfig}
+
+
+def typed_experiment(section: Any) -> DictConfig:
+    """An ``experiment`` section built outside a YAML file, through its task's schema: every key
+    typed and the missing ones at their defaults (a task registered from outside: as given).
+
+    >>> section = typed_experiment({"name": "tracking", "variant": "paper"})
+    >>> section.variant, section.pretrain_turn, section.online_turn
+    ('paper', 5.0, -5.0)
+    >>> typed_experiment({"name": "tracking", "pretrain_turn": "fast"})  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    omegaconf.errors.ValidationError: Value 'fast' of type 'str' could not be converted to Float...
+    """
+    schema = EXPERIMENT_SCHEMAS.get(section["name"])
+    if schema is None:
+        return OmegaConf.create(dict(section))
+    return OmegaConf.merge(OmegaConf.structured(schema), dict(section))
 
 
 #: (group, name, node) of every schema in the ConfigStore; the YAML files name them in their defaults.

@@ -27,8 +27,10 @@ import torch
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema for benchmarks/reproduce.py)
 from oldpf_td.experiments.baselines import constant_errors, optimal_reference_errors
+from oldpf_td.experiments.config_schema import (
+    typed_experiment,  # (importing it registers the configs' schema)
+)
 from oldpf_td.experiments.registry import experiment_data
 from oldpf_td.experiments.reporting import member_last_over_lowest, member_pretraining_summary
 from oldpf_td.experiments.runner import check_obs_norm_supported, run_experiment
@@ -209,7 +211,7 @@ def setting_config(base: DictConfig, setting: str) -> DictConfig:
     if d is not None:
         experiment["d"] = d
     cfg = OmegaConf.to_container(base, resolve=True)
-    cfg["experiment"] = experiment
+    cfg["experiment"] = OmegaConf.to_container(typed_experiment(experiment))
     cfg["optimizer"]["lr"] = lr
     cfg["filter"].update(SETTING_FILTERS.get(setting, {}))
     cfg["methods"] = [

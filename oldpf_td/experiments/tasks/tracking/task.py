@@ -16,8 +16,8 @@ TRACKING_TASK = Task(
     params=lambda experiment, stage: tracking_params(
         stage,
         experiment.variant,
-        float(getattr(experiment, "pretrain_turn", 5.0)),
-        float(getattr(experiment, "online_turn", -5.0)),
+        float(experiment.pretrain_turn),
+        float(experiment.online_turn),
     ),
     simulate=simulate_tracking,
     prior=tracking_prior,
