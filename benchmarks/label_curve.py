@@ -2,7 +2,7 @@
 
 For each setting and each p in ``--fractions`` the seeds run as one job: p = 0 runs the
 frozen filter, ``ol_dpf`` (which ``semi`` with no label is, to the bit) and the oracle; every
-other p runs ``semi`` with ``labels.fraction=p`` (p = 1: the oracle's labels with the ELBO
+other p runs ``semi`` with ``online.labels.fraction=p`` (p = 1: the oracle's labels with the ELBO
 added). Beside them, on the same streams: the optimal reference (the Kalman filter for the
 LGSSM, the true-model bootstrap filter with N = 10,000 for tracking) and the constants.
 Settings: ``tracking`` (the main job's default, one job a seed; the same streams as
@@ -31,6 +31,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from oldpf_td.experiments.cli import run_baselines
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.experiments.reporting import per_seed_rmse
 from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.runtime import configure_cpu
@@ -53,7 +54,7 @@ SETTINGS = {
 def _config(setting: str, overrides: list[str]):
     name, fixed, _, _ = SETTINGS[setting]
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
-        return compose(name, overrides=["logger=none", "progress=false", *fixed, *overrides])
+        return compose(name, overrides=["logger=none", "runtime.progress=false", *fixed, *overrides])
 
 
 def _seed_overrides(setting: str, seeds: list[int]) -> list[str]:
@@ -66,9 +67,9 @@ def _task(job: tuple[str, list[int], float, list[str]]) -> list[tuple[str, str, 
     if fraction == 0.0:
         methods = ["methods=[pretrained,ol_dpf,oracle]"]
     else:
-        methods = ["methods=[semi]", f"labels.fraction={fraction}"]
+        methods = ["methods=[semi]", f"online.labels.fraction={fraction}"]
     cfg = _config(setting, [*_seed_overrides(setting, seeds), *methods, *overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     torch.manual_seed(seeds[0])
     rows = []
     for method, result in run_experiment(cfg).items():
@@ -179,6 +180,7 @@ def main() -> None:
     parser.add_argument("--out", default="docs/results/data/label_curve")
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
+    refuse_moved_overrides(args.overrides)
     if not any(p > 0 for p in args.fractions):
         raise SystemExit("--fractions: expected at least one p > 0")
     args.fractions = sorted(args.fractions)

@@ -23,6 +23,7 @@ are the single run's, number for number (``tests/test_reproduction.py``).
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.experiments.reproduction import (
     check_settings,
     run_setting,
@@ -54,7 +56,7 @@ def main(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     started = time.perf_counter()
     check_settings(cfg)
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     if cfg.setting is not None:  # one job of a sweep: the callback gathers the results
         print(f"saved {save_result(_run(cfg, cfg.setting), out_dir)}")
         return
@@ -64,4 +66,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    refuse_moved_overrides(sys.argv[1:])
     main()

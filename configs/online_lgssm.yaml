@@ -15,7 +15,7 @@ defaults:
 seed: 0
 seeds: null           # a list of seeds runs one independent filter per seed in one vectorised pass
 steps: 5000            # online stream length
-methods: [pretrained, ol_dpf, oracle]   # also: semi (ELBO plus sparse labels, see labels), replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
+methods: [pretrained, ol_dpf, oracle]   # also: semi (ELBO plus sparse labels, see online.labels), replay (pre-training goes on online, no ELBO; needs study.replay.weight > 0)
 num_particles: 100
 
 hydra:

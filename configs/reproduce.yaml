@@ -13,15 +13,16 @@ defaults:
 
 variant: code                 # code | paper
 settings: [lgssm2, lgssm5, lgssm10, tracking]   # also: tracking_known (true measurement form, constants learned), tracking_kinematic (true forms of both models, turn learned; adds ol_dpf_starts), lgssm2_known, lgssm5_known, lgssm10_known (linear Gaussian form, A and C learned)
-methods: [pretrained, ol_dpf, oracle]   # also: replay (pre-training goes on online, no ELBO; needs replay.weight > 0)
+methods: [pretrained, ol_dpf, oracle]   # also: replay (pre-training goes on online, no ELBO; needs study.replay.weight > 0)
 num_seeds: 50                 # seeds first_seed .. first_seed + num_seeds - 1, one vectorised pass
 first_seed: 0
 steps: 5000
 num_particles: 100
-record_nonfinite: true        # a method stopped by a NaN/inf gets a table row saying where; the others go on
 setting: null                 # one setting of `settings` alone, its result saved (result_<setting>.pt): a job of the -m sweep
-workers: 2                    # -m on this machine: settings run at once (joblib's n_jobs), `threads` threads each
-progress: false
+workers: 2                    # -m on this machine: settings run at once (joblib's n_jobs), `runtime.threads` threads each
+runtime:
+  record_nonfinite: true      # a method stopped by a NaN/inf gets a table row saying where; the others go on
+  progress: false
 seed: 0                       # unused when seeds are set; kept for the shared experiment code
 seeds: null
 pretrain:

@@ -9,10 +9,13 @@ stream from the online parameters and reports pooled RMSE.
 
 from __future__ import annotations
 
+import sys
+
 import hydra
 from omegaconf import DictConfig
 
 from oldpf_td.experiments.cli import run_and_report
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 
 
 @hydra.main(config_path="../configs", config_name="online_lgssm", version_base="1.3")
@@ -21,4 +24,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    refuse_moved_overrides(sys.argv[1:])
     main()

@@ -5,7 +5,7 @@
     python studies/bootstrap_divergence.py --drift-steps 200 filter.dynamics_linear_init=zero
 
 Runs the ``lgssm<d>`` setting of the reproduction's bootstrap table (``variant=paper
-filter.proposal=bootstrap "online_learn=[measurement]" online_beta2=0.9``) for ``--num-seeds``
+filter.proposal=bootstrap "online.learn=[measurement]" online_beta2=0.9``) for ``--num-seeds``
 seeds in one vectorised pass, exactly as ``benchmarks/reproduce.py`` does (same pre-training,
 seeds and random streams; the members' initial parameters depend on the number of seeds, so
 use 50 to match the table). The frozen filter and ``ol_dpf`` then run the online stream in
@@ -57,8 +57,8 @@ def _config(args: argparse.Namespace):
     overrides = [
         "variant=paper",
         "filter.proposal=bootstrap",
-        "online_learn=[measurement]",
-        "online_beta2=0.9",
+        "online.learn=[measurement]",
+        "online.beta2=0.9",
         f"num_seeds={args.num_seeds}",
         f"steps={args.steps}",
         *args.overrides,
@@ -84,7 +84,7 @@ def run_chunks(cfg, pre: Pretrained, method: str, chunk: int) -> tuple[dict[str,
         pf,
         method,
         None if method == "pretrained" else optimizer,
-        window_length=cfg.window_length,
+        window_length=cfg.online.window_length,
         options=LearningOptions(ensemble_size=len(cfg.seeds), elbo_options=elbo_options(cfg.filter)),
     )
     normaliser = pf.step.module["propose"].dynamics.mean_map.normaliser
@@ -112,7 +112,7 @@ def _tail(records: dict[str, torch.Tensor], chunk: int) -> dict[str, torch.Tenso
 def _exact_window_evidence(cfg, pre: Pretrained) -> float:
     params = lgssm_params(cfg.experiment.d, "online", cfg.variant, dtype=torch.float64)
     increments = kalman_filter(params, pre.data.stream.get("observation").double()).log_likelihood_increments
-    return increments[:, -TAIL:].mean().item() * cfg.window_length
+    return increments[:, -TAIL:].mean().item() * cfg.online.window_length
 
 
 @torch.no_grad()
@@ -208,7 +208,7 @@ def main() -> None:
     cfg = _config(args)
     started = time.perf_counter()
     pre = pretrained_filter(cfg)
-    set_online_hyperparameters(pre.optimizer, cfg.online_lr, cfg.online_beta2)
+    set_online_hyperparameters(pre.optimizer, cfg.online.lr, cfg.online.beta2)
     print(
         f"paper lgssm{args.d}, bootstrap NF-DPF, measurement learned online; {len(cfg.seeds)} seeds, "
         f"{args.threads} thread(s); pre-trained in {time.perf_counter() - started:.0f} s; "

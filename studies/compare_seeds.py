@@ -21,7 +21,7 @@ file's, seed by seed. ``--join OTHER LABEL`` (repeatable) adds the other file's 
 of other options on the same seeds and CPU can be set against this one method by method:
 
     python studies/compare_seeds.py docs/results/data/seeds_paper_noshift_replay_base.csv \
-        --join docs/results/data/seeds_paper_noshift_replay.csv "replay.weight=1"
+        --join docs/results/data/seeds_paper_noshift_replay.csv "study.replay.weight=1"
 """
 
 from __future__ import annotations

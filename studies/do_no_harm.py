@@ -1,15 +1,15 @@
 """Does online learning do no harm, and does it adapt? The main job's methods behind the evidence gate.
 
 For each seed it runs the main job's configuration twice, with the online learners behind the
-evidence gate (``gate.enabled=true``, :mod:`oldpf_td.addons.gate`; pass ``gate.enabled=false``
+evidence gate (``online.gate.enabled=true``, :mod:`oldpf_td.addons.gate`; pass ``online.gate.enabled=false``
 for the plain learners): the no-shift control (``pretrain.stage=online``: pre-trained on the
 online regime) and the shift (``a = +5 -> online_turn``). Beside each method, on the same
 streams: the inverted observation and the true-model bootstrap filter (N = 100). It writes the
 per-seed figures to ``seeds.csv`` in ``--out``, a summary to ``summary.md``, and prints it.
 
     python studies/do_no_harm.py                                   # seeds 0-9, 2 workers
-    python studies/do_no_harm.py --seeds 0 1 --steps 1000 --out /tmp/harm gate.enabled=false
-    python studies/do_no_harm.py --vectorised --seeds 0 1 2 3 4 --settings noshift gate.enabled=false
+    python studies/do_no_harm.py --seeds 0 1 --steps 1000 --out /tmp/harm online.gate.enabled=false
+    python studies/do_no_harm.py --vectorised --seeds 0 1 2 3 4 --settings noshift online.gate.enabled=false
 
 With ``--vectorised`` each setting's seeds run as one vectorised filter (one process a setting),
 with the ESS and the gate's promotions pooled over the seeds.
@@ -26,9 +26,9 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 from oldpf_td.experiments.baselines import INVERSION
 from oldpf_td.experiments.cli import run_baselines
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.experiments.reporting import per_seed_rmse
 from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.runtime import configure_cpu
@@ -47,9 +47,9 @@ def _task(job: tuple[str, list[int], list[str]]) -> list[dict[str, object]]:
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose(
             "online_tracking",
-            overrides=["logger=none", "progress=false", *chosen, *SETTINGS[setting], *overrides],
+            overrides=["logger=none", "runtime.progress=false", *chosen, *SETTINGS[setting], *overrides],
         )
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     torch.manual_seed(seeds[0])
     rows = []
     for method, r in run_experiment(cfg).items():
@@ -129,7 +129,8 @@ def main() -> None:
     )
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
-    overrides = [f"steps={args.steps}", "gate.enabled=true", *args.overrides]
+    refuse_moved_overrides(args.overrides)
+    overrides = [f"steps={args.steps}", "online.gate.enabled=true", *args.overrides]
     groups = [args.seeds] if args.vectorised else [[seed] for seed in args.seeds]
     jobs = [(setting, seeds, overrides) for setting in args.settings for seeds in groups]
     rows: list[dict[str, object]] = []

@@ -5,7 +5,7 @@
     python studies/draw_spread.py RUN_1/seeds.csv RUN_2/seeds.csv ...
 
 Each ``seeds.csv`` (from :mod:`studies.do_no_harm`) holds one draw of the filters' randomness
-(``draw_seed``) on the same streams and the same pre-training. Per seed the study prints each
+(``runtime.draw_seed``) on the same streams and the same pre-training. Per seed the study prints each
 draw's pooled RMSE of ``pretrained`` and ``ol_dpf``, the frozen filter's own spread between
 draws (largest over smallest), the ratio of the methods' means over the draws, and the
 difference of the mean log RMSE with its standard error (the draws independent within and

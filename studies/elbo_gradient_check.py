@@ -44,7 +44,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 def _config(overrides: list[str]):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("online_lgssm", overrides=["logger=none", "progress=false", *overrides])
+        return compose("online_lgssm", overrides=["logger=none", "runtime.progress=false", *overrides])
 
 
 def collect_windows(loss_module, data, window_length: int, norm_enabled: bool, count: int, first: int = 100):
@@ -104,9 +104,9 @@ def main() -> None:
         raise ValueError("run the check on one seed (seed=...), not an ensemble")
     pre = pretrained_filter(cfg)
     loss_module = OnlineELBOLoss(pre.particle_filter, **elbo_options(cfg.filter))
-    norm_enabled = cfg.online_obs_norm
+    norm_enabled = cfg.study.obs_norm
     cases = collect_windows(
-        OnlineELBOLoss(pre.particle_filter), pre.data, cfg.window_length, norm_enabled, args.windows
+        OnlineELBOLoss(pre.particle_filter), pre.data, cfg.online.window_length, norm_enabled, args.windows
     )
     module_name, attribute = COMPONENTS[args.component]
     params = list(getattr(pre.particle_filter.step.module[module_name], attribute).parameters())
@@ -123,7 +123,7 @@ def main() -> None:
     start = [p.detach().clone() for p in params]
     print(
         f"LGSSM d={cfg.experiment.d}, variant {cfg.experiment.variant}, online_obs_norm "
-        f"{cfg.online_obs_norm}, seed {cfg.seed}, N = {cfg.num_particles}; component "
+        f"{cfg.study.obs_norm}, seed {cfg.seed}, N = {cfg.num_particles}; component "
         f"{args.component} ({sum(p.numel() for p in params)} parameters); {args.windows} windows x "
         f"{args.draws} draws; resampler {cfg.filter.resampler}, gradient {elbo_options(cfg.filter)}; "
         f"torch threads {args.threads}"

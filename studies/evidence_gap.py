@@ -36,22 +36,22 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 def _config(overrides: list[str]):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("online_lgssm", overrides=["logger=none", "progress=false", *overrides])
+        return compose("online_lgssm", overrides=["logger=none", "runtime.progress=false", *overrides])
 
 
 def kalman_evidence_per_window(cfg, observations: torch.Tensor, stage: str) -> tuple[float, KalmanResult]:
     """Exact log-evidence per window (steps 1.., as the filter skips y_0), mean over streams."""
     params = lgssm_params(cfg.experiment.d, stage=stage, variant=cfg.experiment.variant, dtype=torch.float64)
     result = kalman_filter(params, observations.double())
-    windows = observations.shape[1] / cfg.window_length
+    windows = observations.shape[1] / cfg.online.window_length
     return (result.log_likelihood_increments[:, 1:].sum(1) / windows).mean().item(), result
 
 
 def main() -> None:
     cfg = _config(sys.argv[1:])
-    if cfg.online_obs_norm:
+    if cfg.study.obs_norm:
         raise ValueError("the exact evidence is of the raw observations: run with online_obs_norm=false")
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.runtime.threads)
     seeds = list(cfg.seeds or [cfg.seed])
     data = experiment_data(cfg, seeds)
     observations, states = data.stream.get("observation"), data.stream.get("state")
@@ -61,7 +61,8 @@ def main() -> None:
     results = run_experiment(cfg)
     print(
         f"LGSSM d={cfg.experiment.d}, variant {cfg.experiment.variant}, seeds {seeds}, {cfg.steps} steps, "
-        f"window {cfg.window_length}, online_learn {list(cfg.online_learn)}, torch threads {cfg.threads}"
+        f"window {cfg.online.window_length}, online.learn {list(cfg.online.learn)}, "
+        f"torch threads {cfg.runtime.threads}"
     )
     print(f"{'filter':<28} {'pooled RMSE':>12} {'ELBO/window':>12} {'last quarter':>13} {'mean ESS':>9}")
     print(f"{'Kalman, online parameters':<28} {kalman_rmse:>12.3f} {exact:>12.2f} {'(exact)':>13}")

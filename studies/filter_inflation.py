@@ -54,7 +54,7 @@ def main() -> None:
                 *args.overrides,
             ],
         )
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     pre = pretrained_filter(cfg)
     pf, data = pre.particle_filter, pre.data
     noises = dynamics_noises(pf)
@@ -69,7 +69,7 @@ def main() -> None:
                 pf,
                 "pretrained",
                 None,
-                window_length=cfg.window_length,
+                window_length=cfg.online.window_length,
                 options=LearningOptions(ensemble_size=data.ensemble_size),
             )
             run = learner.run(data.stream)

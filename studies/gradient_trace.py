@@ -39,10 +39,17 @@ def _recorder(trace: list[dict[str, float]]):
 
 
 def main() -> None:
-    overrides = ["logger=none", "progress=false", "seed=0", "methods=[ol_dpf]", "steps=1000", *sys.argv[1:]]
+    overrides = [
+        "logger=none",
+        "runtime.progress=false",
+        "seed=0",
+        "methods=[ol_dpf]",
+        "steps=1000",
+        *sys.argv[1:],
+    ]
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose("online_tracking", overrides=overrides)
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     trace: list[dict[str, float]] = []
     learner_init = runner.OnlineLearner.__init__
 

@@ -44,10 +44,10 @@ def _config(args: argparse.Namespace):
         f"seeds=[{','.join(map(str, args.seeds))}]",
         "filter.dynamics=known",
         "filter.measurement=known",
-        f"online_lr={args.lr}",
+        f"online.lr={args.lr}",
         f"optimizer.weight_decay={args.weight_decay}",
-        f"online_learn=[{','.join(args.learn)}]",
-        "progress=false",
+        f"online.learn=[{','.join(args.learn)}]",
+        "runtime.progress=false",
         f"filter.resampling_gradient={args.resampling_gradient}",
     ]
     configs = Path(__file__).resolve().parents[1] / "configs"
@@ -90,7 +90,7 @@ def main() -> None:
     cfg.steps = args.steps
     pre = pretrained_filter(cfg)
     pf, optimizer = pre.particle_filter, pre.optimizer
-    set_online_hyperparameters(optimizer, cfg.online_lr, args.beta2)
+    set_online_hyperparameters(optimizer, cfg.online.lr, args.beta2)
     dynamics = pf.step.module["propose"].dynamics
     measurement = pf.step.module["likelihood"].measurement
     truth = lgssm_params(args.d, "online", args.variant, dtype=torch.float64)
@@ -109,11 +109,11 @@ def main() -> None:
         pf,
         args.method,
         optimizer,
-        window_length=cfg.window_length,
+        window_length=cfg.online.window_length,
         options=LearningOptions(ensemble_size=pre.data.ensemble_size, elbo_options=elbo_options(cfg.filter)),
     )
     particles = None
-    with frozen_components(pf, list(cfg.online_learn)):
+    with frozen_components(pf, list(cfg.online.learn)):
         for start in range(0, args.steps, args.segment):
             run = learner.run(stream[:, start : start + args.segment], particles=particles)
             particles = run.particles

@@ -17,8 +17,8 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 from oldpf_td.addons.inflation import dynamics_noises
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.experiments.filters_from_config import elbo_options, frozen_components
 from oldpf_td.experiments.run_pretraining import pretrained_filter
 from oldpf_td.experiments.runner import set_online_hyperparameters
@@ -39,6 +39,7 @@ def main() -> None:
     parser.add_argument("--freeze-noise", action="store_true")
     parser.add_argument("overrides", nargs="*", help="hydra overrides (default: the no-shift control)")
     args = parser.parse_args()
+    refuse_moved_overrides(args.overrides)
     overrides = [
         "logger=none",
         "pretrain.calibrate_inflation=false",
@@ -47,26 +48,26 @@ def main() -> None:
     ]
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose("online_tracking", overrides=overrides)
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     pre = pretrained_filter(cfg)
     pf, optimizer = pre.particle_filter, pre.optimizer
     noises = dynamics_noises(pf)
     print(f"dynamics base noise before: {_scales(noises)}")
-    set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
+    set_online_hyperparameters(optimizer, cfg.online.lr, cfg.online.beta2)
     torch.manual_seed(1)
     learner = OnlineLearner(
         pf,
         "ol_dpf",
         optimizer,
-        window_length=cfg.window_length,
+        window_length=cfg.online.window_length,
         options=LearningOptions(elbo_options=elbo_options(cfg.filter)),
     )
-    with frozen_components(pf, list(cfg.online_learn)):
+    with frozen_components(pf, list(cfg.online.learn)):
         for noise in noises if args.freeze_noise else []:
             noise.raw.requires_grad_(False)
         run = learner.run(pre.data.stream)
     errors, ess = run.errors[0], [m["ess"] for m in run.metrics]
-    windows = 1000 // cfg.window_length
+    windows = 1000 // cfg.online.window_length
     blocks = [f"{errors[i : i + 1000].mean().item():.0f}" for i in range(0, errors.shape[0], 1000)]
     ess_blocks = [
         f"{sum(ess[i : i + windows]) / len(ess[i : i + windows]):.1f}" for i in range(0, len(ess), windows)

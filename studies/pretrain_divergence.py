@@ -48,7 +48,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(own)
     configure_cpu(args.threads)
-    fixed = ["logger=none", "progress=false", "methods=[pretrained]", *overrides]
+    fixed = ["logger=none", "runtime.progress=false", "methods=[pretrained]", *overrides]
     print(f"torch threads {args.threads}; overrides: {' '.join(overrides) or 'none'}")
     print(f"{'seed':>5} {'pre-training':<32} {'lowest step':>11} {'last / lowest':>13} {'RMSE':>10} {'s':>5}")
     for seed in args.seeds:

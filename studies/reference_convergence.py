@@ -30,7 +30,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     experiment = TrackingExperimentConfig(variant=args.variant)
     data = make_data(experiment, list(range(args.seeds)), args.steps, 500, 50)
-    print(f"threads={args.threads} seeds={args.seeds} steps={args.steps} variant={args.variant}")
+    print(f"runtime.threads={args.threads} seeds={args.seeds} steps={args.steps} variant={args.variant}")
     print("| particles | noise inflation | pooled RMSE | across seeds | worst seed | seconds |")
     print("| --- | --- | --- | --- | --- | --- |")
     for n in args.particles:

@@ -21,7 +21,7 @@ multinomial, systematic, soft (systematic, ``alpha = 0.5``) and ``ot`` at ``epsi
 - **learned online**: the known kinematic form with the turn constant ``a`` learned from ``+5``
   (``filter.dynamics=known``), by ``OnlineLearner``'s ``ol_dpf`` (the online ELBO, windows of
   10 steps, the ``values`` gradient: for ``ot`` through the Sinkhorn iterations, which see how
-  the weights move the cloud), Adam at ``--lr`` (the report's research switch, ``online_lr=0.05``).
+  the weights move the cloud), Adam at ``--lr`` (the report's research switch, ``online.lr=0.05``).
 
 The figures per filter, over the seeds that it finishes: the mean over steps of the per-step
 error ``||x_hat_t - x_t||`` (all five coordinates, as the main job reports it), over the whole

@@ -6,7 +6,7 @@
 
 Pre-trains the filter of the main job's configuration (arguments are hydra overrides), then,
 frozen, restarts it on the online stream every ``STRIDE`` steps with every particle at the
-true state (what an exact label does with ``labels.assimilate=true``) and filters ``HORIZON``
+true state (what an exact label does with ``online.labels.assimilate=true``) and filters ``HORIZON``
 steps on. Prints the median and mean full-state error ``k`` steps after the restart, beside
 the constant guess at the prior's mean on the same steps. A filter whose error a few steps
 after the truth is already that of the constant cannot be kept on track by sparse labels.
@@ -53,8 +53,8 @@ def restart_errors(cfg) -> tuple[torch.Tensor, torch.Tensor]:
 
 def main(overrides: list[str]) -> None:
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
-        cfg = compose("online_tracking", overrides=["logger=none", "progress=false", *overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+        cfg = compose("online_tracking", overrides=["logger=none", "runtime.progress=false", *overrides])
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     errors, constant = restart_errors(cfg)
     setting = " ".join(overrides) or "defaults"
     print(f"{errors.shape[0]} restarts at the true state, seed {cfg.seed}, {setting}")

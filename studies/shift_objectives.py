@@ -21,30 +21,30 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict, TensorDictBase
 
-import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
 import oldpf_td.experiments.registry as tasks
 import oldpf_td.experiments.runner as experiments
 import oldpf_td.online as online
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.methods import Method, register_method
 from oldpf_td.objectives import WindowLikelihoodLoss
 from oldpf_td.runtime import configure_cpu
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
-SG = ["filter.resampling_gradient=stop_gradient", "online_lr=0.0005"]
+SG = ["filter.resampling_gradient=stop_gradient", "online.lr=0.0005"]
 KIN = ["filter.dynamics=kinematic"]
 ROWS = {
     "plain": (["methods=[pretrained,ol_dpf]"], 0),
-    "gate": (["methods=[ol_dpf]", "gate.enabled=true"], 0),
+    "gate": (["methods=[ol_dpf]", "online.gate.enabled=true"], 0),
     "stop_gradient": (["methods=[ol_dpf]", *SG], 0),
-    "stop_gradient_gate": (["methods=[ol_dpf]", *SG, "gate.enabled=true"], 0),
+    "stop_gradient_gate": (["methods=[ol_dpf]", *SG, "online.gate.enabled=true"], 0),
     "kinematic": (["methods=[pretrained,ol_dpf]", *KIN], 0),
-    "kinematic_gate": (["methods=[ol_dpf]", *KIN, "gate.enabled=true"], 0),
+    "kinematic_gate": (["methods=[ol_dpf]", *KIN, "online.gate.enabled=true"], 0),
     "likelihood": (["methods=[oracle_likelihood]"], 0),
-    "likelihood_lr5e-4": (["methods=[oracle_likelihood]", "online_lr=0.0005"], 0),
-    "likelihood_lr1e-4": (["methods=[oracle_likelihood]", "online_lr=0.0001"], 0),
-    "memory20": (["methods=[oracle_memory]", "online_lr=0.002", "steps_per_window=2"], 20),
-    "memory20_lr5e-3": (["methods=[oracle_memory]", "online_lr=0.005", "steps_per_window=3"], 20),
-    "memory50": (["methods=[oracle_memory]", "online_lr=0.002", "steps_per_window=3"], 50),
+    "likelihood_lr5e-4": (["methods=[oracle_likelihood]", "online.lr=0.0005"], 0),
+    "likelihood_lr1e-4": (["methods=[oracle_likelihood]", "online.lr=0.0001"], 0),
+    "memory20": (["methods=[oracle_memory]", "online.lr=0.002", "online.steps_per_window=2"], 20),
+    "memory20_lr5e-3": (["methods=[oracle_memory]", "online.lr=0.005", "online.steps_per_window=3"], 20),
+    "memory50": (["methods=[oracle_memory]", "online.lr=0.002", "online.steps_per_window=3"], 50),
 }
 
 
@@ -96,9 +96,10 @@ def _run(job: tuple[str, int, list[str]]) -> list[str]:
     online.step_errors = recording
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose(
-            "online_tracking", overrides=["logger=none", "progress=false", f"seed={seed}", *overrides, *extra]
+            "online_tracking",
+            overrides=["logger=none", "runtime.progress=false", f"seed={seed}", *overrides, *extra],
         )
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     torch.manual_seed(seed)
     results = experiments.run_experiment(cfg)
     per_method = len(records) // len(cfg.methods)
@@ -134,6 +135,7 @@ def main() -> None:
     parser.add_argument("--out", default="docs/results/data/shift_objectives")
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
+    refuse_moved_overrides(args.overrides)
     jobs = [(name, args.seed, args.overrides) for name in args.rows]
     with get_context("spawn").Pool(args.workers) as pool:
         lines = [line for rows in pool.map(_run, jobs) for line in rows]

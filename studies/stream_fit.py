@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-import oldpf_td.experiments.config_schema  # noqa: F401  (registers the configs' schema)
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.experiments.filters_from_config import frozen_components, make_filter
 from oldpf_td.experiments.run_pretraining import pretrained_filter
 from oldpf_td.offline import pretrain
@@ -47,12 +47,13 @@ def main() -> None:
     parser.add_argument("--start", choices=["pretrained", "fresh"], default="pretrained")
     parser.add_argument("overrides", nargs="*", help="hydra overrides of the main job")
     args = parser.parse_args()
+    refuse_moved_overrides(args.overrides)
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose("online_tracking", overrides=["logger=none", *args.overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     pre = pretrained_filter(cfg)
     pf, stream = pre.particle_filter, pre.data.stream
-    print(f"pre-trained, frozen: {_blocks(pf, stream, cfg.window_length)}")
+    print(f"pre-trained, frozen: {_blocks(pf, stream, cfg.online.window_length)}")
     optimizer = pre.optimizer
     if args.start == "fresh":
         fresh = make_filter(pre.data, cfg.filter, cfg.num_particles).state_dict()
@@ -74,7 +75,7 @@ def main() -> None:
         )
     print(
         f"fitted ({args.start} start) on the first {args.fit_on} labelled steps, {len(losses)} steps: "
-        f"loss {losses[0]:.1f} -> {losses[-1]:.1f}; frozen: {_blocks(pf, stream, cfg.window_length)}"
+        f"loss {losses[0]:.1f} -> {losses[-1]:.1f}; frozen: {_blocks(pf, stream, cfg.online.window_length)}"
     )
 
 

@@ -26,7 +26,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 def _config(overrides: list[str]):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("online_tracking", overrides=["logger=none", "progress=false", *overrides])
+        return compose("online_tracking", overrides=["logger=none", "runtime.progress=false", *overrides])
 
 
 def main() -> None:

@@ -10,7 +10,7 @@ to ``summary.md`` in ``--out``, and prints the summary.
 
     python studies/tracking_targets.py                      # seeds 0-9, 2 workers, 1 thread each
     python studies/tracking_targets.py --seeds 0 1 --steps 1000 --out /tmp/targets
-    python studies/tracking_targets.py --default-only --workers 1 --out /tmp/t2 threads=2
+    python studies/tracking_targets.py --default-only --workers 1 --out /tmp/t2 runtime.threads=2
                                                                # extra overrides go to every run
 """
 
@@ -27,6 +27,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from oldpf_td.experiments.cli import run_baselines
+from oldpf_td.experiments.config_schema import refuse_moved_overrides
 from oldpf_td.experiments.reporting import per_seed_rmse
 from oldpf_td.experiments.runner import run_experiment
 from oldpf_td.runtime import configure_cpu
@@ -37,7 +38,7 @@ LOST = 2000.0  # a seed whose pooled RMSE is above this has lost the target
 
 def _config(overrides: list[str]):
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
-        return compose("online_tracking", overrides=["logger=none", "progress=false", *overrides])
+        return compose("online_tracking", overrides=["logger=none", "runtime.progress=false", *overrides])
 
 
 def _task(job: tuple[str, list[int], list[str]]) -> dict[str, dict[int, float]]:
@@ -49,7 +50,7 @@ def _task(job: tuple[str, list[int], list[str]]) -> dict[str, dict[int, float]]:
         cfg = _config([f"seed={seeds[0]}", "pretrain.stage=online", "methods=[pretrained]", *overrides])
     else:
         cfg = _config([f"seed={seeds[0]}", *overrides])
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     torch.manual_seed(seeds[0])
     results = run_experiment(cfg)
     columns: dict[str, dict[int, float]] = {}
@@ -94,6 +95,7 @@ def main() -> None:
     )
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run")
     args = parser.parse_args()
+    refuse_moved_overrides(args.overrides)
     overrides = [f"steps={args.steps}", *args.overrides]
     jobs = [("default", [s], overrides) for s in args.seeds]
     if not args.default_only:

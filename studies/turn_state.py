@@ -148,7 +148,7 @@ def _near_sensor(data, cfg) -> None:
     print("| row | median ESS near the sensor | elsewhere | median RMSE |")
     print("| --- | --- | --- | --- |")
     for row in (r for r in ROWS if r[1] == "true" and not r[2] and r[3] == SHARP):
-        errors, ess = _run(_filter(data, row, cfg), data.stream, cfg.window_length)
+        errors, ess = _run(_filter(data, row, cfg), data.stream, cfg.online.window_length)
         cells = [ess[near].median(), ess[~near].median(), errors.mean(1).median()]
         print(f"| {row[0]} | " + " | ".join(f"{c.item():.1f}" for c in cells) + " |", flush=True)
 
@@ -174,7 +174,7 @@ def main() -> None:
     print("| row | median | min | max | per seed | mean ESS | lost at step |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     print(_line("the inverted observation", inversion_errors(data)[INVERSION]))
-    variant, window = cfg.experiment.variant, cfg.window_length
+    variant, window = cfg.experiment.variant, cfg.online.window_length
     torch.manual_seed(1)  # the reference filter draws from the global generator
     reference = optimal_reference_errors(data, variant, cfg.num_particles, 100.0, window)
     print(_line("the true model, N = 100, noise x100", reference))
@@ -184,7 +184,7 @@ def main() -> None:
         print(_line(f"constant: {name}", errors), flush=True)
     for row in ROWS:
         pf = _filter(data, row, cfg)
-        errors, ess = _run(pf, data.stream, cfg.window_length)
+        errors, ess = _run(pf, data.stream, cfg.online.window_length)
         print(_line(f"{row[0]}, noise {row[3]}", errors, ess), flush=True)
 
 

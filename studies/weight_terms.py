@@ -37,7 +37,7 @@ def _config(argv: list[str]):
     if argv[:1] == ["--config"]:
         name, argv = argv[1], argv[2:]
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose(name, overrides=["logger=none", "progress=false", *argv])
+        return compose(name, overrides=["logger=none", "runtime.progress=false", *argv])
 
 
 def record_terms(particle_filter, run) -> list[dict[str, torch.Tensor]]:
@@ -80,13 +80,13 @@ def main(argv: list[str]) -> None:
     for method in cfg.methods:
         particle_filter.load_state_dict(model_state)
         optimizer.load_state_dict(copy.deepcopy(optimizer_state))
-        set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
+        set_online_hyperparameters(optimizer, cfg.online.lr, cfg.online.beta2)
         torch.manual_seed(seeds[0] + 1)
         learner = OnlineLearner(
             particle_filter,
             method,
             None if method == "pretrained" else optimizer,
-            window_length=cfg.window_length,
+            window_length=cfg.online.window_length,
             options=LearningOptions(ensemble_size=pre.data.ensemble_size),
         )
         result = {}

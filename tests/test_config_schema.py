@@ -3,7 +3,10 @@ error naming the key, and every schema default is the value the YAML gives."""
 
 from __future__ import annotations
 
+import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +16,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from oldpf_td.experiments.config_schema import (
+    MOVED_KEYS,
     AdamConfig,
     AdamWConfig,
     BaselinesConfig,
@@ -20,10 +24,14 @@ from oldpf_td.experiments.config_schema import (
     FilterConfig,
     LabelsConfig,
     LgssmExperimentConfig,
+    OnlineConfig,
     OnlineJobConfig,
     PaperPretrainConfig,
     ReproduceConfig,
+    RuntimeConfig,
+    StudyConfig,
     TrackingExperimentConfig,
+    refuse_moved_overrides,
 )
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -52,9 +60,9 @@ def test_a_misspelt_key_fails_at_composition(name: str) -> None:
 @pytest.mark.parametrize(
     ("override", "key"),
     [
-        ("window_length=abc", "full_key: window_length"),
+        ("online.window_length=abc", "full_key: online.window_length"),
         ("filter.num_blocks=two", "full_key: filter.num_blocks"),
-        ("labels.assimilate=maybe", "full_key: labels.assimilate"),
+        ("online.labels.assimilate=maybe", "full_key: online.labels.assimilate"),
         ("pretrain.epochs=1.5", "full_key: pretrain.epochs"),
         ("experiment.d=ten", "full_key: experiment.d"),
     ],
@@ -102,6 +110,9 @@ def _yaml(*parts: str) -> dict:
         (PaperPretrainConfig, ["pretrain/paper.yaml"]),
         (ConvergedPretrainConfig, ["pretrain/paper.yaml", "pretrain/converged.yaml"]),
         (BaselinesConfig, ["baselines/default.yaml"]),
+        (OnlineConfig, ["online/default.yaml"]),
+        (StudyConfig, ["study/none.yaml"]),
+        (RuntimeConfig, ["runtime/default.yaml"]),
     ],
 )
 def test_a_group_schema_has_the_keys_and_defaults_of_its_yaml(node: type, files: list[str]) -> None:
@@ -124,4 +135,37 @@ def test_the_run_schema_defaults_are_the_composed_yaml() -> None:
 def test_labels_assimilate_is_off_by_default() -> None:
     assert LabelsConfig().assimilate is False
     for name in ("online_tracking", "online_lgssm", "reproduce"):
-        assert _compose(name, []).labels.assimilate is False
+        assert _compose(name, []).online.labels.assimilate is False
+
+
+def test_the_groups_are_sections_of_the_run_config() -> None:
+    cfg = _compose(
+        "online_tracking", ["online.window_length=20", "runtime.threads=2", "study.anchor_rate=0.1"]
+    )
+    assert (cfg.online.window_length, cfg.runtime.threads, cfg.study.anchor_rate) == (20, 2, 0.1)
+    assert not set(MOVED_KEYS) & set(cfg), "a moved key is still at the top level"
+    assert len(cfg) <= 16, sorted(cfg)
+
+
+@pytest.mark.parametrize("old", sorted(MOVED_KEYS))
+def test_an_old_top_level_override_is_refused_naming_the_new_key(old: str) -> None:
+    new = MOVED_KEYS[old]
+    with pytest.raises(ValueError, match=f"the key moved to {re.escape(new)}; write {re.escape(new)}=1"):
+        refuse_moved_overrides([f"{old}=1"])
+    section, _, key = new.partition(".")
+    assert key in _defaults({"online": OnlineConfig, "study": StudyConfig, "runtime": RuntimeConfig}[section])
+    with pytest.raises(ConfigCompositionException):  # and hydra alone refuses it too
+        _compose("online_lgssm", [f"{old}=1"])
+
+
+def test_a_nested_old_override_names_the_nested_new_key() -> None:
+    with pytest.raises(ValueError, match=r"write study\.replay\.weight=0\.5"):
+        refuse_moved_overrides(["seed=1", "+replay.weight=0.5"])
+    refuse_moved_overrides(["online.gate.enabled=true", "setup=sensor", "-m"])  # new keys pass
+
+
+def test_the_main_job_refuses_an_old_override_before_it_starts() -> None:
+    script = CONFIGS.parent / "examples" / "online_tracking.py"
+    run = subprocess.run([sys.executable, str(script), "window_length=20"], capture_output=True, text=True)
+    assert run.returncode != 0
+    assert "the key moved to online.window_length; write online.window_length=20" in run.stderr

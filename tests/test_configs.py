@@ -39,8 +39,8 @@ TINY = [
     "pretrain.trajectories=20",
     "pretrain.length=10",
     "num_particles=20",
-    "window_length=10",
-    "progress=false",
+    "online.window_length=10",
+    "runtime.progress=false",
 ]
 EXPERIMENTS = {"online_tracking": ["setup=generic"], "online_lgssm": ["experiment.d=2"]}
 
@@ -76,7 +76,7 @@ def test_tracking_config_defaults() -> None:
     cfg = _compose("online_tracking")
     assert cfg.experiment.name == "tracking"
     assert list(cfg.methods) == list(PAPER_METHODS)
-    assert cfg.window_length == 10 and cfg.num_particles == 1000 and cfg.steps == 5000
+    assert cfg.online.window_length == 10 and cfg.num_particles == 1000 and cfg.steps == 5000
     assert cfg.optimizer.name == "adamw"
     assert cfg.optimizer.lr == cfg.experiment.lr == 0.005  # interpolated from the experiment
     assert cfg.logger.kind in LOGGER_KINDS
@@ -85,17 +85,17 @@ def test_tracking_config_defaults() -> None:
     # against a lost cloud and learns the dynamics' noise.
     assert cfg.filter.measurement == "known" and cfg.filter.proposal == "bootstrap"
     assert cfg.filter.dynamics == "turn_state"
-    assert cfg.filter.resampling_gradient == "stop_gradient" and cfg.width_search.enabled
-    assert cfg.filter.defensive_fraction == 0.1 and list(cfg.online_learn) == ["dynamics"]
+    assert cfg.filter.resampling_gradient == "stop_gradient" and cfg.online.width_search.enabled
+    assert cfg.filter.defensive_fraction == 0.1 and list(cfg.online.learn) == ["dynamics"]
     assert cfg.pretrain.profile == "converged" and cfg.pretrain.objective == "likelihood"
     sensor = _compose("online_tracking", ["setup=sensor"])  # generic flow dynamics, 100 particles
     assert sensor.filter.dynamics == "flow" and sensor.num_particles == 100
-    assert sensor.filter.measurement == "known" and list(sensor.online_learn) == ["dynamics"]
-    assert sensor.filter.resampling_gradient == "values" and not sensor.width_search.enabled
+    assert sensor.filter.measurement == "known" and list(sensor.online.learn) == ["dynamics"]
+    assert sensor.filter.resampling_gradient == "values" and not sensor.online.width_search.enabled
     generic = _compose("online_tracking", ["setup=generic"])  # the paper's NF-DPF, one override away
     assert generic.filter.measurement == "flow" and generic.filter.proposal == "flow"
     assert generic.filter.defensive_fraction is None and generic.pretrain.profile == "paper"
-    assert list(generic.online_learn) == ["dynamics", "proposal", "measurement"]
+    assert list(generic.online.learn) == ["dynamics", "proposal", "measurement"]
 
 
 def test_lgssm_config_defaults_and_overrides() -> None:
@@ -169,13 +169,13 @@ def test_run_experiment_is_reproducible() -> None:
 
 
 def test_draw_seed_changes_the_filters_draws_and_not_the_data() -> None:
-    """``draw_seed`` seeds the online filters' draws alone: its default is the seed + 1 (the
+    """``runtime.draw_seed`` seeds the online filters' draws alone: its default is the seed + 1 (the
     same run to the bit); another value keeps the stream and pre-training and changes the
     errors."""
     base = [*TINY, "experiment.d=2", "logger=none", "methods=[pretrained]", "steps=20"]
     first = run_experiment(_compose("online_lgssm", base))
-    same = run_experiment(_compose("online_lgssm", [*base, "draw_seed=1"]))
-    other = run_experiment(_compose("online_lgssm", [*base, "draw_seed=5"]))
+    same = run_experiment(_compose("online_lgssm", [*base, "runtime.draw_seed=1"]))
+    other = run_experiment(_compose("online_lgssm", [*base, "runtime.draw_seed=5"]))
     assert torch.equal(first["pretrained"]["errors"], same["pretrained"]["errors"])
     assert first["pretrained"]["pretrain_losses"] == other["pretrained"]["pretrain_losses"]
     assert not torch.equal(first["pretrained"]["errors"], other["pretrained"]["errors"])
@@ -193,7 +193,7 @@ def test_a_non_finite_method_is_recorded_when_asked(monkeypatch) -> None:
     cfg = _compose("online_lgssm", [*TINY, "experiment.d=2", "logger=none", "steps=20"])
     with pytest.raises(NonFiniteError, match="window 3"):
         run_experiment(cfg)
-    cfg.record_nonfinite = True
+    cfg.runtime.record_nonfinite = True
     results = run_experiment(cfg)
     assert results["ol_dpf"]["stopped"].startswith("non-finite loss at window 3 (ol_dpf)")
     assert torch.isfinite(results["oracle"]["errors"]).all()
@@ -224,12 +224,12 @@ def test_a_method_registered_from_outside_runs_from_a_config(monkeypatch) -> Non
 def test_online_lr_changes_online_learning_only() -> None:
     overrides = [*TINY, "experiment.d=2", "logger=none", "methods=[pretrained,ol_dpf]", "steps=20"]
     base = run_experiment(_compose("online_lgssm", overrides))
-    faster = run_experiment(_compose("online_lgssm", [*overrides, "online_lr=0.05"]))
+    faster = run_experiment(_compose("online_lgssm", [*overrides, "online.lr=0.05"]))
     assert faster["ol_dpf"]["pretrain_losses"] == base["ol_dpf"]["pretrain_losses"]
     assert torch.equal(faster["pretrained"]["errors"], base["pretrained"]["errors"])
     assert not torch.equal(faster["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
-    with pytest.raises(ValueError, match="online_lr must be positive"):
-        run_experiment(_compose("online_lgssm", [*overrides, "online_lr=0.0"]))
+    with pytest.raises(ValueError, match=r"online\.lr must be positive"):
+        run_experiment(_compose("online_lgssm", [*overrides, "online.lr=0.0"]))
 
 
 def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
@@ -244,32 +244,34 @@ def test_online_beta2_changes_online_learning_only(monkeypatch) -> None:
 
     base = run_experiment(_compose("online_lgssm", overrides))
     monkeypatch.setattr(runner.OnlineLearner, "__init__", recording_init)
-    shorter = run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=0.9"]))
+    shorter = run_experiment(_compose("online_lgssm", [*overrides, "online.beta2=0.9"]))
     assert seen == [(0.9, 0.9)]  # ol_dpf learns with it; the frozen method has no optimiser
     assert shorter["ol_dpf"]["pretrain_losses"] == base["ol_dpf"]["pretrain_losses"]
     assert torch.equal(shorter["pretrained"]["errors"], base["pretrained"]["errors"])
     assert not torch.equal(shorter["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
-    with pytest.raises(ValueError, match=r"online_beta2 must be in \[0, 1\)"):
-        run_experiment(_compose("online_lgssm", [*overrides, "online_beta2=1.0"]))
+    with pytest.raises(ValueError, match=r"online.beta2 must be in \[0, 1\)"):
+        run_experiment(_compose("online_lgssm", [*overrides, "online.beta2=1.0"]))
 
 
 def test_anchor_rate_reaches_the_learning_methods() -> None:
-    """``anchor_rate`` (a ParameterAnchor plug-in of the learner): at 1 ``ol_dpf`` filters as
+    """``study.anchor_rate`` (a ParameterAnchor plug-in of the learner): at 1 ``ol_dpf`` filters as
     the frozen filter does, at 0 it does not; a rate outside [0, 1] is refused."""
     overrides = [*TINY, "experiment.d=2", "logger=none", "steps=20", "methods=[pretrained,ol_dpf]"]
     free = run_experiment(_compose("online_lgssm", overrides))
-    held = run_experiment(_compose("online_lgssm", [*overrides, "anchor_rate=1.0"]))
+    held = run_experiment(_compose("online_lgssm", [*overrides, "study.anchor_rate=1.0"]))
     assert torch.equal(held["ol_dpf"]["errors"], held["pretrained"]["errors"])
     assert not torch.equal(free["ol_dpf"]["errors"], free["pretrained"]["errors"])
     with pytest.raises(ValueError, match=r"anchor_rate must be in \[0, 1\]"):
-        run_experiment(_compose("online_lgssm", [*overrides, "anchor_rate=1.5"]))
+        run_experiment(_compose("online_lgssm", [*overrides, "study.anchor_rate=1.5"]))
 
 
 def test_replay_weight_reaches_the_learning_methods_only() -> None:
     overrides = [*TINY, "experiment.d=2", "logger=none", "seeds=[0,1]", "steps=20"]
     base = run_experiment(_compose("online_lgssm", [*overrides, "methods=[pretrained,ol_dpf]"]))
     replayed = run_experiment(
-        _compose("online_lgssm", [*overrides, "methods=[pretrained,ol_dpf,replay]", "replay.weight=2.0"])
+        _compose(
+            "online_lgssm", [*overrides, "methods=[pretrained,ol_dpf,replay]", "study.replay.weight=2.0"]
+        )
     )
     assert torch.equal(replayed["pretrained"]["errors"], base["pretrained"]["errors"])
     assert not torch.equal(replayed["ol_dpf"]["errors"], base["ol_dpf"]["errors"])
@@ -279,7 +281,7 @@ def test_replay_weight_reaches_the_learning_methods_only() -> None:
     assert "replay_loss" not in replayed["pretrained"]["metrics"][0]
     with pytest.raises(ValueError, match="method 'replay' needs replay trajectories"):
         run_experiment(_compose("online_lgssm", [*overrides, "methods=[replay]"]))
-    cfg = _compose("online_lgssm", [*overrides, "replay.weight=1.0"])
+    cfg = _compose("online_lgssm", [*overrides, "study.replay.weight=1.0"])
     data = registry.experiment_data(cfg, [0, 1])
     with pytest.raises(ValueError, match="not supported with method 'ol_dpf_starts'"):
         runner.pretrain_replay(cfg, data, "ol_dpf_starts", 0)
@@ -305,17 +307,18 @@ def test_oracle_learn_sets_the_oracles_components_only(monkeypatch) -> None:
 
     monkeypatch.setattr(runner, "frozen_components", recording)  # the online methods
     monkeypatch.setattr(run_pretraining, "frozen_components", recording)  # pre-training
-    run_experiment(_compose("online_lgssm", [*overrides, "online_learn=[measurement]"]))
+    run_experiment(_compose("online_lgssm", [*overrides, "online.learn=[measurement]"]))
     run_experiment(
         _compose(
-            "online_lgssm", [*overrides, "online_learn=[measurement]", "oracle_learn=[dynamics,proposal]"]
+            "online_lgssm",
+            [*overrides, "online.learn=[measurement]", "online.oracle_learn=[dynamics,proposal]"],
         )
     )
     everything = list(filters_from_config.COMPONENTS)  # pre-training learns them all
     first = [everything, ["measurement"], ["measurement"]]
     assert seen == [*first, everything, ["measurement"], ["dynamics", "proposal"]]
     with pytest.raises(ValueError, match=r"unknown components \['turn'\]"):
-        run_experiment(_compose("online_lgssm", [*overrides, "oracle_learn=[turn]"]))
+        run_experiment(_compose("online_lgssm", [*overrides, "online.oracle_learn=[turn]"]))
 
 
 def test_pretrain_learn_leaves_the_other_components_at_their_initialisation() -> None:
@@ -371,8 +374,8 @@ def test_online_obs_norm_uses_the_filters_own_normaliser_and_refuses_tracking() 
     torch.testing.assert_close(norm.reference_mean.float(), normaliser.shift)
     torch.testing.assert_close(norm.reference_std.float(), normaliser.scale)
     assert observation_norm(data, False) is None
-    tracking = _compose("online_tracking", [*TINY, "logger=none", "online_obs_norm=true"])
-    with pytest.raises(ValueError, match="online_obs_norm supports the lgssm experiment only"):
+    tracking = _compose("online_tracking", [*TINY, "logger=none", "study.obs_norm=true"])
+    with pytest.raises(ValueError, match=r"study\.obs_norm supports the lgssm experiment only"):
         run_experiment(tracking)
 
 
@@ -626,10 +629,10 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
     loaded, and gives the uninterrupted job's results: the oracle, which starts afresh, from the
     loaded pre-trained filter and optimiser."""
     methods = "methods=[pretrained,ol_dpf,oracle]"
-    overrides = [*TINY, "experiment.d=2", "logger=none", methods, "checkpoint_every=1"]
+    overrides = [*TINY, "experiment.d=2", "logger=none", methods, "runtime.checkpoint_every=1"]
     reference = run_experiment(_compose("online_lgssm", overrides))
     folder = tmp_path / "checkpoints"
-    job = [*overrides, f"checkpoint_dir={folder}"]
+    job = [*overrides, f"runtime.checkpoint_dir={folder}"]
     original = runner.OnlineLearner.run
 
     def killed(self, stream, **kwargs):
@@ -647,7 +650,7 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
         raise AssertionError("pre-training ran again")
 
     monkeypatch.setattr(run_pretraining, "pretrain", pretrain_again)
-    resumed = run_experiment(_compose("online_lgssm", [*job, "resume=true"]))
+    resumed = run_experiment(_compose("online_lgssm", [*job, "runtime.resume=true"]))
     assert list(resumed) == ["pretrained", "ol_dpf", "oracle"]
     for method, result in resumed.items():
         assert result["pretrain_loaded_from"] == str(folder / run_pretraining.PRETRAINED_FILE)
@@ -657,7 +660,13 @@ def test_a_resumed_job_loads_its_pre_training_and_equals_the_uninterrupted_run(t
 
 
 def test_a_saved_pre_training_of_another_config_is_refused_by_name(tmp_path) -> None:
-    job = [*TINY, "experiment.d=2", "logger=none", f"checkpoint_dir={tmp_path}", "resume=true"]
+    job = [
+        *TINY,
+        "experiment.d=2",
+        "logger=none",
+        f"runtime.checkpoint_dir={tmp_path}",
+        "runtime.resume=true",
+    ]
     run_pretraining.saved_pretraining(_compose("online_lgssm", job))  # nothing saved yet: trains, saves
     other = _compose("online_lgssm", [*job, "pretrain.epochs=2", "num_particles=30", "steps=80"])
     with pytest.raises(SetupMismatchError) as info:

@@ -18,13 +18,13 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SMALL = [
     "setup=generic",  # the paper's protocol, with the known forms below
     "logger=none",
-    "progress=false",
+    "runtime.progress=false",
     "pretrain.trajectories=20",
     "pretrain.length=10",
     "num_particles=50",
     "filter.measurement=known",
     "filter.dynamics=known",
-    "online_lr=0.05",
+    "online.lr=0.05",
 ]
 
 
@@ -62,7 +62,7 @@ def test_starts_follow_the_true_turn_and_beat_the_frozen_filter() -> None:
     # The oracle's version (following the lowest past error) runs through the same path; its
     # supervised updates of a lost filter can move the true turn away, so only its form is checked.
     methods = "methods=[pretrained,ol_dpf_starts,oracle_starts]"
-    results = run_experiment(_config(["steps=400", "seeds=[0,1]", methods, "turn_starts=[-5.0]"]))
+    results = run_experiment(_config(["steps=400", "seeds=[0,1]", methods, "study.turn_starts=[-5.0]"]))
     frozen = results["pretrained"]["errors"]
     for method in ("ol_dpf_starts", "oracle_starts"):
         choices, starts = results[method]["choices"], results[method]["errors"]
@@ -82,6 +82,6 @@ def test_starts_follow_the_true_turn_and_beat_the_frozen_filter() -> None:
 
 
 def test_starts_need_a_list_of_turns() -> None:
-    cfg = _config(["steps=20", "methods=[ol_dpf_starts]", "turn_starts=[]"])
+    cfg = _config(["steps=20", "methods=[ol_dpf_starts]", "study.turn_starts=[]"])
     with pytest.raises(ValueError, match="turn_starts"):
         run_experiment(cfg)

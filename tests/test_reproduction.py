@@ -180,10 +180,10 @@ def test_tracking_kinematic_setting_adds_the_starts_method_and_its_rate() -> Non
     kinematic = setting_config(cfg, "tracking_kinematic")
     assert (kinematic.filter.dynamics, kinematic.filter.measurement) == ("known", "known")
     assert list(kinematic.methods) == [*cfg.methods, "ol_dpf_starts", "oracle_starts"]
-    assert kinematic.online_lr == 0.05
+    assert kinematic.online.lr == 0.05
     plain = setting_config(cfg, "tracking")
     assert "ol_dpf_starts" not in plain.methods and plain.filter.dynamics == "flow"
-    assert plain.online_lr == cfg.online_lr
+    assert plain.online.lr == cfg.online.lr
 
 
 def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
@@ -208,23 +208,23 @@ def test_the_reference_depends_only_on_its_own_inputs(small_runs) -> None:
 
 def test_settings_the_run_could_not_finish_are_refused_up_front() -> None:
     with pytest.raises(ValueError, match=r"unknown settings \['lgssm3'\]"):
-        check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm3"], "online_obs_norm": False}))
+        check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm3"], "study": {"obs_norm": False}}))
     with pytest.raises(ValueError, match=r"setting 'tracking_known'.*drop it"):
-        check_settings(OmegaConf.create({"settings": ["tracking_known"], "online_obs_norm": True}))
-    check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm10"], "online_obs_norm": True}))
+        check_settings(OmegaConf.create({"settings": ["tracking_known"], "study": {"obs_norm": True}}))
+    check_settings(OmegaConf.create({"settings": ["lgssm2", "lgssm10"], "study": {"obs_norm": True}}))
 
 
 def test_known_lgssm_form_learns_the_paper_shift_online() -> None:
     # The paper variant's emission moves from 0.5 I to 10 I: the filter that keeps the
     # pre-training model is about 18 from the truth (a Kalman filter with those parameters:
-    # 18.0 at d = 2), and 50 windows of ELBO steps at online_lr = 0.05 move C a long way
+    # 18.0 at d = 2), and 50 windows of ELBO steps at online.lr = 0.05 move C a long way
     # towards 10 I. The gap is several times the pre-trained filter's error, on each seed.
     from oldpf_td.experiments.reproduction import setting_config
 
     cfg = _small_config(["lgssm2_known"])
     cfg.update({"variant": "paper", "steps": 500})
     known = setting_config(cfg, "lgssm2_known")
-    assert (known.filter.dynamics, known.filter.measurement, known.online_lr) == ("known", "known", 0.05)
+    assert (known.filter.dynamics, known.filter.measurement, known.online.lr) == ("known", "known", 0.05)
     torch.manual_seed(0)
     result = run_setting(cfg, "lgssm2_known")
     per_seed = {method: r["errors"].mean(1) for method, r in result["methods"].items()}

@@ -21,7 +21,13 @@ from oldpf_td.objectives import OnlineELBOLoss, SemiSupervisedLoss
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-TINY = ["steps=40", "pretrain.trajectories=20", "pretrain.length=10", "num_particles=20", "progress=false"]
+TINY = [
+    "steps=40",
+    "pretrain.trajectories=20",
+    "pretrain.length=10",
+    "num_particles=20",
+    "runtime.progress=false",
+]
 
 
 def _filter(seed: int = 0):
@@ -158,9 +164,9 @@ def _run(overrides: list[str]):
 
 def test_semi_with_no_labels_is_ol_dpf_and_with_labels_it_differs():
     """p = 0: the same draws and the same updates as ol_dpf, to the bit; labels change the run."""
-    none = _run(["methods=[ol_dpf,semi]", "labels.fraction=0.0"])
+    none = _run(["methods=[ol_dpf,semi]", "online.labels.fraction=0.0"])
     assert torch.equal(none["semi"]["errors"], none["ol_dpf"]["errors"])
-    some = _run(["methods=[semi]", "labels.every=2"])
+    some = _run(["methods=[semi]", "online.labels.every=2"])
     assert not torch.equal(some["semi"]["errors"], none["ol_dpf"]["errors"])
     with pytest.raises(ValueError, match=r"needs exactly one of labels\.every"):
         _run(["methods=[semi]"])
@@ -185,6 +191,6 @@ def test_assimilate_conditions_the_cloud_on_the_labels_and_keeps_the_window_s_ow
 
 
 def test_labels_assimilate_in_the_config_changes_the_semi_run():
-    plain = _run(["methods=[semi]", "labels.every=5"])
-    conditioned = _run(["methods=[semi]", "labels.every=5", "labels.assimilate=true"])
+    plain = _run(["methods=[semi]", "online.labels.every=5"])
+    conditioned = _run(["methods=[semi]", "online.labels.every=5", "online.labels.assimilate=true"])
     assert not torch.equal(conditioned["semi"]["errors"], plain["semi"]["errors"])

@@ -158,8 +158,8 @@ TOY_RUN = [
     "pretrain.trajectories=20",
     "pretrain.length=10",
     f"num_particles={PARTICLES}",
-    "window_length=10",
-    "progress=false",
+    "online.window_length=10",
+    "runtime.progress=false",
     "logger=none",
     f"methods=[pretrained,ol_dpf,{TOY_METHOD}]",
 ]
@@ -201,7 +201,7 @@ def test_a_task_registered_outside_the_package_runs_from_a_config(registered) ->
 
 
 def test_a_task_without_obs_norm_refuses_it_by_its_flag(registered) -> None:
-    with pytest.raises(ValueError, match=f"online_obs_norm supports the lgssm experiment only, not '{TOY}'"):
+    with pytest.raises(ValueError, match=f"study.obs_norm supports the lgssm experiment only, not '{TOY}'"):
         check_obs_norm_supported(TOY)
     with pytest.raises(ValueError, match=f"task '{TOY}' is already registered"):
         register_task(get_task(TOY))

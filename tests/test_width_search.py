@@ -86,7 +86,7 @@ def test_the_search_refuses_what_it_cannot_do() -> None:
 
 
 def test_the_width_search_runs_from_a_config() -> None:
-    """``width_search.enabled=true`` gives the learning methods the plug-in: each window records
+    """``online.width_search.enabled=true`` gives the learning methods the plug-in: each window records
     its width, a power of 2 times the pre-trained one that only searches change."""
     from pathlib import Path
 
@@ -96,8 +96,12 @@ def test_the_width_search_runs_from_a_config() -> None:
 
     configs = str(Path(__file__).resolve().parents[1] / "configs")
     overrides = ["steps=40", "pretrain.trajectories=20", "pretrain.length=10", "num_particles=20"]
-    overrides += ["progress=false", "logger=none", "methods=[pretrained,ol_dpf]"]
-    overrides += ["width_search.enabled=true", "width_search.every=2", "width_search.history=1"]
+    overrides += ["runtime.progress=false", "logger=none", "methods=[pretrained,ol_dpf]"]
+    overrides += [
+        "online.width_search.enabled=true",
+        "online.width_search.every=2",
+        "online.width_search.history=1",
+    ]
     with initialize_config_dir(config_dir=configs, version_base="1.3"):
         cfg = compose("online_tracking", overrides=overrides)
     results = run_experiment(cfg)

@@ -1,12 +1,12 @@
-# @package _global_
 # How the online methods learn, window by window (every method; research switches: study/).
+# The group is the run config's `online` section: override as online.window_length=20.
 window_length: 10
 steps_per_window: 1    # optimiser steps per window (the paper: 1)
 grad_clip: null
-online_lr: null          # learning rate of online learning (null: the pre-training one, as in the paper)
-online_beta2: null       # Adam's second-moment decay online (null: the pre-training one, 0.999)
+lr: null                 # learning rate of online learning (null: the pre-training one, as in the paper)
+beta2: null              # Adam's second-moment decay online (null: the pre-training one, 0.999)
 reset_optimizer: false  # true: a fresh optimiser online; false: carry the pre-training state (the paper's code)
-online_learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
+learn: [dynamics, proposal, measurement]   # components updated online (ol_dpf, oracle)
 gate:                     # filter with an incumbent; the learning challenger replaces it only on held-out evidence (oldpf_td.addons.gate)
   enabled: false
   threshold: 3.0          # t statistic of the challenger's held-out log-evidence gains that promotes it; minus it resets it
@@ -19,7 +19,7 @@ width_search:             # choose the dynamics noise's width online by the rece
   steps: [0.5, 2.0]       # multipliers of the width tried at each search (1 always)
   every: 50               # windows between searches
   history: 25             # past windows filtered again at each search
-oracle_learn: null      # components the oracle updates online instead (null: online_learn)
+oracle_learn: null      # components the oracle updates online instead (null: learn)
 labels:                   # method semi: which steps of the stream carry their true state (one rule)
   every: null             # every k-th step
   fraction: null          # each step with probability p (seeded by seed)

@@ -1,5 +1,5 @@
-# @package _global_
 # Where and how a run executes: device, threads, progress, checkpoints.
+# The group is the run config's `runtime` section: override as runtime.threads=2.
 device: cpu
 threads: 1             # torch CPU threads (tiny tensors: one thread is fastest)
 flush_denormal: true   # flush subnormal floats to zero (their slow CPU path; oldpf_td.runtime)

@@ -8,4 +8,5 @@ filter:
   proposal: flow
   defensive_fraction: null
   state_scaling: data
-online_learn: [dynamics, proposal, measurement]
+online:
+  learn: [dynamics, proposal, measurement]

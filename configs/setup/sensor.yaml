@@ -10,4 +10,5 @@ filter:
   defensive_fraction: 0.1
   jump: 0.01
   state_scaling: fixed   # the networks see the state on physical scales around the sensor, not the pre-training data's spread, so the mirrored online circle stays in range
-online_learn: [dynamics]
+online:
+  learn: [dynamics]

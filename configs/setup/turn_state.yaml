@@ -14,7 +14,8 @@ filter:
   jump: 0.01
   state_scaling: fixed
   resampling_gradient: stop_gradient   # the consistent gradient: values' bias keeps the noise from the width the stream's evidence asks for
-online_learn: [dynamics]
-width_search:                          # and the width itself chosen online by the recent evidence (oldpf_td.addons.inflation.WidthSearch)
-  enabled: true
 num_particles: 1000
+online:
+  learn: [dynamics]
+  width_search:                          # and the width itself chosen online by the recent evidence (oldpf_td.addons.inflation.WidthSearch)
+    enabled: true

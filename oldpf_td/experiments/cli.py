@@ -28,13 +28,13 @@ __all__ = ["pretraining_time", "run_and_report", "run_baseline_errors", "run_bas
 
 def run_and_report(cfg: DictConfig) -> dict:
     """Run ``cfg`` and write ``results.json`` and ``rmse.png`` into the hydra run folder."""
-    configure_cpu(cfg.threads, cfg.flush_denormal, cfg.network_kernels)
+    configure_cpu(cfg.runtime.threads, cfg.runtime.flush_denormal, cfg.runtime.network_kernels)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     config = OmegaConf.to_container(cfg, resolve=True)
     name = f"{cfg.experiment.name}-{cfg.experiment.variant}-seed{cfg.seed}"
     logger = make_logger(cfg.logger.kind, name, out_dir / "logs", config=config, project=cfg.logger.project)
     try:
-        results = run_experiment(cfg, logger=logger, progress=cfg.progress)
+        results = run_experiment(cfg, logger=logger, progress=cfg.runtime.progress)
     finally:
         close_logger(logger)
     first = next(iter(results.values()), {})
@@ -51,7 +51,7 @@ def run_and_report(cfg: DictConfig) -> dict:
     print(format_baselines(baselines))
     write_results(results, out_dir / "results.json", seeds, baselines)
     plotted = {key: value for key, value in errors.items() if key == INVERSION or key.startswith("reference")}
-    plot_rmse(results, out_dir / "rmse.png", cfg.window_length, title=name, baselines=plotted)
+    plot_rmse(results, out_dir / "rmse.png", cfg.online.window_length, title=name, baselines=plotted)
     print(f"results written to {out_dir}")
     return results
 

@@ -26,6 +26,7 @@ omegaconf.errors.ValidationError: Value 'two' of type 'str' could not be convert
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,6 +34,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 __all__ = [
     "EXPERIMENT_SCHEMAS",
+    "MOVED_KEYS",
     "AdamConfig",
     "AdamWConfig",
     "BaselinesConfig",
@@ -41,13 +43,17 @@ __all__ = [
     "LabelsConfig",
     "LgssmExperimentConfig",
     "LoggerConfig",
+    "OnlineConfig",
     "OnlineJobConfig",
     "PaperPretrainConfig",
     "ReferenceConfig",
     "ReplayConfig",
     "ReproduceConfig",
     "ReproduceReferenceConfig",
+    "RuntimeConfig",
+    "StudyConfig",
     "TrackingExperimentConfig",
+    "refuse_moved_overrides",
     "register_configs",
     "typed_experiment",
 ]
@@ -191,7 +197,7 @@ class ConvergedPretrainConfig(PaperPretrainConfig):
 
 @dataclass
 class LabelsConfig:
-    """``labels``: which steps of the stream carry their true state (method ``semi``), and how
+    """``online.labels``: which steps of the stream carry their true state (method ``semi``), and how
     a label scores."""
 
     every: int | None = None
@@ -205,7 +211,7 @@ class LabelsConfig:
 
 @dataclass
 class ReplayConfig:
-    """``replay``: rehearsal of the labelled pre-training set online (:mod:`oldpf_td.addons.replay`)."""
+    """``study.replay``: rehearsal of the labelled pre-training set online (:mod:`oldpf_td.addons.replay`)."""
 
     weight: float = 0.0
     batch_size: int = 1
@@ -214,7 +220,7 @@ class ReplayConfig:
 
 @dataclass
 class GateConfig:
-    """``gate``: the evidence gate of online learning (:mod:`oldpf_td.addons.gate`)."""
+    """``online.gate``: the evidence gate of online learning (:mod:`oldpf_td.addons.gate`)."""
 
     enabled: bool = False
     threshold: float = 3.0
@@ -226,7 +232,7 @@ class GateConfig:
 
 @dataclass
 class WidthSearchConfig:
-    """``width_search``: the online choice of the dynamics noise's width
+    """``online.width_search``: the online choice of the dynamics noise's width
     (:class:`~oldpf_td.addons.inflation.WidthSearch`)."""
 
     enabled: bool = False
@@ -236,29 +242,37 @@ class WidthSearchConfig:
 
 
 @dataclass
-class _RunKeys:
-    """The keys every run config has: ``online/default``, ``study/none``, ``runtime/default``
-    (merged at the top level) and the seeds, stream and filter size."""
+class OnlineConfig:
+    """``online`` (``configs/online/``): how the online methods learn, window by window."""
 
-    # online/default.yaml
     window_length: int = 10
     steps_per_window: int = 1
     grad_clip: float | None = None
-    online_lr: float | None = None
-    online_beta2: float | None = None
+    lr: float | None = None  # None: the pre-training learning rate, as in the paper
+    beta2: float | None = None  # Adam's second-moment decay online (None: the pre-training one)
     reset_optimizer: bool = False
-    online_learn: list[str] = field(default_factory=lambda: ["dynamics", "proposal", "measurement"])
+    learn: list[str] = field(default_factory=lambda: ["dynamics", "proposal", "measurement"])
     oracle_learn: list[str] | None = None
     gate: GateConfig = field(default_factory=GateConfig)
     width_search: WidthSearchConfig = field(default_factory=WidthSearchConfig)
     labels: LabelsConfig = field(default_factory=LabelsConfig)
-    # study/none.yaml
+
+
+@dataclass
+class StudyConfig:
+    """``study`` (``configs/study/``): the research switches, all off by default."""
+
     anchor_rate: float = 0.0
     replay: ReplayConfig = field(default_factory=ReplayConfig)
-    online_obs_norm: bool = False
+    obs_norm: bool = False
     turn_starts: list[float] = field(default_factory=lambda: [-7.5, -2.5, 2.5, 7.5])
     start_forget: float = 0.9
-    # runtime/default.yaml
+
+
+@dataclass
+class RuntimeConfig:
+    """``runtime`` (``configs/runtime/``): where and how a run executes."""
+
     device: str = "cpu"
     threads: int = 1
     flush_denormal: bool = True
@@ -269,6 +283,61 @@ class _RunKeys:
     checkpoint_dir: str | None = None
     checkpoint_every: int = 50
     resume: bool = False
+
+
+#: The top-level keys that moved into a group, and their names there (``online.window_length``);
+#: an override of the old name is refused naming the new one (:func:`refuse_moved_overrides`).
+MOVED_KEYS: dict[str, str] = {
+    **{key: f"online.{key}" for key in ("window_length", "steps_per_window", "grad_clip", "reset_optimizer")},
+    **{key: f"online.{key}" for key in ("oracle_learn", "gate", "width_search", "labels")},
+    "online_lr": "online.lr",
+    "online_beta2": "online.beta2",
+    "online_learn": "online.learn",
+    **{key: f"study.{key}" for key in ("anchor_rate", "replay", "turn_starts", "start_forget")},
+    "online_obs_norm": "study.obs_norm",
+    **{
+        key: f"runtime.{key}"
+        for key in (
+            "device",
+            "threads",
+            "flush_denormal",
+            "network_kernels",
+            "progress",
+            "draw_seed",
+            "record_nonfinite",
+            "checkpoint_dir",
+            "checkpoint_every",
+            "resume",
+        )
+    },
+}
+
+
+def refuse_moved_overrides(overrides: Sequence[str]) -> None:
+    """Refuse a command-line override of a key that moved into a group, naming its new key.
+
+    >>> refuse_moved_overrides(["seed=3", "online.window_length=20"])
+    >>> refuse_moved_overrides(["window_length=20"])
+    Traceback (most recent call last):
+        ...
+    ValueError: window_length=20: the key moved to online.window_length; write online.window_length=20
+    """
+    for override in overrides:
+        name, equals, value = override.lstrip("+~").partition("=")
+        first = name.split(".")[0]
+        if equals and first in MOVED_KEYS:
+            new = MOVED_KEYS[first] + name[len(first) :]
+            raise ValueError(f"{override}: the key moved to {new}; write {new}={value}")
+
+
+@dataclass
+class _RunKeys:
+    """The keys every run config has: the groups ``online``, ``study`` and ``runtime``, and the
+    seeds, stream and filter size."""
+
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    study: StudyConfig = field(default_factory=StudyConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     # the primary config
     seed: int = 0
     seeds: list[int] | None = None

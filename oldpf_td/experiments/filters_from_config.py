@@ -185,21 +185,21 @@ COMPONENTS = {
 def learned_components(cfg: Any, method: str) -> list[str]:
     """The components ``method`` updates online (see :data:`COMPONENTS`).
 
-    ``online_learn`` (``configs/online/default.yaml``: all three) for every learning method; for
-    the supervised ``oracle``, ``oracle_learn`` instead when it is set. Labels pin the state's coordinates,
-    so the oracle can learn components that the ELBO alone would let drift.
+    ``online.learn`` (``configs/online/default.yaml``: all three) for every learning method; for
+    the supervised ``oracle``, ``online.oracle_learn`` instead when it is set. Labels pin the
+    state's coordinates, so the oracle can learn components that the ELBO alone would let drift.
 
     >>> from omegaconf import OmegaConf
-    >>> cfg = OmegaConf.create({"online_learn": ["measurement"], "oracle_learn": None})
+    >>> cfg = OmegaConf.create({"online": {"learn": ["measurement"], "oracle_learn": None}})
     >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
     (['measurement'], ['measurement'])
-    >>> cfg.oracle_learn = ["dynamics", "measurement"]
+    >>> cfg.online.oracle_learn = ["dynamics", "measurement"]
     >>> learned_components(cfg, "ol_dpf"), learned_components(cfg, "oracle")
     (['measurement'], ['dynamics', 'measurement'])
     """
-    learn = cfg.online_learn
-    if method == "oracle" and cfg.oracle_learn is not None:
-        learn = cfg.oracle_learn
+    learn = cfg.online.learn
+    if method == "oracle" and cfg.online.oracle_learn is not None:
+        learn = cfg.online.oracle_learn
     return list(COMPONENTS) if learn is None else list(learn)
 
 

@@ -93,7 +93,7 @@ SETTING_METHODS: dict[str, list[str]] = {"tracking_kinematic": ["ol_dpf_starts",
 #: (0.005, 0.002) 500 windows move it by 2.5 or 1 at most; every online method of these settings
 #: uses 0.05 instead.
 SETTING_OVERRIDES: dict[str, dict[str, Any]] = {
-    setting: {"online_lr": 0.05}
+    setting: {"online": {"lr": 0.05}}
     for setting in ("tracking_kinematic", "lgssm2_known", "lgssm5_known", "lgssm10_known")
 }
 
@@ -172,20 +172,20 @@ def _check_known(settings: list[str]) -> None:
 def check_settings(base: DictConfig) -> None:
     """Refuse, before anything runs, settings the run could not finish.
 
-    >>> bad = OmegaConf.create({"settings": ["lgssm2", "tracking"], "online_obs_norm": True})
+    >>> bad = OmegaConf.create({"settings": ["lgssm2", "tracking"], "study": {"obs_norm": True}})
     >>> check_settings(bad)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
         ...
-    ValueError: setting 'tracking': online_obs_norm supports the lgssm experiment only, ...
+    ValueError: setting 'tracking': study.obs_norm supports the lgssm experiment only, ...
     """
     _check_known(list(base.settings))
-    if base.online_obs_norm:
+    if base.study.obs_norm:
         for setting in base.settings:
             try:
                 check_obs_norm_supported(SETTINGS[setting][0])
             except ValueError as error:
                 raise ValueError(
-                    f"setting {setting!r}: {error}; drop it or set online_obs_norm=false"
+                    f"setting {setting!r}: {error}; drop it or set study.obs_norm=false"
                 ) from None
 
 
@@ -218,8 +218,7 @@ def setting_config(base: DictConfig, setting: str) -> DictConfig:
         *cfg["methods"],
         *(m for m in SETTING_METHODS.get(setting, []) if m not in cfg["methods"]),
     ]
-    cfg.update(SETTING_OVERRIDES.get(setting, {}))
-    cfg = OmegaConf.create(cfg)
+    cfg = OmegaConf.merge(OmegaConf.create(cfg), SETTING_OVERRIDES.get(setting, {}))
     cfg.seeds = list(range(base.first_seed, base.first_seed + base.num_seeds))
     return cfg
 

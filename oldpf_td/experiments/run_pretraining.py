@@ -54,7 +54,7 @@ def _untrained(cfg: Any) -> tuple[list[int], ExperimentData, ParticleFilter, tor
     seeds = list(cfg.seeds or [cfg.seed])
     torch.manual_seed(seeds[0])
     data = experiment_data(cfg, seeds)
-    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(torch.device(cfg.device))
+    particle_filter = make_filter(data, cfg.filter, cfg.num_particles).to(torch.device(cfg.runtime.device))
     return seeds, data, particle_filter, make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
 
 
@@ -76,7 +76,7 @@ def pretrained_filter(cfg: Any) -> Pretrained:
     """
     started = time.perf_counter()
     seeds, data, particle_filter, optimizer = _untrained(cfg)
-    device = torch.device(cfg.device)
+    device = torch.device(cfg.runtime.device)
     ensemble = data.ensemble_size
     member_losses: list[list[float]] = []
     learn = cfg.pretrain.learn
@@ -92,7 +92,7 @@ def pretrained_filter(cfg: Any) -> Pretrained:
             optimizer,
             epochs=cfg.pretrain.epochs,
             batch_size=cfg.pretrain.batch_size,
-            grad_clip=cfg.grad_clip,
+            grad_clip=cfg.online.grad_clip,
             ensemble_size=ensemble,
             generator=torch.Generator().manual_seed(seeds[0]),
             chunk_size=cfg.pretrain.chunk_size,
@@ -130,9 +130,12 @@ PRETRAIN_CONFIG_KEYS = (
     "num_particles",
     "seed",
     "seeds",
-    "grad_clip",
-    "device",
+    "online.grad_clip",
+    "runtime.device",
 )
+
+
+_ABSENT = object()
 
 
 def pretrain_config(cfg: Any) -> dict[str, Any]:
@@ -141,6 +144,8 @@ def pretrain_config(cfg: Any) -> dict[str, Any]:
     >>> from omegaconf import OmegaConf
     >>> pretrain_config(OmegaConf.create({"seed": 0, "pretrain": {"epochs": 1}, "steps": 9}))
     {'pretrain.epochs': 1, 'seed': 0}
+    >>> pretrain_config(OmegaConf.create({"online": {"grad_clip": 5.0, "window_length": 10}}))
+    {'online.grad_clip': 5.0}
     """
     from omegaconf import OmegaConf
 
@@ -155,26 +160,29 @@ def pretrain_config(cfg: Any) -> dict[str, Any]:
 
     container = OmegaConf.to_container(cfg, resolve=True)
     for key in PRETRAIN_CONFIG_KEYS:
-        if key in container:
-            walk(key, container[key])
+        node = container
+        for part in key.split("."):
+            node = node.get(part, _ABSENT) if isinstance(node, dict) else _ABSENT
+        if node is not _ABSENT:
+            walk(key, node)
     return dict(sorted(flat.items()))
 
 
 def saved_pretraining(cfg: Any) -> Pretrained:
-    """:func:`pretrained_filter`, saved once: with ``cfg.checkpoint_dir`` the pre-trained filter
+    """:func:`pretrained_filter`, saved once: with ``cfg.runtime.checkpoint_dir`` the pre-trained filter
     and optimiser are written to :data:`PRETRAINED_FILE` there, and a resume
-    (``cfg.resume``) loads them instead of training again.
+    (``cfg.runtime.resume``) loads them instead of training again.
 
     Raises:
         oldpf_td.checkpoints.SetupMismatchError: the saved filter was pre-trained with
             another config (:func:`pretrain_config`) or has another structure; the message
             lists each differing entry.
     """
-    folder = cfg.checkpoint_dir
+    folder = cfg.runtime.checkpoint_dir
     if folder is None:
         return pretrained_filter(cfg)
     path = Path(folder) / PRETRAINED_FILE
-    if cfg.resume and path.exists():
+    if cfg.runtime.resume and path.exists():
         return _load_pretrained(cfg, path)
     pre = pretrained_filter(cfg)
     state = {

@@ -92,9 +92,9 @@ def set_online_hyperparameters(
     (0.05, (0.9, 0.9))
     """
     if lr is not None and not lr > 0:
-        raise ValueError(f"online_lr must be positive or null, got {lr!r}")
+        raise ValueError(f"online.lr must be positive or null, got {lr!r}")
     if beta2 is not None and not 0.0 <= beta2 < 1.0:
-        raise ValueError(f"online_beta2 must be in [0, 1) or null, got {beta2!r}")
+        raise ValueError(f"online.beta2 must be in [0, 1) or null, got {beta2!r}")
     for group in optimizer.param_groups:
         if lr is not None:
             group["lr"] = lr
@@ -103,27 +103,27 @@ def set_online_hyperparameters(
 
 
 def online_draw_seed(cfg: Any, seeds: list[int]) -> int:
-    """The seed of the online filters' random draws: ``cfg.draw_seed``, or the first seed + 1.
+    """The seed of the online filters' random draws: ``cfg.runtime.draw_seed``, or the first seed + 1.
 
     Every method of a run starts from it, so the methods share their draws (common random
-    numbers); another ``draw_seed`` on the same data measures the filter's own Monte Carlo
+    numbers); another ``runtime.draw_seed`` on the same data measures the filter's own Monte Carlo
     spread.
 
     >>> from types import SimpleNamespace
-    >>> online_draw_seed(SimpleNamespace(draw_seed=None), [3, 4])
+    >>> online_draw_seed(SimpleNamespace(runtime=SimpleNamespace(draw_seed=None)), [3, 4])
     4
-    >>> online_draw_seed(SimpleNamespace(draw_seed=7), [3])
+    >>> online_draw_seed(SimpleNamespace(runtime=SimpleNamespace(draw_seed=7)), [3])
     7
     """
-    return seeds[0] + 1 if cfg.draw_seed is None else int(cfg.draw_seed)
+    return seeds[0] + 1 if cfg.runtime.draw_seed is None else int(cfg.runtime.draw_seed)
 
 
 def _set_online(optimizer: torch.optim.Optimizer, cfg: Any) -> None:
-    set_online_hyperparameters(optimizer, cfg.online_lr, cfg.online_beta2)
+    set_online_hyperparameters(optimizer, cfg.online.lr, cfg.online.beta2)
 
 
 def check_obs_norm_supported(experiment: str) -> None:
-    """``online_obs_norm`` is for the tasks registered with ``obs_norm=True``
+    """``study.obs_norm`` is for the tasks registered with ``obs_norm=True``
     (:attr:`~oldpf_td.experiments.task_types.Task.obs_norm`): the linear Gaussian experiment, not tracking,
     whose bearing is an angle.
 
@@ -131,17 +131,17 @@ def check_obs_norm_supported(experiment: str) -> None:
     >>> check_obs_norm_supported("tracking")
     Traceback (most recent call last):
         ...
-    ValueError: online_obs_norm supports the lgssm experiment only, not 'tracking'
+    ValueError: study.obs_norm supports the lgssm experiment only, not 'tracking'
     """
     if get_task(experiment).obs_norm:
         return
     supported = [name for name in task_names() if get_task(name).obs_norm]
     which = f"the {supported[0]} experiment" if len(supported) == 1 else f"the experiments {supported}"
-    raise ValueError(f"online_obs_norm supports {which} only, not {experiment!r}")
+    raise ValueError(f"study.obs_norm supports {which} only, not {experiment!r}")
 
 
 def observation_norm(data: ExperimentData, enabled: bool) -> RunningObservationNorm | None:
-    """The online re-normalisation of ``cfg.online_obs_norm`` (``None`` when off).
+    """The online re-normalisation of ``cfg.study.obs_norm`` (``None`` when off).
 
     It maps each stream's observations onto the pre-training observations' mean and
     standard deviation (see :mod:`oldpf_td.data.normalisation`); for the tasks that support
@@ -166,16 +166,16 @@ def _learns(method: str) -> bool:
 
 
 def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
-    """The evidence gate ``method`` learns behind (``cfg.gate``), as a plug-in list.
+    """The evidence gate ``method`` learns behind (``cfg.online.gate``), as a plug-in list.
 
     >>> from omegaconf import OmegaConf
     >>> options = {"enabled": True, "threshold": 3, "discount": 0.95, "min_windows": 5}
     >>> options.update(shrink=0.5, grow=2)
-    >>> cfg = OmegaConf.create({"gate": options})
+    >>> cfg = OmegaConf.create({"online": {"gate": options}})
     >>> [type(p).__name__ for p in evidence_gate(cfg, "ol_dpf")], evidence_gate(cfg, "pretrained")
     (['EvidenceGate'], [])
     """
-    options = cfg.gate
+    options = cfg.online.gate
     if not options.enabled or not _learns(method):
         return []
     keys = ("threshold", "discount", "min_windows", "shrink", "grow")
@@ -184,15 +184,15 @@ def evidence_gate(cfg: Any, method: str) -> list[EvidenceGate]:
 
 def width_search(cfg: Any, method: str, seed: int) -> list[WidthSearch]:
     """The online search of the dynamics noise's width that ``method`` runs with
-    (``cfg.width_search``), as a plug-in list (none for a method that does not learn).
+    (``cfg.online.width_search``), as a plug-in list (none for a method that does not learn).
 
     >>> from omegaconf import OmegaConf
     >>> options = {"enabled": True, "steps": [0.5, 2], "every": 50, "history": 25}
-    >>> cfg = OmegaConf.create({"width_search": options})
+    >>> cfg = OmegaConf.create({"online": {"width_search": options}})
     >>> [type(p).__name__ for p in width_search(cfg, "ol_dpf", 0)], width_search(cfg, "pretrained", 0)
     (['WidthSearch'], [])
     """
-    options = cfg.width_search
+    options = cfg.online.width_search
     if not options.enabled or not _learns(method):
         return []
     steps = [float(v) for v in options.steps]
@@ -202,13 +202,14 @@ def width_search(cfg: Any, method: str, seed: int) -> list[WidthSearch]:
 def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> PretrainReplay | None:
     """The replay of ``data``'s pre-training set that ``method`` learns from, or ``None``.
 
-    ``cfg.replay.weight > 0`` gives every learning method (``ol_dpf``, ``oracle``,
+    ``cfg.study.replay.weight > 0`` gives every learning method (``ol_dpf``, ``oracle``,
     ``replay``) the same draws (a generator seeded with ``seed + 2``); the frozen filter
     takes none, and the several-starts methods refuse it.
 
     >>> from omegaconf import OmegaConf
     >>> from types import SimpleNamespace
-    >>> cfg = OmegaConf.create({"replay": {"weight": 0.5, "batch_size": 1, "length": None}, "device": "cpu"})
+    >>> replay = {"weight": 0.5, "batch_size": 1, "length": None}
+    >>> cfg = OmegaConf.create({"study": {"replay": replay}, "runtime": {"device": "cpu"}})
     >>> from oldpf_td.experiments.registry import make_data
     >>> data = make_data(SimpleNamespace(name="lgssm", d=2, variant="code"), [0, 1], 30, 4, 5)
     >>> pretrain_replay(cfg, data, "ol_dpf", 0).sample().batch_size
@@ -216,14 +217,14 @@ def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> P
     >>> pretrain_replay(cfg, data, "pretrained", 0) is None
     True
     """
-    options = cfg.replay
+    options = cfg.study.replay
     weight = float(options.weight)
     if weight == 0.0 or method == "pretrained":
         return None
     if method in STARTS_METHODS:
         raise ValueError(f"replay (replay.weight={weight}) is not supported with method {method!r}")
     return PretrainReplay(
-        data.pretrain.to(torch.device(cfg.device)),
+        data.pretrain.to(torch.device(cfg.runtime.device)),
         weight,
         data.ensemble_size,
         batch_size=int(options.batch_size),
@@ -233,14 +234,14 @@ def pretrain_replay(cfg: Any, data: ExperimentData, method: str, seed: int) -> P
 
 
 def label_rule(cfg: Any) -> dict[str, Any]:
-    """The one label rule of ``cfg.labels`` (``every``, ``fraction`` or ``burst``) as keyword
+    """The one label rule of ``cfg.online.labels`` (``every``, ``fraction`` or ``burst``) as keyword
     arguments of :func:`~oldpf_td.data.labels.label_mask`.
 
     >>> from omegaconf import OmegaConf
-    >>> label_rule(OmegaConf.create({"labels": {"every": None, "fraction": 0.01, "burst": None}}))
+    >>> label_rule(OmegaConf.create({"online": {"labels": {"every": None, "fraction": 0.01, "burst": None}}}))
     {'fraction': 0.01}
     """
-    options = cfg.labels
+    options = cfg.online.labels
     rule = {key: options[key] for key in ("every", "fraction", "burst") if options[key] is not None}
     if len(rule) != 1:
         raise ValueError(
@@ -252,7 +253,7 @@ def label_rule(cfg: Any) -> dict[str, Any]:
     return rule
 
 
-#: ``labels.scale``: how the label score standardises the state (see :func:`label_scale`).
+#: ``online.labels.scale``: how the label score standardises the state (see :func:`label_scale`).
 LABEL_SCALES = ("shared", "per_coordinate")
 
 
@@ -261,7 +262,7 @@ def label_scale(states: torch.Tensor, kind: str = "per_coordinate") -> torch.Ten
 
     ``per_coordinate`` (the default): each coordinate's one-step increment std (floored at
     ``1e-3``), so each coordinate is scored in its own units; a coordinate that barely moves
-    in pre-training (the tracking task's turn constant) then weighs most (``labels.score=robust``
+    in pre-training (the tracking task's turn constant) then weighs most (``online.labels.score=robust``
     bounds its gradient). ``shared``: one scale, the root mean square of those stds, so the score
     is the Euclidean error, the geometry of the RMSE and of the oracle's loss (it mixes the
     coordinates' units, as the RMSE does).
@@ -274,7 +275,7 @@ def label_scale(states: torch.Tensor, kind: str = "per_coordinate") -> torch.Ten
     0.4082
     """
     if kind not in LABEL_SCALES:
-        raise ValueError(f"labels.scale must be one of {list(LABEL_SCALES)}, got {kind!r}")
+        raise ValueError(f"online.labels.scale must be one of {list(LABEL_SCALES)}, got {kind!r}")
     per_coordinate = increment_scale(states)
     return per_coordinate if kind == "per_coordinate" else per_coordinate.square().mean().sqrt()
 
@@ -282,12 +283,12 @@ def label_scale(states: torch.Tensor, kind: str = "per_coordinate") -> torch.Ten
 def semi_supervised(cfg: Any, data: ExperimentData, stream: TensorDictBase, seed: int):
     """``semi``'s stream (the labels of :func:`label_rule` under ``label``, the full truth kept
     for evaluation) and its loss options: the label scale from the pre-training states'
-    one-step increments (:func:`label_scale`, ``cfg.labels.scale``), the weight
-    ``cfg.labels.weight``, the score ``cfg.labels.score`` and whether the cloud is conditioned
-    on the labels, ``cfg.labels.assimilate``."""
+    one-step increments (:func:`label_scale`, ``cfg.online.labels.scale``), the weight
+    ``cfg.online.labels.weight``, the score ``cfg.online.labels.score`` and whether the cloud is conditioned
+    on the labels, ``cfg.online.labels.assimilate``."""
     batch, steps = stream.batch_size
     mask = label_mask(batch, steps, generator=torch.Generator().manual_seed(seed + 3), **label_rule(cfg))
-    labels = cfg.labels
+    labels = cfg.online.labels
     kind = labels.scale
     scale = label_scale(data.pretrain.get("state"), kind).to(stream.device)
     options = {
@@ -328,10 +329,10 @@ class _OnlinePlan:
 def _plan_starts(
     cfg: Any, data: ExperimentData, pretrained: ParticleFilter, stream: TensorDictBase, method: str
 ) -> _OnlinePlan:
-    """``ol_dpf_starts`` / ``oracle_starts``: ``C = 1 + len(cfg.turn_starts)`` candidates per
+    """``ol_dpf_starts`` / ``oracle_starts``: ``C = 1 + len(cfg.study.turn_starts)`` candidates per
     seed, each learning by ``method`` (a fresh optimiser) on its own copy of the stream; see
     :mod:`oldpf_td.addons.multistart`."""
-    starts = list(cfg.turn_starts)
+    starts = list(cfg.study.turn_starts)
     if not starts:
         raise ValueError(f"method '{method}_starts' needs turn_starts, a non-empty list of turn constants")
     candidates, members = 1 + len(starts), data.num_seeds
@@ -359,13 +360,13 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     pre-trained filter, optimiser state and random seed.
 
     Besides the learner's methods, ``ol_dpf_starts`` runs ``ol_dpf`` from the pre-trained
-    turn constant and from each of ``cfg.turn_starts`` (tracking with
+    turn constant and from each of ``cfg.study.turn_starts`` (tracking with
     ``filter.dynamics=known``) and follows the candidate with the best discounted ELBO
-    (``cfg.start_forget`` per window; :func:`~oldpf_td.addons.selection.select_by_evidence`);
+    (``cfg.study.start_forget`` per window; :func:`~oldpf_td.addons.selection.select_by_evidence`);
     ``oracle_starts`` does the same with the oracle, following the lowest discounted error.
 
     A :class:`~oldpf_td.optim.NonFiniteError` in one method stops the run,
-    unless ``cfg.record_nonfinite`` is true: then that method's entry is
+    unless ``cfg.runtime.record_nonfinite`` is true: then that method's entry is
     ``{"stopped": message}`` and the other methods still run.
 
     Returns:
@@ -388,7 +389,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     pre = saved_pretraining(cfg)
     data, particle_filter, optimizer, losses = pre.data, pre.particle_filter, pre.optimizer, pre.losses
     ensemble = data.ensemble_size
-    stream = data.stream.to(torch.device(cfg.device))
+    stream = data.stream.to(torch.device(cfg.runtime.device))
     pretraining = {
         "pretrain_losses": losses,
         "pretrain_member_losses": pre.member_losses,
@@ -404,7 +405,7 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
     results: dict[str, dict[str, Any]] = {}
     for method in cfg.methods:
         particle_filter.load_state_dict(model_state)
-        if cfg.reset_optimizer:
+        if cfg.online.reset_optimizer:
             optimizer = make_optimizer(particle_filter.parameters(), **dict(cfg.optimizer))
         else:
             # A copy: ``load_state_dict`` keeps the given moment tensors, which the method's
@@ -417,8 +418,8 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             plan.stream, loss_options = semi_supervised(cfg, data, stream, seeds[0])
         if method in STARTS_METHODS:
             plan = _plan_starts(cfg, data, particle_filter, stream, method.removesuffix("_starts"))
-        checkpoint_dir = cfg.checkpoint_dir
-        anchor_rate, replay = float(cfg.anchor_rate), pretrain_replay(cfg, data, method, seeds[0])
+        checkpoint_dir = cfg.runtime.checkpoint_dir
+        anchor_rate, replay = float(cfg.study.anchor_rate), pretrain_replay(cfg, data, method, seeds[0])
         plugins = [] if anchor_rate == 0.0 else [ParameterAnchor(anchor_rate)]
         plugins += [] if replay is None else [SupervisedReplay(replay)]
         plugins += evidence_gate(cfg, method) + width_search(cfg, method, seeds[0])
@@ -426,27 +427,27 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
             plan.particle_filter,
             plan.method,
             None if method == "pretrained" else plan.optimizer,
-            window_length=cfg.window_length,
+            window_length=cfg.online.window_length,
             options=LearningOptions(
-                steps_per_window=cfg.steps_per_window,
-                grad_clip=cfg.grad_clip,
+                steps_per_window=cfg.online.steps_per_window,
+                grad_clip=cfg.online.grad_clip,
                 ensemble_size=plan.ensemble,
-                observation_norm=observation_norm(data, cfg.online_obs_norm),
+                observation_norm=observation_norm(data, cfg.study.obs_norm),
                 elbo_options=elbo_options(cfg.filter),
                 loss_options=loss_options,
             ),
             records=Recording(
                 logger=logger,
                 checkpoint_path=None if checkpoint_dir is None else Path(checkpoint_dir) / f"{method}.pt",
-                checkpoint_every=cfg.checkpoint_every,
+                checkpoint_every=cfg.runtime.checkpoint_every,
             ),
             plugins=plugins,
         )
         try:
             with frozen_components(plan.particle_filter, learned_components(cfg, plan.method)):
-                run = learner.run(plan.stream, progress=progress, resume=cfg.resume)
+                run = learner.run(plan.stream, progress=progress, resume=cfg.runtime.resume)
         except NonFiniteError as error:
-            if not cfg.record_nonfinite:
+            if not cfg.runtime.record_nonfinite:
                 raise
             results[method] = {"stopped": str(error), **pretraining}
             continue
@@ -456,9 +457,9 @@ def run_experiment(cfg: Any, logger=None, progress: bool = False) -> dict[str, d
         if plan.candidates > 1:
             scores = window_evidence
             if plan.method == "oracle":  # the oracle knows the truth: it follows the lowest past error
-                scores = window_scores_from_errors(errors, cfg.window_length)
+                scores = window_scores_from_errors(errors, cfg.online.window_length)
             selection = select_by_evidence(
-                scores, errors, cfg.window_length, plan.candidates, float(cfg.start_forget)
+                scores, errors, cfg.online.window_length, plan.candidates, float(cfg.study.start_forget)
             )
             extra = {"choices": selection.choices, "candidate_window_evidence": window_evidence}
             errors, window_evidence = selection.errors, followed_windows(window_evidence, selection.choices)

@@ -56,7 +56,7 @@ class Task:
             ``reference_N<particles>`` per ``baselines.references`` entry.
         inversion: ``inversion(data) -> states (E, T, d_x)``: each observation inverted alone
             with the true sensor (the memoryless baseline); ``None``: no such baseline.
-        obs_norm: whether the online observation re-normalisation (``online_obs_norm``) makes
+        obs_norm: whether the online observation re-normalisation (``study.obs_norm``) makes
             sense for the task's observations (not for an angle).
 
     >>> from oldpf_td.experiments.registry import get_task
