@@ -147,7 +147,10 @@ class OnlineELBOLoss(LossModule):
             ``stop_gradient``, ``marginal``, ``recursive`` and ``paris`` need the dynamics'
             ``log_prob`` (and ``marginal`` and ``recursive`` with a proposal the proposal's): a
             model without it is refused here, by name, as are soft resampling and transport
-            resamplers (no ancestor indices).
+            resamplers (no ancestor indices). ``marginal``, ``recursive`` and ``paris`` run the
+            filter's generic TensorDict step, not the fused one (their per-particle records
+            travel in the particle TensorDict): more overhead a step at small sizes, the same
+            values (``docs/layout.md``, changing what a filter step does).
         score_baseline: the score term's baseline (``none`` or ``leave_one_out``).
         score_horizon: later steps in the score term's reward (``None``: the window).
         backward_draws: ``paris`` only: ``K >= 1`` backward draws per particle and step
