@@ -1,6 +1,7 @@
 # The main job: pre-train on the tracking task, then run the methods online.
-# Each group is a file in this folder: online/ (how methods learn), study/ (research switches),
-# runtime/ (device, threads, checkpoints), baselines/ (rows beside the methods).
+# Each group is a folder here and a section of the config: online/ (how methods learn:
+# online.window_length=20), study/ (research switches), runtime/ (device, threads, checkpoints:
+# runtime.threads=2), baselines/ (rows beside the methods).
 defaults:
   - online_schema        # the schema (oldpf_td/experiments/config_schema.py): every key typed, checked at composition
   - experiment: tracking
