@@ -45,9 +45,11 @@ def test_the_api_page_documents_every_public_name() -> None:
     modules = {"oldpf_td.objectives", "oldpf_td.methods"}  # documented whole: their __all__
     assert modules <= entries
     in_modules = {name for module in modules for name in importlib.import_module(module).__all__}
+    experiments = importlib.import_module("oldpf_td.experiments")
     missing = [
-        f"{getattr(oldpf_td, name).__module__}.{name}"
-        for name in oldpf_td.__all__
-        if name not in in_modules and f"{getattr(oldpf_td, name).__module__}.{name}" not in entries
+        f"{getattr(package, name).__module__}.{name}"
+        for package in (oldpf_td, experiments)
+        for name in package.__all__
+        if name not in in_modules and f"{getattr(package, name).__module__}.{name}" not in entries
     ]
     assert missing == []
