@@ -16,7 +16,7 @@ process, into the run folder; ``setting=<name>`` alone runs one setting and save
 Either way the folder gets ``table_<variant>.md``, ``table_<variant>.csv``, ``seeds_<variant>.csv``
 (each seed's pooled RMSE), ``errors_<variant>.pt`` (every per-step error) and one
 ``fig_<setting>_<variant>.png`` per setting, in the order of ``settings``. Each setting's seeds
-run as one vectorised ensemble with ``threads`` torch threads; a setting's figures do not depend
+run as one vectorised ensemble with ``runtime.threads`` torch threads; a setting's figures do not depend
 on which other settings ran before it in the same process, so on one machine the ``-m`` tables
 are the single run's, number for number (``tests/test_reproduction.py``).
 """
