@@ -53,7 +53,7 @@ from oldpf_td.modules.learned_linear_gaussian import (
 )
 from oldpf_td.modules.linear_gaussian import LGSSMParams
 from oldpf_td.modules.priors import GaussianPrior
-from oldpf_td.online import AfterEachStep, LearningOptions, OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner, Recording
 from oldpf_td.optim import decreasing_step, make_optimizer
 
 GROUPS = ("transition", "process_noise", "observation_noise")
@@ -253,7 +253,6 @@ def run_particle(
         ess_threshold=1.0,
     )
     optimizer = make_optimizer(pf.parameters(), "adam", lr=args.lr)
-    record: list[Values] = []
     learner = OnlineLearner(
         pf,
         "ol_dpf",
@@ -265,13 +264,10 @@ def run_particle(
             | ({"backward_draws": args.backward_draws} if estimator == "paris" else {}),
             lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=args.decay),
         ),
-        plugins=[
-            AfterEachStep(lambda _learner, _k: record.append(linear_gaussian_values(dynamics, measurement)))
-        ],
+        records=Recording(record_parameters=lambda _learner: linear_gaussian_values(dynamics, measurement)),
     )
     stream = TensorDict({"observation": y.float()}, [members, y.shape[1]])
-    learner.run(stream, generator=torch.Generator().manual_seed(args.learner_seed))
-    return record
+    return learner.run(stream, generator=torch.Generator().manual_seed(args.learner_seed)).parameters
 
 
 def run_kalman_window(start: LGSSMParams, y: torch.Tensor, args: argparse.Namespace) -> list[Values]:

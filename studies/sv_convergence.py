@@ -53,7 +53,7 @@ from oldpf_td.modules.volatility import (
     unconstrained_to_theta,
     volatility_log_likelihood,
 )
-from oldpf_td.online import AfterEachStep, LearningOptions, OnlineLearner
+from oldpf_td.online import LearningOptions, OnlineLearner, Recording
 from oldpf_td.optim import decreasing_step, make_optimizer
 
 F64 = torch.float64
@@ -149,7 +149,6 @@ def run_online(
         ess_threshold=1.0,
     )
     optimizer = make_optimizer(pf.parameters(), "adam", lr=args.lr)
-    record: list[torch.Tensor] = []
     learner = OnlineLearner(
         pf,
         "ol_dpf",
@@ -160,11 +159,11 @@ def run_online(
             elbo_options={"resampling_gradient": estimator},
             lr_scheduler=decreasing_step(optimizer, scale=args.k0, decay=0.6),
         ),
-        plugins=[AfterEachStep(lambda _learner, _k: record.append(dynamics.raw.detach().to(F64).clone()))],
+        records=Recording(record_parameters=lambda _learner: {"raw": dynamics.raw}),
     )
     stream = TensorDict({"observation": y.float().unsqueeze(-1)}, [members, y.shape[1]])
-    learner.run(stream, generator=torch.Generator().manual_seed(args.learner_seed))
-    return torch.stack(record)
+    result = learner.run(stream, generator=torch.Generator().manual_seed(args.learner_seed))
+    return torch.stack([values["raw"] for values in result.parameters]).to(F64)
 
 
 def summarise(
