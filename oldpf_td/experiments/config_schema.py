@@ -27,7 +27,7 @@ omegaconf.errors.ValidationError: Value 'two' of type 'str' could not be convert
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -285,31 +285,24 @@ class RuntimeConfig:
     resume: bool = False
 
 
-#: The top-level keys that moved into a group, and their names there (``online.window_length``);
-#: an override of the old name is refused naming the new one (:func:`refuse_moved_overrides`).
-MOVED_KEYS: dict[str, str] = {
-    **{key: f"online.{key}" for key in ("window_length", "steps_per_window", "grad_clip", "reset_optimizer")},
-    **{key: f"online.{key}" for key in ("oracle_learn", "gate", "width_search", "labels")},
+#: The keys renamed when they moved into a group, by their old top-level names.
+_RENAMED_KEYS = {
     "online_lr": "online.lr",
     "online_beta2": "online.beta2",
     "online_learn": "online.learn",
-    **{key: f"study.{key}" for key in ("anchor_rate", "replay", "turn_starts", "start_forget")},
     "online_obs_norm": "study.obs_norm",
+}
+#: The top-level keys that moved into a group (every key of ``online``, ``study`` and
+#: ``runtime`` was one), and their names there (``online.window_length``); an override of the
+#: old name is refused naming the new one (:func:`refuse_moved_overrides`).
+MOVED_KEYS: dict[str, str] = {
     **{
-        key: f"runtime.{key}"
-        for key in (
-            "device",
-            "threads",
-            "flush_denormal",
-            "network_kernels",
-            "progress",
-            "draw_seed",
-            "record_nonfinite",
-            "checkpoint_dir",
-            "checkpoint_every",
-            "resume",
-        )
+        item.name: f"{group}.{item.name}"
+        for group, node in (("online", OnlineConfig), ("study", StudyConfig), ("runtime", RuntimeConfig))
+        for item in fields(node)
+        if f"{group}.{item.name}" not in _RENAMED_KEYS.values()
     },
+    **_RENAMED_KEYS,
 }
 
 
