@@ -158,13 +158,10 @@ def pretrain_config(cfg: Any) -> dict[str, Any]:
         for key, inner in value.items():
             walk(f"{name}.{key}", inner)
 
-    container = OmegaConf.to_container(cfg, resolve=True)
     for key in PRETRAIN_CONFIG_KEYS:
-        node = container
-        for part in key.split("."):
-            node = node.get(part, _ABSENT) if isinstance(node, dict) else _ABSENT
-        if node is not _ABSENT:
-            walk(key, node)
+        value = OmegaConf.select(cfg, key, default=_ABSENT)
+        if value is not _ABSENT:
+            walk(key, OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value)
     return dict(sorted(flat.items()))
 
 
