@@ -32,6 +32,7 @@ from torch import nn
 
 from oldpf_td.data.point_mass import point_mass_log_likelihood
 from oldpf_td.modules.nets import ensemble_view, member_parameter
+from oldpf_td.modules.noise import standard_normal_log_prob
 
 __all__ = [
     "VolatilityDynamics",
@@ -139,8 +140,7 @@ class VolatilityDynamics(nn.Module):
     def log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
         """``log p(x[b, i] | x_prev[b, i])``, ``(B, N)``."""
         mean, log_sigma = self._mean(x_prev)
-        z = (x - mean) * torch.exp(-log_sigma)
-        return (-0.5 * (z.square() + _LOG_2PI) - log_sigma).squeeze(-1)
+        return standard_normal_log_prob((x - mean) * torch.exp(-log_sigma)) - log_sigma.squeeze(-1)
 
     def pairwise_log_prob(self, x: torch.Tensor, x_prev: torch.Tensor) -> torch.Tensor:
         """``log p(x[b, i] | x_prev[b, j])`` for every pair, ``(B, N, M)``."""
