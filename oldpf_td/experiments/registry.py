@@ -1,19 +1,19 @@
 """The task registry, and each seed's simulated pre-training trajectories and online stream.
 
-A task is one :class:`~oldpf_td.experiments.task_types.Task`: its simulator, its parameters by stage, its
-prior, its filter builder, its reference filter and memoryless baseline, and whether the
-online observation re-normalisation suits it. :func:`register_task` adds one, and a config
-selects it by ``experiment.name``; the built-in tasks (``tracking``, ``lgssm``) are
-registered at the bottom of this module, the one place that gathers their parts.
+A task is one :class:`~oldpf_td.experiments.task_types.Task`: its simulator, its parameters by
+stage, its prior, its filter builder, its reference filter and memoryless baseline, and whether
+the online observation re-normalisation suits it. :func:`register_task` adds one, and a config
+selects it by ``experiment.name``. Each built-in task is one folder of
+:mod:`oldpf_td.experiments.tasks` whose ``task.py`` gathers its parts into its ``Task``; they are
+registered at the bottom of this module.
 
-Why here, with no import cycle: :mod:`oldpf_td.experiments.filters_from_config` (the filter builders) and
-:mod:`oldpf_td.experiments.baselines` (the references) import the types from
-:mod:`oldpf_td.experiments.task_types`, below this module, and never this one; the data that
-:func:`make_data` returns carry their task (:attr:`~oldpf_td.experiments.task_types.ExperimentData.task`),
-so :func:`~oldpf_td.experiments.filters_from_config.make_filter` and
-:func:`~oldpf_td.experiments.baselines.baseline_errors`
-read the builder and the reference from the data. This module imports them to register the
-built-in tasks, and is the only registry.
+No import cycle: a task's parts import the types from
+:mod:`~oldpf_td.experiments.task_types` and the shared helpers, never this module; the data that
+:func:`make_data` returns carry their task
+(:attr:`~oldpf_td.experiments.task_types.ExperimentData.task`), so
+:func:`~oldpf_td.experiments.filters_from_config.make_filter` and
+:func:`~oldpf_td.experiments.baselines.baseline_errors` read the builder and the reference from
+the data.
 
 :func:`experiment_data` reads a run config; :func:`make_data` takes the experiment section
 directly.

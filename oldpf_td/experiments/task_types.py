@@ -1,12 +1,12 @@
 """What a task is (:class:`Task`) and what it yields (:class:`ExperimentData`).
 
-This module sits below the task registry (:mod:`oldpf_td.experiments.registry`) and below the modules that
-hold the built-in tasks' parts (:mod:`oldpf_td.experiments.filters_from_config`,
-:mod:`oldpf_td.experiments.baselines`): they
-import the two types from here, and :mod:`oldpf_td.experiments.registry` imports their parts to register
-the built-in tasks. The data carry their task (:attr:`ExperimentData.task`), so the code that
-builds a filter or a reference for them reads it there and never looks the registry up: one
-registry, and no import cycle.
+This module sits below the task registry (:mod:`oldpf_td.experiments.registry`) and below the
+built-in tasks' parts (the folders of :mod:`oldpf_td.experiments.tasks`, and the helpers they
+share in :mod:`~oldpf_td.experiments.filters_from_config` and
+:mod:`~oldpf_td.experiments.baselines`): they import the two types from here, and the registry
+imports each task's ``task.py`` to register it. The data carry their task
+(:attr:`ExperimentData.task`), so the code that builds a filter or a reference for them reads it
+there and never looks the registry up: one registry, and no import cycle.
 """
 
 from __future__ import annotations
