@@ -75,7 +75,7 @@ def timed(pf: nn.Module, stream: TensorDict, every_row: bool) -> tuple[float, Te
     try:
         with torch.no_grad():
             started = time.perf_counter()
-            outputs, _ = pf(stream, generator=torch.Generator().manual_seed(1))
+            outputs, _ = pf.filter(stream, generator=torch.Generator().manual_seed(1))
             return time.perf_counter() - started, outputs
     finally:
         resampling._SPLIT_SCHEMES = split

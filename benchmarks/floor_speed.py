@@ -83,7 +83,7 @@ def _library(
         weight.requires_grad_(True)
 
     def run(y: torch.Tensor) -> torch.Tensor:
-        outputs, _ = pf(TensorDict({"observation": y}, batch_size=y.shape[:2]))
+        outputs, _ = pf.filter(TensorDict({"observation": y}, batch_size=y.shape[:2]))
         return outputs["log_evidence"].sum(1)
 
     return run, weights

@@ -251,7 +251,7 @@ def run_filter(args, learner: OnlineLearner, simulator: StreamSimulator, reporte
 
     handle = learner.particle_filter.step.register_forward_hook(sample)
     with torch.no_grad():
-        outputs, _ = learner.particle_filter(stream)
+        outputs, _ = learner.particle_filter.filter(stream)
     handle.remove()
     errors = step_errors(outputs["estimate"], stream["state"])
     print(f"outputs {outputs.bytes() / MIB:.2f} MiB")

@@ -86,7 +86,7 @@ def _library(outputs: tuple[str, ...] | None = None, seed: int = 0):
 
 def _library_run(pf) -> tuple[Callable[[torch.Tensor], torch.Tensor], list[torch.Tensor]]:
     def run(y: torch.Tensor) -> torch.Tensor:
-        outputs, _ = pf(TensorDict({"observation": y}, batch_size=y.shape[:2]))
+        outputs, _ = pf.filter(TensorDict({"observation": y}, batch_size=y.shape[:2]))
         return outputs["log_evidence"]
 
     return run, list(pf.parameters())
@@ -217,7 +217,7 @@ def check_equivalence(pf, y: torch.Tensor, seed: int = 1) -> dict[str, float]:
     floor = _floor(pf, resample=_inverse_cdf)
     parameters = list(pf.parameters())
     torch.manual_seed(seed)
-    outputs, _ = pf(TensorDict({"observation": y}, batch_size=y.shape[:2]))
+    outputs, _ = pf.filter(TensorDict({"observation": y}, batch_size=y.shape[:2]))
     library_grads = torch.autograd.grad(outputs["log_evidence"].sum(), parameters)
     torch.manual_seed(seed)
     evidence, estimates = floor(y)

@@ -106,7 +106,7 @@ def sv_library(
     def run(stream: TensorDict, seed: int) -> tuple[float, float, float]:
         with torch.no_grad():
             start = time.perf_counter()
-            result, _ = pf(stream, generator=torch.Generator().manual_seed(seed))
+            result, _ = pf.filter(stream, generator=torch.Generator().manual_seed(seed))
             seconds = time.perf_counter() - start
         return seconds, result["log_evidence"].sum().item(), result["resampled"].float().mean().item()
 

@@ -68,8 +68,8 @@ def window_fn(
     def run() -> object:
         if not grad:
             with torch.no_grad():
-                return pf(window)
-        outputs, _ = pf(window)
+                return pf.filter(window)
+        outputs, _ = pf.filter(window)
         outputs["log_evidence"].sum().backward()
         return None
 

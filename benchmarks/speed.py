@@ -60,7 +60,7 @@ def filter_fn(pf: ParticleFilter, window: TensorDict, device: torch.device) -> C
 
     def run() -> object:
         with torch.no_grad():
-            out = pf(window, particles)
+            out = pf.filter(window, particles)
         _sync(device)
         return out
 

@@ -28,6 +28,7 @@ from oldpf_td import (
     lgssm_params,
     linear_gaussian_dynamics,
     simulate_lgssm,
+    with_particles,
 )
 
 torch.manual_seed(0)
@@ -49,7 +50,7 @@ loss_fn = OnlineELBOLoss(pf)
 optimizer = torch.optim.Adam(pf.parameters(), lr=0.01)
 particles = None
 for i, window in enumerate(RollingWindows(stream, window_length=10)):
-    out = loss_fn(window, particles)
+    out = loss_fn(with_particles(window, particles))  # the window holds the cloud it starts from
     optimizer.zero_grad()
     out["loss_elbo"].backward()
     optimizer.step()

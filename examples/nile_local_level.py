@@ -210,7 +210,7 @@ def particle_log_likelihoods(
     pf = local_level_filter(q, r, num_particles)
     stream = as_stream(flow, like=pf, copies=runs)  # (runs, T, 1): independent clouds
     with torch.no_grad():
-        outputs, _ = pf(stream, generator=torch.Generator().manual_seed(seed))
+        outputs, _ = pf.filter(stream, generator=torch.Generator().manual_seed(seed))
     return outputs["log_evidence"].sum(-1)
 
 

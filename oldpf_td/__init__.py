@@ -27,6 +27,7 @@ _EXPORTS = {
     **dict.fromkeys(
         ["GenericStepWarning", "ParticleFilter", "build_filter", "drawing_from"], f"{_MODULES}.filter"
     ),
+    **dict.fromkeys(["particles_at", "with_particles"], f"{_MODULES}.particle_state"),
     **dict.fromkeys(
         ["Estimate", "Likelihood", "Propose", "TransitionDensity", "Weigh"], f"{_MODULES}.components"
     ),

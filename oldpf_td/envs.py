@@ -14,7 +14,9 @@ fresh particles from the filter's prior instead of zeros.
 With a :class:`torchrl.collectors.Collector` the filter runs as any other
 torchrl policy; each collected batch (batch size ``[B, L]``, in stream order)
 holds the filter's ``"estimate"``, ``"ess"``, ``"log_evidence"`` and the particle
-state each step started from (``"particles_x"``, ``"particles_log_weight"``):
+state each step started from (``"particles"``) and ended with (``("next", "particles")``), the
+keyed form of :mod:`~oldpf_td.modules.particle_state`: a collected batch is a window that
+``pf(batch)`` reruns from the cloud it started from.
 
 >>> import warnings
 >>> from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -42,8 +44,8 @@ state each step started from (``"particles_x"``, ``"particles_log_weight"``):
 Learning versus deployment. A collector rolls out under ``torch.no_grad()``,
 so the collected estimates and log-evidence increments carry no graph. To learn
 from the ELBO the filter has to run a second time, with gradients, over each
-collected window (from the particle state stored in the batch,
-``policy.particles(batch[:, 0])``). That costs the collector's own overhead
+collected window (``pf(batch)`` reads the particle state stored in the batch at its
+first step). That costs the collector's own overhead
 (env step, transforms, ``step_mdp``, storing the particle cloud every step: the
 collector alone took 1.5-3x the time of a plain ``no_grad`` pass) plus a full
 second pass: per window, collecting and learning measured 2-7x slower (on a
@@ -74,6 +76,7 @@ from torchrl.envs.transforms import TensorDictPrimer
 
 from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.filter import STEP_OUTPUT_KEYS, ParticleFilter, split_missing
+from oldpf_td.modules.particle_state import PARTICLES_KEY, next_key, particles_at
 
 __all__ = ["ParticleFilterPolicy", "StreamEnv"]
 
@@ -228,10 +231,10 @@ class ParticleFilterPolicy(TensorDictModuleBase):
     """Run a :class:`~oldpf_td.modules.filter.ParticleFilter` one step per env step, as a torchrl policy.
 
     The particle cloud is recurrent state, handled like torchrl's ``LSTMModule``
-    handles its hidden state: it is read at the root, ``"particles_x"`` ``(N, d_x)``
-    and ``"particles_log_weight"`` ``(N,)`` per env, and the updated cloud is written
-    under ``("next", "particles_x")`` and ``("next", "particles_log_weight")`` so that
-    ``step_mdp`` carries it to the next step. Where ``"is_init"`` (from
+    handles its hidden state: it is read at the root, ``("particles", "x")`` ``(N, d_x)``
+    and ``("particles", "log_weight")`` ``(N,)`` per env, and the updated cloud is written
+    under ``("next", "particles")`` so that ``step_mdp`` carries it to the next step (the
+    keyed form of :mod:`~oldpf_td.modules.particle_state`, as in a window). Where ``"is_init"`` (from
     :class:`~torchrl.envs.transforms.InitTracker`) is set, the incoming cloud is
     replaced by a fresh draw from the filter's prior (the primer's zeros are only a
     placeholder), and the draw is written back at the root so that the recorded
@@ -240,13 +243,11 @@ class ParticleFilterPolicy(TensorDictModuleBase):
     ``"ess"``, ``"log_evidence"``, ``"resampled"`` and ``"degenerate"`` (scalars per
     env) at the root, with a zero dummy action ``(1,)``.
 
-    Flat keys rather than one nested ``[*batch, N]`` TensorDict: torchrl's
-    ``TensorDictPrimer`` fills and carries its entries leaf by leaf, and the nested
-    TensorDicts it creates on the way get the env's batch size ``[*batch]``, not the
-    spec's ``[*batch, N]``, so a nested state mismatches its own spec
-    (``check_env_specs`` fails, rollouts fail to stack) unless the primer is patched.
-    Flat keys work with the stock primer, as ``LSTMModule``'s ``recurrent_state_h/c``
-    do; :meth:`particles` rebuilds the ``[*batch, N]`` particle TensorDict from them.
+    The state's TensorDict has the env's batch ``[*batch]`` (the particles' axis ``N`` is
+    inside its leaves), not ``[*batch, N]``: torchrl's ``TensorDictPrimer`` creates the
+    nested TensorDicts with the env's batch size, so this is the shape its specs can hold;
+    :meth:`particles` gives one step's cloud as the ``[*batch, N]`` TensorDict that
+    :meth:`~oldpf_td.modules.filter.ParticleFilter.filter` takes.
 
     Prior draws happen only when some ``is_init`` is set, with one ``init_particles(B)``
     call, so a rollout from a reset draws random numbers in the same order as
@@ -255,8 +256,8 @@ class ParticleFilterPolicy(TensorDictModuleBase):
     Args:
         particle_filter: the particle filter (kept as ``self.filter``).
         observation_key: where the observation is read.
-        x_key: the root key of the particle positions.
-        log_weight_key: the root key of the particles' normalised log-weights.
+        particles_key: the root key of the particle state (``"x"`` and ``"log_weight"``
+            inside).
         action_key: where the dummy action is written.
 
     Raises:
@@ -275,11 +276,11 @@ class ParticleFilterPolicy(TensorDictModuleBase):
     >>> _ = torch.manual_seed(0)
     >>> with torch.no_grad():
     ...     rollout = env.rollout(6, policy)
-    >>> rollout["estimate"].shape, rollout["particles_x"].shape, policy.particles(rollout[:, 2]).batch_size
+    >>> rollout["estimate"].shape, rollout["particles", "x"].shape, policy.particles(rollout[:, 2]).batch_size
     (torch.Size([3, 6, 2]), torch.Size([3, 6, 64, 2]), torch.Size([3, 64]))
     >>> _ = torch.manual_seed(0)
     >>> with torch.no_grad():
-    ...     outputs, _ = pf(stream)
+    ...     outputs, _ = pf.filter(stream)
     >>> bool((rollout["estimate"] == outputs["estimate"]).all())
     True
     """
@@ -288,8 +289,7 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         self,
         particle_filter: ParticleFilter,
         observation_key: NestedKey = "observation",
-        x_key: NestedKey = "particles_x",
-        log_weight_key: NestedKey = "particles_log_weight",
+        particles_key: NestedKey = PARTICLES_KEY,
         action_key: NestedKey = "action",
     ) -> None:
         super().__init__()
@@ -299,17 +299,18 @@ class ParticleFilterPolicy(TensorDictModuleBase):
             )
         self.filter = particle_filter
         self.observation_key = observation_key
-        self.x_key, self.log_weight_key = x_key, log_weight_key
+        self.particles_key = particles_key
+        self.x_key, self.log_weight_key = _inside(particles_key, "x"), _inside(particles_key, "log_weight")
         self.action_key = action_key
         self.output_keys = STEP_OUTPUT_KEYS
-        self.in_keys = [observation_key, x_key, log_weight_key, "is_init"]
+        self.in_keys = [observation_key, self.x_key, self.log_weight_key, "is_init"]
         self.out_keys = [
             *self.output_keys,
             action_key,
-            x_key,
-            log_weight_key,
-            _next(x_key),
-            _next(log_weight_key),
+            self.x_key,
+            self.log_weight_key,
+            next_key(self.x_key),
+            next_key(self.log_weight_key),
         ]
 
     def _dtype_device(self) -> tuple[torch.dtype, torch.device]:
@@ -345,7 +346,7 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         }
         for key, value in self._state_specs().items():
             specs[key] = value
-            specs[_next(key)] = value.clone()
+            specs[next_key(key)] = value.clone()
         composite = Composite(device=device)
         for key, value in specs.items():
             composite[key] = value
@@ -364,7 +365,7 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
         ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8)
         >>> primer = ParticleFilterPolicy(pf).make_tensordict_primer()
-        >>> primer.primers["particles_x"].shape, primer.primers["particles_log_weight"].shape
+        >>> primer.primers["particles", "x"].shape, primer.primers["particles", "log_weight"].shape
         (torch.Size([8, 2]), torch.Size([8]))
         """
         _, device = self._dtype_device()
@@ -384,14 +385,12 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         Returns:
             ``"x"`` and ``"log_weight"``, as :class:`~oldpf_td.modules.filter.ParticleFilter`
             takes them, e.g. to rerun a collected window with gradients from the state
-            the collector started it from: ``pf(batch, policy.particles(batch[:, 0]))``.
-            The leaves are made contiguous (a time slice of a batch is strided, and
-            strided operands can round differently in the filter's matrix products).
+            the collector started it from: ``pf.filter(batch, policy.particles(batch[:, 0]))``
+            (what ``pf(batch)`` does). The leaves are made contiguous
+            (:func:`~oldpf_td.modules.particle_state.particles_at`).
         """
-        x_key = _next(self.x_key) if next_state else self.x_key
-        log_weight_key = _next(self.log_weight_key) if next_state else self.log_weight_key
-        x, log_weight = tensordict.get(x_key).contiguous(), tensordict.get(log_weight_key).contiguous()
-        return TensorDict({"x": x, "log_weight": log_weight}, batch_size=log_weight.shape, device=x.device)
+        key = next_key(self.particles_key) if next_state else self.particles_key
+        return particles_at(tensordict, 0, key)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One filter step on every env of ``tensordict`` (any batch shape)."""
@@ -426,11 +425,11 @@ class ParticleFilterPolicy(TensorDictModuleBase):
         out.set(self.action_key, torch.zeros(batch, 1, dtype=x.dtype, device=x.device))
         out.set(self.x_key, x)
         out.set(self.log_weight_key, log_weight)
-        out.set(_next(self.x_key), new.get("x"))
-        out.set(_next(self.log_weight_key), new.get("log_weight"))
+        out.set(next_key(self.x_key), new.get("x"))
+        out.set(next_key(self.log_weight_key), new.get("log_weight"))
         tensordict.update(out.reshape(shape))
         return tensordict
 
 
-def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", *key) if isinstance(key, tuple) else ("next", key)
+def _inside(key: NestedKey, leaf: str) -> tuple[str, ...]:
+    return (*key, leaf) if isinstance(key, tuple) else (key, leaf)

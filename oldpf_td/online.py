@@ -41,6 +41,7 @@ from oldpf_td.data.normalisation import RunningObservationNorm
 from oldpf_td.data.windows import RollingWindows
 from oldpf_td.methods import Method, get_method, total_loss
 from oldpf_td.modules.filter import ParticleFilter, drawing_from
+from oldpf_td.modules.particle_state import carrying
 from oldpf_td.optim import check_grad_clip, clip_gradients, guard_finite
 
 __all__ = [
@@ -295,9 +296,11 @@ class OnlineLearner:
         optimizer: required unless the method does not learn (``pretrained``).
         window_length: ``L``.
         loss_module: learn from this torchrl ``LossModule`` instead of the method's: it takes
-            ``(window, particles)`` and returns its scalar ``loss_*`` terms (summed), the
-            ``estimate``, ``log_evidence``, ``ess_mean``, ``resampling_rate`` and the carried
-            ``particles``, as the library's losses do.
+            one TensorDict, the window with the cloud it starts from as a keyed state under
+            ``"particles"`` (none in the first window: the prior;
+            :func:`~oldpf_td.objectives.common.carried_particles` reads it), and returns its
+            scalar ``loss_*`` terms (summed), the ``estimate``, ``log_evidence``, ``ess_mean``,
+            ``resampling_rate`` and the carried ``particles``, as the library's losses do.
         options: how it learns from each window (:class:`LearningOptions`: optimiser steps a
             window, clipping, ensemble members, observation re-normalisation, the loss's options,
             a learning-rate schedule); ``None``: the defaults.
@@ -659,7 +662,7 @@ class OnlineLearner:
         grad_norm = torch.zeros(())
         if not self.spec.learns_from_window:  # the window's pass only records
             with torch.no_grad():
-                out = self.loss_module(window, particles)
+                out = self.loss_module(carrying(window, particles))
         if self.spec.learns:
             for plugin in self._plugins_with("before_window"):
                 plugin.before_window(self, window, particles, index)
@@ -698,7 +701,7 @@ class OnlineLearner:
             self.optimizer.zero_grad(set_to_none=True)
             loss = torch.zeros(())
             if self.spec.learns_from_window:
-                out = self.loss_module(window, particles)
+                out = self.loss_module(carrying(window, particles))
                 loss = total_loss(out)
                 guard_finite(loss.detach(), "loss", where)
                 if step == 0:

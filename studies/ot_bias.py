@@ -57,7 +57,7 @@ def row(name: str, resampler: Resampler, params: LGSSMParams, observation: torch
     )
     torch.manual_seed(1)
     with torch.no_grad():
-        outputs, _ = pf(TensorDict({"observation": observation}, list(observation.shape[:2])))
+        outputs, _ = pf.filter(TensorDict({"observation": observation}, list(observation.shape[:2])))
     error = (outputs["log_evidence"].sum(-1) - kalman.log_likelihood) / STEPS
     rmse = (outputs["estimate"] - kalman.means).square().mean().sqrt().item()
     standard_error = error.std().item() / STREAMS**0.5

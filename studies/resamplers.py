@@ -82,7 +82,7 @@ def filter_run(resampler: Resampler, observation: torch.Tensor, seed: int) -> di
     batch, steps = observation.shape[:2]
     torch.manual_seed(seed)
     start = time.perf_counter()
-    outputs, _ = pf(TensorDict({"observation": observation}, [batch, steps]))
+    outputs, _ = pf.filter(TensorDict({"observation": observation}, [batch, steps]))
     (grad,) = torch.autograd.grad(outputs["log_evidence"].sum(), transition)
     seconds = time.perf_counter() - start
     return {"outputs": outputs, "grad": grad, "step_ms": 1e3 * seconds / steps}

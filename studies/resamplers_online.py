@@ -104,7 +104,7 @@ def memory_per_step(make: Callable[[], Resampler], particles: int, streams: int,
     data = simulate_lgssm(model(), batch_size=streams, num_steps=steps, generator=generator)
     window = TensorDict({"observation": data["observation"]}, [streams, steps])
     torch.manual_seed(1000)
-    return saved_tensor_bytes(lambda: pf(window)) / (steps * streams)
+    return saved_tensor_bytes(lambda: pf.filter(window)) / (steps * streams)
 
 
 def memory_table() -> None:

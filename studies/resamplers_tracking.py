@@ -145,7 +145,7 @@ def saved_kib_per_step(pf: ParticleFilter, data: ExperimentData) -> float:
     window = next(iter(RollingWindows(data.stream, WINDOW))).exclude("state")
     with drawing_from(torch.Generator().manual_seed(1)), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Sinkhorn rows: as they are
-        saved = saved_tensor_bytes(lambda: pf(window))
+        saved = saved_tensor_bytes(lambda: pf.filter(window))
     return saved / 1024 / window.batch_size[1]
 
 

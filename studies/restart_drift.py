@@ -46,7 +46,7 @@ def restart_errors(cfg) -> tuple[torch.Tensor, torch.Tensor]:
     log_weight = torch.full(x.shape[:2], -math.log(n))
     particles = TensorDict({"x": x, "log_weight": log_weight}, batch_size=x.shape[:2])
     with torch.no_grad():
-        outputs, _ = pf(TensorDict({"observation": obs}, batch_size=obs.shape[:2]), particles)
+        outputs, _ = pf.filter(TensorDict({"observation": obs}, batch_size=obs.shape[:2]), particles)
     prior_mean = data.prior.sample(1, 10_000).mean(1)
     return (outputs["estimate"] - truth).norm(dim=-1), (prior_mean - truth).norm(dim=-1)
 

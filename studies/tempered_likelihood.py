@@ -57,7 +57,7 @@ def filter_statistics(
         ess_threshold=1.0,  # every step: the committed figures' setting
     )
     with torch.no_grad():
-        outputs, _ = pf(TensorDict({"observation": data["observation"]}, data.batch_size))
+        outputs, _ = pf.filter(TensorDict({"observation": data["observation"]}, data.batch_size))
     error = (outputs["estimate"] - data["state"]).square().sum(-1).sqrt()
     return {
         "estimate": outputs["log_evidence"].mean().item(),

@@ -42,7 +42,7 @@ def main() -> None:
     estimates, particles = [], None
     with torch.no_grad():
         for window in RollingWindows(data.stream, 10):
-            outputs, particles = pf(window, particles)
+            outputs, particles = pf.filter(window, particles)
             estimates.append(outputs.get("estimate"))
     estimate, truth = torch.cat(estimates, 1)[0], data.stream.get("state")[0]
     print(f"seed {args.seed} ({args.variant}): pooled RMSE {(estimate - truth).norm(dim=-1).mean():.1f}")

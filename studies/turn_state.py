@@ -118,7 +118,7 @@ def _run(pf, stream, window: int) -> tuple[torch.Tensor, torch.Tensor]:
     errors, ess, state = [], [], None
     with torch.no_grad():
         for chunk in RollingWindows(stream, window):
-            outputs, state = pf(chunk, state)
+            outputs, state = pf.filter(chunk, state)
             errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
             ess.append(outputs.get("ess"))
     return torch.cat(errors, 1), torch.cat(ess, 1)

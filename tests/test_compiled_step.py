@@ -70,7 +70,7 @@ def _window(missing: bool = False) -> TensorDict:
 
 def _run(pf, window: TensorDict, compiled: bool):
     pf.compile_step = compiled
-    outputs, particles = pf(window, generator=torch.Generator().manual_seed(3))
+    outputs, particles = pf.filter(window, generator=torch.Generator().manual_seed(3))
     grads = torch.autograd.grad(outputs["log_evidence"].sum(), list(pf.parameters()))
     return outputs, particles, grads
 
@@ -82,7 +82,7 @@ def _forward_both(pf, window: TensorDict, **call):
     for compiled in (False, True):
         pf.compile_step = compiled
         with torch.no_grad():
-            results.append(pf(window, generator=torch.Generator().manual_seed(3), **call))
+            results.append(pf.filter(window, generator=torch.Generator().manual_seed(3), **call))
     return results
 
 
@@ -136,11 +136,11 @@ def test_compile_step_refuses_a_step_that_cannot_run_fused():
     pf, window = _filter(), _window()
     pf.compile_step, pf.fused = True, False
     with pytest.raises(ValueError, match="compile_step=True compiles the fused step, and fused is False"):
-        pf(window)
+        pf.filter(window)
     pf.fused = None
     handle = pf.step.register_forward_hook(lambda module, args, out: None)
     with pytest.raises(ValueError, match=r"compile_step=True: the step cannot run fused: .*hooks"):
-        pf(window)
+        pf.filter(window)
     handle.remove()
 
 
@@ -167,7 +167,7 @@ def test_the_compiled_step_is_one_graph(make):
     eager windows (which fill the modules' caches)."""
     pf = make()
     with torch.no_grad():
-        pf(_window())
+        pf.filter(_window())
     fused = fuse(pf.step, pf.observation_key, pf.outputs, STEP_OUTPUT_KEYS, None)
     particles = pf.init_particles(B)
     ys = _window()["observation"][:, :3]
@@ -196,6 +196,23 @@ def test_unrolled_compiled_calls_equal_eager(call_lengths):
     (eager_outputs, eager_particles), (outputs, particles) = _forward_both(pf, _window(missing=True))
     assert call_lengths == [4, 2]
     _assert_same_filter(outputs, particles, eager_outputs, eager_particles)
+
+
+@needs_compiler
+def test_unrolled_compiled_calls_keep_every_step_s_cloud_in_the_tensordict_form(call_lengths):
+    """``pf(window)`` keeps each step's cloud, so its compiled calls run a step each (as with
+    labels): every cloud equal to the eager filter's to float tolerance, step by step."""
+    pf = _bootstrap_lgssm()
+    pf.compile_unroll = 4
+    clouds = []
+    for compiled in (False, True):
+        pf.compile_step = compiled
+        with torch.no_grad():
+            clouds.append(pf(_window(), generator=torch.Generator().manual_seed(3))["next", "particles"])
+    assert call_lengths == [1] * L
+    torch.testing.assert_close(clouds[1]["x"], clouds[0]["x"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(clouds[1]["log_weight"], clouds[0]["log_weight"], rtol=0, atol=1e-6)
+    assert not torch.equal(clouds[0]["x"][:, 1], clouds[0]["x"][:, 2])  # a cloud a step
 
 
 @needs_compiler

@@ -119,7 +119,7 @@ def test_defended_filter_matches_the_kalman_filter_with_a_negligible_jump(lgssm,
         dynamics=robust, proposal=proposal, measurement=measurement, prior=prior, num_particles=1000
     ).double()
     with torch.no_grad():
-        outputs, _ = pf(window(y, 32))
+        outputs, _ = pf.filter(window(y, 32))
     assert_means_match(outputs["estimate"], kalman_filter(params, y))
 
 
@@ -143,10 +143,10 @@ def _run_with_jump(pf, stream, at: int, offset: float) -> tuple[torch.Tensor, fl
     the moved cloud's mean position was from the target."""
     observation = stream.select("observation")
     with torch.no_grad():
-        first, particles = pf(observation[:, :at])
+        first, particles = pf.filter(observation[:, :at])
         particles.set("x", particles.get("x") + torch.tensor([offset, 0.0, 0.0, 0.0, 0.0]))
         moved = (particles.get("x")[0, :, :2].mean(0) - stream.get("state")[0, at - 1, :2]).norm().item()
-        rest, _ = pf(observation[:, at:], particles)
+        rest, _ = pf.filter(observation[:, at:], particles)
     estimate = torch.cat([first["estimate"], rest["estimate"]], 1)
     return step_errors(estimate, stream.get("state"))[0], moved
 
@@ -222,7 +222,7 @@ def test_defended_tracking_filter_runs_in_an_ensemble():
         dynamics=dynamics, proposal=proposal, measurement=measurement, prior=prior, num_particles=50
     )
     window = TensorDict({"observation": stream.get("observation").expand(2, 20, 2)}, [2, 20])
-    outputs, _ = pf(window)
+    outputs, _ = pf.filter(window)
     assert bool(torch.isfinite(outputs["log_evidence"]).all())
 
 
@@ -242,7 +242,7 @@ def test_the_defended_bootstrap_filter_evaluates_the_dynamics_density_once_a_ste
         prior=GaussianPrior(torch.zeros(2), torch.eye(2)),
         num_particles=20,
     )
-    pf(TensorDict({"observation": torch.randn(2, 6, 2)}, [2, 6]))
+    pf.filter(TensorDict({"observation": torch.randn(2, 6, 2)}, [2, 6]))
     assert len(calls) == 6
     x, x_prev = torch.randn(1, 3, 2), torch.randn(1, 3, 2)
     first = proposal.main.log_prob(x, x_prev, None)

@@ -99,7 +99,7 @@ def test_rollout_matches_direct_filter_exactly(setting):
         rollout = env.rollout(T, policy)
     torch.manual_seed(123)
     with torch.no_grad():
-        outputs, final = pf(stream)
+        outputs, final = pf.filter(stream)
     assert rollout.batch_size == (B, T)
     for key in ("estimate", "ess", "log_evidence", "resampled", "degenerate"):
         assert torch.equal(rollout[key], outputs[key]), key
@@ -118,7 +118,7 @@ def test_missing_observations_match_direct_filter(setting):
         rollout = env.rollout(T, policy)
     torch.manual_seed(7)
     with torch.no_grad():
-        outputs, _ = pf(stream)
+        outputs, _ = pf.filter(stream)
     assert torch.equal(rollout["estimate"], outputs["estimate"])
     assert torch.isfinite(rollout["estimate"]).all()
 
@@ -132,32 +132,32 @@ def test_is_init_draws_from_prior_and_state_is_carried(setting):
         rollout = env.rollout(T, policy)
     assert rollout["is_init"][:, 0].all() and not rollout["is_init"][:, 1:].any()
     # The step-0 input is the prior draw (the primer's zeros are replaced), recorded at the root.
-    assert torch.equal(rollout["particles_x"][:, 0], expected["x"])
-    assert torch.equal(rollout["particles_log_weight"][:, 0], expected["log_weight"])
-    assert rollout["particles_x"][:, 0].abs().sum() > 0
+    assert torch.equal(rollout["particles", "x"][:, 0], expected["x"])
+    assert torch.equal(rollout["particles", "log_weight"][:, 0], expected["log_weight"])
+    assert rollout["particles", "x"][:, 0].abs().sum() > 0
     # Carried: the input state at t + 1 is the output state at t.
-    for key in ("particles_x", "particles_log_weight"):
-        assert torch.equal(rollout[key][:, 1:], rollout["next", key][:, :-1])
+    for key in ("x", "log_weight"):
+        assert torch.equal(rollout["particles", key][:, 1:], rollout["next", "particles", key][:, :-1])
     # The filter moved the particles within a step.
-    assert not torch.equal(rollout["next", "particles_x"][:, 0], rollout["particles_x"][:, 0])
+    assert not torch.equal(rollout["next", "particles", "x"][:, 0], rollout["particles", "x"][:, 0])
 
 
 def test_partial_is_init_resets_only_those_rows(setting):
     pf, _, policy, env = setting
     td = env.reset()
     carried = torch.full((B, N, D), 2.0)
-    td.set("particles_x", carried)
-    td.set("particles_log_weight", torch.full((B, N), -torch.log(torch.tensor(float(N)))))
+    td.set(("particles", "x"), carried)
+    td.set(("particles", "log_weight"), torch.full((B, N), -torch.log(torch.tensor(float(N)))))
     td.set("is_init", torch.tensor([[False], [True], [False]]))
     torch.manual_seed(11)
     fresh = pf.init_particles(B)
     torch.manual_seed(11)
     with torch.no_grad():
         out = policy(td)
-    x = out["particles_x"]
+    x = out["particles", "x"]
     assert torch.equal(x[0], carried[0]) and torch.equal(x[2], carried[2])
     assert torch.equal(x[1], fresh["x"][1])
-    assert out["next", "particles_x"].shape == (B, N, D)
+    assert out["next", "particles", "x"].shape == (B, N, D)
     assert out["action"].shape == (B, 1) and (out["action"] == 0).all()
 
 
@@ -172,12 +172,12 @@ def test_policy_needs_init_tracker_and_primer(setting):
 def test_primer_and_spec_shapes(setting):
     _, _, policy, env = setting
     primer = policy.make_tensordict_primer()
-    assert primer.primers["particles_x"].shape == (N, D)
-    assert primer.primers["particles_log_weight"].shape == (N,)
-    assert env.observation_spec["particles_x"].shape == (B, N, D)
+    assert primer.primers["particles", "x"].shape == (N, D)
+    assert primer.primers["particles", "log_weight"].shape == (N,)
+    assert env.observation_spec["particles", "x"].shape == (B, N, D)
     spec = policy.spec
     assert spec["estimate"].shape == (D,)
-    assert spec["next", "particles_x"].shape == (N, D)
+    assert spec["next", "particles", "x"].shape == (N, D)
     assert set(policy.out_keys) <= set(spec.keys(True, True))
 
 
@@ -197,15 +197,15 @@ def test_collector_end_to_end(setting):
     # Same random draws in the same order as the direct pass.
     torch.manual_seed(9)
     with torch.no_grad():
-        first, _ = pf(stream)
-        second, _ = pf(stream)
+        first, _ = pf.filter(stream)
+        second, _ = pf.filter(stream)
     assert torch.equal(data["estimate"], torch.cat([first["estimate"], second["estimate"]], 1))
     # The learning hand-off: a second pass over a collected window, from the particle state the
     # collector recorded at its start, with the same random draws, reproduces it (with gradients).
     torch.manual_seed(9)
     pf.init_particles(B)  # the collector's prior draw at t = 0
     window = batches[0]
-    outputs, _ = pf(window.select("observation"), policy.particles(window[:, 0]))
+    outputs, _ = pf.filter(window.select("observation"), policy.particles(window[:, 0]))
     assert torch.equal(outputs["estimate"], window["estimate"])
 
 

@@ -84,7 +84,7 @@ def test_bootstrap_filter_matches_kalman_means(
     n, b = 1000, 32
     pf = true_filter(params, n, scheme, threshold)
     with torch.no_grad():
-        outputs, particles = pf(window(y, b))
+        outputs, particles = pf.filter(window(y, b))
     assert outputs.batch_size == (b, T)
     assert outputs["estimate"].shape == (b, T, dx) and outputs["estimate"].dtype == F64
     _assert_means_match(outputs["estimate"], kf)
@@ -113,7 +113,7 @@ def test_likelihood_estimate_is_unbiased(
     runs = 1000  # M independent estimates of log p(y_{1:T})
     pf = true_filter(params, 100, scheme, threshold)
     with torch.no_grad():
-        outputs, _ = pf(window(y, runs))
+        outputs, _ = pf.filter(window(y, runs))
     log_z = outputs["log_evidence"].sum(-1)
     assert bool(torch.isfinite(log_z).all())
     # Z-hat = exp(log_z) is unbiased for Z. The log of the average of M estimates has, by
@@ -161,7 +161,7 @@ def test_flow_proposal_filter_is_consistent(
     proposal = _perturbed_flow_proposal(dx, dy, perturb)
     pf = true_filter(params, 2000, "systematic", 1.0, proposal=proposal)
     with torch.no_grad():
-        outputs, _ = pf(window(y, 32))
+        outputs, _ = pf.filter(window(y, 32))
     _assert_means_match(outputs["estimate"], kf)
     assert float(outputs["ess"].mean()) < 0.5 * 2000  # the proposal is really not the posterior
 
@@ -340,7 +340,7 @@ def test_missing_observations_match_kalman(lgssm, observations, window, true_fil
     rows = torch.arange(2).repeat_interleave(copies)  # rows 0..31: pattern 0, 32..63: pattern 1
     pf = true_filter(params, 1000)
     with torch.no_grad():
-        outputs, _ = pf(window(y[rows]))
+        outputs, _ = pf.filter(window(y[rows]))
     missing = torch.isnan(y[rows]).all(-1)
     log_evidence = outputs["log_evidence"]
     assert torch.equal(log_evidence[missing], torch.zeros(int(missing.sum()), dtype=F64))
@@ -356,7 +356,7 @@ def test_partly_missing_observation_raises(lgssm, observations, window, true_fil
     y = observations(params, 6).expand(2, -1, -1).clone()
     y[1, 3, 0] = math.nan
     with pytest.raises(ValueError, match=r"partly NaN observation at \(b, t\) = \(1, 3\)"):
-        true_filter(params, 10)(window(y))
+        true_filter(params, 10).filter(window(y))
 
 
 def test_flow_proposal_filter_with_missing_rows_has_finite_gradients() -> None:
@@ -369,7 +369,7 @@ def test_flow_proposal_filter_with_missing_rows_has_finite_gradients() -> None:
     y[:, 0] = math.nan  # a step missing in every row
     y[1, 4] = math.nan
     y[2, 7] = math.nan
-    outputs, particles = pf(TensorDict({"observation": y}, [3, 8]))
+    outputs, particles = pf.filter(TensorDict({"observation": y}, [3, 8]))
     for key in ("estimate", "ess", "log_evidence"):
         assert bool(torch.isfinite(outputs[key]).all()), key
     assert bool(torch.isfinite(particles["x"]).all())
@@ -402,7 +402,7 @@ def test_degenerate_step_is_flagged_and_recovered(lgssm) -> None:
     ).double()
     y = torch.zeros(2, 5, 1, dtype=F64)
     y[1, 2] = 100.0
-    outputs, particles = pf(TensorDict({"observation": y}, [2, 5]))
+    outputs, particles = pf.filter(TensorDict({"observation": y}, [2, 5]))
     expected = torch.zeros(2, 5, dtype=torch.bool)
     expected[1, 2] = True
     assert torch.equal(outputs["degenerate"], expected)
@@ -451,22 +451,22 @@ def _obs(b: int, length: int, dy: int = 2, dtype: torch.dtype = F64) -> TensorDi
 
 def test_wrong_observation_dimension(small_filter: ParticleFilter) -> None:
     with pytest.raises(ValueError, match=r"expected shape \(2, 5, 2\), got \(2, 5, 3\)"):
-        small_filter(_obs(2, 5, dy=3))
+        small_filter.filter(_obs(2, 5, dy=3))
 
 
 def test_particles_with_mismatched_batch(small_filter: ParticleFilter) -> None:
     particles = small_filter.init_particles(3)
     with pytest.raises(ValueError, match=r"expected batch size \[2, 10\], got \[3, 10\]"):
-        small_filter(_obs(2, 5), particles)
+        small_filter.filter(_obs(2, 5), particles)
     wrong_dim = particles[:2].clone()
     wrong_dim.set("x", torch.zeros(2, 10, 3, dtype=F64))
     with pytest.raises(ValueError, match="expected last dimension 2"):
-        small_filter(_obs(2, 5), wrong_dim)
+        small_filter.filter(_obs(2, 5), wrong_dim)
 
 
 def test_wrong_dtype(small_filter: ParticleFilter) -> None:
     with pytest.raises(ValueError, match=r"expected dtype torch.float64.*got torch.float32"):
-        small_filter(_obs(2, 5, dtype=torch.float32))
+        small_filter.filter(_obs(2, 5, dtype=torch.float32))
 
 
 @pytest.mark.parametrize("num_particles", [0, -3, 2.5, "10", None])
@@ -488,7 +488,7 @@ def test_infinite_observation_names_its_location(small_filter: ParticleFilter) -
     window = _obs(2, 5)
     window["observation"][1, 3, 0] = -math.inf
     with pytest.raises(ValueError, match=r"infinite value at \(b, t, k\) = \(1, 3, 0\)"):
-        small_filter(window)
+        small_filter.filter(window)
 
 
 def test_unknown_resampler(lgssm) -> None:
@@ -511,17 +511,17 @@ def test_unknown_resampler(lgssm) -> None:
 )
 def test_window_must_be_a_2d_tensordict(small_filter: ParticleFilter, bad) -> None:
     with pytest.raises(ValueError, match=r"batch size \[B, L\]"):
-        small_filter(bad)
+        small_filter.filter(bad)
 
 
 def test_missing_observation_key(small_filter: ParticleFilter) -> None:
     with pytest.raises(KeyError, match="observation"):
-        small_filter(TensorDict({"obs": torch.randn(2, 5, 2, dtype=F64)}, [2, 5]))
+        small_filter.filter(TensorDict({"obs": torch.randn(2, 5, 2, dtype=F64)}, [2, 5]))
 
 
 def test_empty_window(small_filter: ParticleFilter) -> None:
     with pytest.raises(ValueError, match="length"):
-        small_filter(_obs(2, 0))
+        small_filter.filter(_obs(2, 0))
 
 
 # --------------------------------------------------------------------------- carried state
@@ -529,10 +529,10 @@ def test_empty_window(small_filter: ParticleFilter) -> None:
 
 def _split_equals_whole(pf: ParticleFilter, window: TensorDict) -> None:
     torch.manual_seed(7)
-    first, carried = pf(window[:, :5])
-    second, last = pf(window[:, 5:], carried)
+    first, carried = pf.filter(window[:, :5])
+    second, last = pf.filter(window[:, 5:], carried)
     torch.manual_seed(7)
-    whole, whole_last = pf(window)
+    whole, whole_last = pf.filter(window)
     assert first.batch_size == (window.batch_size[0], 5)
     for key in whole.keys():
         assert torch.equal(torch.cat([first[key], second[key]], 1), whole[key]), key
@@ -578,7 +578,7 @@ def test_ensemble_members_are_independent() -> None:
     def run() -> TensorDict:
         torch.manual_seed(11)  # the random draws are shared by the batch: same seed, same draws
         with torch.no_grad():
-            return pf(window)[0]
+            return pf.filter(window)[0]
 
     before = run()
     # Same data and draws for both streams, different members: different outputs.
@@ -614,11 +614,11 @@ def test_a_long_window_without_gradient_keeps_no_tensor_per_step() -> None:
     handle = pf.step.register_forward_hook(count)
     torch.manual_seed(3)
     with torch.no_grad():
-        flat, flat_last = pf(window)
+        flat, flat_last = pf.filter(window)
     no_grad = counts.copy()
     counts.clear()
     torch.manual_seed(3)
-    stacked, stacked_last = pf(window)
+    stacked, stacked_last = pf.filter(window)
     handle.remove()
     assert no_grad[60] == no_grad[10]
     assert counts[60] >= counts[10] + 50 * len(flat.keys())  # the check sees per-step tensors
@@ -671,9 +671,9 @@ def _assert_same_run(a: tuple[TensorDict, TensorDict], b: tuple[TensorDict, Tens
 def test_a_generator_draws_what_the_default_generator_seeded_alike_draws(drawing_filter) -> None:
     pf, window = drawing_filter
     with torch.no_grad():
-        given = pf(window, generator=torch.Generator().manual_seed(7))
+        given = pf.filter(window, generator=torch.Generator().manual_seed(7))
         torch.manual_seed(7)
-        default = pf(window)
+        default = pf.filter(window)
     _assert_same_run(given, default)
     assert bool(given[0]["resampled"].any())  # the resampler drew too
 
@@ -682,17 +682,17 @@ def test_a_generator_leaves_the_default_generator_untouched(drawing_filter) -> N
     pf, window = drawing_filter
     before = torch.get_rng_state()
     with torch.no_grad():
-        pf(window, generator=torch.Generator().manual_seed(7))
+        pf.filter(window, generator=torch.Generator().manual_seed(7))
     assert torch.equal(torch.get_rng_state(), before)
 
 
 def test_consecutive_windows_on_one_generator_draw_as_one_window(drawing_filter) -> None:
     pf, window = drawing_filter
     with torch.no_grad():
-        joined = pf(window, generator=torch.Generator().manual_seed(3))
+        joined = pf.filter(window, generator=torch.Generator().manual_seed(3))
         generator = torch.Generator().manual_seed(3)
-        first, carried = pf(window[:, :5], generator=generator)
-        second, carried = pf(window[:, 5:], carried, generator=generator)
+        first, carried = pf.filter(window[:, :5], generator=generator)
+        second, carried = pf.filter(window[:, 5:], carried, generator=generator)
     split = (torch.cat([first, second], dim=1), carried)
     _assert_same_run(joined, split)
 
@@ -701,8 +701,8 @@ def test_the_generator_is_advanced_so_a_second_call_draws_afresh(drawing_filter)
     pf, window = drawing_filter
     generator = torch.Generator().manual_seed(3)
     with torch.no_grad():
-        first, _ = pf(window, generator=generator)
-        second, _ = pf(window, generator=generator)
+        first, _ = pf.filter(window, generator=generator)
+        second, _ = pf.filter(window, generator=generator)
     assert not torch.equal(first["estimate"], second["estimate"])
 
 
@@ -719,9 +719,9 @@ def test_outputs_on_request_record_those_alone_and_draw_the_same(lgssm, observat
     data = window(observations(params, 12), copies=3)
     with torch.no_grad():
         torch.manual_seed(5)
-        everything, carried = full(data)
+        everything, carried = full.filter(data)
         torch.manual_seed(5)
-        some, lean_carried = lean(data)
+        some, lean_carried = lean.filter(data)
     assert sorted(some.keys()) == ["ess", "log_evidence"]
     for key in some.keys():
         torch.testing.assert_close(some[key], everything[key], rtol=0, atol=0)
@@ -757,8 +757,8 @@ def test_an_exact_label_restarts_the_filter_at_the_true_state_as_the_kalman_filt
     labels[:, s] = truth
     pf = true_filter(params, n)
     with torch.no_grad():
-        plain, _ = pf(window(y, b), generator=torch.Generator().manual_seed(3))
-        outputs, _ = pf(window(y, b), labels=labels, generator=torch.Generator().manual_seed(3))
+        plain, _ = pf.filter(window(y, b), generator=torch.Generator().manual_seed(3))
+        outputs, _ = pf.filter(window(y, b), labels=labels, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(outputs["estimate"][:, : s + 1], plain["estimate"][:, : s + 1], rtol=0, atol=0)
     _assert_means_match(outputs["estimate"][:, s + 1 :], kf)
     assert not torch.allclose(plain["estimate"][:, s + 1], outputs["estimate"][:, s + 1], atol=0.1)
@@ -772,15 +772,15 @@ def test_a_label_on_the_last_step_is_the_carried_cloud_and_bad_labels_are_refuse
     pf = true_filter(params, 50)
     labels = torch.full((2, 4, 2), math.nan, dtype=F64)
     labels[1, 3] = torch.tensor([1.5, -0.5], dtype=F64)  # stream 1 only, on its last step
-    _, particles = pf(window(y, 2), labels=labels)
+    _, particles = pf.filter(window(y, 2), labels=labels)
     assert torch.equal(particles["x"][1], labels[1, 3].expand(50, 2))
     torch.testing.assert_close(particles["log_weight"][1], torch.full((50,), -math.log(50), dtype=F64))
     assert not torch.equal(particles["x"][0], labels[1, 3].expand(50, 2))  # stream 0 unlabelled
     partly = labels.clone()
     partly[0, 2, 0] = 1.0
     with pytest.raises(ValueError, match=r"'labels': row \(b, t\) = \(0, 2\) is partly NaN"):
-        pf(window(y, 2), labels=partly)
+        pf.filter(window(y, 2), labels=partly)
     with pytest.raises(ValueError, match=r"labels: expected shape \(2, 4, 2\), got \(2, 3, 2\)"):
-        pf(window(y, 2), labels=labels[:, :3])
+        pf.filter(window(y, 2), labels=labels[:, :3])
     with pytest.raises(ValueError, match=r"labels: expected dtype torch\.float64"):
-        pf(window(y, 2), labels=labels.float())
+        pf.filter(window(y, 2), labels=labels.float())

@@ -102,7 +102,7 @@ def _run(
     pf.fused = fused
     parameters = [p for p in pf.parameters() if p.requires_grad]
     with torch.set_grad_enabled(grad):
-        outputs, state = pf(
+        outputs, state = pf.filter(
             TensorDict({"observation": y}, [B, L]),
             particles,
             generator=torch.Generator().manual_seed(seed),
@@ -182,7 +182,7 @@ def test_default_generator_draws_the_same() -> None:
     for fused in (True, False):
         pf.fused = fused
         torch.manual_seed(5)
-        runs.append(pf(TensorDict({"observation": y}, [B, L])))
+        runs.append(pf.filter(TensorDict({"observation": y}, [B, L])))
         runs[-1] = (*runs[-1], torch.rand(1))  # the default generator advanced alike
     _assert_same(runs[0][0], runs[1][0])
     _assert_same(runs[0][1], runs[1][1])
@@ -204,7 +204,7 @@ def _falls_back(
     window = TensorDict({"observation": y}, [B, L])
     pf.fused = True
     with pytest.raises(ValueError, match=match):
-        pf(window, particles)
+        pf.filter(window, particles)
     pf.fused = None
     assert pf._fused_step(particles) is None
 
@@ -237,8 +237,8 @@ def test_the_generic_step_is_warned_about_once_per_filter_and_reason() -> None:
     pf, window = _lgssm_filter(), TensorDict({"observation": _observations()}, [B, L])
     pf.step.module["weigh"].register_forward_pre_hook(lambda module, args: None)
     with pytest.warns(GenericStepWarning, match="has hooks") as caught:
-        pf(window)
-        pf(window)
+        pf.filter(window)
+        pf.filter(window)
     assert len([w for w in caught if issubclass(w.category, GenericStepWarning)]) == 1
     other = _lgssm_filter()
     other.step.module["weigh"].register_forward_pre_hook(lambda module, args: None)
@@ -256,7 +256,7 @@ def test_no_warning_where_the_generic_step_is_chosen_or_the_step_fuses(case: str
     with warnings.catch_warnings():
         warnings.simplefilter("error", GenericStepWarning)
         with resampling_gradient_mode(mode):
-            pf(window)
+            pf.filter(window)
 
 
 def test_unknown_module_runs_generic() -> None:
@@ -272,7 +272,7 @@ def test_hooks_run_generic() -> None:
     pf, calls = _lgssm_filter(), []
     pf.step.module["weigh"].register_forward_pre_hook(lambda module, args: calls.append(1))
     _falls_back(pf, _observations(), "hooks")
-    pf(TensorDict({"observation": _observations()}, [B, L]))
+    pf.filter(TensorDict({"observation": _observations()}, [B, L]))
     assert len(calls) == L
 
 
@@ -349,7 +349,7 @@ def test_a_users_own_model_runs_fused_over_a_long_window(grad: bool) -> None:
     for fused in (True, False):
         pf.fused = fused
         with torch.set_grad_enabled(grad):
-            outputs, state = pf(
+            outputs, state = pf.filter(
                 TensorDict({"observation": y}, [B, length]), generator=torch.Generator().manual_seed(4)
             )
         grads = torch.autograd.grad(outputs["log_evidence"].sum(), [dynamics.log_sigma]) if grad else ()

@@ -23,7 +23,7 @@ class _Quadratic(nn.Module):
         self.theta = nn.Parameter(torch.zeros(len(curvature)))
         self.curvature = torch.tensor(curvature)
 
-    def forward(self, window: TensorDict, particles: TensorDict | None) -> TensorDict:
+    def forward(self, window: TensorDict) -> TensorDict:
         batch, length = window.batch_size  # one stream per member
         per_member = self.curvature * (self.theta - window.get("observation").mean()).square()
         return TensorDict(
@@ -33,7 +33,9 @@ class _Quadratic(nn.Module):
                 "log_evidence": -per_member.detach()[:, None].expand(batch, length) / length,
                 "ess_mean": torch.tensor(1.0),
                 "resampling_rate": torch.tensor(0.0),
-                "particles": TensorDict({"x": torch.zeros(batch, 1, 1)}, [batch, 1]),
+                "particles": TensorDict(
+                    {"x": torch.zeros(batch, 1, 1), "log_weight": torch.zeros(batch, 1)}, [batch, 1]
+                ),
             },
             batch_size=[],
         )

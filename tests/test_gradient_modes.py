@@ -80,7 +80,7 @@ def test_stop_gradient_of_one_step_is_the_fisher_identity():
     y = simulate_observations(1, seed=2)
     start = pf.init_particles(1)
     with resampling_gradient_mode("stop_gradient"):
-        outputs, final = pf(TensorDict({"observation": y}, [1, 1]), start)
+        outputs, final = pf.filter(TensorDict({"observation": y}, [1, 1]), start)
     got = torch.autograd.grad(outputs["log_evidence"].sum(), _parameters(pf))
     expected = _fisher(pf, y[:, 0], start["x"], final["x"], final["log_weight"])
     for g, e in zip(got, expected, strict=True):
@@ -98,9 +98,9 @@ def test_marginal_second_step_uses_the_mixture_over_the_weighted_cloud():
     y = simulate_observations(2, seed=4)
     start = pf.init_particles(1)
     with resampling_gradient_mode("marginal"):
-        first, middle = pf(TensorDict({"observation": y[:, :1]}, [1, 1]), start)
+        first, middle = pf.filter(TensorDict({"observation": y[:, :1]}, [1, 1]), start)
         pf.step.module["resample"].ess_threshold = 0.0
-        second, final = pf(TensorDict({"observation": y[:, 1:]}, [1, 1]), middle)
+        second, final = pf.filter(TensorDict({"observation": y[:, 1:]}, [1, 1]), middle)
     got = torch.autograd.grad((first["log_evidence"] + second["log_evidence"]).sum(), _parameters(pf))
     x0, x1, x2 = start["x"], middle[CLOUD_X], final["x"]
     # The first step (from the prior, no cloud yet) weighs each particle by its own ancestor:
@@ -212,7 +212,7 @@ def test_the_flow_models_exact_likelihood_matches_a_large_particle_filter():
     pf = flow_filter(20000)
     torch.manual_seed(0)
     with torch.no_grad():
-        out, _ = pf(TensorDict({"observation": y.to(F64).expand(4, -1, -1)}, [4, 10]))
+        out, _ = pf.filter(TensorDict({"observation": y.to(F64).expand(4, -1, -1)}, [4, 10]))
     estimates = out["log_evidence"].sum(-1)
     assert abs(estimates.mean().item() - exact) < 0.3
     # A wrong offset or scale would move the likelihood by nats, not tenths.

@@ -151,7 +151,7 @@ def test_filter_with_the_optimal_proposal_matches_the_kalman_filter(lgssm, obser
     torch.manual_seed(4)
     window = TensorDict({"observation": y.expand(copies, -1, -1).clone()}, [copies, 15])
     with torch.no_grad():
-        outputs, _ = pf(window)
+        outputs, _ = pf.filter(window)
     # One run's error is about sqrt(P / ESS): with the ESS above 0.2 N at every step, at most
     # 0.05 of the posterior standard deviation; the mean of 8 runs at most 0.02, so 0.1 is
     # 5 of those (a proposal ignoring y, or a wrong gain, is off by a good part of one).
@@ -205,7 +205,7 @@ def test_make_filter_builds_the_known_lgssm_form_per_member() -> None:
     }
     with frozen_components(pf, ["dynamics", "measurement"]):  # "proposal" owns nothing to freeze
         assert all(p.requires_grad for p in (emission, propose.dynamics.mean_map.layer.weight))
-    outputs, _ = pf(data.stream[:, :5])
+    outputs, _ = pf.filter(data.stream[:, :5])
     assert bool(torch.isfinite(outputs["log_evidence"]).all())
     assert math.isfinite(float(outputs["ess"].detach().mean()))
 

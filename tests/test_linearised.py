@@ -108,7 +108,7 @@ def _one_step_log_evidence(proposal: bool, dynamics, sensor, y: float) -> torch.
         prior=GaussianPrior(torch.zeros(2), torch.eye(2)),
         num_particles=2000,
     )
-    outputs, _ = pf(TensorDict({"observation": torch.full((16, 1, 1), y)}, [16, 1]))
+    outputs, _ = pf.filter(TensorDict({"observation": torch.full((16, 1, 1), y)}, [16, 1]))
     return outputs.get("log_evidence")[:, 0]
 
 

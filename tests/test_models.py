@@ -213,7 +213,7 @@ def test_linear_gaussian_model_keeps_the_params_dtype(lgssm) -> None:
     assert {t.dtype for t in tensors if t.is_floating_point()} == {F64}
     torch.testing.assert_close(dynamics.mean_map.layer.weight, params.transition, rtol=0, atol=0)
     pf = build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=10)
-    outputs, _ = pf(TensorDict({"observation": torch.randn(2, 3, 2, dtype=F64)}, [2, 3]))
+    outputs, _ = pf.filter(TensorDict({"observation": torch.randn(2, 3, 2, dtype=F64)}, [2, 3]))
     assert outputs["estimate"].dtype == F64
 
 
@@ -276,7 +276,7 @@ def test_gradients_reach_every_nf_dpf_parameter(variant: str) -> None:
         for p in pf.parameters():
             p.add_(0.1 * torch.randn_like(p))
     window = TensorDict({"observation": torch.randn(4, 5, 2)}, [4, 5])
-    outputs, _ = pf(window)
+    outputs, _ = pf.filter(window)
     (-outputs["log_evidence"].sum()).backward()
     named = dict(pf.named_parameters())
     for prefix in (
@@ -315,7 +315,7 @@ def test_bootstrap_nf_dpf_weighs_the_dynamics_draws_by_the_likelihood() -> None:
             p.add_(0.1 * torch.randn_like(p))
     y = torch.randn(4, 6, 2)
     torch.manual_seed(5)
-    outputs, _ = pf(TensorDict({"observation": y}, [4, 6]))
+    outputs, _ = pf.filter(TensorDict({"observation": y}, [4, 6]))
     dynamics = pf.step.module["propose"].dynamics
     measurement = pf.step.module["likelihood"].measurement
     torch.manual_seed(5)

@@ -403,10 +403,10 @@ def test_the_fused_step_declines_ot_and_the_generic_step_runs_it() -> None:
     )
     assert reason == "the 'ot' resampler transports the cloud; the fused step gathers ancestors"
     with pytest.raises(ValueError, match="fused=True: the step cannot run fused: the 'ot' resampler"):
-        _lgssm_filter(Resampler("ot"), fused=True)(
+        _lgssm_filter(Resampler("ot"), fused=True).filter(
             TensorDict({"observation": torch.zeros(1, 2, 2, dtype=F64)}, [1, 2])
         )
-    outputs, particles = pf(TensorDict({"observation": torch.zeros(2, 3, 2, dtype=F64)}, [2, 3]))
+    outputs, particles = pf.filter(TensorDict({"observation": torch.zeros(2, 3, 2, dtype=F64)}, [2, 3]))
     assert outputs["resampled"].all() and particles.batch_size == torch.Size([2, 50])
 
 
@@ -417,7 +417,9 @@ def test_missing_observations_and_adaptive_resampling_in_the_filter() -> None:
         "observation"
     ]
     y[:, 2] = math.nan
-    outputs, _ = _lgssm_filter(Resampler("ot", ess_threshold=0.5))(TensorDict({"observation": y}, [3, 6]))
+    outputs, _ = _lgssm_filter(Resampler("ot", ess_threshold=0.5)).filter(
+        TensorDict({"observation": y}, [3, 6])
+    )
     assert torch.isfinite(outputs["estimate"]).all()
     assert torch.equal(outputs["log_evidence"][:, 2], torch.zeros(3, dtype=F64))
     assert not outputs["resampled"][:, 2].any()
@@ -480,7 +482,7 @@ def _per_step_log_likelihood_error(resampler: Resampler, streams: int) -> tuple[
     )
     torch.manual_seed(1)
     with torch.no_grad():
-        outputs, _ = pf(TensorDict({"observation": observation}, [streams, 50]))
+        outputs, _ = pf.filter(TensorDict({"observation": observation}, [streams, 50]))
     error = (outputs["log_evidence"].sum(-1) - exact) / 50
     return error.mean().item(), error.std().item() / streams**0.5
 

@@ -126,7 +126,7 @@ def test_lgssm_100_sigma_outlier_bootstrap_recovers(seed: int, ess_threshold: fl
     torch.manual_seed(seed)
     pf = _lgssm_filter(params, N, ess_threshold)
     _, observation = _contaminated(params, seed, 100.0)
-    outputs, particles = pf(_window(observation))
+    outputs, particles = pf.filter(_window(observation))
     _assert_finite(outputs, particles)
     assert not outputs["degenerate"].any()  # log-likelihoods of about -5,000: small, not -inf
     ess = outputs["ess"] / N
@@ -145,7 +145,7 @@ def test_lgssm_outlier_without_resampling_stays_finite() -> None:
     torch.manual_seed(0)
     pf = _lgssm_filter(params, N, 0.0)
     _, observation = _contaminated(params, 0, 100.0)
-    outputs, particles = pf(_window(observation))
+    outputs, particles = pf.filter(_window(observation))
     _assert_finite(outputs, particles)
     assert not outputs["resampled"].any() and not outputs["degenerate"].any()
 
@@ -158,7 +158,7 @@ def test_lgssm_overflowing_outlier_float32_is_degenerate_not_nan(ess_threshold: 
     pf = _lgssm_filter(params, N, ess_threshold)
     _, observation = _contaminated(params, 0, 1e20)
     assert torch.isfinite(observation).all()
-    before, particles = pf(_window(observation[:, : T0 + 1]))  # up to and including the outlier
+    before, particles = pf.filter(_window(observation[:, : T0 + 1]))  # up to and including the outlier
     degenerate = before["degenerate"]
     assert degenerate[:, T0].all() and not degenerate[:, :T0].any()
     assert torch.isneginf(before["log_evidence"][:, T0]).all()
@@ -166,7 +166,7 @@ def test_lgssm_overflowing_outlier_float32_is_degenerate_not_nan(ess_threshold: 
     assert torch.isfinite(before["estimate"]).all() and torch.isfinite(before["ess"]).all()
     assert torch.allclose(before["ess"][:, T0], torch.full((B,), float(N)))
     assert torch.allclose(particles["log_weight"], torch.full((B, N), -math.log(N)))
-    after, particles = pf(_window(observation[:, T0 + 1 :]), particles)
+    after, particles = pf.filter(_window(observation[:, T0 + 1 :]), particles)
     _assert_finite(after, particles)
     assert not after["degenerate"].any()
 
@@ -187,7 +187,7 @@ def test_lgssm_outlier_nf_dpf_stays_finite_and_keeps_learning() -> None:
     stream, observation = _contaminated(params, 0, 100.0)
     torch.manual_seed(1)
     with torch.no_grad():
-        outputs, particles = pf(_window(observation))
+        outputs, particles = pf.filter(_window(observation))
     _assert_finite(outputs, particles)
     assert not outputs["degenerate"].any()
     contaminated = stream.clone()
@@ -238,7 +238,7 @@ def test_tracking_rss_30_db_off_known_model_recovers(shift_db: float) -> None:
     observation = stream["observation"].clone()
     observation[:, TT0, 0] += shift_db
     pf = _known_tracker(params)
-    outputs, particles = pf(_window(observation))
+    outputs, particles = pf.filter(_window(observation))
     _assert_finite(outputs, particles)
     assert not outputs["degenerate"].any()
     ess = outputs["ess"] / TN
@@ -275,7 +275,7 @@ def test_tracking_bearing_crossing_pi_known_model_tracks() -> None:
     jumps = (bearing[:, 1:] - bearing[:, :-1]).abs() > math.pi
     assert jumps.sum() >= 3 * TB  # the data really cross the ray, about 4 times a stream
     pf = _known_tracker(params)
-    outputs, particles = pf(_window(stream["observation"]))
+    outputs, particles = pf.filter(_window(stream["observation"]))
     _assert_finite(outputs, particles)
     assert not outputs["degenerate"].any()
     settled = torch.arange(TT) >= 5
@@ -332,7 +332,7 @@ def test_tracking_faults_known_model_with_the_sensor_inside_the_orbit_stay_finit
     params = _sensor_inside_the_orbit()
     stream = simulate_tracking(params, TB, TT, generator=torch.Generator().manual_seed(1))
     pf = _known_tracker(params)
-    outputs, particles = pf(_window(_inject_tracking_faults(stream["observation"], TT0)))
+    outputs, particles = pf.filter(_window(_inject_tracking_faults(stream["observation"], TT0)))
     _assert_finite(outputs, particles)
     assert not outputs["degenerate"].any()
 
@@ -354,7 +354,7 @@ def test_tracking_faults_nf_dpf_stay_finite_and_learning_continues(tracking_data
     stream = tracking_data.stream.clone()
     stream["observation"] = _inject_tracking_faults(stream["observation"], 20)
     with torch.no_grad():
-        outputs, particles = pf(stream.select("observation"))
+        outputs, particles = pf.filter(stream.select("observation"))
     _assert_finite(outputs, particles)
     assert not outputs["degenerate"].any()
     for method in ("pretrained", "ol_dpf"):
@@ -410,7 +410,7 @@ def test_impossible_observation_is_flagged_and_the_filter_continues(scheme: str,
         ess_threshold=ess_threshold,
     ).double()
     observation = _impossible_stream(params)
-    first, particles = pf(_window(observation[:, : CT0 + 1]))
+    first, particles = pf.filter(_window(observation[:, : CT0 + 1]))
     flagged = torch.zeros(CB, CT0 + 1, dtype=torch.bool)
     flagged[IMPOSSIBLE_ROW, CT0] = True
     assert torch.equal(first["degenerate"], flagged)
@@ -420,7 +420,7 @@ def test_impossible_observation_is_flagged_and_the_filter_continues(scheme: str,
     assert first["ess"][IMPOSSIBLE_ROW, CT0].item() == pytest.approx(N)
     # the weights after the impossible step are uniform (reset by Weigh, or resampled)
     assert torch.allclose(particles["log_weight"][IMPOSSIBLE_ROW], torch.full((N,), -math.log(N), dtype=F64))
-    second, particles = pf(_window(observation[:, CT0 + 1 :]), particles)
+    second, particles = pf.filter(_window(observation[:, CT0 + 1 :]), particles)
     _assert_finite(second, particles)
     assert not second["degenerate"].any()
     if ess_threshold > 0:
@@ -456,12 +456,12 @@ def test_impossible_observation_nf_dpf_degenerate_then_continues() -> None:
     pf = _bounded_nf_dpf()
     observation = _impossible_stream(_lgssm(torch.float32))
     with torch.no_grad():
-        first, particles = pf(_window(observation[:, : CT0 + 1]))
+        first, particles = pf.filter(_window(observation[:, : CT0 + 1]))
         assert first["degenerate"][IMPOSSIBLE_ROW, CT0] and first["degenerate"].sum() == 1
         assert torch.isneginf(first["log_evidence"][IMPOSSIBLE_ROW, CT0])
         assert torch.isfinite(first["estimate"]).all()
         assert torch.allclose(particles["log_weight"], torch.full((CB, 64), -math.log(64)))
-        second, particles = pf(_window(observation[:, CT0 + 1 :]), particles)
+        second, particles = pf.filter(_window(observation[:, CT0 + 1 :]), particles)
     _assert_finite(second, particles)
     assert not second["degenerate"].any()
 

@@ -193,12 +193,12 @@ RUN_CASES = {"missing": st.booleans(), "seed": st.integers(0, 2**16)}
 def _run_two_windows(pf, b, length, n, d, dy, dtype, missing) -> tuple[TensorDict, TensorDict]:
     """Filter a window (missing rows if asked), then a second one from the returned particles;
     check both, and return the first window's outputs and particles."""
-    outputs, particles = pf(_window(_observations(b, length, dy, dtype, missing)))
+    outputs, particles = pf.filter(_window(_observations(b, length, dy, dtype, missing)))
     _check_outputs(pf, outputs, particles, (b, length, n, d, dy), dtype)
     if missing:  # a missing row contributes nothing to the likelihood
         assert (outputs["log_evidence"][0, ::2] == 0).all()
     # the returned particles carry into the next window
-    outputs2, particles2 = pf(_window(_observations(b, length, dy, dtype, False)), particles)
+    outputs2, particles2 = pf.filter(_window(_observations(b, length, dy, dtype, False)), particles)
     _check_outputs(pf, outputs2, particles2, (b, length, n, d, dy), dtype)
     return outputs, particles
 
@@ -234,7 +234,7 @@ def test_one_dimensional_state_works_everywhere(kind: str, scheme: str, ess_thre
     for dtype in DTYPES:
         for n in (1, 7):
             pf = build(1, 1, n, dtype, scheme, ess_threshold)
-            outputs, particles = pf(_window(_observations(2, 3, 1, dtype, missing=True)))
+            outputs, particles = pf.filter(_window(_observations(2, 3, 1, dtype, missing=True)))
             _check_outputs(pf, outputs, particles, (2, 3, n, 1, 1), dtype)
             _check_policy(outputs, particles, ess_threshold, soft=False)
 
@@ -242,7 +242,7 @@ def test_one_dimensional_state_works_everywhere(kind: str, scheme: str, ess_thre
 def test_single_particle_has_unit_ess_and_zero_log_weight() -> None:
     torch.manual_seed(0)
     pf = _bootstrap(2, 2, 1, torch.float64, ess_threshold=0.0)
-    outputs, particles = pf(_window(_observations(3, 4, 2, torch.float64, False)))
+    outputs, particles = pf.filter(_window(_observations(3, 4, 2, torch.float64, False)))
     assert torch.equal(outputs["ess"], torch.ones(3, 4, dtype=torch.float64))
     assert torch.equal(particles["log_weight"], torch.zeros(3, 1, dtype=torch.float64))
 
@@ -269,7 +269,7 @@ def test_wrong_observation_last_dim(d, dy, wrong, b, length, kind) -> None:
         wrong = dy + 1
     pf = (_bootstrap if kind == "bootstrap" else _nf)(d, dy, 3, torch.float32)
     with _raises(ValueError, f"'observation': expected shape {(b, length, dy)}, got {(b, length, wrong)}"):
-        pf(_window(torch.zeros(b, length, wrong)))
+        pf.filter(_window(torch.zeros(b, length, wrong)))
 
 
 @pytest.mark.parametrize("kind", ["bootstrap", "nf_dpf"])
@@ -277,17 +277,17 @@ def test_observation_with_two_dims_or_not_a_tensordict(kind: str) -> None:
     pf = (_bootstrap if kind == "bootstrap" else _nf)(2, 2, 3, torch.float32)
     # batch [B, L] but observations (B, L): the expected shape is named
     with _raises(ValueError, "'observation': expected shape (4, 5, 2), got (4, 5)"):
-        pf(TensorDict({"observation": torch.zeros(4, 5)}, [4, 5]))
+        pf.filter(TensorDict({"observation": torch.zeros(4, 5)}, [4, 5]))
     # a one-step window without its time dimension: batch [B], observations (B, d_y)
     with _raises(ValueError, "expected a TensorDict with batch size [B, L]"):
-        pf(TensorDict({"observation": torch.zeros(4, 2)}, [4]))
+        pf.filter(TensorDict({"observation": torch.zeros(4, 2)}, [4]))
     for not_a_tensordict in (torch.zeros(4, 5, 2), {"observation": torch.zeros(4, 5, 2)}):
         with _raises(ValueError, "window: expected a TensorDict with batch size [B, L]"):
-            pf(not_a_tensordict)
+            pf.filter(not_a_tensordict)
     with _raises(KeyError, "window: missing key 'observation'"):
-        pf(TensorDict({"obs": torch.zeros(4, 5, 2)}, [4, 5]))
+        pf.filter(TensorDict({"obs": torch.zeros(4, 5, 2)}, [4, 5]))
     with _raises(ValueError, "window: length L must be >= 1"):
-        pf(TensorDict({"observation": torch.zeros(4, 0, 2)}, [4, 0]))
+        pf.filter(TensorDict({"observation": torch.zeros(4, 0, 2)}, [4, 0]))
 
 
 @INVALID
@@ -305,14 +305,14 @@ def test_mismatched_particle_batch(b, n, other_b, other_n, kind) -> None:
     pf = (_bootstrap if kind == "bootstrap" else _nf)(2, 2, n, torch.float32)
     other = (_bootstrap if kind == "bootstrap" else _nf)(2, 2, other_n, torch.float32)
     with _raises(ValueError, f"particles: expected batch size {[b, n]}, got {[other_b, other_n]}"):
-        pf(_window(torch.zeros(b, 3, 2)), other.init_particles(other_b))
+        pf.filter(_window(torch.zeros(b, 3, 2)), other.init_particles(other_b))
 
 
 def test_particles_with_wrong_state_dim() -> None:
     pf = _bootstrap(2, 2, 5, torch.float32)
     particles = TensorDict({"x": torch.zeros(1, 5, 3), "log_weight": torch.zeros(1, 5)}, [1, 5])
     with _raises(ValueError, "particles 'x': expected last dimension 2, got (1, 5, 3)"):
-        pf(_window(torch.zeros(1, 3, 2)), particles)
+        pf.filter(_window(torch.zeros(1, 3, 2)), particles)
 
 
 @INVALID
@@ -326,7 +326,7 @@ def test_wrong_observation_dtype(model_dtype, obs_dtype, kind) -> None:
         obs_dtype = torch.int32
     pf = (_bootstrap if kind == "bootstrap" else _nf)(2, 2, 3, model_dtype)
     with _raises(ValueError, f"'observation': expected dtype {model_dtype} on cpu, got {obs_dtype} on cpu"):
-        pf(_window(torch.zeros(2, 3, 2, dtype=obs_dtype)))
+        pf.filter(_window(torch.zeros(2, 3, 2, dtype=obs_dtype)))
 
 
 @INVALID
@@ -363,7 +363,7 @@ def test_infinite_observation_is_located(b, length, dy, where, sign, kind) -> No
     obs[i, t, k] = sign * math.inf
     pf = (_bootstrap if kind == "bootstrap" else _nf)(2, dy, 3, torch.float32)
     with _raises(ValueError, f"'observation': infinite value at (b, t, k) = {(i, t, k)}"):
-        pf(_window(obs))
+        pf.filter(_window(obs))
 
 
 @INVALID
@@ -381,7 +381,7 @@ def test_partly_nan_observation_is_located(b, length, dy, where, nan_components,
     obs[i, t, : min(nan_components, dy - 1)] = math.nan  # at least one component stays finite
     pf = (_bootstrap if kind == "bootstrap" else _nf)(2, dy, 3, torch.float32)
     with _raises(ValueError, f"partly NaN observation at (b, t) = {(i, t)}; a missing measurement"):
-        pf(_window(obs))
+        pf.filter(_window(obs))
 
 
 _known_names = st.sampled_from(SCHEMES)
@@ -464,14 +464,14 @@ def test_particles_of_the_wrong_dtype_are_named() -> None:
     pf = _bootstrap(2, 2, 5, torch.float32)
     particles = _bootstrap(2, 2, 5, torch.float64).init_particles(1)
     with _raises(ValueError, "particles"):
-        pf(_window(torch.zeros(1, 3, 2)), particles)
+        pf.filter(_window(torch.zeros(1, 3, 2)), particles)
 
 
 def test_particles_without_log_weight_are_named() -> None:
     pf = _bootstrap(2, 2, 5, torch.float32)
     particles = TensorDict({"x": torch.zeros(1, 5, 2)}, [1, 5])
     with _raises(KeyError, "log_weight"):
-        pf(_window(torch.zeros(1, 3, 2)), particles)
+        pf.filter(_window(torch.zeros(1, 3, 2)), particles)
 
 
 def test_non_finite_carried_particles_are_rejected() -> None:
@@ -479,7 +479,7 @@ def test_non_finite_carried_particles_are_rejected() -> None:
     particles = pf.init_particles(1)
     particles["x"][0, 0, 0] = math.nan
     with _raises(ValueError, "particles"):
-        pf(_window(torch.zeros(1, 3, 2)), particles)
+        pf.filter(_window(torch.zeros(1, 3, 2)), particles)
 
 
 def test_boolean_window_length_is_rejected() -> None:

@@ -20,7 +20,7 @@ def test_the_quickstart_runs_and_estimates_the_exact_log_likelihood():
     torch.manual_seed(0)
     names: dict = {}
     exec(compile(_quickstart(), str(README), "exec"), names)
-    estimate = names["outputs"]["log_evidence"].sum(-1)
+    estimate = names["out"]["log_evidence"].sum(-1)
     exact = kalman_filter(names["params"], names["stream"]["observation"]).log_likelihood
     # 2,000 particles over 100 steps (measured on seeds 0-2, 24 streams): the estimate sits
     # below the exact value (log Z-hat is biased low) by a median 0.6 nats, with a spread of

@@ -119,7 +119,7 @@ def test_the_jacobian_is_that_of_a_loop_of_reverse_passes_member_by_member(lgssm
         for p in learned(pf):
             p[1].mul_(0.9)
     with resampling_gradient_mode("marginal"):
-        _, final = pf(TensorDict({"observation": y}, [2, 4]))
+        _, final = pf.filter(TensorDict({"observation": y}, [2, 4]))
     layout = ParameterLayout(learned(pf), 2)
     outputs = [final["log_weight"], final["cloud_log_weight"]]
     assert all(output.requires_grad for output in outputs)

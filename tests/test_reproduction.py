@@ -125,8 +125,8 @@ def test_vectorised_members_agree_with_stand_alone_filters() -> None:
     load_into_ensemble(ensemble, single)
     window = TensorDict({"observation": stream["observation"].expand(members, -1, -1)}, [members, 30])
     with torch.no_grad():
-        vectorised = ensemble(window)[0]["log_evidence"].sum(-1)
-        alone = torch.cat([single(stream)[0]["log_evidence"].sum(-1) for _ in range(repeats)])
+        vectorised = ensemble.filter(window)[0]["log_evidence"].sum(-1)
+        alone = torch.cat([single.filter(stream)[0]["log_evidence"].sum(-1) for _ in range(repeats)])
     difference = vectorised.mean() - alone.mean()
     standard_error = math.sqrt(vectorised.var() / members + alone.var() / repeats)
     assert abs(difference.item()) < 4 * standard_error

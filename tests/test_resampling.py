@@ -432,7 +432,7 @@ def test_an_adaptive_filter_is_bit_identical_with_and_without_the_skip(
     data = window(observations(params, 30), copies=6)
 
     def run() -> tuple[TensorDict, TensorDict]:
-        return pf(data, generator=torch.Generator().manual_seed(2))
+        return pf.filter(data, generator=torch.Generator().manual_seed(2))
 
     outputs, particles = run()
     assert 0.0 < outputs["resampled"].float().mean() < 1.0
@@ -489,7 +489,7 @@ def test_skipping_the_steps_that_keep_their_particles_keeps_outputs_and_gradient
 
     def run() -> tuple[TensorDict, list[torch.Tensor]]:
         with resampling_gradient_mode(mode):
-            outputs, _ = pf(data, generator=torch.Generator().manual_seed(2))
+            outputs, _ = pf.filter(data, generator=torch.Generator().manual_seed(2))
         grads = torch.autograd.grad(outputs["log_evidence"].sum(), parameters, allow_unused=True)
         return outputs.detach(), [g for g in grads if g is not None]
 

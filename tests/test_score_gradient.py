@@ -63,7 +63,7 @@ def _exact_expectations(pf, resampler, params):
     for assignment in itertools.product(per_step, repeat=L - 1):
         resampler.scheme = _replay([*assignment, (0,) * N])  # the last step's ancestors: any
         torch.manual_seed(NOISE_SEED)
-        outputs, _ = pf(_window())
+        outputs, _ = pf.filter(_window())
         probability = outputs.get(ANCESTOR_LOG_PROB_KEY)[0, : L - 1].sum().exp()
         log_evidence = outputs.get("log_evidence")[0].sum()
         expected = expected + probability * log_evidence

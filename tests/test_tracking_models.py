@@ -273,7 +273,7 @@ def test_true_model_filter_beats_the_pretraining_model(seed):
             tracking_params(stage), NUM_PARTICLES, prior, noise_inflation=NOISE_INFLATION
         )
         with torch.no_grad():
-            outputs, particles = pf(stream.select("observation"))
+            outputs, particles = pf.filter(stream.select("observation"))
         assert not torch.isnan(outputs["estimate"]).any()
         assert torch.isfinite(outputs["log_evidence"]).all()
         assert particles.batch_size == (1, NUM_PARTICLES)

@@ -89,7 +89,7 @@ def test_a_measurement_of_the_wrong_shape_is_named_with_the_shape_expected(fused
         ValueError,
         match=r"ColumnMeasurement\.log_prob\(y, x\): expected shape \(2, 4\) \(B, N\), got \(2, 4, 1\)",
     ):
-        pf(_window())
+        pf.filter(_window())
 
 
 class WideDynamics(AR1):
@@ -102,7 +102,7 @@ class WideDynamics(AR1):
 
 def test_dynamics_and_prior_outputs_are_checked_by_name() -> None:
     with pytest.raises(ValueError, match=r"WideDynamics\.sample\(x_prev\): expected shape \(2, 4, 1\)"):
-        _filter(WideDynamics(), n=4)(_window())
+        _filter(WideDynamics(), n=4).filter(_window())
     narrow = AR1()
     narrow.log_prob = lambda x, x_prev: AR1.log_prob(narrow, x, x_prev).unsqueeze(-1)
     with (
@@ -111,7 +111,7 @@ def test_dynamics_and_prior_outputs_are_checked_by_name() -> None:
             ValueError, match=r"AR1\.log_prob\(x, x_prev\): expected shape \(2, 4\) \(B, N\), got \(2, 4, 1\)"
         ),
     ):
-        _filter(narrow, n=4)(_window())
+        _filter(narrow, n=4).filter(_window())
 
     class FlatPrior(GaussianPrior):
         def sample(self, batch_size: int, num_particles: int) -> torch.Tensor:
@@ -122,7 +122,7 @@ def test_dynamics_and_prior_outputs_are_checked_by_name() -> None:
     with pytest.raises(
         ValueError, match=r"FlatPrior\.sample\(batch_size, num_particles\): expected shape \(2, 4, 1\)"
     ):
-        pf(_window())
+        pf.filter(_window())
 
 
 @pytest.mark.parametrize("gradient", ["stop_gradient", "marginal"])
@@ -134,7 +134,7 @@ def test_a_bootstrap_gradient_that_needs_the_transition_density_is_refused_at_co
         OnlineELBOLoss(pf, resampling_gradient=gradient)
     OnlineELBOLoss(pf, resampling_gradient="values")(_window())  # the paper's gradient needs none
     with resampling_gradient_mode(gradient), pytest.raises(TypeError, match="dynamics AR1 has no log_prob"):
-        pf(_window())  # the mode set by hand: the same message, at the first step
+        pf.filter(_window())  # the mode set by hand: the same message, at the first step
 
 
 def test_a_proposal_filter_needs_the_transition_density_at_construction() -> None:

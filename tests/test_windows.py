@@ -370,8 +370,8 @@ def test_as_stream_converts_float64_arrays_to_the_models_dtype_and_the_filter_ta
     np.testing.assert_array_equal(stream["observation"][0].numpy(), y.astype(np.float32))
     assert stream["state"].shape == (1, 30, 1)
     with pytest.raises(ValueError, match=r"expected dtype torch\.float32"):
-        pf(TensorDict({"observation": torch.as_tensor(y)[None]}, [1, 30]))  # what as_stream spares
-    outputs, _ = pf(stream)
+        pf.filter(TensorDict({"observation": torch.as_tensor(y)[None]}, [1, 30]))  # what as_stream spares
+    outputs, _ = pf.filter(stream)
     assert bool(torch.isfinite(outputs["log_evidence"]).all())
     assert as_stream(torch.as_tensor(y), dtype=torch.float64)["observation"].dtype == torch.float64
     assert as_stream(np.arange(6).reshape(2, 3, 1))["observation"].shape == (2, 3, 1)

@@ -33,6 +33,7 @@ import torch
 from tensordict import TensorDictBase
 
 from oldpf_td.addons.best_members import BestMembers, member_rows
+from oldpf_td.modules.particle_state import carrying
 
 if TYPE_CHECKING:
     from oldpf_td.online import OnlineLearner
@@ -144,7 +145,7 @@ class EvidenceGate:
         with torch.random.fork_rng(devices=[]):
             _copy_into(self.parameters, self.incumbent)
             try:
-                self._recorded = learner.loss_module(window, particles)
+                self._recorded = learner.loss_module(carrying(window, particles))
             finally:
                 _copy_into(self.parameters, self.last)
 

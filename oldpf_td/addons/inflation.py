@@ -87,7 +87,7 @@ def _member_evidence(
     from ``particles`` (``None``: the prior's)."""
     with torch.no_grad():
         generator = torch.Generator().manual_seed(seed)
-        outputs, _ = particle_filter(trajectories, particles, generator=generator)
+        outputs, _ = particle_filter.filter(trajectories, particles, generator=generator)
     per_trajectory = outputs.get("log_evidence").sum(-1).double()
     return per_trajectory.reshape(members, -1).mean(1).cpu()
 

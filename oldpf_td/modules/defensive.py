@@ -34,7 +34,7 @@ state-independent density (a birth density, or a defensive proposal).
 ...     measurement=identity_measurement(2),
 ...     prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=50)
 >>> from tensordict import TensorDict
->>> outputs, _ = pf(TensorDict({"observation": torch.randn(3, 7, 2)}, [3, 7]))
+>>> outputs, _ = pf.filter(TensorDict({"observation": torch.randn(3, 7, 2)}, [3, 7]))
 >>> outputs["estimate"].shape
 torch.Size([3, 7, 2])
 """

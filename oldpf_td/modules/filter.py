@@ -2,9 +2,10 @@
 
 :func:`build_filter` composes propose, (transition density), likelihood,
 weigh, estimate and resample modules into one step. :class:`ParticleFilter`
-runs that step over a window TensorDict of batch ``[B, L]`` and returns the
-per-step outputs (batch ``[B, L]``) and the final particle state (batch
-``[B, N]``). Within a window every quantity keeps its autograd graph; the
+runs that step over a window TensorDict of batch ``[B, L]`` and writes the
+per-step outputs (batch ``[B, L]``) and the particle state after each step into
+it (or returns the outputs and the final particle state, batch ``[B, N]``, from
+:meth:`ParticleFilter.filter`). Within a window every quantity keeps its autograd graph; the
 caller decides whether to detach the particles it carries to the next window.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -26,8 +27,11 @@ from oldpf_td.data.labels import labelled_rows
 from oldpf_td.modules.components import Estimate, Likelihood, Propose, TransitionDensity, Weigh
 from oldpf_td.modules.fused_step import FusedStep, Labels, fuse
 from oldpf_td.modules.gradients import CLOUD_KEEPING_MODES, current_mode, detaches_values
+from oldpf_td.modules.particle_state import PARTICLES_KEY, next_key, particles_at, with_particles
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, DEFAULT_ESS_THRESHOLD, Resampler
 from oldpf_td.modules.tensordict_shortcuts import new_particles, set_computed
+
+NestedKey = str | tuple[str, ...]
 
 __all__ = [
     "OPTIONAL_STEP_OUTPUT_KEYS",
@@ -123,7 +127,7 @@ def build_filter(
     >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
     ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=50)
     >>> window = TensorDict({"observation": torch.randn(3, 7, 2)}, [3, 7])
-    >>> outputs, particles = pf(window)
+    >>> outputs, particles = pf.filter(window)
     >>> outputs["estimate"].shape, particles.batch_size
     (torch.Size([3, 7, 2]), torch.Size([3, 50]))
     """
@@ -212,9 +216,14 @@ class _StepOutputs:
     """
 
     def __init__(
-        self, length: int, preallocate: bool, keys: Sequence[str] | None = None, buffer_steps: int = 1
+        self,
+        length: int,
+        preallocate: bool,
+        keys: Sequence[str] | None = None,
+        buffer_steps: int = 1,
+        every_key: bool = False,
     ) -> None:
-        self.length, self.preallocate, self.keys = length, preallocate, keys
+        self.length, self.preallocate, self.keys, self.every_key = length, preallocate, keys, every_key
         self.buffer_steps = buffer_steps if preallocate else 1
         self.values: dict[str, Any] = {}  # a (B, L, ...) tensor, or a list of (B, ...) ones
         self.pending: dict[str, list[torch.Tensor]] = {}  # the block's rows not yet copied
@@ -224,7 +233,10 @@ class _StepOutputs:
         """Keep step ``t``'s outputs, read from the root TensorDict (or a mapping of them)."""
         if t == 0:
             keys = self.keys
-            if keys is None:
+            if self.every_key:
+                nested = isinstance(root, TensorDictBase)
+                keys = list(root.keys(include_nested=True, leaves_only=True) if nested else root)
+            elif keys is None:
                 keys = [*STEP_OUTPUT_KEYS, *(k for k in OPTIONAL_STEP_OUTPUT_KEYS if k in root.keys())]
             for key in keys:
                 value = root.get(key)
@@ -257,7 +269,12 @@ class _StepOutputs:
         if self.buffer_steps > 1:
             self._copy_pending()
         stacked = {k: v if self.preallocate else torch.stack(v, 1) for k, v in self.values.items()}
-        return TensorDict(stacked, batch_size=[batch, self.length], device=device)
+        if not self.every_key:
+            return TensorDict(stacked, batch_size=[batch, self.length], device=device)
+        gathered = TensorDict(batch_size=[batch, self.length], device=device)
+        for key, value in stacked.items():  # nested keys too (a recursive score's entries)
+            gathered.set(key, value)
+        return gathered
 
 
 @contextmanager
@@ -309,6 +326,11 @@ def _condition_on_labels(root: TensorDictBase, labels: Labels, t: int) -> None:
     root.set("particles", particles)
 
 
+def _cloud_recorder(clouds: _StepOutputs) -> Callable[[int, torch.Tensor, torch.Tensor], None]:
+    """A fused step's cloud callback that keeps each step's cloud in ``clouds``."""
+    return lambda t, x, log_weight: clouds.record(t, {"x": x, "log_weight": log_weight})
+
+
 def _given_or_stated(value: int | None, parts: list, name: str, where: str) -> int:
     """``value``, or the ``name`` attribute its parts state (the first that does)."""
     if value is not None:
@@ -321,8 +343,14 @@ def _given_or_stated(value: int | None, parts: list, name: str, where: str) -> i
     raise ValueError(f"{name}: not given, and {where} has no {name!r} attribute to infer it from")
 
 
-class ParticleFilter(nn.Module):
+class ParticleFilter(TensorDictModuleBase):
     """Run a filter step over windows of observations.
+
+    A TensorDict module: ``pf(window)`` reads the window's observations and the cloud it starts
+    from (``"particles"``, the keyed state of :mod:`~oldpf_td.modules.particle_state`), and
+    writes the per-step outputs and the cloud after each step (``("next", "particles")``) into
+    it, so it composes into a ``TensorDictSequential``; :meth:`set_keys` renames the keys.
+    :meth:`filter` is the same run returning ``(outputs, particles)``.
 
     Args:
         step: the filter step, a ``TensorDictSequential`` (see :func:`build_filter`).
@@ -481,7 +509,119 @@ class ParticleFilter(nn.Module):
         log_weight = torch.full((batch_size, n), -math.log(n), dtype=x.dtype, device=x.device)
         return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
 
+    @property
+    def keys(self) -> dict[str, NestedKey]:
+        """Where :meth:`forward` reads and writes in the TensorDict it is given (see :meth:`set_keys`)."""
+        keys = self.__dict__.get("_tensordict_keys")
+        if keys is None:  # a filter pickled before the keys, or not yet set
+            keys = {"observation": self.observation_key, PARTICLES_KEY: PARTICLES_KEY}
+            keys.update({name: name for name in (*STEP_OUTPUT_KEYS, *OPTIONAL_STEP_OUTPUT_KEYS)})
+            self.__dict__["_tensordict_keys"] = keys
+        return keys
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """What :meth:`forward` reads: the observation, and the state where the window has one."""
+        return [self.keys["observation"], self.keys[PARTICLES_KEY]]
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        """What :meth:`forward` writes: the per-step outputs (the filter's ``outputs``, or
+        :data:`STEP_OUTPUT_KEYS` and any optional one its step writes), the state (where it is
+        drawn) and the state after each step."""
+        recorded = self.outputs or STEP_OUTPUT_KEYS
+        state = self.keys[PARTICLES_KEY]
+        return [*(self.keys[name] for name in recorded), state, next_key(state)]
+
+    def set_keys(self, **keys: NestedKey) -> ParticleFilter:
+        """Rename the keys :meth:`forward` reads and writes; returns the filter.
+
+        Args:
+            **keys: ``observation`` (read), ``particles`` (the state: read at the root, written
+                under ``"next"``), and the per-step outputs ``estimate``, ``ess``,
+                ``log_evidence``, ``resampled``, ``degenerate``, ``ancestor_log_prob`` (written).
+
+        Raises:
+            KeyError: a name that is none of those.
+
+        >>> from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
+        >>> from oldpf_td.modules.priors import GaussianPrior
+        >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
+        ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8)
+        >>> pf = pf.set_keys(observation="y", particles="cloud", estimate=("filter", "mean"))
+        >>> out = pf(TensorDict({"y": torch.randn(1, 3, 2)}, [1, 3]))
+        >>> out["filter", "mean"].shape, out["next", "cloud", "x"].shape
+        (torch.Size([1, 3, 2]), torch.Size([1, 3, 8, 2]))
+        """
+        unknown = [name for name in keys if name not in self.keys]
+        if unknown:
+            raise KeyError(f"set_keys: unknown {unknown}; known: {list(self.keys)}")
+        self.keys.update(keys)
+        return self
+
     def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        generator: torch.Generator | None = None,
+        labels: torch.Tensor | None = None,
+    ) -> TensorDictBase:
+        """Filter the window ``tensordict`` and write the outputs and the state into it.
+
+        The state travels in the data, as torchrl's recurrent modules carry theirs
+        (:mod:`~oldpf_td.modules.particle_state`): the cloud the window starts from is read at
+        the first step of ``"particles"`` (drawn from the prior, and written there as a view,
+        where the window has none), and the cloud after each step is written under
+        ``("next", "particles")``, so ``particles_at(out, -1, ("next", "particles"))`` is the one
+        to carry on (or ``with_particles(next_window, ...)``). The per-step outputs are written
+        at the root. Keys renamed with :meth:`set_keys`. :meth:`filter` is the same run
+        returning ``(outputs, particles)``, which keeps only the last cloud (less memory for a
+        long stream without gradients).
+
+        Args:
+            tensordict: batch ``[B, L]`` with the observations ``(B, L, d_y)`` (an all-NaN row is a
+                missing measurement), and optionally a keyed state under ``"particles"``.
+            generator: as in :meth:`filter`.
+            labels: as in :meth:`filter`.
+
+        Returns:
+            ``tensordict``, with ``estimate`` ``(B, L, d_x)``, ``ess``, ``log_evidence``,
+            ``resampled``, ``degenerate`` (or the ``outputs`` the filter was made with) and
+            ``("next", "particles")``.
+
+        >>> from oldpf_td.modules.linear_gaussian import identity_measurement, random_walk_dynamics
+        >>> from oldpf_td.modules.particle_state import particles_at, with_particles
+        >>> from oldpf_td.modules.priors import GaussianPrior
+        >>> pf = build_filter(dynamics=random_walk_dynamics(2), measurement=identity_measurement(2),
+        ...                   prior=GaussianPrior(torch.zeros(2), torch.eye(2)), num_particles=8)
+        >>> stream = TensorDict({"observation": torch.randn(1, 6, 2)}, [1, 6])
+        >>> first = pf(stream[:, :3])
+        >>> second = pf(with_particles(stream[:, 3:], particles_at(first, -1, ("next", "particles"))))
+        >>> first["estimate"].shape, second["next", "particles", "log_weight"].shape
+        (torch.Size([1, 3, 2]), torch.Size([1, 3, 8]))
+        """
+        keys = self.keys
+        if not isinstance(tensordict, TensorDictBase) or tensordict.batch_dims != 2:
+            raise ValueError("tensordict: expected a TensorDict with batch size [B, L]")
+        if keys["observation"] not in tensordict.keys(include_nested=True):
+            raise KeyError(f"tensordict: missing key {keys['observation']!r}")
+        window = TensorDict(
+            {self.observation_key: tensordict.get(keys["observation"])},
+            batch_size=tensordict.batch_size,
+            device=tensordict.device,
+        )
+        state_key = keys[PARTICLES_KEY]
+        given = state_key in tensordict.keys(include_nested=True)
+        particles = particles_at(tensordict, 0, state_key) if given else None
+        outputs, _, clouds = self._filtered(window, particles, generator, labels, keep_clouds=True)
+        if not given:
+            with_particles(tensordict, clouds.pop("initial"), state_key)
+        for name, value in outputs.items():
+            tensordict.set(keys[name], value)
+        tensordict.set(next_key(state_key), clouds["steps"])
+        return tensordict
+
+    def filter(
         self,
         window: TensorDictBase,
         particles: TensorDictBase | None = None,
@@ -515,26 +655,48 @@ class ParticleFilter(nn.Module):
             it), or only the ``outputs`` the filter was made with; and the particle state
             after the last step.
         """
+        outputs, last, _ = self._filtered(window, particles, generator, labels, keep_clouds=False)
+        return outputs, last
+
+    def _filtered(
+        self,
+        window: TensorDictBase,
+        particles: TensorDictBase | None,
+        generator: torch.Generator | None,
+        labels: torch.Tensor | None,
+        keep_clouds: bool,
+    ) -> tuple[TensorDict, TensorDictBase, dict[str, TensorDictBase] | None]:
+        """The checked run of :meth:`filter`; with ``keep_clouds``, also the cloud after each
+        step (``"steps"``, keyed, batch ``[B, L]``) and the prior's draw (``"initial"``, where
+        ``particles`` is ``None``)."""
         observation, observed = self._checked_observation(window)
         if particles is not None:
             self._check_particles(particles, observation.shape[0])
         checked = None if labels is None else self._checked_labels(labels, observation)
+        batch, length = observation.shape[:2]
+        clouds = _StepOutputs(length, not torch.is_grad_enabled(), every_key=True) if keep_clouds else None
         with drawing_from(generator):
-            return self._run(observation, observed, particles, checked)
+            drawn = particles is None
+            if drawn:
+                particles = self.init_particles(batch)
+            outputs, last = self._run(observation, observed, particles, checked, clouds)
+        if clouds is None:
+            return outputs, last, None
+        kept = {"steps": clouds.tensordict(batch, particles.device)}
+        return outputs, last, {**kept, "initial": particles} if drawn else kept
 
     def _run(
         self,
         observation: torch.Tensor,
         observed: torch.Tensor | None,
-        particles: TensorDictBase | None,
+        particles: TensorDictBase,
         labels: Labels | None = None,
+        clouds: _StepOutputs | None = None,
     ) -> tuple[TensorDict, TensorDictBase]:
         fused = self._fused_step(particles)
         if fused is not None:
-            return self._run_fused(fused, observation, observed, particles, labels)
+            return self._run_fused(fused, observation, observed, particles, labels, clouds)
         batch, length = observation.shape[:2]
-        if particles is None:
-            particles = self.init_particles(batch)
         root = TensorDict({"particles": particles}, batch_size=[batch], device=particles.device)
         outputs = _StepOutputs(length, preallocate=not torch.is_grad_enabled(), keys=self.outputs)
         # Rows of the checked window have batch ``[B]``: unless they must move to the
@@ -548,6 +710,8 @@ class ParticleFilter(nn.Module):
             outputs.record(t, root)
             if labels is not None:
                 _condition_on_labels(root, labels, t)
+            if clouds is not None:
+                clouds.record(t, root.get("particles"))
         return outputs.tensordict(batch, particles.device), root.get("particles")
 
     def _checked_labels(self, labels: torch.Tensor, observation: torch.Tensor) -> Labels:
@@ -598,11 +762,10 @@ class ParticleFilter(nn.Module):
         observed: torch.Tensor | None,
         particles: TensorDictBase | None,
         labels: Labels | None,
+        clouds: _StepOutputs | None,
     ) -> tuple[TensorDict, TensorDict]:
         """``_run`` through the fused step: the same draws, outputs and particle state."""
         batch, length = observation.shape[:2]
-        if particles is None:
-            particles = self.init_particles(batch)
         device = particles.device
         if device is not None and observation.device != device:  # as the generic step's rows move
             observation = observation.to(device)
@@ -622,6 +785,7 @@ class ParticleFilter(nn.Module):
             labels,
             compiled=self.compile_step,
             unroll=self.compile_unroll,
+            record_cloud=None if clouds is None else _cloud_recorder(clouds),
         )
         state = new_particles({"x": x, "log_weight": log_weight}, x, device)
         return outputs.tensordict(batch, device), state

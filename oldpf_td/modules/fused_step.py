@@ -156,6 +156,7 @@ class FusedStep:
         labels: Labels | None = None,
         compiled: bool = False,
         unroll: int = 1,
+        record_cloud: Callable[[int, torch.Tensor, torch.Tensor], None] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Filter the window from the particles ``(x, log_weight)``; return the last ones.
 
@@ -169,8 +170,11 @@ class FusedStep:
                 (:class:`Labels`), or ``None``.
             compiled: run the steps through :func:`compiled_steps` (``torch.compile``) instead
                 of :meth:`advance` on each row in turn.
+            record_cloud: called after each step ``t`` with the cloud the next step starts from
+                (``t``, its ``x``, its ``log_weight``), or ``None``.
             unroll: with ``compiled``, the steps each compiled call runs (the last call of a
-                window runs the rest); with labels, one (they condition the cloud between steps).
+                window runs the rest); with labels or ``record_cloud``, one (the cloud is needed
+                between steps).
         """
         if not compiled:
             # Eager: the window's rows as views made in one call each (the same tensors the
@@ -182,9 +186,13 @@ class FusedStep:
                 record(t, step_outputs)
                 if labels is not None:
                     x, log_weight = labels.condition(x, log_weight, t)
+                if record_cloud is not None:
+                    record_cloud(t, x, log_weight)
             return x, log_weight
         advance_steps = compiled_steps()
-        block = unroll if labels is None else 1
+        # One step a call where the cloud is needed between steps (labels condition it, or the
+        # caller keeps it): the cloud a call ends with is the one it returns.
+        block = unroll if labels is None and record_cloud is None else 1
         with recompile_limit():
             for start in range(0, observation.shape[1], block):
                 rows = slice(start, start + block)
@@ -195,6 +203,8 @@ class FusedStep:
                     record(t, step_outputs)
                     if labels is not None:
                         x, log_weight = labels.condition(x, log_weight, t)
+                    if record_cloud is not None:
+                        record_cloud(t, x, log_weight)
         return x, log_weight
 
     def advance_steps(

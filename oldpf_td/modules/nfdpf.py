@@ -237,7 +237,7 @@ def nf_dpf(
     >>> from tensordict import TensorDict
     >>> from oldpf_td.modules.priors import GaussianPrior
     >>> pf = nf_dpf(5, 5, GaussianPrior(torch.zeros(5), torch.eye(5)))
-    >>> outputs, _ = pf(TensorDict({"observation": torch.randn(1, 10, 5)}, [1, 10]))
+    >>> outputs, _ = pf.filter(TensorDict({"observation": torch.randn(1, 10, 5)}, [1, 10]))
     >>> outputs["estimate"].shape
     torch.Size([1, 10, 5])
     >>> "transition" in nf_dpf(5, 5, GaussianPrior(torch.zeros(5), torch.eye(5)), bootstrap=True).step.module

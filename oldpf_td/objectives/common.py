@@ -7,8 +7,28 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from oldpf_td.modules.filter import ParticleFilter
+from oldpf_td.modules.particle_state import particles_at
 
-__all__ = ["run_window", "window_diagnostics"]
+__all__ = ["carried_particles", "run_window", "window_diagnostics"]
+
+
+def carried_particles(
+    tensordict: TensorDictBase, particles: TensorDictBase | None, key
+) -> TensorDictBase | None:
+    """The cloud a loss starts the window ``tensordict`` from: the keyed state of its first step
+    under ``key`` (:mod:`~oldpf_td.modules.particle_state`), or ``particles`` (batch ``[B, N]``),
+    or ``None`` (the prior) where there is neither.
+
+    Raises:
+        ValueError: both given (the loss would have to pick one silently).
+    """
+    if key not in tensordict.keys(include_nested=True):
+        return particles
+    if particles is not None:
+        raise ValueError(
+            f"particles given twice: as an argument and under {key!r} in the window; pass one"
+        )
+    return particles_at(tensordict, 0, key)
 
 
 def run_window(
@@ -33,7 +53,7 @@ def run_window(
         batch_size=tensordict.batch_size,
         device=tensordict.device,
     )
-    return particle_filter(window, particles, labels=labels, generator=generator)
+    return particle_filter.filter(window, particles, labels=labels, generator=generator)
 
 
 def window_diagnostics(outputs: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -22,7 +22,7 @@ from oldpf_td.modules.paris import (
 )
 from oldpf_td.modules.recursive_score import SCORED_LEAVES, ParameterLayout, attach_score, inject_score
 from oldpf_td.modules.resampling import ANCESTOR_LOG_PROB_KEY, Resampler, transport_resampler
-from oldpf_td.objectives.common import run_window, window_diagnostics
+from oldpf_td.objectives.common import carried_particles, run_window, window_diagnostics
 
 __all__ = ["RESAMPLING_GRADIENTS", "SCORE_BASELINES", "OnlineELBOLoss", "score_function_term"]
 
@@ -203,9 +203,11 @@ class OnlineELBOLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys: ``observation`` (read from the window)."""
+        """Configurable keys: ``observation`` (read from the window) and ``particles`` (the
+        window's keyed particle state, read at its first step where the window has one)."""
 
         observation: str = "observation"
+        particles: str = "particles"
 
     default_keys = _AcceptedKeys
     deterministic_sampling_mode = ExplorationType.RANDOM
@@ -271,13 +273,17 @@ class OnlineELBOLoss(LossModule):
         """Run the window and return the loss, diagnostics and the carried particles.
 
         Args:
-            tensordict: the window, batch ``[B, L]``, with the observations.
-            particles: the carried particle state (``None``: drawn from the prior).
+            tensordict: the window, batch ``[B, L]``, with the observations and, optionally,
+                the cloud it starts from as a keyed state under ``"particles"``
+                (:func:`~oldpf_td.modules.particle_state.with_particles`).
+            particles: the carried cloud, batch ``[B, N]``, for a window without a keyed state
+                (``None`` and no keyed state: drawn from the prior).
             generator: where the filter's random draws come from, advanced by the call, as in
                 :meth:`~oldpf_td.modules.filter.ParticleFilter.forward` (``None``: torch's
                 default generator). Two calls with equally seeded generators give the same
                 loss and gradient, to the bit.
         """
+        particles = carried_particles(tensordict, particles, self.tensor_keys.particles)
         gradient = self.resampling_gradient
         mode = "marginal" if gradient == "recursive" else gradient if gradient in FILTER_MODES else "values"
         layout = self._parameter_layout() if gradient in _CARRIED_GRADIENTS else None

@@ -79,10 +79,12 @@ class SemiSupervisedLoss(OnlineELBOLoss):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys: ``observation`` and the sparse labels ``label``."""
+        """Configurable keys: ``observation``, the sparse labels ``label`` and the keyed
+        ``particles`` state."""
 
         observation: str = "observation"
         label: str = "state"
+        particles: str = "particles"
 
     default_keys = _AcceptedKeys
 

@@ -9,7 +9,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
 from oldpf_td.modules.filter import ParticleFilter
-from oldpf_td.objectives.common import run_window, window_diagnostics
+from oldpf_td.objectives.common import carried_particles, run_window, window_diagnostics
 
 __all__ = ["SupervisedLoss"]
 
@@ -42,10 +42,12 @@ class SupervisedLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys: ``observation`` and the ground-truth ``state``."""
+        """Configurable keys: ``observation``, the ground-truth ``state`` and the keyed
+        ``particles`` state (read at the window's first step where it has one)."""
 
         observation: str = "observation"
         state: str = "state"
+        particles: str = "particles"
 
     default_keys = _AcceptedKeys
     deterministic_sampling_mode = ExplorationType.RANDOM
@@ -71,6 +73,7 @@ class SupervisedLoss(LossModule):
                 f"SupervisedLoss needs the ground-truth key {state_key!r} in the window "
                 "(pre-training and the oracle only)"
             )
+        particles = carried_particles(tensordict, particles, self.tensor_keys.particles)
         outputs, final = run_window(self.particle_filter, tensordict, self.tensor_keys.observation, particles)
         estimate = outputs.get("estimate")
         state = tensordict.get(state_key)

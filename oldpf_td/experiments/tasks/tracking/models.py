@@ -609,7 +609,7 @@ def bootstrap_tracking_filter(
     >>> prior = tracking_prior(simulate_tracking(tracking_params("pretrain"), 4, 20, generator=g)["state"])
     >>> pf = bootstrap_tracking_filter(tracking_params("online"), 64, prior, noise_inflation=100.0)
     >>> stream = simulate_tracking(tracking_params("online"), 1, 5, generator=g)
-    >>> outputs, particles = pf(stream.select("observation"))
+    >>> outputs, particles = pf.filter(stream.select("observation"))
     >>> outputs["estimate"].shape, particles.batch_size
     (torch.Size([1, 5, 5]), torch.Size([1, 64]))
     """

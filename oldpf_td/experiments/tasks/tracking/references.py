@@ -28,7 +28,7 @@ def true_tracking_reference(
     errors, state = [], None
     with torch.no_grad():
         for chunk in RollingWindows(stream, window):
-            outputs, state = pf(chunk, state)
+            outputs, state = pf.filter(chunk, state)
             errors.append(step_errors(outputs.get("estimate"), chunk.get("state")))
     return torch.cat(errors, 1)
 
