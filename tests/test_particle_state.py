@@ -144,6 +144,9 @@ def test_a_loss_takes_the_window_holding_its_state() -> None:
     assert all(torch.equal(a, b) for a, b in zip(plain_grads, keyed_grads, strict=True))
     with pytest.raises(ValueError, match="particles given twice"):
         loss(with_particles(_stream(), cloud), cloud)
+    loss.set_keys(particles="cloud")  # the loss's accepted keys: read where it is told
+    renamed, _ = value_and_grad(with_particles(_stream(), cloud, "cloud"))
+    assert torch.equal(renamed, plain)
 
 
 def test_a_rollout_is_a_window_the_filter_reruns() -> None:
