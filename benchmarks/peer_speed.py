@@ -133,7 +133,7 @@ def run_sv(args: argparse.Namespace) -> None:
         names.append("oldpf_td compiled, 10 steps a call")
     print("| N | particles | " + " | ".join(f"{name} | ratio" for name in names) + " |")
     print("| --- | --- |" + " --- | --- |" * len(names))
-    checks = []
+    checks, paired = [], []
     try:
         for n in args.particles:
             runs: dict[str, Callable[[int], tuple[float, float, float]]] = {
@@ -159,11 +159,45 @@ def run_sv(args: argparse.Namespace) -> None:
             checks.append(
                 f"N = {n:,}: " + "; ".join(f"{name} {_means(rows)}" for name, rows in figures.items())
             )
+            paired.append(f"N = {n:,}: " + "; ".join(_paired(figures, name) for name in names))
     finally:
         peer.close()
     print("\nmean log-evidence over the rounds (share of steps resampled), a check that all filter alike:")
     for line in checks:
         print(f"  {line}")
+    print("\npaired ratios to particles, one a round: median [95% interval of the median]:")
+    for line in paired:
+        print(f"  {line}")
+
+
+def _paired(figures: dict[str, list[tuple]], name: str) -> str:
+    """``name``'s time over ``particles``' time in the same round (:func:`_median_with_interval`)."""
+    ratios = [f[0] / p[0] for f, p in zip(figures[name], figures["particles"], strict=True)]
+    return f"{name} {_median_with_interval(ratios)}"
+
+
+def _median_with_interval(ratios: list[float]) -> str:
+    """The median of per-round ratios and the distribution-free 95% interval of that median (the
+    order statistics of :func:`median_interval`)."""
+    ordered = sorted(ratios)
+    low, high = median_interval(len(ordered))
+    return f"{statistics.median(ordered):.2f} [{ordered[low]:.2f}, {ordered[high]:.2f}]"
+
+
+def median_interval(count: int, level: float = 0.95) -> tuple[int, int]:
+    """The 0-based ranks ``(j, k)`` of the order statistics bracketing the median with at least
+    ``level`` coverage for ``count`` independent draws (the binomial(count, 1/2) tails).
+
+    >>> median_interval(21)
+    (5, 15)
+    """
+    tail, low = 0.0, 0  # too few draws for the level: the whole range
+    for rank in range(count // 2):
+        tail += math.comb(count, rank) / 2**count  # P(fewer than rank + 1 draws below the median)
+        if 2 * tail > 1 - level:
+            break
+        low = rank
+    return low, count - 1 - low
 
 
 def _means(rows: list[tuple]) -> str:
@@ -224,6 +258,7 @@ def run_lgssm(args: argparse.Namespace) -> None:
         + " | floor (PyDPF's process) | PyDPF | ratio |"
     )
     print("| --- | --- | --- |" + " --- | --- |" * len(names) + " --- | --- | --- |")
+    paired = []
     try:
         for batch, y in observations.items():
             for backward in (False, True):
@@ -251,8 +286,21 @@ def run_lgssm(args: argparse.Namespace) -> None:
                     f"{pydpf / peer_floor:.2f} |",
                     flush=True,
                 )
+                cell = "; ".join(_paired_to_pydpf(figures, name) for name in names)
+                paired.append(f"B = {batch} {kind}: {cell}")
     finally:
         peer.close()
+    print("\neach round's ratio to its floor over PyDPF's in the same round: median [95% interval]:")
+    for line in paired:
+        print(f"  {line}")
+
+
+def _paired_to_pydpf(figures: dict[str, list[tuple]], name: str) -> str:
+    """Per round, ``name``'s ratio to the floor of its process over PyDPF's to the floor of its own
+    (:func:`_median_with_interval`): below 1, ``name`` is the nearer to its floor."""
+    rows = zip(figures[name], figures["floor"], figures["peer pydpf"], figures["peer floor"], strict=True)
+    ratios = [(own[0] / floor[0]) / (pydpf[0] / peer_floor[0]) for own, floor, pydpf, peer_floor in rows]
+    return f"{name} {_median_with_interval(ratios)}"
 
 
 def main() -> None:
