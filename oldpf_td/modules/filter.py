@@ -15,6 +15,7 @@ import math
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import torch
@@ -36,6 +37,7 @@ NestedKey = str | tuple[str, ...]
 __all__ = [
     "OPTIONAL_STEP_OUTPUT_KEYS",
     "STEP_OUTPUT_KEYS",
+    "FilterKeys",
     "FilterStep",
     "GenericStepWarning",
     "ParticleFilter",
@@ -156,6 +158,22 @@ def build_filter(
         compile_step=compile_step,
         compile_unroll=compile_unroll,
     )
+
+
+@dataclass(frozen=True)
+class FilterKeys:
+    """The keys :meth:`ParticleFilter.forward` reads (``observation``, and ``particles`` at the
+    root) and writes (the per-step outputs; ``particles`` under ``"next"``), renamed by
+    :meth:`ParticleFilter.set_keys`, as a torchrl ``LossModule``'s ``tensor_keys`` are."""
+
+    observation: NestedKey = "observation"
+    particles: NestedKey = PARTICLES_KEY
+    estimate: NestedKey = "estimate"
+    ess: NestedKey = "ess"
+    log_evidence: NestedKey = "log_evidence"
+    resampled: NestedKey = "resampled"
+    degenerate: NestedKey = "degenerate"
+    ancestor_log_prob: NestedKey = ANCESTOR_LOG_PROB_KEY
 
 
 class GenericStepWarning(UserWarning):
@@ -510,19 +528,17 @@ class ParticleFilter(TensorDictModuleBase):
         return TensorDict({"x": x, "log_weight": log_weight}, batch_size=[batch_size, n], device=x.device)
 
     @property
-    def keys(self) -> dict[str, NestedKey]:
+    def tensor_keys(self) -> FilterKeys:
         """Where :meth:`forward` reads and writes in the TensorDict it is given (see :meth:`set_keys`)."""
-        keys = self.__dict__.get("_tensordict_keys")
-        if keys is None:  # a filter pickled before the keys, or not yet set
-            keys = {"observation": self.observation_key, PARTICLES_KEY: PARTICLES_KEY}
-            keys.update({name: name for name in (*STEP_OUTPUT_KEYS, *OPTIONAL_STEP_OUTPUT_KEYS)})
-            self.__dict__["_tensordict_keys"] = keys
+        keys = self.__dict__.get("_tensor_keys")
+        if keys is None:  # not yet set (or a filter pickled before the keys)
+            keys = self.__dict__["_tensor_keys"] = FilterKeys(observation=self.observation_key)
         return keys
 
     @property
     def in_keys(self) -> list[NestedKey]:
         """What :meth:`forward` reads: the observation, and the state where the window has one."""
-        return [self.keys["observation"], self.keys[PARTICLES_KEY]]
+        return [self.tensor_keys.observation, self.tensor_keys.particles]
 
     @property
     def out_keys(self) -> list[NestedKey]:
@@ -530,8 +546,8 @@ class ParticleFilter(TensorDictModuleBase):
         :data:`STEP_OUTPUT_KEYS` and any optional one its step writes), the state (where it is
         drawn) and the state after each step."""
         recorded = self.outputs or STEP_OUTPUT_KEYS
-        state = self.keys[PARTICLES_KEY]
-        return [*(self.keys[name] for name in recorded), state, next_key(state)]
+        keys = self.tensor_keys
+        return [*(getattr(keys, name) for name in recorded), keys.particles, next_key(keys.particles)]
 
     def set_keys(self, **keys: NestedKey) -> ParticleFilter:
         """Rename the keys :meth:`forward` reads and writes; returns the filter.
@@ -553,10 +569,11 @@ class ParticleFilter(TensorDictModuleBase):
         >>> out["filter", "mean"].shape, out["next", "cloud", "x"].shape
         (torch.Size([1, 3, 2]), torch.Size([1, 3, 8, 2]))
         """
-        unknown = [name for name in keys if name not in self.keys]
+        known = [field.name for field in fields(FilterKeys)]
+        unknown = [name for name in keys if name not in known]
         if unknown:
-            raise KeyError(f"set_keys: unknown {unknown}; known: {list(self.keys)}")
-        self.keys.update(keys)
+            raise KeyError(f"set_keys: unknown {unknown}; known: {known}")
+        self.__dict__["_tensor_keys"] = replace(self.tensor_keys, **keys)
         return self
 
     def forward(
@@ -600,24 +617,24 @@ class ParticleFilter(TensorDictModuleBase):
         >>> first["estimate"].shape, second["next", "particles", "log_weight"].shape
         (torch.Size([1, 3, 2]), torch.Size([1, 3, 8]))
         """
-        keys = self.keys
+        keys = self.tensor_keys
         if not isinstance(tensordict, TensorDictBase) or tensordict.batch_dims != 2:
             raise ValueError("tensordict: expected a TensorDict with batch size [B, L]")
-        if keys["observation"] not in tensordict.keys(include_nested=True):
-            raise KeyError(f"tensordict: missing key {keys['observation']!r}")
+        if keys.observation not in tensordict.keys(include_nested=True):
+            raise KeyError(f"tensordict: missing key {keys.observation!r}")
         window = TensorDict(
-            {self.observation_key: tensordict.get(keys["observation"])},
+            {self.observation_key: tensordict.get(keys.observation)},
             batch_size=tensordict.batch_size,
             device=tensordict.device,
         )
-        state_key = keys[PARTICLES_KEY]
+        state_key = keys.particles
         given = state_key in tensordict.keys(include_nested=True)
         particles = particles_at(tensordict, 0, state_key) if given else None
         outputs, _, clouds = self._filtered(window, particles, generator, labels, keep_clouds=True)
         if not given:
             with_particles(tensordict, clouds.pop("initial"), state_key)
         for name, value in outputs.items():
-            tensordict.set(keys[name], value)
+            tensordict.set(getattr(keys, name), value)
         tensordict.set(next_key(state_key), clouds["steps"])
         return tensordict
 
