@@ -8,15 +8,17 @@ window of ``L`` steps from a carried cloud, with and without gradients (forward+
 window's log-evidence with respect to ``A`` and ``C``). The two forms alternate within each
 round; the figure is the median over rounds, the ratio the one to read. The extra memory is the
 bytes of the kept clouds (``B L N (d + 1)`` floats), exact, beside the bytes autograd saves for
-the backward pass of the same window (``torch.autograd.graph.saved_tensors_hooks``).
+the backward pass of the same window (its distinct storages:
+``studies/resamplers_online.py``'s ``saved_tensor_bytes``).
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
-from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -24,6 +26,9 @@ from tensordict import TensorDict
 from oldpf_td import build_filter, lgssm_params, simulate_lgssm, with_particles
 from oldpf_td.modules.learned_linear_gaussian import learned_linear_gaussian
 from oldpf_td.modules.priors import GaussianPrior
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+from resamplers_online import saved_tensor_bytes  # the studies' own count
 
 #: (d, B, N, L): the main job's size (one stream, 1,000 particles, windows of 20), many streams,
 #: and the 10,000-particle reference over windows of 100.
@@ -35,19 +40,6 @@ def _filter(dim: int, num_particles: int):
     dynamics, measurement = learned_linear_gaussian(params)
     prior = GaussianPrior(params.initial_mean, params.initial_cov)
     return build_filter(dynamics=dynamics, measurement=measurement, prior=prior, num_particles=num_particles)
-
-
-def _saved_bytes(fn: Callable[[], torch.Tensor]) -> int:
-    total = 0
-
-    def pack(tensor: torch.Tensor) -> torch.Tensor:
-        nonlocal total
-        total += tensor.numel() * tensor.element_size()
-        return tensor
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
-        fn()
-    return total
 
 
 def _case(dim: int, streams: int, num_particles: int, length: int, rounds: int) -> dict[str, float]:
@@ -77,7 +69,7 @@ def _case(dim: int, streams: int, num_particles: int, length: int, rounds: int) 
                     )
     median = {key: statistics.median(values) * 1e3 / length for key, values in times.items()}
     kept = streams * length * num_particles * (dim + 1) * 4
-    saved = _saved_bytes(lambda: tuple_form().sum())
+    saved = saved_tensor_bytes(lambda: tuple_form().sum())
     return {**median, "kept_mb": kept / 2**20, "saved_mb": saved / 2**20}
 
 

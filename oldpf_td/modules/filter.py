@@ -618,25 +618,40 @@ class ParticleFilter(TensorDictModuleBase):
         (torch.Size([1, 3, 2]), torch.Size([1, 3, 8]))
         """
         keys = self.tensor_keys
-        if not isinstance(tensordict, TensorDictBase) or tensordict.batch_dims != 2:
-            raise ValueError("tensordict: expected a TensorDict with batch size [B, L]")
-        if keys.observation not in tensordict.keys(include_nested=True):
-            raise KeyError(f"tensordict: missing key {keys.observation!r}")
-        window = TensorDict(
-            {self.observation_key: tensordict.get(keys.observation)},
-            batch_size=tensordict.batch_size,
-            device=tensordict.device,
-        )
+        window = self.observation_window(tensordict, keys.observation)
         state_key = keys.particles
         given = state_key in tensordict.keys(include_nested=True)
         particles = particles_at(tensordict, 0, state_key) if given else None
-        outputs, _, clouds = self._filtered(window, particles, generator, labels, keep_clouds=True)
+        outputs, _, first, steps = self._filtered(window, particles, generator, labels, keep_clouds=True)
         if not given:
-            with_particles(tensordict, clouds.pop("initial"), state_key)
+            with_particles(tensordict, first, state_key)
         for name, value in outputs.items():
             tensordict.set(getattr(keys, name), value)
-        tensordict.set(next_key(state_key), clouds["steps"])
+        tensordict.set(next_key(state_key), steps)
         return tensordict
+
+    def observation_window(self, tensordict: TensorDictBase, key: NestedKey) -> TensorDict:
+        """The window of ``tensordict`` (batch ``[B, L]``) the filter runs on: its ``key`` entry
+        under the filter's ``observation_key``, nothing else.
+
+        Raises:
+            ValueError: not a TensorDict of batch ``[B, L]``.
+            KeyError: no ``key``.
+        """
+        if not isinstance(tensordict, TensorDictBase) or tensordict.batch_dims != 2:
+            got = (
+                list(tensordict.batch_size)
+                if isinstance(tensordict, TensorDictBase)
+                else type(tensordict).__name__
+            )
+            raise ValueError(f"window: expected a TensorDict of batch size [B, L], got {got}")
+        if key not in tensordict.keys(include_nested=True):
+            raise KeyError(f"window: missing key {key!r}")
+        return TensorDict(
+            {self.observation_key: tensordict.get(key)},
+            batch_size=tensordict.batch_size,
+            device=tensordict.device,
+        )
 
     def filter(
         self,
@@ -672,7 +687,7 @@ class ParticleFilter(TensorDictModuleBase):
             it), or only the ``outputs`` the filter was made with; and the particle state
             after the last step.
         """
-        outputs, last, _ = self._filtered(window, particles, generator, labels, keep_clouds=False)
+        outputs, last, _, _ = self._filtered(window, particles, generator, labels, keep_clouds=False)
         return outputs, last
 
     def _filtered(
@@ -682,10 +697,10 @@ class ParticleFilter(TensorDictModuleBase):
         generator: torch.Generator | None,
         labels: torch.Tensor | None,
         keep_clouds: bool,
-    ) -> tuple[TensorDict, TensorDictBase, dict[str, TensorDictBase] | None]:
-        """The checked run of :meth:`filter`; with ``keep_clouds``, also the cloud after each
-        step (``"steps"``, keyed, batch ``[B, L]``) and the prior's draw (``"initial"``, where
-        ``particles`` is ``None``)."""
+    ) -> tuple[TensorDict, TensorDictBase, TensorDictBase, TensorDict | None]:
+        """The checked run of :meth:`filter`: its outputs, the last cloud, the cloud it started
+        from (``particles``, or the prior's draw) and, with ``keep_clouds``, the cloud after each
+        step (keyed, batch ``[B, L]``; else ``None``)."""
         observation, observed = self._checked_observation(window)
         if particles is not None:
             self._check_particles(particles, observation.shape[0])
@@ -693,14 +708,11 @@ class ParticleFilter(TensorDictModuleBase):
         batch, length = observation.shape[:2]
         clouds = _StepOutputs(length, not torch.is_grad_enabled(), every_key=True) if keep_clouds else None
         with drawing_from(generator):
-            drawn = particles is None
-            if drawn:
+            if particles is None:
                 particles = self.init_particles(batch)
             outputs, last = self._run(observation, observed, particles, checked, clouds)
-        if clouds is None:
-            return outputs, last, None
-        kept = {"steps": clouds.tensordict(batch, particles.device)}
-        return outputs, last, {**kept, "initial": particles} if drawn else kept
+        steps = None if clouds is None else clouds.tensordict(batch, particles.device)
+        return outputs, last, particles, steps
 
     def _run(
         self,

@@ -106,6 +106,25 @@ class Labels:
         return condition_on_label(x, log_weight, self.values[:, t], self.mask[:, t])
 
 
+def _after_step(
+    t: int,
+    x: torch.Tensor,
+    log_weight: torch.Tensor,
+    step_outputs: dict[str, torch.Tensor],
+    record: Callable[[int, dict[str, torch.Tensor]], None],
+    labels: Labels | None,
+    record_cloud: Callable[[int, torch.Tensor, torch.Tensor], None] | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """After step ``t``: record its outputs, condition the cloud on its labels, record the cloud
+    the next step starts from; that cloud."""
+    record(t, step_outputs)
+    if labels is not None:
+        x, log_weight = labels.condition(x, log_weight, t)
+    if record_cloud is not None:
+        record_cloud(t, x, log_weight)
+    return x, log_weight
+
+
 class FusedStep:
     """The standard filter step's modules, run on plain tensors over a window (see :func:`fuse`).
 
@@ -183,11 +202,7 @@ class FusedStep:
             masks = (None,) * len(rows) if observed is None else observed.unbind(1)
             for t, (y, row_observed) in enumerate(zip(rows, masks, strict=True)):
                 x, log_weight, step_outputs = self.advance(x, log_weight, y, row_observed)
-                record(t, step_outputs)
-                if labels is not None:
-                    x, log_weight = labels.condition(x, log_weight, t)
-                if record_cloud is not None:
-                    record_cloud(t, x, log_weight)
+                x, log_weight = _after_step(t, x, log_weight, step_outputs, record, labels, record_cloud)
             return x, log_weight
         advance_steps = compiled_steps()
         # One step a call where the cloud is needed between steps (labels condition it, or the
@@ -200,11 +215,7 @@ class FusedStep:
                     self, x, log_weight, observation[:, rows], None if observed is None else observed[:, rows]
                 )
                 for t, step_outputs in enumerate(outputs, start):
-                    record(t, step_outputs)
-                    if labels is not None:
-                        x, log_weight = labels.condition(x, log_weight, t)
-                    if record_cloud is not None:
-                        record_cloud(t, x, log_weight)
+                    x, log_weight = _after_step(t, x, log_weight, step_outputs, record, labels, record_cloud)
         return x, log_weight
 
     def advance_steps(

@@ -25,9 +25,7 @@ def carried_particles(
     if key not in tensordict.keys(include_nested=True):
         return particles
     if particles is not None:
-        raise ValueError(
-            f"particles given twice: as an argument and under {key!r} in the window; pass one"
-        )
+        raise ValueError(f"particles given twice: as an argument and under {key!r} in the window; pass one")
     return particles_at(tensordict, 0, key)
 
 
@@ -42,17 +40,7 @@ def run_window(
     """Run ``particle_filter`` on the observations of ``tensordict`` (batch ``[B, L]``),
     conditioning its cloud on ``labels`` where given, drawing from ``generator`` (``None``:
     torch's default generator; see :class:`ParticleFilter`)."""
-    if tensordict.batch_dims != 2:
-        raise ValueError(
-            f"window: expected a TensorDict of batch size [B, L], got {list(tensordict.batch_size)}"
-        )
-    if observation_key not in tensordict.keys(include_nested=True):
-        raise KeyError(f"window: missing key {observation_key!r}")
-    window = TensorDict(
-        {particle_filter.observation_key: tensordict.get(observation_key)},
-        batch_size=tensordict.batch_size,
-        device=tensordict.device,
-    )
+    window = particle_filter.observation_window(tensordict, observation_key)
     return particle_filter.filter(window, particles, labels=labels, generator=generator)
 
 
